@@ -1,0 +1,67 @@
+# orbital_manipulation: the embedded default cell, controller and nodes.
+# A ROS 2 parameter file: "/**" is shared by every node, the other sections belong to one node.
+# Units: SI (m, rad, s) unless the key says _deg. Every key is required; a user file given to
+# `orbital_manipulation launch --config FILE` may hold only the keys it changes (it is layered
+# over this file, and the merged file is what the nodes get and what the bag stores).
+/**:
+  ros__parameters:
+    cell:
+      eye:
+        center: [0.0, 0.0, 0.30]     # eye centre c in the world
+        radius: 0.012                # r
+      microscope:
+        objective_height: 0.20       # objective plane above c (optical axis vertical through c)
+        pupil_radius: 0.004          # field-of-view study: dilated pupil
+        view_half_angle_deg: 20.0    # field-of-view study: microscope view cone through the pupil
+      needle_arm:                    # R1
+        urdf: urdf/vs050_instrument.urdf   # relative to the package share folder, or absolute
+        tip_frame: instrument_tip
+        tip_offset: 0.0              # extra shaft length along the tip frame's z axis
+        joint_prefix: needle_arm_    # JointState names = prefix + URDF joint names
+        base_xyz: [0.0, 0.40, 0.0]
+        base_rpy_deg: [0.0, -15.0, -90.0]
+        insertion_polar_deg: 45.0    # insertion point on the eye: polar angle from the top
+        insertion_azimuth_deg: 70.0  # ... and azimuth about the vertical from +x
+        initial_joints_deg: [0.291, 54.844, 72.877, 0.380, 34.493, 0.0]
+        joint_lower_deg: [-170.0, -100.0, -60.0, -265.0, -119.0, -355.0]   # SmartArm limits; [] = URDF
+        joint_upper_deg: [170.0, 100.0, 124.0, 265.0, 89.9, 355.0]
+        velocity_limit: [0.2, 0.2, 0.2, 0.3, 0.3, 0.5]   # rad/s, far below the VS050's own
+        microscope_points: [joint5, flange]              # C_m: wrist and flange
+        robot_points: [joint3, joint5, flange]           # C_ro: elbow, wrist, flange
+      light_guide_arm:               # R2
+        urdf: urdf/vs050_instrument.urdf
+        tip_frame: instrument_tip
+        tip_offset: 0.0
+        joint_prefix: light_guide_arm_
+        base_xyz: [0.0, -0.40, 0.0]
+        base_rpy_deg: [0.0, -15.0, 90.0]
+        insertion_polar_deg: 45.0
+        insertion_azimuth_deg: 290.0
+        initial_joints_deg: [-0.255, 59.338, 60.319, -0.383, 54.248, 0.0]
+        joint_lower_deg: [-170.0, -100.0, -60.0, -265.0, -119.0, -355.0]
+        joint_upper_deg: [170.0, 100.0, 124.0, 265.0, 89.9, 355.0]
+        velocity_limit: [0.2, 0.2, 0.2, 0.3, 0.3, 0.5]
+        microscope_points: [joint5, flange]
+        robot_points: [joint3, joint5, flange]
+    controller:
+      mode: orbital                  # orbital | fixed (conventional fixed RCMs)
+      rate_hz: 1000.0                # T = 1 ms (MATH.md section 2: VFIs leak at 4 ms)
+      beta: 0.99                     # priority of the needle task (paper eq. 4)
+      eta: 140.0                     # task gain
+      damping: 0.001                 # lambda, joint-velocity damping
+      joint_limit_gain: 1.0          # eta_j of C_j (joint limits, written into the QP box)
+      light_guide_task: damp         # damp: t2d = t2 (constraints move it); hold: keep its initial tip
+      rcm_velocity_cost: 0.0         # extension: extra cost on RCM velocity (0 = the paper)
+      constraints:
+        rcm: {safe_distance: 0.0005, gain: 0.01}          # C_R (fixed mode)
+        retina: {margin: 0.001, gain: 1.0}                # C_r: |t2| <= r - margin
+        shaft: {safe_distance: 0.001, gain: 1.0}          # C_s
+        trocar: {safe_distance: 0.005, gain: 1.0}         # C_tr (fixed mode)
+        microscope: {safe_distance: 0.020, gain: 1.0}     # C_m
+        robots: {safe_distance: 0.020, gain: 1.0}         # C_ro
+        tip: {safe_distance: 0.008, gain: 1.0}            # C_t: |t1 - t2| <= 8 mm
+        illumination: {half_angle_deg: 14.0, gain: 1.0}   # C_i (+ forward cone)
+        orbital: {safe_squared_distance: 2.5e-7, gain: 0.1}   # D_OM band, D_safe = (0.5 mm)^2
+        rotation: {gain: 1.0, height_fraction: 0.5, min_start_margin: 0.001}  # C_rot1, C_rot2
+        orbital_trocar: {safe_distance: 0.005, gain: 1.0} # C'_tr (orbital mode)
+      qp: {eps_abs: 1.0e-9, max_iter: 1000}

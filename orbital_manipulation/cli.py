@@ -1,0 +1,42 @@
+"""`orbital_manipulation` command line: launch | simulate | study | report | bench.
+
+Each subcommand lives in its own module exposing ``add_arguments(parser)`` and ``main(args)``,
+imported only when that subcommand runs (so ``simulate`` never loads rclpy).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import sys
+
+SUBCOMMANDS = {
+    "launch": ("orbital_manipulation.launcher", "start the full ROS 2 node graph (sim arms, scripted device, bag)"),
+    "simulate": ("orbital_manipulation.simulate_cli", "closed-loop kinematic simulation without ROS"),
+    "study": ("orbital_manipulation.studies.cli", "reproduce the paper's studies (manipulability, fov)"),
+    "report": ("orbital_manipulation.studies.bag_report", "plots and a summary from an experiment bag"),
+    "bench": ("orbital_manipulation.bench", "benchmark the control step and the node graph"),
+}
+
+
+def main(argv=None) -> int:
+    # A surgical robot's DDS traffic stays on this machine unless the user opts in.
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    parser = argparse.ArgumentParser(prog="orbital_manipulation", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    argv = sys.argv[1:] if argv is None else argv
+    chosen = argv[0] if argv and argv[0] in SUBCOMMANDS else None
+    modules = {}
+    for name, (module, help_text) in SUBCOMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        if name == chosen:
+            modules[name] = importlib.import_module(module)
+            modules[name].add_arguments(p)
+    args = parser.parse_args(argv)
+    return int(modules[args.command].main(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,63 @@
+"""Orbital manipulation constraints (paper section V): the D_OM band, C_rot1/C_rot2, C'_tr."""
+
+from __future__ import annotations
+
+from ..eye import orbital_distance, orbital_distance_jacobian
+from ..geometry import point_to_plane
+from .base import RESTRICTED, SAFE, VFI
+
+
+class OrbitalDistance(VFI):
+    """One side of the D_OM band (paper eq. 7, 8): D_OM,init - D_safe <= D_OM <= D_OM,init + D_safe.
+
+    ``side='lower'``: -J_OM qdot <= eta_OM (D_OM - (D_OM,init - D_safe))   (restricted zone)
+    ``side='upper'``:  J_OM qdot <= eta_OM ((D_OM,init + D_safe) - D_OM)   (safe zone)
+    with D_OM = |p_1 - p_2|^2 and J_OM = 2 (p_1 - p_2)' [J_p1, -J_p2] (eq. 20).
+    """
+
+    squared = True
+
+    def __init__(self, side: str, registration, safe_squared_distance, gain):
+        super().__init__(gain, 0.0)
+        self.side, self.registration, self.band = side, registration, float(safe_squared_distance)
+        self.zone = RESTRICTED if side == "lower" else SAFE
+        self.name = f"D_OM.{side}"
+
+    def evaluate(self, state):
+        init = self.registration.orbital_distance_init
+        self.safe_value = init - self.band if self.side == "lower" else init + self.band
+        a, b = state.arms
+        return orbital_distance(a.p, b.p), orbital_distance_jacobian(a.p, b.p, a.J_p, b.J_p)
+
+
+class RotationLimit(VFI):
+    """C_rot1 / C_rot2 (paper eq. 21): an RCM stays on the positive side of a registered plane."""
+
+    zone, squared = RESTRICTED, False
+
+    def __init__(self, plane: str, arm: int, arm_name: str, registration, gain):
+        super().__init__(gain, 0.0)
+        self.plane, self.arm, self.registration = plane, arm, registration
+        self.name = f"{plane}.{arm_name}"
+
+    def evaluate(self, state):
+        normal, offset = self.registration.planes[self.plane]
+        s = state.arms[self.arm]
+        return point_to_plane(s.p, s.J_p, normal, offset)
+
+
+class OrbitalTrocarConstraint(VFI):
+    """C'_tr: in orbital mode the tip stays deep enough behind its moving RCM, d_i^2 >= d_tr^2.
+
+    J = 2 d_i J_d_i (restricted zone).
+    """
+
+    zone, squared = RESTRICTED, True
+
+    def __init__(self, arm: int, arm_name: str, safe_distance, gain):
+        super().__init__(gain, safe_distance ** 2)
+        self.arm, self.name = arm, f"C'_tr.{arm_name}"
+
+    def evaluate(self, state):
+        s = state.arms[self.arm]
+        return s.d * s.d, 2.0 * s.d * s.J_d

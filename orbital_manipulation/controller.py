@@ -1,0 +1,302 @@
+"""The VFI controller: a mode's constraint stack and the QP of paper eq. 1/4, solved with ProxSuite.
+
+    minimise  beta (f_t1 + f_lambda1) + (1 - beta)(f_t2 + f_lambda2)
+    s.t.      W qdot <= w,   lb <= qdot <= ub
+    f_ti = |J_ti qdot_i + eta (t_i - t_i,d)|^2,  f_lambdai = lambda |qdot_i|^2
+
+The box holds both the joint velocity limits and C_j (joint limits as a VFI), MATH.md sec. 2.
+Every VFI row is normalised by |W_k|. A failed or infeasible solve, or bad input, returns zero
+velocity and a reason: the arms hold still.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import proxsuite
+
+from .constraints import (ForwardConeConstraint, IlluminationConstraint, OrbitalDistance,
+                          OrbitalTrocarConstraint, RCMConstraint, Registration, RetinaConstraint,
+                          RotationLimit, ShaftConstraint, TipDistanceConstraint, TrocarConstraint,
+                          microscope_constraint, robots_constraint)
+from .eye import EyeModel, orbital_distance
+
+MODES = ("fixed", "orbital")
+_SOLVED = proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
+
+
+class StartupError(RuntimeError):
+    """The configuration starts outside the safe set; ``constraint`` names the violated VFI."""
+
+    def __init__(self, constraint: str, message: str):
+        super().__init__(f"constraint {constraint}: {message}")
+        self.constraint = constraint
+
+
+@dataclass
+class StepResult:
+    """One control step: the command and everything worth recording about it."""
+
+    qdot: np.ndarray
+    ok: bool
+    status: str                      # "solved" or why the arms hold
+    mode: str
+    margins: dict = field(default_factory=dict)     # constraint name -> margin (m or rad, >= 0 holds)
+    solve_time: float = 0.0          # ProxSuite solve (s)
+    iterations: int = 0
+    timing: dict = field(default_factory=dict)      # kinematics / constraints / setup / solve (s)
+    state: object = None             # CellState at q (None when the input was rejected)
+    rows: int = 0
+
+
+def joint_limit_box(q, lower, upper, velocity_limit, gain):
+    """C_j in the QP box: lb = max(-qdot_max, eta_j (q_min - q)), ub = min(qdot_max, eta_j (q_max - q))."""
+    lb = np.maximum(-velocity_limit, gain * (lower - q))
+    ub = np.minimum(velocity_limit, gain * (upper - q))
+    return np.minimum(lb, ub), ub
+
+
+def build_stack(cell, mode: str, params: dict, registration: Registration):
+    """The paper's constraint stack of a mode (MATH.md section 5, last paragraph)."""
+    c = params["constraints"]
+    names = cell.names
+    stack = []
+    if mode == "fixed":
+        for i in range(2):
+            stack.append(RCMConstraint(i, names[i], registration, **c["rcm"]))
+        for i in range(2):
+            stack.append(TrocarConstraint(i, names[i], registration, **c["trocar"]))
+    else:
+        stack.append(OrbitalDistance("lower", registration, **c["orbital"]))
+        stack.append(OrbitalDistance("upper", registration, **c["orbital"]))
+        for i in range(2):
+            stack.append(OrbitalTrocarConstraint(i, names[i], **c["orbital_trocar"]))
+        for plane in ("C_rot1", "C_rot2"):
+            for i in range(2):
+                stack.append(RotationLimit(plane, i, names[i], registration, c["rotation"]["gain"]))
+    stack.append(RetinaConstraint(cell.radius, c["retina"]["margin"], c["retina"]["gain"]))
+    stack.append(ShaftConstraint(**c["shaft"]))
+    for i, arm in enumerate(cell.arms):
+        for p in cell.configs[names[i]]["microscope_points"] if cell.configs else ():
+            stack.append(microscope_constraint(i, names[i], p, cell.objective_height, **c["microscope"]))
+    for i, arm in enumerate(cell.arms):
+        normal = robots_plane_normal(cell, i)
+        for p in cell.configs[names[i]]["robot_points"] if cell.configs else ():
+            stack.append(robots_constraint(i, names[i], p, normal, **c["robots"]))
+    stack.append(TipDistanceConstraint(**c["tip"]))
+    stack.append(IlluminationConstraint(math.radians(c["illumination"]["half_angle_deg"]),
+                                        c["illumination"]["gain"]))
+    stack.append(ForwardConeConstraint(c["illumination"]["gain"]))
+    return stack
+
+
+def robots_plane_normal(cell, arm: int) -> np.ndarray:
+    """C_ro plane: vertical, through c, perpendicular to the line joining the bases; normal towards ``arm``."""
+    bases = [np.asarray(cell.configs[k]["base_xyz"], float) for k in cell.names]
+    u = bases[arm] - bases[1 - arm]
+    u[2] = 0.0
+    return u / np.linalg.norm(u)
+
+
+def rotation_planes(rcms, radius, height_fraction):
+    """pi_rot1: vertical plane through c containing the initial chord, normal to the RCMs' side;
+    pi_rot2: horizontal plane ``height_fraction * r`` above c, normal up (MATH.md section 4)."""
+    p1, p2 = rcms
+    chord = p1 - p2
+    n1 = np.cross(chord, [0.0, 0.0, 1.0])
+    norm = np.linalg.norm(n1)
+    if norm < 1e-12:
+        raise StartupError("C_rot1", "the initial chord between the RCMs is vertical: pi_rot1 is undefined")
+    n1 /= norm
+    if n1 @ (p1 + p2) < 0:
+        n1 = -n1
+    return {"C_rot1": (n1, 0.0), "C_rot2": (np.array([0.0, 0.0, 1.0]), height_fraction * radius)}
+
+
+class Controller:
+    """The two-arm VFI controller of the paper; ``step(q, target)`` -> joint velocities.
+
+    ``mode`` is ``"fixed"`` (conventional fixed RCMs) or ``"orbital"``; ``set_mode`` switches at
+    run time and re-registers the insertion points (and D_OM,init) at the current configuration.
+    """
+
+    def __init__(self, cell, params: dict, mode: str | None = None, q=None):
+        self.cell = cell
+        self.params = params
+        self.beta = params["beta"]
+        self.eta = params["eta"]
+        self.damping = params["damping"]
+        self.joint_gain = params["joint_limit_gain"]
+        self.period = 1.0 / params["rate_hz"]
+        self.rcm_cost = params["rcm_velocity_cost"]
+        self.registration = Registration()
+        self.stacks = {m: build_stack(cell, m, params, self.registration) for m in MODES}
+        self._qps = {}
+        self._mode = mode or params["mode"]
+        if self._mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {self._mode!r}")
+        q = cell.q0 if q is None else np.asarray(q, float)
+        self.register(q, initial=True)
+        self.check_start(q)
+
+    # ---------------------------------------------------------------- registration
+    @property
+    def mode(self) -> str:
+        return self._mode
+
+    @property
+    def stack(self):
+        return self.stacks[self._mode]
+
+    def register(self, q, initial: bool = False):
+        """Register the RCMs at q: fixed-mode insertion points, D_OM,init, the rotation planes (at start)."""
+        state = self.cell.state(q)
+        rcms = [a.p.copy() for a in state.arms]
+        self.registration.insertion_points = rcms
+        self.registration.orbital_distance_init = orbital_distance(*rcms)
+        if initial:
+            self.registration.planes = rotation_planes(
+                rcms, self.cell.radius, self.params["constraints"]["rotation"]["height_fraction"])
+            self.registration.light_guide_hold = state.arms[1].t.copy()
+            self.eye = EyeModel(self.cell.center, self.cell.radius, rcms)
+            min_margin = self.params["constraints"]["rotation"]["min_start_margin"]
+            for plane, (n, o) in self.registration.planes.items():
+                for name, p in zip(self.cell.names, rcms):
+                    if n @ p - o < min_margin:
+                        raise StartupError(f"{plane}.{name}", f"RCM is {1e3 * (n @ p - o):.2f} mm from the plane, "
+                                           f"at least {1e3 * min_margin:.2f} mm required")
+
+    def set_mode(self, mode: str, q) -> None:
+        """Switch between fixed and orbital manipulation at q (re-registers the insertion points)."""
+        if mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+        self.register(np.asarray(q, float))
+        self._mode = mode
+        self._qps.pop(mode, None)  # cold start after a switch
+
+    def check_start(self, q) -> None:
+        """Every VFI of the active stack and C_j must hold at q; raise StartupError naming the first that does not."""
+        q = np.asarray(q, float)
+        bad = np.flatnonzero((q < self.cell.lower) | (q > self.cell.upper))
+        if bad.size:
+            raise StartupError("C_j", f"joint(s) {[self.cell.joint_names[i] for i in bad]} outside their limits")
+        state = self.cell.state(q)
+        for c in self.stack:
+            _, w, d = c.row(state)
+            if w < 0:
+                raise StartupError(c.name, f"violated at start (margin {c.margin(d):.3g} {c.unit})")
+
+    # ---------------------------------------------------------------- evaluation
+    def margins(self, state) -> dict:
+        """Margins of the active stack at a state (no solve)."""
+        out = {}
+        for c in self.stack:
+            d, _ = c.evaluate(state)
+            out[c.name] = c.margin(d)
+        return out
+
+    def constraint_rows(self, state):
+        """(W, w, margins) of the active stack; each row normalised by |W_k|."""
+        stack = self.stack
+        W = np.empty((len(stack), self.cell.n))
+        w = np.empty(len(stack))
+        margins = {}
+        for k, c in enumerate(stack):
+            Wk, wk, d = c.row(state)
+            norm = float(np.linalg.norm(Wk))
+            if norm > 1e-12:
+                Wk, wk = Wk / norm, wk / norm
+            W[k], w[k] = Wk, wk
+            margins[c.name] = c.margin(d)
+        return W, w, margins
+
+    def objective(self, state, t1_desired, t2_desired):
+        """H, g of 1/2 x'Hx + g'x for eq. 4 (targets relative to c)."""
+        a, b = state.arms
+        n1 = self.cell.sizes[0]
+        beta = self.beta
+        reg = np.concatenate([np.full(n1, beta), np.full(self.cell.n - n1, 1.0 - beta)]) * self.damping
+        H = 2.0 * (beta * a.J_t.T @ a.J_t + (1.0 - beta) * b.J_t.T @ b.J_t + np.diag(reg))
+        g = 2.0 * self.eta * (beta * a.J_t.T @ (a.t - t1_desired) + (1.0 - beta) * b.J_t.T @ (b.t - t2_desired))
+        if self.rcm_cost > 0.0 and self._mode == "orbital":
+            H += 2.0 * self.rcm_cost * (a.J_p.T @ a.J_p + b.J_p.T @ b.J_p)
+        return H, g
+
+    # ---------------------------------------------------------------- the step
+    def _hold(self, status, mode, **kw) -> StepResult:
+        return StepResult(qdot=np.zeros(self.cell.n), ok=False, status=status, mode=mode, **kw)
+
+    def step(self, q, needle_target, light_guide_target=None) -> StepResult:
+        """One control step: joint velocities that track the needle target under every VFI.
+
+        ``needle_target`` and ``light_guide_target`` are world positions; the light-guide target
+        defaults to its current tip (``damp``) or its registered tip (``hold``).
+        """
+        mode = self._mode
+        q = np.asarray(q, float)
+        target = np.asarray(needle_target, float)
+        if q.shape != (self.cell.n,) or not np.all(np.isfinite(q)):
+            return self._hold(f"rejected joint state (expected {self.cell.n} finite values)", mode)
+        if target.shape != (3,) or not np.all(np.isfinite(target)):
+            return self._hold("rejected needle target (expected 3 finite values)", mode)
+        t0 = time.perf_counter()
+        try:
+            state = self.cell.state(q)
+        except ValueError as exc:
+            return self._hold(f"kinematics: {exc}", mode)
+        t1 = time.perf_counter()
+        W, w, margins = self.constraint_rows(state)
+        t2 = time.perf_counter()
+        if light_guide_target is not None:
+            t2d = np.asarray(light_guide_target, float) - self.cell.center
+        elif self.params["light_guide_task"] == "hold":
+            t2d = self.registration.light_guide_hold
+        else:
+            t2d = state.arms[1].t
+        H, g = self.objective(state, target - self.cell.center, t2d)
+        lb, ub = joint_limit_box(q, self.cell.lower, self.cell.upper, self.cell.velocity_limit, self.joint_gain)
+        t3 = time.perf_counter()
+        qdot, status, iters = self._solve(mode, H, g, W, w, lb, ub)
+        t4 = time.perf_counter()
+        timing = {"kinematics": t1 - t0, "constraints": t2 - t1, "setup": t3 - t2, "solve": t4 - t3}
+        common = dict(mode=mode, margins=margins, solve_time=t4 - t3, iterations=iters, timing=timing,
+                      state=state, rows=len(w))
+        if status != "solved":
+            return self._hold(status, **common)
+        return StepResult(qdot=qdot, ok=True, status=status, **common)
+
+    def _solve(self, mode, H, g, W, w, lb, ub):
+        qp = self._qps.get(mode)
+        lower = np.full(len(w), -1e20)
+        if qp is None or qp.model.n_in != len(w):
+            qp = proxsuite.proxqp.dense.QP(self.cell.n, 0, len(w), True)
+            s = qp.settings
+            s.eps_abs = self.params["qp"]["eps_abs"]
+            s.eps_rel = 0.0
+            s.eps_primal_inf = 1e-15
+            s.eps_dual_inf = 1e-15
+            s.max_iter = int(self.params["qp"]["max_iter"])
+            s.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+            s.verbose = False
+            qp.init(H, g, None, None, W, lower, w, lb, ub)
+            self._qps[mode] = qp
+        else:
+            qp.update(H=H, g=g, C=W, l=lower, u=w, l_box=lb, u_box=ub)
+        qp.solve()
+        info = qp.results.info
+        x = qp.results.x
+        if info.status != _SOLVED:
+            self._qps.pop(mode, None)  # cold start next time
+            return None, f"QP not solved ({info.status.name})", int(info.iter)
+        if not np.all(np.isfinite(x)):
+            self._qps.pop(mode, None)
+            return None, "QP returned non-finite velocities", int(info.iter)
+        tol = 1e-6
+        viol = max(float(np.max(W @ x - w, initial=0.0)), float(np.max(lb - x)), float(np.max(x - ub)))
+        if viol > tol:
+            self._qps.pop(mode, None)
+            return None, f"QP solution violates its constraints by {viol:.2e}", int(info.iter)
+        return x.copy(), "solved", int(info.iter)

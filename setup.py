@@ -1,0 +1,56 @@
+"""orbital_manipulation: an ament_python ROS 2 package that also pip-installs on its own.
+
+``pip install .`` pulls ROS 2 Jazzy's rclpy and message packages as wheels (``ros-jazzy-*``).
+Inside a sourced ROS 2 installation (``ROS_DISTRO`` set) those come from the distribution
+instead, so they are not required here, and ``colcon build`` uses package.xml's dependencies.
+"""
+
+import os
+from glob import glob
+
+from setuptools import find_packages, setup
+
+PACKAGE = "orbital_manipulation"
+
+requires = [
+    "numpy>=1.24",
+    "scipy>=1.10",
+    "pyyaml>=6",
+    "pin>=3.0",            # Pinocchio
+    "proxsuite>=0.6",
+    "rosbags>=0.10",
+    "matplotlib>=3.7",
+]
+if not os.environ.get("ROS_DISTRO"):
+    requires += [
+        "ros-jazzy-rclpy[fastrtps]",
+        "ros-jazzy-common-interfaces",
+        "ros-jazzy-std-srvs",
+    ]
+
+NODES = ["arm_interface", "vfi_controller", "haptic_bridge", "eye_model", "touch_device", "recorder"]
+
+setup(
+    name=PACKAGE,
+    version="0.1.0",
+    packages=find_packages(exclude=["test", "test.*"]),
+    data_files=[
+        ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
+        (f"share/{PACKAGE}", ["package.xml"]),
+        (f"share/{PACKAGE}/config", glob("config/*.yaml")),
+        (f"share/{PACKAGE}/urdf", glob("urdf/*.urdf")),
+    ],
+    install_requires=requires,
+    extras_require={"test": ["pytest>=7", "hypothesis>=6", "example-robot-data>=4", "colcon-common-extensions"]},
+    python_requires=">=3.11",
+    zip_safe=False,
+    maintainer="orbital_manipulation developers",
+    maintainer_email="orbital-manipulation@localhost",
+    description="Two-arm vitreoretinal surgery control with vector-field inequalities and orbital manipulation",
+    license="Apache-2.0",
+    tests_require=["pytest"],
+    entry_points={
+        "console_scripts": [f"{PACKAGE} = {PACKAGE}.cli:main"]
+        + [f"{n} = {PACKAGE}.nodes.{n}:main" for n in NODES],
+    },
+)

@@ -1,0 +1,35 @@
+"""Test session set-up: the safe ROS environment before anything imports rclpy."""
+
+import os
+import tempfile
+
+os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"   # never discover beyond this machine
+os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
+os.environ.setdefault("ROS_LOG_DIR", tempfile.mkdtemp(prefix="om_roslog_"))
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def cell_and_params():
+    from orbital_manipulation.cell import load_cell
+
+    return load_cell()
+
+
+@pytest.fixture
+def cell(cell_and_params):
+    return cell_and_params[0]
+
+
+@pytest.fixture
+def params(cell_and_params):
+    import copy
+
+    return copy.deepcopy(cell_and_params[1])
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(20230529)
