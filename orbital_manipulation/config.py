@@ -210,13 +210,27 @@ def read_parameter_file(path: str | Path) -> dict:
     return data
 
 
-def node_parameters(data: dict, node_name: str | None) -> dict:
-    """The parameters a node sees: the ``/**`` section deep-merged with its own section."""
+def section_matches(key: str, node_name: str, namespace: str = "") -> bool:
+    """Does a parameter-file key address node ``namespace/node_name``? (rcl's rules: ``/**``,
+    ``/**/name``, ``/ns/name``, and a bare ``name`` for a node in the root namespace.)"""
+    full = "/".join(p for p in (namespace.strip("/"), node_name) if p)
+    key = key.strip("/")
+    if key == "**":
+        return True
+    if key.startswith("**/"):
+        return key[3:] == node_name or full.endswith("/" + key[3:]) or full == key[3:]
+    return key == full
+
+
+def node_parameters(data: dict, node_name: str | None, namespace: str = "") -> dict:
+    """The parameters node ``namespace/node_name`` sees: ``/**`` first, then every section that
+    addresses it (``/**/name``, then ``/ns/name``), later sections overriding earlier ones."""
     params = copy.deepcopy(data.get("/**", {}).get("ros__parameters", {}))
     if node_name is not None:
-        for key, section in data.items():
-            if key != "/**" and key.lstrip("/").split("/")[-1] == node_name:
-                params = deep_merge(params, section.get("ros__parameters", {}))
+        keys = [k for k in data if k.strip("/") != "**" and section_matches(k, node_name, namespace)]
+        keys.sort(key=lambda k: k.strip("/").startswith("**"), reverse=True)  # wildcards first
+        for key in keys:
+            params = deep_merge(params, data[key].get("ros__parameters", {}))
     return params
 
 
