@@ -5,7 +5,7 @@
   <version>0.1.0</version>
   <description>Two-arm robot-assisted vitreoretinal surgery: a vector-field-inequality QP controller
     with autonomous light-guide control and orbital manipulation (Koyama, Marinho, Harada, ICRA 2023).</description>
-  <maintainer email="orbital-manipulation@localhost">orbital_manipulation developers</maintainer>
+  <maintainer email="maintainers@orbital-manipulation.example.org">orbital_manipulation developers</maintainer>
   <license>Apache-2.0</license>
 
   <exec_depend>rclpy</exec_depend>

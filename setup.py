@@ -45,7 +45,7 @@ setup(
     python_requires=">=3.11",
     zip_safe=False,
     maintainer="orbital_manipulation developers",
-    maintainer_email="orbital-manipulation@localhost",
+    maintainer_email="maintainers@orbital-manipulation.example.org",
     description="Two-arm vitreoretinal surgery control with vector-field inequalities and orbital manipulation",
     license="Apache-2.0",
     tests_require=["pytest"],
