@@ -65,3 +65,33 @@
         rotation: {gain: 1.0, height_fraction: 0.5, min_start_margin: 0.001}  # C_rot1, C_rot2
         orbital_trocar: {safe_distance: 0.005, gain: 1.0} # C'_tr (orbital mode)
       qp: {eps_abs: 1.0e-9, max_iter: 1000}
+
+# ---------------------------------------------------------------- robot-side nodes
+/needle_arm/arm_interface:
+  ros__parameters:
+    arm: needle_arm
+    backend: sim                     # sim: kinematic integration (a real driver plugs in at arm_backend.Backend)
+    rate_hz: 1000.0                  # integration + measured_js
+    cp_rate_hz: 100.0                # measured_cp (tip pose)
+    command_timeout: 0.01            # s without servo_jp -> hold still
+/light_guide_arm/arm_interface:
+  ros__parameters:
+    arm: light_guide_arm
+    backend: sim
+    rate_hz: 1000.0
+    cp_rate_hz: 100.0
+    command_timeout: 0.01
+/**/vfi_controller:
+  ros__parameters:
+    state_timeout: 0.05              # s: older joint states -> hold still
+    publish_rate_hz: 100.0           # /controller/margins, /controller/status, /controller/rcm
+    publish_description: true        # latched /robot_description
+/**/eye_model:
+  ros__parameters:
+    rate_hz: 30.0
+    instrument_length: 0.03          # m of shaft drawn from each tip
+/**/recorder:
+  ros__parameters:
+    bag_path: ""                     # "" -> bags/om_<UTC date-time>
+    topics: []                       # [] -> every contracted topic
+    config_path: ""                  # the launcher passes the merged parameter file; "" -> own parameters
