@@ -95,3 +95,30 @@
     bag_path: ""                     # "" -> bags/om_<UTC date-time>
     topics: []                       # [] -> every contracted topic
     config_path: ""                  # the launcher passes the merged parameter file; "" -> own parameters
+
+# ---------------------------------------------------------------- operator-side nodes
+/**/haptic_bridge:
+  ros__parameters:
+    scale: 0.1                       # device ~100 mm -> needle ~10 mm
+    rotation_rpy_deg: [0.0, 0.0, 0.0]   # device -> world; a Geomagic Touch (y up): [90.0, 0.0, 0.0]
+    cutoff_hz: 6.0                   # first-order tremor low-pass (tremor: 8-12 Hz)
+    max_speed: 0.01                  # m/s of the needle target
+    clamp_margin: 0.002              # target kept in the ball |x - c| <= r - margin
+    timeout: 0.1                     # s without a good device sample -> hold
+    max_jump: 0.02                   # m of device motion between two samples -> reject
+    max_age: 0.5                     # s: device samples stamped earlier -> reject (stale)
+    clutch_button: 0                 # Joy button held = engaged
+    watchdog_rate_hz: 50.0
+    frame_id: world
+/**/touch_device:
+  ros__parameters:
+    pattern: circle                  # circle | raster | csv
+    rate_hz: 200.0                   # /touch/measured_cp
+    buttons_rate_hz: 50.0            # /touch/buttons
+    home: [0.0, 0.0, 0.0]            # m, device frame (motion is relative: the bridge anchors)
+    clutch_schedule: [0.5, 1.0e+9]    # s: [t_on, t_off, ...], clutch held in between
+    frame_id: touch_base
+    wait_for_subscriber: true
+    circle: {radius: 0.03, period: 8.0}            # 30 mm device circle -> 3 mm needle circle
+    raster: {width: 0.06, height: 0.06, spacing: 0.01, speed: 0.02, center_offset: [-0.03, 0.0, 0.0]}
+    csv: {file: "", loop: true}      # t,x,y,z[,qx,qy,qz,qw][,clutch] in s and m

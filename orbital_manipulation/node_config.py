@@ -8,7 +8,7 @@ Each entry is a plain dict; each helper adds its nodes' schemas here. Units: SI.
 
 from __future__ import annotations
 
-from .config import Bool, Num, Str, StrList
+from .config import Bool, Num, NumList, Str, StrList
 
 RATE = Num(gt=0.0, max=10000.0)
 SECONDS = Num(gt=0.0, max=3600.0)
@@ -35,5 +35,34 @@ NODE_SCHEMAS: dict[str, dict] = {
         "bag_path": Str(),                     # "" -> bags/om_<UTC date-time> in the working directory
         "topics": StrList(),                   # [] -> every contracted topic (bagging.CONTRACT_TOPICS)
         "config_path": Str(),                  # file copied into the bag as params.yaml ("" -> own parameters)
+    },
+    # desired needle tip from the haptic device (orbital_manipulation.haptic, node haptic_bridge)
+    "haptic_bridge": {
+        "scale": Num(gt=0.0, max=10.0),        # needle motion / device motion (0.1: 100 mm -> 10 mm)
+        "rotation_rpy_deg": NumList(length=3),  # device frame -> world (microscope) frame
+        "cutoff_hz": Num(gt=0.0, max=10000.0),  # tremor low-pass, first order
+        "max_speed": Num(gt=0.0, max=1.0),      # m/s of the needle target
+        "clamp_margin": Num(min=0.0, max=0.1),  # target kept in the ball |x - c| <= r - margin
+        "timeout": SECONDS,                     # s without a good device sample -> hold
+        "max_jump": Num(gt=0.0, max=10.0),      # m of device motion between two samples -> reject
+        "max_age": SECONDS,                     # s: older device stamps are stale -> reject
+        "clutch_button": Num(integer=True, min=0, max=63),   # Joy button index of the clutch
+        "watchdog_rate_hz": RATE,               # silence check + hold output rate
+        "frame_id": Str(allow_empty=False),     # frame of /needle_arm/servo_cp (world)
+    },
+    # the scripted haptic device (orbital_manipulation.patterns, node touch_device)
+    "touch_device": {
+        "pattern": Str(choices=("circle", "raster", "csv")),
+        "rate_hz": RATE,                        # /touch/measured_cp rate (a real Touch: up to 1 kHz)
+        "buttons_rate_hz": RATE,                # /touch/buttons rate
+        "home": NumList(length=3),              # device position at t = 0 (m, device frame)
+        "clutch_schedule": NumList(min=0.0),    # [t_on, t_off, ...] s, clutch held in between
+        "frame_id": Str(allow_empty=False),
+        "wait_for_subscriber": Bool(),          # pattern clock starts when the bridge listens
+        "circle": {"radius": Num(gt=0.0, max=1.0), "period": Num(gt=0.0, max=3600.0)},
+        "raster": {"width": Num(gt=0.0, max=1.0), "height": Num(gt=0.0, max=1.0),
+                   "spacing": Num(gt=0.0, max=1.0), "speed": Num(gt=0.0, max=1.0),
+                   "center_offset": NumList(length=3)},
+        "csv": {"file": Str(), "loop": Bool()},   # t,x,y,z[,qx,qy,qz,qw][,clutch] (s, m)
     },
 }
