@@ -6,8 +6,9 @@ Start-up (``run_node``)
     (what ``ros2 run orbital_manipulation <node> --ros-args ...`` does). ``run_node`` sets
     ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` unless the user set it, pre-checks every
     ``--params-file`` (readable YAML, homogeneous arrays: rcl refuses ``[0, 1.5]``), calls
-    ``rclpy.init``, builds the node, spins, and on SIGINT (KeyboardInterrupt) or SIGTERM
-    (ExternalShutdownException) calls the node's ``cleanup()`` and ``rclpy.try_shutdown()``.
+    ``rclpy.init`` (without rclpy's signal handlers), builds the node, spins, and on SIGINT or
+    SIGTERM (its own handlers raise KeyboardInterrupt in the spin loop, the context still valid)
+    calls the node's ``cleanup()``, destroys it and calls ``rclpy.try_shutdown()``.
     A ``ConfigError`` (bad parameter) or ``StartupError`` (start outside the safe set) is
     logged as one ``error`` line naming the key or constraint and the process exits non-zero:
 
@@ -38,6 +39,7 @@ Conversions
 from __future__ import annotations
 
 import os
+import signal
 import sys
 import traceback
 
@@ -146,7 +148,22 @@ class OMNode(Node):
     def log_state(self, key, text, level="warn") -> None:
         """Log ``text`` when it differs from the last one for ``key`` (then at most every 2 s)."""
         if self.throttle(key, text):
-            getattr(self.get_logger(), level)(text)
+            log_at(self.get_logger(), level, text)
+
+
+def log_at(logger, level: str, text: str) -> None:
+    """Log at a level chosen at run time. (rclpy refuses one call site logging at different
+    severities - "Logger severity cannot be changed between calls" - so each level has its own.)"""
+    if level == "debug":
+        logger.debug(text)
+    elif level == "info":
+        logger.info(text)
+    elif level == "warn":
+        logger.warning(text)
+    elif level == "error":
+        logger.error(text)
+    else:
+        logger.fatal(text)
 
 
 # ------------------------------------------------------------------ running a node
@@ -169,11 +186,19 @@ def run_node(node_factory, name: str, args=None, multithreaded: bool = False) ->
 
     from ..controller import StartupError
 
+    from rclpy.signals import SignalHandlerOptions
+
     try:
-        rclpy.init(args=argv)
+        # our own SIGINT/SIGTERM handlers: they stop the spin loop with the context still
+        # valid, so cleanup() (closing the recorder's bag) can still log and publish
+        rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
     except Exception as exc:  # RCLError: bad ROS arguments or parameter file
         print(f"[ERROR] [{name}]: cannot initialise ROS: {exc}", file=sys.stderr, flush=True)
         return EXIT_CONFIG
+    def stop(signum, frame):
+        raise KeyboardInterrupt(signal.Signals(signum).name)
+
+    previous = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)}
     node = None
     code = EXIT_OK
     try:
@@ -185,7 +210,15 @@ def run_node(node_factory, name: str, args=None, multithreaded: bool = False) ->
         except StartupError as exc:
             rclpy.logging.get_logger(name).error(f"start-up check failed: {exc}")
             return EXIT_STARTUP
-        executor = MultiThreadedExecutor(num_threads=2) if multithreaded else SingleThreadedExecutor()
+        kind = os.environ.get("OM_EXECUTOR", "multi" if multithreaded else "single")
+        if kind == "events":
+            from rclpy.experimental import EventsExecutor
+
+            executor = EventsExecutor()
+        elif kind == "multi":
+            executor = MultiThreadedExecutor(num_threads=2)
+        else:
+            executor = SingleThreadedExecutor()
         executor.add_node(node)
         try:
             while rclpy.ok() and node.exit_code is None:
@@ -196,9 +229,11 @@ def run_node(node_factory, name: str, args=None, multithreaded: bool = False) ->
             code = int(node.exit_code)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except Exception:  # a bug: say where
-        traceback.print_exc()
-        code = EXIT_BUG
+    except Exception:
+        if rclpy.ok():  # a bug: say where
+            traceback.print_exc()
+            code = EXIT_BUG
+        # else: a callback ran into the shutdown a signal started (context already invalid)
     finally:
         if node is not None:
             try:
@@ -210,6 +245,8 @@ def run_node(node_factory, name: str, args=None, multithreaded: bool = False) ->
                 node.destroy_node()
             except Exception:
                 pass
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
         rclpy.try_shutdown()
     return code
 

@@ -1,0 +1,132 @@
+"""Arm backends (ROS-free): what the arm_interface node drives.
+
+``Backend`` is the seam where a real robot driver plugs in: ``read() -> q``,
+``command(q_des, qdot) -> reason or None``, ``step(dt)``. The node calls ``step`` at its own
+rate, publishes ``read()`` as ``measured_js`` and forwards every accepted ``servo_jp``
+through ``command``. A driver for a real arm (e.g. a Denso VS050 in b-CAP slave mode)
+implements the same three methods; none ships with this package.
+
+``SimBackend`` is a kinematic simulation: it integrates the commanded joint velocity with the
+arm's velocity limits (the direction is kept, the whole vector scaled down) and position
+limits (clamped), and holds still when no command arrived for ``command_timeout`` seconds.
+``servo_jp`` semantics (as on a position-servoed industrial arm, e.g. a Denso in slave mode):
+the position is the set-point of this cycle and is approached at up to the velocity limits
+(the direction kept, the whole step scaled down), so the arm always ends at a configuration
+the QP planned (position = q + T qdot from a measured q), whatever the controller's actual
+rate; the velocity is the feed-forward, used only when no position is given (then integrated
+until the command times out).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+class Backend:
+    """Interface of an arm backend. Positions in rad, velocities in rad/s, time in s."""
+
+    n: int
+    lower: np.ndarray
+    upper: np.ndarray
+    velocity_limit: np.ndarray
+
+    def read(self) -> np.ndarray:
+        """The measured joint positions."""
+        raise NotImplementedError
+
+    def command(self, q_des, qdot) -> str | None:
+        """Accept a servo command (either may be None); return None, or why it was rejected."""
+        raise NotImplementedError
+
+    def step(self, dt: float) -> None:
+        """Advance by ``dt`` seconds (a real driver exchanges one cycle with the robot here)."""
+        raise NotImplementedError
+
+    @property
+    def holding(self) -> bool:
+        """True while the arm holds still (no valid recent command)."""
+        raise NotImplementedError
+
+    def validate(self, q_des, qdot):
+        """(q_des, qdot) as float arrays of length n, or a reason string if they are unusable."""
+        out = []
+        for label, v in (("position", q_des), ("velocity", qdot)):
+            if v is None or len(v) == 0:
+                out.append(None)
+                continue
+            a = np.asarray(v, float)
+            if a.shape != (self.n,):
+                return f"{label} has {a.size} values, expected {self.n}"
+            if not np.all(np.isfinite(a)):
+                return f"{label} is not finite"
+            out.append(a)
+        if out[0] is None and out[1] is None:
+            return "neither position nor velocity given"
+        return tuple(out)
+
+
+class SimBackend(Backend):
+    """Kinematic integration of the commanded velocity inside the URDF/YAML limits."""
+
+    def __init__(self, q0, lower, upper, velocity_limit, command_timeout: float = 0.01):
+        self.q = np.array(q0, float)
+        self.n = self.q.size
+        self.lower = np.asarray(lower, float)
+        self.upper = np.asarray(upper, float)
+        self.velocity_limit = np.asarray(velocity_limit, float)
+        for name, a in (("lower", self.lower), ("upper", self.upper), ("velocity_limit", self.velocity_limit)):
+            if a.shape != (self.n,):
+                raise ValueError(f"{name} has {a.size} values, expected {self.n}")
+        self.command_timeout = float(command_timeout)
+        self.qdot = np.zeros(self.n)       # the velocity applied in the last step
+        self._cmd_q = None
+        self._cmd_qdot = None
+        self._age = np.inf                 # time since the last accepted command
+        self.limited = False               # last step scaled the velocity down or hit a position limit
+
+    def read(self) -> np.ndarray:
+        return self.q.copy()
+
+    @property
+    def holding(self) -> bool:
+        return self._age > self.command_timeout
+
+    def command(self, q_des, qdot) -> str | None:
+        checked = self.validate(q_des, qdot)
+        if isinstance(checked, str):
+            return checked
+        self._cmd_q, self._cmd_qdot = checked
+        self._age = 0.0
+        return None
+
+    def desired_velocity(self, dt: float) -> np.ndarray:
+        """Velocity that reaches the set-point in this step (position command) or the commanded one."""
+        if self.holding:
+            return np.zeros(self.n)
+        if self._cmd_q is not None:
+            return (self._cmd_q - self.q) / dt
+        return self._cmd_qdot
+
+    def step(self, dt: float) -> None:
+        if not dt > 0.0:
+            return
+        v = self.desired_velocity(dt)
+        self.limited = False
+        ratio = np.max(np.abs(v) / self.velocity_limit) if v.size else 0.0
+        if ratio > 1.0:
+            v = v / ratio
+            self.limited = ratio > 1.0 + 1e-6
+        q = self.q + v * dt
+        clamped = np.clip(q, self.lower, self.upper)
+        if np.any(clamped != q):
+            self.limited = True
+        self.qdot = (clamped - self.q) / dt
+        self.q = clamped
+        self._age += dt
+
+
+def make_backend(kind: str, **kwargs) -> Backend:
+    """The backend named by the arm_interface parameter ``backend``."""
+    if kind == "sim":
+        return SimBackend(**kwargs)
+    raise ValueError(f"unknown backend {kind!r} (available: sim)")

@@ -1,0 +1,261 @@
+"""vfi_controller: the two-arm VFI controller of the paper (core: controller.Controller) as a node.
+
+    ros2 run orbital_manipulation vfi_controller --ros-args --params-file config/default.yaml
+
+Every ``1 / controller.rate_hz`` s (default 1 kHz, T = 1 ms) it takes the newest joint states of
+both arms and the desired needle tip, solves the QP (paper eq. 4) in the active mode and sends
+``servo_jp`` (position = q + T qdot, velocity = qdot) to both arms.
+
+Subscribes (relative names; root namespace -> /needle_arm/...):
+    needle_arm/measured_js, light_guide_arm/measured_js   sensor_msgs/JointState
+    needle_arm/servo_cp      geometry_msgs/PoseStamped   desired needle tip (world; orientation ignored)
+Publishes:
+    needle_arm/servo_jp, light_guide_arm/servo_jp         sensor_msgs/JointState (position + velocity)
+    controller/status        std_msgs/String JSON, at ``publish_rate_hz`` and on every change:
+        {"mode", "ok", "status" (solver status or why the arms hold), "held": reason or null,
+         "solve_time_us", "iterations", "rows", "rate_hz" (achieved over the last second),
+         "steps", "target": [x, y, z] world, "worst": [constraint, margin]}
+    controller/margins       std_msgs/Float64MultiArray, at ``publish_rate_hz``: one margin per
+                             constraint (m or rad; >= 0 holds) in the fixed order of
+                             controller/margin_names (the union of both modes' stacks); NaN =
+                             not in the active mode's stack
+    controller/margin_names  std_msgs/String (latched) JSON list of constraint names
+    controller/mode          std_msgs/String (latched) "orbital" | "fixed"
+    controller/rcm           geometry_msgs/PoseArray ("world"), at ``publish_rate_hz``: the RCM
+                             points p_1, p_2 (arm order of the cell), identity orientations
+    robot_description        std_msgs/String (latched) the cell URDF (``publish_description``)
+Services:
+    controller/set_orbital   std_srvs/SetBool  true: orbital manipulation, false: fixed RCMs;
+                             switches at the current q (Controller.set_mode re-registers the RCMs)
+    controller/hold          std_srvs/Trigger  hold still (zero velocity) until controller/resume
+    controller/resume        std_srvs/Trigger  release a hold
+
+Holding still (zero velocity to both arms, reason in controller/status and the log, once per
+change): joint states missing or older than ``state_timeout``; a rejected joint state or target
+(NaN, wrong length); a failed solve; a hold request. Before the first servo_cp the target is the
+needle tip where the controller started. Inputs returning -> motion resumes. The controller is
+built at the first joint states of both arms; if that configuration violates a constraint
+(StartupError) the node logs the constraint and exits with code 3.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+
+import numpy as np
+from geometry_msgs.msg import Pose, PoseArray, PoseStamped
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
+from std_srvs.srv import SetBool, Trigger
+
+from ..cell import Cell
+from ..controller import MODES, Controller, StartupError
+from .common import (EXIT_STARTUP, LATCHED, STREAM_PUB, STREAM_SUB, OMNode, joint_positions,
+                     joint_state_msg, log_at, main_for, pose_from_msg)
+
+
+def margin_names(controller: Controller) -> list[str]:
+    """Union of every mode's constraint names, in stack order (fixed first, then orbital)."""
+    names = []
+    for mode in MODES:
+        for c in controller.stacks[mode]:
+            if c.name not in names:
+                names.append(c.name)
+    return names
+
+
+class VFIController(OMNode):
+    def __init__(self):
+        super().__init__("vfi_controller")
+        p = self.params
+        self.cell = Cell.from_config(p["cell"])
+        self.cparams = p["controller"]
+        self.period = 1.0 / self.cparams["rate_hz"]
+        self.state_timeout = p["state_timeout"]
+        self.publish_period = 1.0 / p["publish_rate_hz"]
+        # a first check of the configured start (the real one runs at the first measured q)
+        Controller(self.cell, self.cparams)
+        self.controller: Controller | None = None
+        self.names = [list(self.cell.joint_names[s]) for s in self.cell.slices]
+        self.q = [None, None]             # newest joint positions per arm
+        self.q_time = [None, None]        # monotonic receipt time
+        self.target = None                # newest desired needle tip (world)
+        self.hold_target = None
+        self.hold_request = False
+        self.status = {}
+        self._last_key = None
+        self._last_publish = 0.0
+        self._ticks = []
+        self.steps = 0
+
+        self.pub_servo = [self.create_publisher(JointState, f"{a}/servo_jp", STREAM_PUB) for a in self.cell.names]
+        self.pub_status = self.create_publisher(String, "controller/status", STREAM_PUB)
+        self.pub_margins = self.create_publisher(Float64MultiArray, "controller/margins", STREAM_PUB)
+        self.pub_names = self.create_publisher(String, "controller/margin_names", LATCHED)
+        self.pub_mode = self.create_publisher(String, "controller/mode", LATCHED)
+        self.pub_rcm = self.create_publisher(PoseArray, "controller/rcm", STREAM_PUB)
+        if p["publish_description"]:
+            self.pub_description = self.create_publisher(String, "robot_description", LATCHED)
+            self.pub_description.publish(String(data=self.cell.urdf()))
+        for i, a in enumerate(self.cell.names):
+            self.create_subscription(JointState, f"{a}/measured_js",
+                                     lambda msg, i=i: self.on_joint_state(i, msg), STREAM_SUB)
+        self.create_subscription(PoseStamped, f"{self.cell.names[0]}/servo_cp", self.on_target, STREAM_SUB)
+        self.create_service(SetBool, "controller/set_orbital", self.on_set_orbital)
+        self.create_service(Trigger, "controller/hold", self.on_hold)
+        self.create_service(Trigger, "controller/resume", self.on_resume)
+        self.create_timer(self.period, self.tick)
+        self.get_logger().info(f"VFI controller: {self.cparams['mode']} mode at {self.cparams['rate_hz']:.0f} Hz; "
+                               f"waiting for joint states")
+
+    # ------------------------------------------------------------ inputs
+    def on_joint_state(self, i: int, msg: JointState) -> None:
+        try:
+            q = joint_positions(msg, self.names[i])
+        except ValueError as exc:
+            self.log_state(f"js{i}", f"rejected {self.cell.names[i]}/measured_js: {exc}")
+            return
+        self.q[i] = q
+        self.q_time[i] = time.monotonic()
+
+    def on_target(self, msg: PoseStamped) -> None:
+        try:
+            p, _ = pose_from_msg(msg)
+        except ValueError as exc:
+            self.log_state("target", f"rejected {self.cell.names[0]}/servo_cp: {exc}; keeping the previous target")
+            return
+        if msg.header.frame_id not in ("", "world"):
+            self.log_state("target", f"rejected servo_cp in frame {msg.header.frame_id!r} (expected 'world')")
+            return
+        self.target = p
+
+    # ------------------------------------------------------------ services
+    def on_set_orbital(self, req, res):
+        mode = "orbital" if req.data else "fixed"
+        q = self.current_q()
+        if self.controller is None or q is None:
+            res.success, res.message = False, "no joint states yet"
+            return res
+        try:
+            self.controller.set_mode(mode, q)
+        except (ValueError, StartupError) as exc:
+            res.success, res.message = False, str(exc)
+            return res
+        self.pub_mode.publish(String(data=mode))
+        self.get_logger().info(f"switched to {mode} mode")
+        res.success, res.message = True, f"mode {mode}"
+        return res
+
+    def on_hold(self, req, res):
+        self.hold_request = True
+        res.success, res.message = True, "holding until controller/resume"
+        return res
+
+    def on_resume(self, req, res):
+        was = self.hold_request
+        self.hold_request = False
+        res.success, res.message = True, "resumed" if was else "was not held"
+        return res
+
+    # ------------------------------------------------------------ the loop
+    def current_q(self):
+        if self.q[0] is None or self.q[1] is None:
+            return None
+        return np.concatenate(self.q)
+
+    def hold(self, reason: str, q=None) -> None:
+        """Zero velocity to both arms (at their newest known positions)."""
+        for i, pub in enumerate(self.pub_servo):
+            if self.q[i] is None:
+                continue
+            pub.publish(joint_state_msg(self.names[i], self.q[i], np.zeros(len(self.names[i])),
+                                        stamp=self.get_clock().now().to_msg()))
+        self.report(False, reason, reason)
+
+    def tick(self) -> None:
+        now = time.monotonic()
+        self._ticks.append(now)
+        if now - self._ticks[0] > 1.0:
+            cut = 0
+            while now - self._ticks[cut] > 1.0:
+                cut += 1
+            del self._ticks[:cut]
+        missing = [a for a, t in zip(self.cell.names, self.q_time) if t is None]
+        if missing:
+            return self.report(False, f"waiting for joint states of {missing}", "waiting")
+        q = np.concatenate(self.q)
+        if self.controller is None:
+            try:
+                self.controller = Controller(self.cell, self.cparams, q=q)
+            except StartupError as exc:
+                self.get_logger().error(f"start-up check failed at the measured joint states: {exc}")
+                self.exit_code = EXIT_STARTUP
+                return
+            self.pub_names.publish(String(data=json.dumps(margin_names(self.controller))))
+            self.pub_mode.publish(String(data=self.controller.mode))
+            self.margin_names = margin_names(self.controller)
+            self.hold_target = self.cell.tips(q)[0][0]
+            self.get_logger().info("controller registered the RCMs at the measured joint states")
+        stale = [a for a, t in zip(self.cell.names, self.q_time) if now - t > self.state_timeout]
+        if stale:
+            return self.hold(f"stale joint states of {stale} (older than {1e3 * self.state_timeout:.0f} ms)")
+        if self.hold_request:
+            return self.hold("hold requested (controller/resume releases it)")
+        target = self.target if self.target is not None else self.hold_target
+        result = self.controller.step(q, target)
+        self.steps += 1
+        self.last_result, self.last_target = result, target
+        if not result.ok:
+            return self.hold(f"solver: {result.status}")
+        qdot = result.qdot
+        stamp = self.get_clock().now().to_msg()
+        for i, (pub, sl) in enumerate(zip(self.pub_servo, self.cell.slices)):
+            pub.publish(joint_state_msg(self.names[i], q[sl] + self.period * qdot[sl], qdot[sl], stamp=stamp))
+        self.report(True, "solved" if self.target is not None else "solved (holding the start tip: no servo_cp yet)",
+                    None if self.target is not None else "no target")
+
+    # ------------------------------------------------------------ outputs
+    def report(self, ok: bool, status: str, key) -> None:
+        """Log on change; publish status/margins/rcm at publish_rate_hz and on every change."""
+        changed = key != self._last_key
+        if changed:
+            self._last_key = key
+            if ok and key is None:
+                self.get_logger().info(f"tracking ({self.controller.mode} mode)")
+            else:
+                log_at(self.get_logger(), "info" if ok or key == "waiting" else "warn", status)
+        now = time.monotonic()
+        if not changed and now - self._last_publish < self.publish_period:
+            return
+        self._last_publish = now
+        res = getattr(self, "last_result", None) if self.controller is not None else None
+        rate = (len(self._ticks) - 1) / (self._ticks[-1] - self._ticks[0]) if len(self._ticks) > 1 and \
+            self._ticks[-1] > self._ticks[0] else 0.0
+        st = {"mode": self.controller.mode if self.controller else self.cparams["mode"], "ok": ok,
+              "status": status, "held": None if ok else status, "rate_hz": round(rate, 1), "steps": self.steps}
+        if res is not None:
+            worst = min(res.margins.items(), key=lambda kv: kv[1]) if res.margins else (None, None)
+            st.update(solve_time_us=round(1e6 * res.solve_time, 1), iterations=res.iterations, rows=res.rows,
+                      target=[float(v) for v in self.last_target], worst=[worst[0], worst[1]])
+        self.pub_status.publish(String(data=json.dumps(st)))
+        if res is not None and res.margins:
+            msg = Float64MultiArray()
+            msg.layout.dim = [MultiArrayDimension(label="constraint", size=len(self.margin_names),
+                                                  stride=len(self.margin_names))]
+            msg.data = [float(res.margins.get(n, math.nan)) for n in self.margin_names]
+            self.pub_margins.publish(msg)
+        if res is not None and res.state is not None:
+            pa = PoseArray()
+            pa.header.frame_id = "world"
+            pa.header.stamp = self.get_clock().now().to_msg()
+            for arm in res.state.arms:
+                pose = Pose()
+                pose.position.x, pose.position.y, pose.position.z = (float(v) for v in arm.p + self.cell.center)
+                pose.orientation.w = 1.0
+                pa.poses.append(pose)
+            self.pub_rcm.publish(pa)
+
+
+main = main_for(VFIController, "vfi_controller")
