@@ -11,8 +11,8 @@
         radius: 0.012                # r
       microscope:
         objective_height: 0.20       # objective plane above c (optical axis vertical through c)
-        pupil_radius: 0.004          # field-of-view study: dilated pupil
-        view_half_angle_deg: 20.0    # field-of-view study: microscope view cone through the pupil
+        pupil_radius: 0.004          # fov study: radius of the eye-fixed pupil opening (8 mm dilated pupil)
+        view_half_angle_deg: 8.0     # fov study: cone of rays the objective accepts (~atan(28 mm / 200 mm))
       needle_arm:                    # R1
         urdf: urdf/vs050_instrument.urdf   # relative to the package share folder, or absolute
         tip_frame: instrument_tip

@@ -44,7 +44,7 @@ class CellState:
 
 class Cell:
     def __init__(self, arms: list[ArmModel], center, radius, insertion_points, q0, objective_height,
-                 pupil_radius=0.004, view_half_angle_deg=20.0, names=ARM_KEYS, configs=None):
+                 pupil_radius=0.004, view_half_angle_deg=8.0, names=ARM_KEYS, configs=None):
         self.arms = arms
         self.names = tuple(names)
         self.center = np.asarray(center, float)
