@@ -1,0 +1,41 @@
+"""`orbital_manipulation bench --quick --no-graph --json`: the documented keys with sane values.
+
+No timing assertions (timings depend on the machine and its load): only that every figure the
+README documents is there, finite and consistent with the others.
+"""
+
+import json
+import math
+
+from orbital_manipulation import cli
+
+STACKS = ("fixed_full", "orbital_full", "orbital_minimal")
+
+
+def test_bench_quick_json_has_the_documented_keys(tmp_path):
+    out = tmp_path / "bench.json"
+    assert cli.main(["bench", "--quick", "--no-graph", "--no-scaling", "--steps", "300", "--json", str(out)]) == 0
+    data = json.loads(out.read_text())
+    rows = {}
+    for stack in STACKS:
+        s = data["control_step_us"][stack]
+        for key in ("median", "p90", "p99", "max"):
+            assert math.isfinite(s[key]) and s[key] > 0, (stack, key, s[key])
+        assert s["median"] <= s["p90"] <= s["p99"] <= s["max"]
+        assert s["variables"] == 12
+        assert s["steps"] == 300
+        assert s["failures"] == 0, s["failure_status"]
+        rows[stack] = s["rows"]
+        f = data["floor_us"][stack]
+        assert 0 < f["kinematics"] and 0 < f["qp_solve"]
+        assert math.isclose(f["total"], f["kinematics"] + f["qp_solve"])
+        b = data["breakdown"][stack]
+        assert set(b) == {"kinematics", "constraints", "qp_setup", "qp_solve", "other"}
+        assert all(v >= 0 for v in b.values())
+        assert math.isfinite(data["overhead_ratio"][stack])
+    # minimal orbital stack = D_OM band (2 rows) + C'_tr of both tips (2 rows)
+    assert rows["orbital_minimal"] == 4
+    assert rows["orbital_full"] > rows["orbital_minimal"]
+    assert rows["fixed_full"] > 4
+    assert data["graph"] == {}
+    assert data["machine"]["cores"] >= 1
