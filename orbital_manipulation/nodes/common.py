@@ -195,7 +195,10 @@ def run_node(node_factory, name: str, args=None, multithreaded: bool = False) ->
     except Exception as exc:  # RCLError: bad ROS arguments or parameter file
         print(f"[ERROR] [{name}]: cannot initialise ROS: {exc}", file=sys.stderr, flush=True)
         return EXIT_CONFIG
+    stopped = []
+
     def stop(signum, frame):
+        stopped.append(signum)
         raise KeyboardInterrupt(signal.Signals(signum).name)
 
     previous = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)}
@@ -230,7 +233,9 @@ def run_node(node_factory, name: str, args=None, multithreaded: bool = False) ->
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except Exception:
-        if rclpy.ok():  # a bug: say where
+        # A signal that lands inside rclpy's C++ message conversion surfaces as a RuntimeError
+        # ("Unable to convert call argument") instead of KeyboardInterrupt: that is a shutdown too.
+        if rclpy.ok() and not stopped:  # a bug: say where
             traceback.print_exc()
             code = EXIT_BUG
         # else: a callback ran into the shutdown a signal started (context already invalid)
