@@ -240,34 +240,37 @@ class Monitor:
         self.node = rclpy.create_node("om_launcher")
         self.count = {}
         self.last = {}
-        self.servo_times: list[float] = []
         self.input_mode = input_mode
+        self._once = {}
+        self._done = []
 
-        def counter(topic, keep=False):
+        def counter(topic, keep=False, once=False):
             def cb(msg):
                 self.count[topic] = self.count.get(topic, 0) + 1
                 if keep:
                     self.last[topic] = msg
+                if once and topic in self._once:      # only the first message matters: stop
+                    self._done.append(self._once.pop(topic))
             return cb
 
-        raw = dict(raw=True)
-        self.node.create_subscription(JointState, "/needle_arm/measured_js", counter("/needle_arm/measured_js"), STREAM_SUB, **raw)
-        self.node.create_subscription(JointState, "/light_guide_arm/measured_js", counter("/light_guide_arm/measured_js"), STREAM_SUB, **raw)
-        self.node.create_subscription(JointState, "/needle_arm/servo_jp", self._on_servo, STREAM_SUB, raw=True)
-        self.node.create_subscription(PoseStamped, "/needle_arm/servo_cp", counter("/needle_arm/servo_cp", True), STREAM_SUB)
-        self.node.create_subscription(PoseStamped, "/needle_arm/measured_cp", counter("/needle_arm/measured_cp", True), STREAM_SUB)
-        self.node.create_subscription(PoseStamped, "/eye/measured_cp", counter("/eye/measured_cp", True), STREAM_SUB)
-        self.node.create_subscription(PoseStamped, "/touch/measured_cp", counter("/touch/measured_cp"), STREAM_SUB, raw=True)
-        self.node.create_subscription(String, "/controller/status", counter("/controller/status", True), STREAM_SUB)
-        self.node.create_subscription(String, "/haptic/status", counter("/haptic/status", True), LATCHED)
+        def sub(msgtype, topic, qos=STREAM_SUB, keep=False, once=False, raw=False):
+            s = self.node.create_subscription(msgtype, topic, counter(topic, keep, once), qos, raw=raw)
+            if once:
+                self._once[topic] = s
+
+        # high-rate streams: only their first message (the monitor must not load the machine)
+        for topic in ("/needle_arm/measured_js", "/light_guide_arm/measured_js", "/needle_arm/servo_jp"):
+            sub(JointState, topic, once=True, raw=True)
+        sub(PoseStamped, "/touch/measured_cp", once=True, raw=True)
+        sub(PoseStamped, "/needle_arm/servo_cp", keep=True)
+        sub(PoseStamped, "/needle_arm/measured_cp", keep=True)
+        sub(PoseStamped, "/eye/measured_cp", keep=True)
+        sub(String, "/controller/status", keep=True)
+        sub(String, "/haptic/status", LATCHED, keep=True)
         from rclpy.executors import SingleThreadedExecutor
 
         self.executor = SingleThreadedExecutor()
         self.executor.add_node(self.node)
-
-    def _on_servo(self, msg):
-        self.count["/needle_arm/servo_jp"] = self.count.get("/needle_arm/servo_jp", 0) + 1
-        self.servo_times.append(time.monotonic())
 
     def spin(self, seconds: float):
         end = time.monotonic() + seconds
@@ -276,6 +279,8 @@ class Monitor:
             if left <= 0:
                 break
             self.executor.spin_once(timeout_sec=min(left, 0.05))
+            while self._done:
+                self.node.destroy_subscription(self._done.pop())
 
     def missing(self, specs: list[NodeSpec]) -> list[str]:
         """What the connected graph still lacks, each naming the node responsible."""
@@ -309,13 +314,17 @@ class Monitor:
     def device_present(self) -> bool:
         return self.node.count_publishers("/touch/measured_cp") > 0
 
-    def rate(self, window: float = 1.0) -> float:
-        now = time.monotonic()
-        self.servo_times = [t for t in self.servo_times if now - t <= window]
-        return len(self.servo_times) / window
-
     def progress(self) -> str:
-        parts = [f"control {self.rate():6.0f} Hz"]
+        parts = []
+        st = self.last.get("/controller/status")
+        status = {}
+        if st is not None:
+            try:
+                status = json.loads(st.data)
+            except ValueError:
+                pass
+        if "rate_hz" in status:
+            parts.append(f"control {float(status['rate_hz']):6.0f} Hz")
         tgt, tip = self.last.get("/needle_arm/servo_cp"), self.last.get("/needle_arm/measured_cp")
         if tgt is not None and tip is not None:
             a = np.array([tgt.pose.position.x, tgt.pose.position.y, tgt.pose.position.z])
@@ -325,13 +334,8 @@ class Monitor:
         if eye is not None:
             w = min(1.0, abs(eye.pose.orientation.w))
             parts.append(f"eye {math.degrees(2 * math.acos(w)):5.1f} deg")
-        st = self.last.get("/controller/status")
-        if st is not None:
-            try:
-                s = json.loads(st.data)
-                parts.append(f"{s.get('mode', '?')} {s.get('held') or s.get('status', '')}"[:40])
-            except (ValueError, AttributeError):
-                pass
+        if status:
+            parts.append(f"{status.get('mode', '?')} {status.get('held') or status.get('status', '')}"[:40])
         hs = self.last.get("/haptic/status")
         if hs is not None:
             try:
@@ -353,6 +357,7 @@ class Monitor:
 class Summary:
     bag: str
     duration: float = 0.0
+    run_time: float = 0.0
     control_rate: float = 0.0
     period_p99_ms: float = math.nan
     modes: list = field(default_factory=list)
@@ -377,7 +382,8 @@ class Summary:
         lines = [
             "summary (from the recorded bag)",
             f"  bag            {self.bag}  ({mb:.1f} MB, {per_min:.1f} MB/min)",
-            f"  duration       {self.duration:.2f} s",
+            f"  duration       {self.duration:.2f} s recorded"
+            + (f" ({self.run_time:.1f} s after the graph connected)" if self.run_time else ""),
             f"  control rate   {self.control_rate:.1f} Hz (servo_jp of the needle arm; p99 period {self.period_p99_ms:.2f} ms)",
             f"  mode(s)        {', '.join(self.modes) or '?'}",
             f"  eye rotation   angle {self.eye_angle_deg[0]:.2f}..{self.eye_angle_deg[1]:.2f} deg, "
@@ -396,9 +402,15 @@ class Summary:
         for v in self.violations:
             lines.append(f"    CROSSED {v}")
         if self.worst:
-            lines.append("  worst margin per constraint (mm, or mrad for C_i):")
-            for name in sorted(self.worst, key=self.worst.get):
-                lines.append(f"    {name:34s} {1e3 * self.worst[name]:10.4f}")
+            lines.append("  worst margin per constraint (mm; mrad for C_i, joint limits; mrad/s for velocity):")
+            groups = {}
+            for name, m in self.worst.items():
+                group = name.split(".")[0] if name.startswith(("C_j.", "velocity.")) else name
+                if group not in groups or m < groups[group][1]:
+                    groups[group] = (name, m)
+            for group, (name, m) in sorted(groups.items(), key=lambda kv: kv[1][1]):
+                shown = name if group == name else f"{group} (worst: {name.split('.', 1)[1]})"
+                lines.append(f"    {shown:44s} {1e3 * m:10.4f}")
         for e in self.errors:
             lines.append(f"  ERROR {e}")
         return "\n".join(lines)
@@ -431,8 +443,9 @@ def summarize_bag(path, safety: bool = True) -> Summary:
     s = Summary(bag=str(path))
     s.bag_bytes = sum(f.stat().st_size for f in path.rglob("*") if f.is_file() and f.parent.name != "logs")
     servo_log, servo_cp, touch, tip, eye, modes = [], [], [], [], [], []
+    eye_model = {"/eye/angle": [], "/eye/tilt": []}
     wanted = {"/needle_arm/servo_jp", "/needle_arm/servo_cp", "/touch/measured_cp",
-              "/needle_arm/measured_cp", "/eye/measured_cp", "/controller/mode"}
+              "/needle_arm/measured_cp", "/eye/measured_cp", "/controller/mode", "/eye/angle", "/eye/tilt"}
     with AnyReader([path]) as reader:
         s.topics = {c.topic: c.msgtype for c in reader.connections}
         s.duration = (reader.end_time - reader.start_time) * 1e-9 if reader.message_count else 0.0
@@ -443,7 +456,9 @@ def summarize_bag(path, safety: bool = True) -> Summary:
                 servo_log.append(t_log)
                 continue
             msg = reader.deserialize(raw, conn.msgtype)
-            if topic == "/controller/mode":
+            if topic in eye_model:
+                eye_model[topic].append(math.degrees(float(msg.data)))
+            elif topic == "/controller/mode":
                 modes.append(str(msg.data))
             elif topic == "/eye/measured_cp":
                 o = msg.pose.orientation
@@ -461,7 +476,11 @@ def summarize_bag(path, safety: bool = True) -> Summary:
         s.period_p99_ms = float(np.percentile(np.diff(servo_log), 99) * 1e-6)
     else:
         s.errors.append("no /needle_arm/servo_jp in the bag: the controller never commanded the arm")
-    if eye:
+    if eye_model["/eye/angle"] and eye_model["/eye/tilt"]:     # the eye model's own numbers
+        a, t = np.array(eye_model["/eye/angle"]), np.array(eye_model["/eye/tilt"])
+        s.eye_angle_deg = (float(a.min()), float(a.max()))
+        s.eye_tilt_deg = (float(t.min()), float(t.max()))
+    elif eye:
         e = np.array(eye)
         s.eye_angle_deg = (float(e[:, 0].min()), float(e[:, 0].max()))
         s.eye_tilt_deg = (float(e[:, 1].min()), float(e[:, 1].max()))
@@ -639,6 +658,7 @@ def main(args) -> int:
         print(f"error: no complete bag at {bag} (metadata.yaml missing)", file=sys.stderr)
         return code or EXIT_NODE
     summary = summarize_bag(bag)
+    summary.run_time = wall
     (bag / "summary.json").write_text(json.dumps({**summary.to_dict(), "wall_duration": wall, "exit_code": code}, indent=1,
                                                  default=str))
     print(summary.text(), flush=True)

@@ -65,8 +65,10 @@ class HapticBridgeNode(OMNode):
             t = time.monotonic()
             if t - self._last_log.get(kind, -1e9) >= 1.0 or not m.startswith("rejected"):
                 self._last_log[kind] = t
-                (self.get_logger().warn if m.startswith(("rejected", "device silent")) else
-                 self.get_logger().info)(m)
+                if m.startswith(("rejected", "device silent")):
+                    self.get_logger().warn(m)
+                else:
+                    self.get_logger().info(m)
 
     def set_status(self, state: str) -> None:
         if state != self._status:
