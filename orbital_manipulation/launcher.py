@@ -35,6 +35,7 @@ margin was crossed in the recorded run.
 
 from __future__ import annotations
 
+import collections
 import json
 import math
 import os
@@ -261,8 +262,31 @@ class Monitor:
         # high-rate streams: only their first message (the monitor must not load the machine)
         for topic in ("/needle_arm/measured_js", "/light_guide_arm/measured_js", "/needle_arm/servo_jp"):
             sub(JointState, topic, once=True, raw=True)
-        sub(PoseStamped, "/touch/measured_cp", once=True, raw=True)
-        sub(PoseStamped, "/needle_arm/servo_cp", keep=True)
+        # live latency: device sample stamp -> its servo_cp arriving here (the bridge stamps
+        # servo_cp with the device sample's stamp); the controller uses it at its next tick
+        self.touch_stamps = collections.deque(maxlen=4000)
+        self.touch_set = set()
+        self.latency_ns: list[int] = []
+
+        def on_touch(msg):
+            st = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+            if len(self.touch_stamps) == self.touch_stamps.maxlen:
+                self.touch_set.discard(self.touch_stamps[0])
+            self.touch_stamps.append(st)
+            self.touch_set.add(st)
+            self.count["/touch/measured_cp"] = self.count.get("/touch/measured_cp", 0) + 1
+
+        def on_target(msg):
+            now = self.node.get_clock().now().nanoseconds
+            st = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+            if st in self.touch_set and self.measuring:
+                self.latency_ns.append(now - st)
+            self.count["/needle_arm/servo_cp"] = self.count.get("/needle_arm/servo_cp", 0) + 1
+            self.last["/needle_arm/servo_cp"] = msg
+
+        self.measuring = False
+        self.node.create_subscription(PoseStamped, "/touch/measured_cp", on_touch, STREAM_SUB)
+        self.node.create_subscription(PoseStamped, "/needle_arm/servo_cp", on_target, STREAM_SUB)
         sub(PoseStamped, "/needle_arm/measured_cp", keep=True)
         sub(PoseStamped, "/eye/measured_cp", keep=True)
         sub(String, "/controller/status", keep=True)
@@ -368,6 +392,7 @@ class Summary:
     eye_tilt_deg: tuple = (math.nan, math.nan)
     tracking_mm: dict = field(default_factory=dict)
     latency_ms: dict = field(default_factory=dict)
+    live_latency_ms: dict = field(default_factory=dict)
     bag_bytes: int = 0
     topics: dict = field(default_factory=dict)
     errors: list = field(default_factory=list)
@@ -395,8 +420,14 @@ class Summary:
                          "(needle tip vs servo_cp)")
         if self.latency_ms:
             lat = self.latency_ms
-            lines.append(f"  latency        device -> servo_cp median {lat['bridge_median']:.2f} ms, p99 {lat['bridge_p99']:.2f} ms; "
-                         f"device -> arm command median {lat['command_median']:.2f} ms, p99 {lat['command_p99']:.2f} ms")
+            lines.append(f"  latency (bag)  device -> servo_cp median {lat['bridge_median']:.2f} ms, p99 {lat['bridge_p99']:.2f} ms; "
+                         f"device -> arm command median {lat['command_median']:.2f} ms, p99 {lat['command_p99']:.2f} ms "
+                         "(recorder receive times)")
+        if self.live_latency_ms:
+            lat = self.live_latency_ms
+            lines.append(f"  latency (live) device sample -> its servo_cp at a subscriber median {lat['median']:.2f} ms, "
+                         f"p99 {lat['p99']:.2f} ms ({lat['samples']} samples; + up to one control period until "
+                         "the controller's next command)")
         lines.append(f"  safety         {self.safety_samples} joint samples replayed (safety_check): "
                      + ("no margin crossed" if not self.violations else f"{len(self.violations)} CROSSED"))
         for v in self.violations:
@@ -609,6 +640,7 @@ def main(args) -> int:
             print(f"graph connected in {time.monotonic() - t0:.1f} s; running "
                   + (f"{args.duration:.0f} s" if args.duration > 0 else "until Ctrl-C"), flush=True)
             started = time.monotonic()
+            monitor.measuring = True
             last_print = 0.0
             while args.duration <= 0 or time.monotonic() - started < args.duration:
                 monitor.spin(0.1)
@@ -632,6 +664,7 @@ def main(args) -> int:
         print("\ninterrupted: stopping the graph", flush=True)
     finally:
         wall = time.monotonic() - started if started else 0.0
+        monitor.measuring = False
         for c, rc in died:
             print(f"error: node {c.spec.label} exited with code {rc}; last output:", file=sys.stderr)
             for line in c.tail[-8:]:
@@ -659,6 +692,10 @@ def main(args) -> int:
         return code or EXIT_NODE
     summary = summarize_bag(bag)
     summary.run_time = wall
+    if monitor.latency_ns:
+        lat = np.asarray(monitor.latency_ns) * 1e-6
+        summary.live_latency_ms = {"median": float(np.median(lat)), "p99": float(np.percentile(lat, 99)),
+                                   "samples": int(lat.size)}
     (bag / "summary.json").write_text(json.dumps({**summary.to_dict(), "wall_duration": wall, "exit_code": code}, indent=1,
                                                  default=str))
     print(summary.text(), flush=True)
