@@ -1,7 +1,8 @@
 """`orbital_manipulation launch`: run the whole ROS 2 node graph from one parameter file.
 
     orbital_manipulation launch [--mode orbital|fixed] [--pattern circle|raster|csv]
-        [--config FILE] [--bag DIR] [--duration S] [--input scripted|topic] [--rate-hz HZ]
+        [--csv FILE] [--config FILE] [--bag DIR] [--duration S] [--input scripted|topic]
+        [--rate-hz HZ] [--connect-timeout S] [--quiet]
 
 What it does, in order:
 
@@ -90,6 +91,8 @@ def add_arguments(parser) -> None:
                         help="controller mode (default: controller.mode of the configuration, orbital)")
     parser.add_argument("--pattern", choices=("circle", "raster", "csv"), default=None,
                         help="scripted device pattern (default: touch_device.pattern, circle)")
+    parser.add_argument("--csv", metavar="FILE", default=None,
+                        help="play device poses from a CSV file (t,x,y,z[,qx,qy,qz,qw][,clutch]; implies --pattern csv)")
     parser.add_argument("--config", metavar="FILE", default=None,
                         help="a (partial) ROS 2 parameter file layered over config/default.yaml")
     parser.add_argument("--bag", metavar="DIR", default=None,
@@ -117,15 +120,24 @@ def build_config(args, bag: Path, params_path: Path) -> dict:
         over["/**"]["ros__parameters"]["controller"]["mode"] = args.mode
     if args.rate_hz:
         over["/**"]["ros__parameters"]["controller"]["rate_hz"] = float(args.rate_hz)
-    if args.pattern:
-        over["/**/touch_device"] = {"ros__parameters": {"pattern": args.pattern}}
+    if args.pattern or args.csv:
+        over["/**/touch_device"] = {"ros__parameters": {"pattern": "csv" if args.csv else args.pattern}}
+    if args.csv:
+        over["/**/touch_device"]["ros__parameters"]["csv"] = {"file": str(Path(args.csv).resolve())}
     over["/**/recorder"] = {"ros__parameters": {"bag_path": str(bag), "config_path": str(params_path)}}
     data = deep_merge(data, over)
     for spec in graph_nodes(args.input):
         if spec.name not in NODE_SCHEMAS:
             continue
         try:
-            validate_node(node_parameters(data, spec.name, spec.namespace), NODE_SCHEMAS[spec.name])
+            p = validate_node(node_parameters(data, spec.name, spec.namespace), NODE_SCHEMAS[spec.name])
+            if spec.name == "touch_device":
+                from .patterns import PatternError, make_pattern
+
+                try:
+                    make_pattern(p["pattern"], p)
+                except PatternError as exc:
+                    raise ConfigError(exc.key, str(exc).split(": ", 1)[1]) from exc
         except ConfigError as exc:
             raise ConfigError(exc.key, f"{str(exc).split(': ', 1)[1]} (node {spec.label})") from exc
     return data
@@ -591,6 +603,9 @@ def main(args) -> int:
     def on_term(signum, frame):
         raise KeyboardInterrupt
 
+    # SIGINT (Ctrl-C) and SIGTERM stop the run; also when started in the background by a
+    # non-interactive shell, which would leave SIGINT ignored.
+    old_int = signal.signal(signal.SIGINT, signal.default_int_handler)
     old_term = signal.signal(signal.SIGTERM, on_term)
     rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
     monitor = Monitor(args.input)
@@ -673,7 +688,7 @@ def main(args) -> int:
             code = EXIT_NODE
         signal.signal(signal.SIGINT, signal.SIG_IGN)      # a second Ctrl-C must not orphan the nodes
         codes = stop_children(children)
-        signal.signal(signal.SIGINT, signal.default_int_handler)
+        signal.signal(signal.SIGINT, old_int)
         signal.signal(signal.SIGTERM, old_term)
         monitor.close()
         rclpy.try_shutdown()
