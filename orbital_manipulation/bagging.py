@@ -28,6 +28,7 @@ CONTRACT_TOPICS: dict[str, str] = {
     "/touch/measured_cp": "geometry_msgs/msg/PoseStamped",
     "/touch/buttons": "sensor_msgs/msg/Joy",
     "/needle_arm/servo_cp": "geometry_msgs/msg/PoseStamped",
+    "/haptic/status": "std_msgs/msg/String",
     **{f"/{a}/{t}": "sensor_msgs/msg/JointState" for a in ARMS for t in ("measured_js", "servo_jp")},
     **{f"/{a}/measured_cp": "geometry_msgs/msg/PoseStamped" for a in ARMS},
     **{f"/{a}/status": "std_msgs/msg/String" for a in ARMS},
@@ -44,7 +45,7 @@ CONTRACT_TOPICS: dict[str, str] = {
 }
 
 #: topics published transient local (latched): the recorder subscribes to them the same way
-LATCHED_TOPICS = ("/robot_description", "/controller/margin_names", "/controller/mode",
+LATCHED_TOPICS = ("/robot_description", "/controller/margin_names", "/controller/mode", "/haptic/status",
                   *(f"/{a}/status" for a in ARMS))
 
 PARAMS_NAME = "params.yaml"

@@ -11,7 +11,9 @@ Publishes (relative names, so in the node's namespace, e.g. /needle_arm/...):
                   published on every change (also logged)
 Subscribes:
     servo_jp      sensor_msgs/JointState   position and/or velocity (names optional; if given they
-                                           must name every joint, any order)
+                                           must name every joint, any order). Each accepted command
+                                           is applied at once (a backend step + measured_js), the
+                                           timer ticks in between.
 
 The arm itself is a ``arm_backend.Backend`` (parameter ``backend``; ``sim`` = kinematic
 integration within the URDF/YAML position and velocity limits). A command with the wrong length,
@@ -30,7 +32,7 @@ from std_msgs.msg import String
 
 from ..arm_backend import make_backend
 from ..cell import Cell
-from .common import LATCHED, STREAM_PUB, STREAM_SUB, OMNode, joint_state_msg, log_at, main_for, pose_msg
+from .common import LATCHED, STREAM_PUB, OMNode, joint_state_msg, log_at, main_for, pose_msg
 
 
 class ArmInterface(OMNode):
@@ -52,7 +54,8 @@ class ArmInterface(OMNode):
         self.pub_js = self.create_publisher(JointState, "measured_js", STREAM_PUB)
         self.pub_cp = self.create_publisher(PoseStamped, "measured_cp", STREAM_PUB)
         self.pub_status = self.create_publisher(String, "status", LATCHED)
-        self.create_subscription(JointState, "servo_jp", self.on_servo_jp, STREAM_SUB)
+        # reliable: a dropped command would let the other arm make its half of a coordinated step alone
+        self.create_subscription(JointState, "servo_jp", self.on_servo_jp, STREAM_PUB)
         self._rejected = None
         self._state = None
         self._last = time.monotonic()
@@ -91,14 +94,20 @@ class ArmInterface(OMNode):
         if reason is not None:
             return self.reject(f"servo_jp rejected: {reason}")
         self._rejected = None
+        # apply the set-point now (not at the next timer tick): both arms of the cell then move
+        # within the transport latency of each other, which keeps their coordinated motion
+        # (orbital manipulation moves both RCMs together) from drifting apart for up to a period
+        self.tick(from_command=True)
 
     def reject(self, reason: str) -> None:
         self._rejected = reason
         self.log_state("reject", reason, "warn")
 
     # ------------------------------------------------------------ the loop
-    def tick(self) -> None:
+    def tick(self, from_command: bool = False) -> None:
         now = time.monotonic()
+        if not from_command and now - self._last < 0.5 * self.period:
+            return                       # a command has just stepped and published
         dt = min(now - self._last, self.max_dt)
         self._last = now
         self.backend.step(dt)

@@ -228,6 +228,12 @@ def run_node(node_factory, name: str, args=None, multithreaded: bool = False) ->
                 executor.spin_once(timeout_sec=0.1)
         except (KeyboardInterrupt, ExternalShutdownException):
             pass
+        drain = getattr(node, "drain", None)
+        if drain is not None and rclpy.ok():
+            try:
+                drain(executor)           # e.g. the recorder takes what is still queued
+            except (KeyboardInterrupt, ExternalShutdownException):
+                pass
         if node.exit_code is not None:
             code = int(node.exit_code)
     except (KeyboardInterrupt, ExternalShutdownException):

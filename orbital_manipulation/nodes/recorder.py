@@ -11,7 +11,8 @@ other listed topic is subscribed as soon as a publisher shows its type. Latched 
 /<arm>/status) are subscribed transient local so the bag holds them even if published before
 the recorder started. ``config_path`` (the merged parameter file the launcher gives every node)
 is copied into the bag folder as ``params.yaml``; with "" the recorder stores its own
-parameters. SIGINT/SIGTERM close the bag (last chunk + metadata.yaml). Refuses a ``bag_path``
+parameters. SIGINT/SIGTERM: the messages still queued are taken (until 0.1 s without one,
+at most 2 s), then the bag is closed (last chunk + metadata.yaml). Refuses a ``bag_path``
 that exists (rosbags never overwrites).
 """
 
@@ -86,6 +87,20 @@ class Recorder(OMNode):
                 self.subscribe(topic, types[0])
                 self._unknown.remove(topic)
                 self.get_logger().info(f"recording {topic} ({types[0]})")
+
+    def drain(self, executor, quiet: float = 0.1, limit: float = 2.0) -> None:
+        """On shutdown: take the messages still queued (until none came for ``quiet`` s)."""
+        import time
+
+        end = time.monotonic() + limit
+        last, still = -1, time.monotonic()
+        while time.monotonic() < end:
+            total = sum(self.bag.counts.values())
+            if total != last:
+                last, still = total, time.monotonic()
+            elif time.monotonic() - still > quiet:
+                break
+            executor.spin_once(timeout_sec=0.02)
 
     def cleanup(self) -> None:
         if self.bag.closed:

@@ -10,7 +10,8 @@ Subscribes (relative names; root namespace -> /needle_arm/...):
     needle_arm/measured_js, light_guide_arm/measured_js   sensor_msgs/JointState
     needle_arm/servo_cp      geometry_msgs/PoseStamped   desired needle tip (world; orientation ignored)
 Publishes:
-    needle_arm/servo_jp, light_guide_arm/servo_jp         sensor_msgs/JointState (position + velocity)
+    needle_arm/servo_jp, light_guide_arm/servo_jp         sensor_msgs/JointState (position + velocity;
+                             while holding: velocity 0 and no position = stop where you are)
     controller/status        std_msgs/String JSON, at ``publish_rate_hz`` and on every change:
         {"mode", "ok", "status" (solver status or why the arms hold), "held": reason or null,
          "solve_time_us", "iterations", "rows", "rate_hz" (achieved over the last second),
@@ -165,13 +166,12 @@ class VFIController(OMNode):
             return None
         return np.concatenate(self.q)
 
-    def hold(self, reason: str, q=None) -> None:
-        """Zero velocity to both arms (at their newest known positions)."""
+    def hold(self, reason: str) -> None:
+        """Both arms stop where they are: zero velocity and no position set-point (a position would
+        send an arm back to its last measured joint state, which may be older than where it is)."""
+        stamp = self.get_clock().now().to_msg()
         for i, pub in enumerate(self.pub_servo):
-            if self.q[i] is None:
-                continue
-            pub.publish(joint_state_msg(self.names[i], self.q[i], np.zeros(len(self.names[i])),
-                                        stamp=self.get_clock().now().to_msg()))
+            pub.publish(joint_state_msg(self.names[i], [], np.zeros(len(self.names[i])), stamp=stamp))
         self.report(False, reason, reason)
 
     def tick(self) -> None:

@@ -1,0 +1,119 @@
+"""Helpers for tests that run the installed node console scripts as real processes over DDS.
+
+``NodeProcess`` starts ``.venv/bin/<node> --ros-args --params-file default.yaml [...]`` with its
+output in a file; ``Probe`` is an rclpy node in the test process (own context) that records
+messages and waits on conditions with a timeout (never fixed sleeps).
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import yaml
+
+REPO = Path(__file__).resolve().parent.parent
+BIN = Path(sys.executable).parent
+DEFAULT = REPO / "config" / "default.yaml"
+
+
+def write_params(path: Path, sections: dict) -> Path:
+    """A parameter file with ``{section: {key: value}}`` (ros__parameters added)."""
+    path.write_text(yaml.safe_dump({k: {"ros__parameters": v} for k, v in sections.items()}, sort_keys=False))
+    return path
+
+
+class NodeProcess:
+    def __init__(self, node: str, log_dir: Path, *params_files, ns: str | None = None, remap=(), label=None,
+                 base=DEFAULT):
+        self.label = label or (node if ns is None else f"{ns.strip('/')}_{node}")
+        self.log_path = Path(log_dir) / f"{self.label}.log"
+        args = [str(BIN / node), "--ros-args"]
+        for f in ([base] if base else []) + list(params_files):
+            args += ["--params-file", str(f)]
+        if ns:
+            args += ["-r", f"__ns:={ns}"]
+        for r in remap:
+            args += ["-r", r]
+        self._log = open(self.log_path, "w")
+        self.proc = subprocess.Popen(args, stdout=self._log, stderr=subprocess.STDOUT, env=dict(os.environ))
+
+    def output(self) -> str:
+        if not self._log.closed:
+            self._log.flush()
+        return self.log_path.read_text()
+
+    def stop(self, sig=signal.SIGINT, timeout=15.0) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5)
+                raise AssertionError(f"{self.label} did not stop within {timeout} s on {sig!r}:\n{self.output()}")
+        self._log.close()
+        return self.proc.returncode
+
+    def wait(self, timeout=30.0) -> int:
+        try:
+            return self.proc.wait(timeout)
+        finally:
+            self._log.close()
+
+
+class Probe:
+    """An rclpy node of the test process in its own context."""
+
+    def __init__(self, name="probe"):
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context)
+        self.node = rclpy.create_node(name, context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self.msgs: dict[str, list] = {}
+
+    def record(self, msgtype, topic, qos=None, keep=True):
+        from orbital_manipulation.nodes.common import LATCHED, RECORD
+
+        self.msgs.setdefault(topic, [])
+        store = self.msgs[topic]
+
+        def cb(msg):
+            store.append(msg) if keep else (store.clear(), store.append(msg))
+
+        return self.node.create_subscription(msgtype, topic, cb, qos or RECORD)
+
+    def latched(self, msgtype, topic):
+        from orbital_manipulation.nodes.common import LATCHED
+
+        return self.record(msgtype, topic, LATCHED)
+
+    def spin_until(self, cond, timeout=20.0, what="condition"):
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if cond():
+                return
+            self.executor.spin_once(timeout_sec=0.02)
+        raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+    def call(self, srvtype, name, request, timeout=20.0):
+        client = self.node.create_client(srvtype, name)
+        self.spin_until(lambda: client.service_is_ready(), timeout, f"service {name}")
+        future = client.call_async(request)
+        self.spin_until(future.done, timeout, f"response of {name}")
+        return future.result()
+
+    def close(self):
+        import rclpy
+
+        self.executor.shutdown()
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.context)
