@@ -242,6 +242,10 @@ class Controller:
             return self._hold(f"rejected joint state (expected {self.cell.n} finite values)", mode)
         if target.shape != (3,) or not np.all(np.isfinite(target)):
             return self._hold("rejected needle target (expected 3 finite values)", mode)
+        if light_guide_target is not None:
+            light_guide_target = np.asarray(light_guide_target, float)
+            if light_guide_target.shape != (3,) or not np.all(np.isfinite(light_guide_target)):
+                return self._hold("rejected light-guide target (expected 3 finite values)", mode)
         t0 = time.perf_counter()
         try:
             state = self.cell.state(q)
