@@ -18,11 +18,12 @@ from dataclasses import dataclass, field
 import numpy as np
 import proxsuite
 
-from .constraints import (ForwardConeConstraint, IlluminationConstraint, OrbitalDistance,
+from .constraints import (SAFE, VFI, ForwardConeConstraint, IlluminationConstraint, OrbitalDistance,
                           OrbitalTrocarConstraint, RCMConstraint, Registration, RetinaConstraint,
                           RotationLimit, ShaftConstraint, TipDistanceConstraint, TrocarConstraint,
                           microscope_constraint, robots_constraint)
 from .eye import EyeModel, orbital_distance
+from .step_check import check_step
 
 MODES = ("fixed", "orbital")
 _SOLVED = proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
@@ -135,6 +136,7 @@ class Controller:
         self.registration = Registration()
         self.stacks = {m: build_stack(cell, m, params, self.registration) for m in MODES}
         self._qps = {}
+        self._next_state = None           # (q + T qdot, its CellState) from the last step check
         self._mode = mode or params["mode"]
         if self._mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {self._mode!r}")
@@ -183,7 +185,10 @@ class Controller:
         bad = np.flatnonzero((q < self.cell.lower) | (q > self.cell.upper))
         if bad.size:
             raise StartupError("C_j", f"joint(s) {[self.cell.joint_names[i] for i in bad]} outside their limits")
-        state = self.cell.state(q)
+        try:
+            state = self.cell.state(q)
+        except ValueError as exc:  # a shaft misses the eye sphere: a tip is outside the eye
+            raise StartupError("C_tr" if self._mode == "fixed" else "C'_tr", str(exc)) from exc
         for c in self.stack:
             _, w, d = c.row(state)
             if w < 0:
@@ -199,7 +204,11 @@ class Controller:
         return out
 
     def constraint_rows(self, state):
-        """(W, w, margins) of the active stack; each row normalised by |W_k|."""
+        """(W, w, margins) of the active stack in stack order; each row normalised by |W_k|.
+
+        The reference form, one ``row`` per constraint; ``step`` computes the same rows with
+        one matrix product (``_rows``).
+        """
         stack = self.stack
         W = np.empty((len(stack), self.cell.n))
         w = np.empty(len(stack))
@@ -238,69 +247,208 @@ class Controller:
         mode = self._mode
         q = np.asarray(q, float)
         target = np.asarray(needle_target, float)
-        if q.shape != (self.cell.n,) or not np.all(np.isfinite(q)):
+        # sum() is finite iff every entry is (NaN and inf propagate): one call instead of two
+        if q.shape != (self.cell.n,) or not math.isfinite(q.sum()):
             return self._hold(f"rejected joint state (expected {self.cell.n} finite values)", mode)
-        if target.shape != (3,) or not np.all(np.isfinite(target)):
+        if target.shape != (3,) or not math.isfinite(target.sum()):
             return self._hold("rejected needle target (expected 3 finite values)", mode)
-        if light_guide_target is not None:
-            light_guide_target = np.asarray(light_guide_target, float)
-            if light_guide_target.shape != (3,) or not np.all(np.isfinite(light_guide_target)):
-                return self._hold("rejected light-guide target (expected 3 finite values)", mode)
-        t0 = time.perf_counter()
+        clock = time.perf_counter
+        t0 = clock()
         try:
             state = self.cell.state(q)
         except ValueError as exc:
             return self._hold(f"kinematics: {exc}", mode)
-        t1 = time.perf_counter()
-        W, w, margins = self.constraint_rows(state)
-        t2 = time.perf_counter()
+        t1 = clock()
+        qp = self._bind(mode, state)
+        W, w, margins = self._rows(qp, state)
+        t2 = clock()
         if light_guide_target is not None:
             t2d = np.asarray(light_guide_target, float) - self.cell.center
         elif self.params["light_guide_task"] == "hold":
             t2d = self.registration.light_guide_hold
         else:
-            t2d = state.arms[1].t
-        H, g = self.objective(state, target - self.cell.center, t2d)
-        lb, ub = joint_limit_box(q, self.cell.lower, self.cell.upper, self.cell.velocity_limit, self.joint_gain)
-        t3 = time.perf_counter()
-        qdot, status, iters = self._solve(mode, H, g, W, w, lb, ub)
-        t4 = time.perf_counter()
-        timing = {"kinematics": t1 - t0, "constraints": t2 - t1, "setup": t3 - t2, "solve": t4 - t3}
+            t2d = None
+        H, g = self._objective(qp, state, target, t2d)
+        lb, ub = qp.box(q)
+        qp.update(H, g, W, w, lb, ub)
+        t3 = clock()
+        qp.solver.solve()
+        t4 = clock()
+        qdot, status, iters = qp.result()
+        if status != "solved":
+            self._qps.pop(mode, None)  # cold start next time
+        t5 = clock()
+        timing = {"kinematics": t1 - t0, "constraints": t2 - t1, "setup": t3 - t2, "solve": t4 - t3,
+                  "check": t5 - t4}
         common = dict(mode=mode, margins=margins, solve_time=t4 - t3, iterations=iters, timing=timing,
-                      state=state, rows=len(w))
+                      state=state, rows=qp.m)
         if status != "solved":
             return self._hold(status, **common)
         return StepResult(qdot=qdot, ok=True, status=status, **common)
 
-    def _solve(self, mode, H, g, W, w, lb, ub):
+    # ---------------------------------------------------------------- fast path internals
+    def _bind(self, mode, state) -> "_StackQP":
+        """The active stack bound to its preallocated QP (made on first use and after a failure)."""
         qp = self._qps.get(mode)
-        lower = np.full(len(w), -1e20)
-        if qp is None or qp.model.n_in != len(w):
-            qp = proxsuite.proxqp.dense.QP(self.cell.n, 0, len(w), True)
+        stack = self.stacks[mode]
+        if qp is None or qp.stack is not stack or qp.m != len(stack):
+            qp = _StackQP(self, stack, state)
+            self._qps[mode] = qp
+        return qp
+
+    def _rows(self, qp, state):
+        """Every VFI row at once: W = C_v J_tw (state-dependent gradients) and C_c J_points (constant
+        gradients), then w_k = eta_k * error_k, each row normalised by |W_k| (MATH.md section 2)."""
+        coef, dist = [], qp.dist
+        for k, c in enumerate(qp.variable):
+            d, gradients = c.gradient(state)
+            cf, point_terms = state.coefficients(gradients)
+            coef += cf
+            dist[k] = d
+            if point_terms:
+                qp.point_terms[k] = point_terms
+        for k, c in enumerate(qp.constant, len(qp.variable)):
+            dist[k] = c.distance(state)
+        W = qp.W
+        if qp.variable:
+            np.dot(np.array(coef).reshape(len(qp.variable), -1), state.J_tw, out=W[:len(qp.variable)])
+            for k, terms in qp.point_terms.items():
+                for r, g in terms:
+                    W[k] += np.asarray(g) @ state.J_points[r:r + 3]
+            qp.point_terms.clear()
+        if qp.constant:
+            np.dot(qp.C_constant, state.J_points, out=W[len(qp.variable):])
+        # signed errors (>= 0 inside the allowed set); safe zone rows keep +J_d, restricted -J_d
+        D = np.array(dist)
+        safe = np.array([c.safe_value for c in qp.ordered])
+        err = qp.sign * (D - safe)
+        W *= qp.zone_sign[:, None]
+        norm = np.sqrt(np.einsum("ij,ij->i", W, W))
+        norm[norm <= 1e-12] = 1.0
+        W /= norm[:, None]
+        w = qp.w
+        np.multiply(qp.gain, err, out=w)
+        w /= norm
+        # margins in metres: squared distances back to plain ones; custom margins (C_i, in rad)
+        m = err.copy()
+        sq = qp.squared
+        if sq.size:
+            m[sq] = qp.sign[sq] * (np.sqrt(np.maximum(D[sq], 0.0)) - np.sqrt(np.maximum(safe[sq], 0.0)))
+        values = m.tolist()
+        for k, c in qp.custom_margin:
+            values[k] = c.margin(dist[k])
+        return W, w, {name: values[k] for name, k in qp.margin_order}
+
+    def _objective(self, qp, state, target_world, t2d):
+        """H, g of eq. 4 from the tip rows of J_tw (block diagonal: one arm per block)."""
+        a, b = state.arms
+        c = self.cell._center
+        t1d = (target_world[0] - c[0], target_world[1] - c[1], target_world[2] - c[2])
+        e = [a.tv[0] - t1d[0], a.tv[1] - t1d[1], a.tv[2] - t1d[2]]
+        if t2d is None:
+            e += [0.0, 0.0, 0.0]
+        else:
+            e += [b.tv[0] - t2d[0], b.tv[1] - t2d[1], b.tv[2] - t2d[2]]
+        A = state.J_tw[qp.tip_rows]               # [J_t1; J_t2], zero-padded
+        A *= qp.sqrt_weight                       # sqrt(beta), sqrt(1 - beta) per row
+        H = A.T.dot(A)
+        H += qp.H_damping                         # blkdiag(beta lambda I, (1 - beta) lambda I)
+        H *= 2.0
+        g = A.T.dot(np.array(e) * qp.g_scale)     # 2 eta [beta J_t1'(t1 - t1d); (1-beta) J_t2'(t2 - t2d)]
+        if self.rcm_cost > 0.0 and self._mode == "orbital":
+            H += 2.0 * self.rcm_cost * (a.J_p.T @ a.J_p + b.J_p.T @ b.J_p)
+        return H, g
+
+
+class _StackQP:
+    """A constraint stack bound to preallocated arrays and its ProxSuite dense QP.
+
+    Rows with state-dependent gradients come first, rows with constant gradients (arm points to
+    fixed planes) last, their coefficients written once; ``margin_order`` restores stack order.
+    The QP is updated in place and warm-started from the previous step.
+    """
+
+    def __init__(self, ctl: Controller, stack, state):
+        cell = ctl.cell
+        self.stack, self.m, n = stack, len(stack), cell.n
+        self.variable = [c for c in stack if not c.constant_gradient]
+        self.constant = [c for c in stack if c.constant_gradient]
+        self.ordered = self.variable + self.constant
+        position = {id(c): k for k, c in enumerate(self.ordered)}
+        self.margin_order = [(c.name, position[id(c)]) for c in stack]
+        self.custom_margin = [(k, c) for k, c in enumerate(self.ordered) if type(c).margin is not VFI.margin]
+        self.sign = np.array([-1.0 if c.zone == SAFE else 1.0 for c in self.ordered])
+        self.zone_sign = -self.sign            # W_k = +J for the safe zone, -J for the restricted zone
+        self.gain = np.array([c.gain for c in self.ordered])
+        self.squared = np.flatnonzero([c.squared for c in self.ordered])
+        self.C_constant = np.zeros((len(self.constant), 3 * cell._n_points))
+        for k, c in enumerate(self.constant):
+            coef, point_terms = state.coefficients(c.gradient(state)[1])
+            if any(coef):
+                raise ValueError(f"{c.name}: a constant-gradient constraint must act on collision points only")
+            for r, g in point_terms:
+                self.C_constant[k, r:r + 3] += g
+        self.point_terms = {}
+        self.dist = [0.0] * self.m
+        # W, then the box rows (I, -I) below it, so that one product checks the solution
+        self.A = np.zeros((self.m + 2 * n, n))
+        self.A[self.m:self.m + n] = np.eye(n)
+        self.A[self.m + n:] = -np.eye(n)
+        self.b = np.zeros(self.m + 2 * n)
+        self.W, self.w = self.A[:self.m], self.b[:self.m]
+        self.ub, self.neg_lb = self.b[self.m:self.m + n], self.b[self.m + n:]
+        self.lb = np.zeros(n)
+        self.lower = np.full(self.m, -1e20)
+        # objective constants (eq. 4)
+        beta = ctl.beta
+        self.tip_rows = [0, 1, 2, 6, 7, 8]
+        weight = np.array([beta] * 3 + [1.0 - beta] * 3)
+        self.sqrt_weight = np.sqrt(weight)[:, None]
+        self.g_scale = 2.0 * ctl.eta * np.sqrt(weight)
+        n1 = cell.sizes[0]
+        self.H_damping = np.diag(np.r_[np.full(n1, beta), np.full(n - n1, 1.0 - beta)] * ctl.damping)
+        self.cell, self.joint_gain = cell, ctl.joint_gain
+        self.solver, self.tol = None, 1e-6
+        self.settings = ctl.params["qp"]
+
+    def box(self, q):
+        """C_j in the box (joint_limit_box), written into the preallocated bounds."""
+        cell, ub, lb = self.cell, self.ub, self.lb
+        np.multiply(self.joint_gain, np.subtract(cell.lower, q, out=lb), out=lb)
+        np.maximum(lb, -cell.velocity_limit, out=lb)
+        np.multiply(self.joint_gain, np.subtract(cell.upper, q, out=ub), out=ub)
+        np.minimum(ub, cell.velocity_limit, out=ub)
+        np.minimum(lb, ub, out=lb)
+        np.negative(lb, out=self.neg_lb)
+        return lb, ub
+
+    def update(self, H, g, W, w, lb, ub):
+        if self.solver is None:
+            qp = proxsuite.proxqp.dense.QP(self.cell.n, 0, self.m, True)
             s = qp.settings
-            s.eps_abs = self.params["qp"]["eps_abs"]
+            s.eps_abs = self.settings["eps_abs"]
             s.eps_rel = 0.0
             s.eps_primal_inf = 1e-15
             s.eps_dual_inf = 1e-15
-            s.max_iter = int(self.params["qp"]["max_iter"])
+            s.max_iter = int(self.settings["max_iter"])
             s.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
             s.verbose = False
-            qp.init(H, g, None, None, W, lower, w, lb, ub)
-            self._qps[mode] = qp
+            qp.init(H, g, None, None, W, self.lower, w, lb, ub)
+            self.solver = qp
         else:
-            qp.update(H=H, g=g, C=W, l=lower, u=w, l_box=lb, u_box=ub)
-        qp.solve()
-        info = qp.results.info
-        x = qp.results.x
+            self.solver.update(H=H, g=g, C=W, u=w, l_box=lb, u_box=ub)
+
+    def result(self):
+        """(qdot, status, iterations); checks the solution against W qdot <= w and the box."""
+        res = self.solver.results
+        info = res.info
+        iters = int(info.iter)
         if info.status != _SOLVED:
-            self._qps.pop(mode, None)  # cold start next time
-            return None, f"QP not solved ({info.status.name})", int(info.iter)
-        if not np.all(np.isfinite(x)):
-            self._qps.pop(mode, None)
-            return None, "QP returned non-finite velocities", int(info.iter)
-        tol = 1e-6
-        viol = max(float(np.max(W @ x - w, initial=0.0)), float(np.max(lb - x)), float(np.max(x - ub)))
-        if viol > tol:
-            self._qps.pop(mode, None)
-            return None, f"QP solution violates its constraints by {viol:.2e}", int(info.iter)
-        return x.copy(), "solved", int(info.iter)
+            return None, f"QP not solved ({info.status.name})", iters
+        x = res.x
+        viol = float((self.A.dot(x) - self.b).max())    # rows W, I, -I against w, ub, -lb
+        if not viol <= self.tol:                         # also catches NaN
+            if not np.all(np.isfinite(x)):
+                return None, "QP returned non-finite velocities", iters
+            return None, f"QP solution violates its constraints by {viol:.2e}", iters
+        return x.copy(), "solved", iters
