@@ -7,7 +7,7 @@ import pytest
 from orbital_manipulation.constraints import RESTRICTED, SAFE
 from orbital_manipulation.controller import Controller
 
-H = 1e-6
+H = 1e-7          # central differences: truncation error ~1e-8 relative, rounding ~1e-10
 FD_RTOL = 1e-6
 
 FIXED = {"C_R.needle_arm", "C_R.light_guide_arm", "C_tr.needle_arm", "C_tr.light_guide_arm"}

@@ -10,7 +10,7 @@ import pytest
 
 from orbital_manipulation import eye as E
 
-H = 1e-6
+H = 1e-7          # central differences: truncation error ~1e-8 relative, rounding ~1e-10
 FD_RTOL = 1e-6
 
 

@@ -5,7 +5,7 @@ import numpy as np
 
 from orbital_manipulation import geometry as G
 
-H = 1e-6
+H = 1e-7          # central differences: truncation error ~1e-8 relative, rounding ~1e-10
 FD_RTOL = 1e-6
 
 

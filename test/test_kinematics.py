@@ -19,7 +19,7 @@ from orbital_manipulation.resources import share_path
 # CELL.md: standard DH Rz(theta + q) Tz(d) Tx(a) Rx(alpha): (theta offset, d, a, alpha)
 VS050_DH = [(-np.pi, 0.345, 0.0, np.pi / 2), (np.pi / 2, 0.0, 0.250, 0.0), (-np.pi / 2, 0.0, 0.010, -np.pi / 2),
             (0.0, 0.255, 0.0, np.pi / 2), (np.pi, 0.0, 0.0, np.pi / 2), (0.0, 0.070, 0.0, 0.0)]
-H = 1e-6          # finite-difference step (rad)
+H = 1e-7          # finite-difference step (rad): truncation ~1e-8 relative
 FD_RTOL = 1e-6    # relative error allowed between an analytic Jacobian and central differences
 
 
