@@ -22,6 +22,8 @@ def add_arguments(p):
     f.add_argument("--quick", action="store_true", help="a short raster and a coarser grid")
     f.add_argument("--grid-mm", type=float, default=None, help="fundus grid spacing (default 0.1 mm, quick 0.2)")
     f.add_argument("--speed-mm-s", type=float, default=5.0, help="scripted tip speed (default 5 mm/s)")
+    f.add_argument("--raster-half-mm", type=float, default=None, help="raster half-width (default 5 mm, quick 3)")
+    f.add_argument("--line-spacing-mm", type=float, default=None, help="raster line spacing (default 2.5 mm, quick 3)")
 
 
 def main(args) -> int:

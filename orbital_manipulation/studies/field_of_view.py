@@ -370,12 +370,13 @@ def run_bag(bag, config=None, grid_mm=0.1, progress=print):
 
     cell, params = load_cell(config)
     data = read_bag(bag)
+    cell = data.cell
     rotations, source = eye_rotations_from_bag(data, cell)
-    mode = data.get("mode") or "recorded"
+    mode = "/".join(sorted(set(data.modes)))
     angles = [math.degrees(math.acos(max(-1.0, min(1.0, (np.trace(R) - 1) / 2)))) for R in rotations]
     tilts = [math.degrees(math.acos(max(-1.0, min(1.0, R[2, 2])))) for R in rotations]
     run = {"mode": mode, "rotations": rotations, "max_eye_angle_deg": max(angles, default=0.0),
-           "max_eye_tilt_deg": max(tilts, default=0.0), "worst_margin": data.get("worst_margin", {}),
+           "max_eye_tilt_deg": max(tilts, default=0.0), "worst_margin": _bag_worst_margins(data),
            "orientations": len(distinct_up_vectors(rotations)), "source": source}
     static = {"mode": "fixed", "rotations": [np.eye(3)], "max_eye_angle_deg": 0.0, "max_eye_tilt_deg": 0.0}
     microscope = Microscope.from_cell(cell)
@@ -383,12 +384,25 @@ def run_bag(bag, config=None, grid_mm=0.1, progress=print):
     runs = {"fixed": static, "orbital": run}
     masks, out = score(microscope, grid, runs)
     out["bag"] = str(bag)
+    out["recorded_modes"] = mode
     out["rotation_source"] = source
     out["note"] = ("from a bag: 'fixed' is the static visible cap (what fixed RCMs see, R_e = I); "
                    "'orbital' is what the recorded session saw")
     if progress:
         progress(f"bag {bag}: {len(rotations)} eye samples ({source}), max eye angle {run['max_eye_angle_deg']:.1f} deg")
     return microscope, grid, masks, runs, out
+
+
+def _bag_worst_margins(data) -> dict:
+    """Worst recorded /controller/margins per constraint (m; rad for C_i), {} when not recorded."""
+    if not len(data.margin_names):
+        return {}
+    out = {}
+    for j, n in enumerate(data.margin_names):
+        col = data.margins[:, j]
+        if np.any(np.isfinite(col)):
+            out[n] = float(np.nanmin(col))
+    return out
 
 
 def main(args) -> int:
@@ -399,6 +413,8 @@ def main(args) -> int:
         suffix = " (recorded bag)"
     else:
         half, spacing = (3.0, 3.0) if args.quick else (5.0, 2.5)
+        half = args.raster_half_mm if getattr(args, "raster_half_mm", None) else half
+        spacing = args.line_spacing_mm if getattr(args, "line_spacing_mm", None) else spacing
         print(f"field-of-view study: raster +-{half} mm, lines {spacing} mm apart, {args.speed_mm_s} mm/s, "
               f"both modes in parallel", flush=True)
         microscope, grid, masks, runs, out = run_simulated(args.config, half, spacing, args.speed_mm_s * 1e-3, grid_mm)
