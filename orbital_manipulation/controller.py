@@ -254,8 +254,10 @@ class Controller:
             return self._hold("rejected needle target (expected 3 finite values)", mode)
         clock = time.perf_counter
         t0 = clock()
+        cached, self._next_state = self._next_state, None
         try:
-            state = self.cell.state(q)
+            # the step check evaluated q + T qdot last step: reuse that state when q is exactly it
+            state = cached[1] if cached is not None and np.array_equal(cached[0], q) else self.cell.state(q)
         except ValueError as exc:
             return self._hold(f"kinematics: {exc}", mode)
         t1 = clock()
@@ -275,6 +277,13 @@ class Controller:
         qp.solver.solve()
         t4 = clock()
         qdot, status, iters = qp.result()
+        if status == "solved":   # discrete-time step check (step_check.py): no boundary crossed
+            qdot, crossed, next_state, _ = check_step(self, q, qdot, list(margins.values()),
+                                                      lambda scale: qp.resolve(q, scale))
+            if crossed is not None:
+                status = f"held: the step would cross {crossed}"
+            elif next_state is not None:
+                self._next_state = (q + self.period * qdot, next_state)
         if status != "solved":
             self._qps.pop(mode, None)  # cold start next time
         t5 = clock()
@@ -421,6 +430,18 @@ class _StackQP:
         np.minimum(lb, ub, out=lb)
         np.negative(lb, out=self.neg_lb)
         return lb, ub
+
+    def resolve(self, q, scale):
+        """Solve again with the joint-velocity limits times ``scale`` (step_check); qdot or None."""
+        cell, ub, lb = self.cell, self.ub, self.lb
+        vmax = scale * cell.velocity_limit
+        lb[:] = np.maximum(self.joint_gain * (cell.lower - q), -vmax)
+        ub[:] = np.minimum(self.joint_gain * (cell.upper - q), vmax)
+        np.minimum(lb, ub, out=lb)
+        np.negative(lb, out=self.neg_lb)
+        self.solver.update(l_box=lb, u_box=ub)
+        self.solver.solve()
+        return self.result()[0]
 
     def update(self, H, g, W, w, lb, ub):
         if self.solver is None:

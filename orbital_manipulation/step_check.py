@@ -1,0 +1,85 @@
+"""Discrete-time step check of the controller (issue 4): a commanded step never crosses a constraint.
+
+The vector-field inequalities are continuous-time conditions on the first-order rate of each
+distance. Integrated at T = 1 ms they hold in ordinary motion, but not when the operator
+pushes towards an unreachable target for a while: the QP then drives joints at their velocity
+limits (the light guide, whose cost weight is (1 - beta) lambda = 1e-5, most of all) and the
+motion *tangent* to a constraint boundary, which the first-order row leaves free, leaks
+outward at second order every step. Measured on the default cell at T = 1 ms without this
+check (targets ramped at 10 mm/s to points 2 mm inside the eye wall and held there for 3 s):
+the light-guide shaft left the 0.5 mm C_R tube to 2.95 mm from its insertion point, the
+needle tip left the illumination cone C_i by 0.145 rad, the RCM chord left the D_OM band by
+11 um, and targets beyond the eye wall took the needle tip out through the retina.
+
+The check (``check_step``): after the QP is solved, the step ``q + T qdot`` is evaluated on the
+exact kinematics (``cell.state``), and it is accepted only if
+
+* no constraint of the active stack crosses its boundary (error >= 0 before -> >= 0 after;
+  an already violated one may not get worse), and
+* both tips stay strictly inside the eye sphere (the needle has no retina constraint in the
+  paper; a target beyond the eye wall would otherwise take it through the retina).
+
+Otherwise the QP is solved again with the joint-velocity box shrunk by ``SHRINK`` (up to
+``ATTEMPTS`` times; the second-order leak falls with the square of the step, the first-order
+progress only linearly, so a smaller step passes) and, if no step passes, the arms hold still
+(zero velocity) with the reason. In ordinary motion the first step passes and the only cost is
+the one kinematics evaluation, which ``Controller`` reuses at the next step when the next
+configuration is exactly ``q + T qdot`` (simulation).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+SHRINK = 0.25        # joint-velocity box factor per re-solve
+ATTEMPTS = 5         # re-solves before holding (smallest box: 0.25^5 ~ 1e-3 of the limits)
+ROUND_OFF = 1e-15    # errors are compared with this slack (m or m^2): float noise, not motion
+
+
+def step_violation(controller, q_next, margins_now):
+    """Why the configuration ``q_next`` is not acceptable, or None.
+
+    ``margins_now``: the active stack's margins at the current q, in stack order (m or rad,
+    >= 0 holds; a margin has the sign of the VFI's error and moves with it). Returns
+    ``(reason, state_next)``; ``state_next`` is None if the kinematics failed.
+    """
+    cell = controller.cell
+    try:
+        state = cell.state(q_next)
+    except ValueError as exc:       # a shaft line that misses the eye sphere
+        return f"kinematics ({exc})", None
+    r2 = cell.radius * cell.radius
+    for name, arm in zip(cell.names, state.arms):
+        if float(arm.t @ arm.t) >= r2:
+            return f"the {name} tip would leave the eye", state
+    for c, m0 in zip(controller.stack, margins_now):
+        if c.margin(c.distance(state)) < min(m0, 0.0) - ROUND_OFF:
+            return c.name, state
+    return None, state
+
+
+def check_step(controller, q, qdot, margins_now, resolve):
+    """Accept ``qdot`` or find a smaller step that passes.
+
+    Returns ``(qdot, reason, state_next, resolves)``.
+    ``resolve(scale)`` solves the QP again with the joint-velocity limits times ``scale`` and
+    returns the new qdot or None. ``reason`` is None when the returned step passed (the first
+    one or a re-solved one: then ``qdot`` is the re-solved step), otherwise the constraint the
+    step would cross, and ``qdot`` is zero (hold). ``state_next`` is the state at the accepted
+    ``q + T qdot`` (None when holding or when the kinematics failed); ``resolves`` counts the
+    extra QP solves.
+    """
+    T = controller.period
+    reason, state = step_violation(controller, q + T * qdot, margins_now)
+    if reason is None:
+        return qdot, None, state, 0
+    scale = 1.0
+    for k in range(1, ATTEMPTS + 1):
+        scale *= SHRINK
+        candidate = resolve(scale)
+        if candidate is None:
+            continue
+        why, state = step_violation(controller, q + T * candidate, margins_now)
+        if why is None:
+            return candidate, None, state, k
+    return np.zeros_like(qdot), reason, None, ATTEMPTS

@@ -1,0 +1,85 @@
+"""The controller's discrete-time step check (orbital_manipulation/step_check.py).
+
+Regression cases found with the independent checker: without the step check the controller
+leaves the C_R tube of the light guide (fixed mode, a target the needle cannot reach) and
+takes the needle through the retina (orbital mode, a target below the eye). Each case runs
+once with the check disabled (the violation must show, so the test can fail) and once as
+shipped (no violation, and the arms are not simply frozen).
+"""
+
+import numpy as np
+import pytest
+
+import orbital_manipulation.controller as controller_module
+from orbital_manipulation import safety_check as sc
+from orbital_manipulation import step_check
+from orbital_manipulation.controller import Controller
+from orbital_manipulation.simulation import constant, simulate
+
+CASES = [
+    ("fixed", (-0.0062, 0.0067, 0.0042), "C_R.light_guide_arm"),
+    ("orbital", (0.0, 0.0, -0.018), "inside_eye.needle_arm"),
+]
+
+
+def _accept_everything(controller, q, qdot, margins, resolve):
+    return qdot, None, None, 0
+
+
+@pytest.mark.parametrize("mode, target, constraint", CASES)
+def test_step_check_keeps_an_unreachable_target_from_breaking_a_constraint(cell, params, monkeypatch,
+                                                                           mode, target, constraint):
+    goal = constant(cell.center + np.asarray(target))
+    with monkeypatch.context() as m:
+        m.setattr(controller_module, "check_step", _accept_everything)
+        ctl = Controller(cell, params, mode=mode)
+        unchecked = simulate(ctl, goal, 0.6)
+    rep = sc.check_simulation(ctl, params, unchecked)
+    assert constraint in {v.constraint for v in rep.violations}, rep.summary()
+
+    ctl = Controller(cell, params, mode=mode)
+    checked = simulate(ctl, goal, 0.6)
+    rep = sc.check_simulation(ctl, params, checked)
+    assert rep.ok, rep.summary()
+    moved = np.linalg.norm(checked.needle_tip[-1] - checked.needle_tip[0])
+    assert moved > 0.002, f"the needle tip moved only {moved * 1e3:.2f} mm towards the target"
+    held = [s for s in checked.status if s.startswith("held: the step would cross")]
+    if mode == "orbital":   # the needle stops at the eye wall: the step that would leave it is refused
+        assert held and "needle_arm tip would leave the eye" in held[-1]
+
+
+def test_ordinary_motion_is_unchanged_by_the_step_check(cell, params, monkeypatch):
+    from orbital_manipulation.simulation import circle
+
+    tip = cell.state(cell.q0).arms[0].t + cell.center
+    target = circle(tip + [0.0, 0.0, -0.001], 0.002, 1.0)
+    ctl = Controller(cell, params, mode="orbital")
+    checked = simulate(ctl, target, 0.4)
+    with monkeypatch.context() as m:
+        m.setattr(controller_module, "check_step", _accept_everything)
+        ctl = Controller(cell, params, mode="orbital")
+        unchecked = simulate(ctl, target, 0.4)
+    np.testing.assert_array_equal(checked.q, unchecked.q)
+
+
+def test_check_step_shrinks_the_box_then_holds(cell, params):
+    """A step that crosses is re-solved with the box shrunk by SHRINK each time, then held."""
+    ctl = Controller(cell, params, mode="fixed")
+    q = cell.q0.copy()
+    margins = list(ctl.margins(cell.state(q)).values())
+    st = cell.state(q).arms[1]
+    # a velocity that moves the light-guide tip radially to 0.5 mm from the eye wall in one
+    # step: past the C_r boundary (1 mm from the wall), still inside the eye
+    J = st.J_t[:, cell.slices[1]]
+    v = np.zeros(cell.n)
+    speed = (cell.radius - 0.0005 - np.linalg.norm(st.t)) / ctl.period
+    v[cell.slices[1]] = np.linalg.pinv(J) @ (st.t / np.linalg.norm(st.t) * speed)
+    scales = []
+    qdot, reason, state, resolves = step_check.check_step(ctl, q, v, margins,
+                                                          lambda s: scales.append(s) or v * 1.0)
+    assert reason in {c.name for c in ctl.stack}, reason
+    assert np.all(qdot == 0) and state is None and resolves == step_check.ATTEMPTS
+    assert scales == pytest.approx([step_check.SHRINK ** k for k in range(1, step_check.ATTEMPTS + 1)])
+    # a harmless step passes at once and returns the next state
+    qdot, reason, state, resolves = step_check.check_step(ctl, q, np.zeros(cell.n), margins, None)
+    assert reason is None and resolves == 0 and np.array_equal(state.q, q)
