@@ -9,11 +9,13 @@ from __future__ import annotations
 
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
 from .config import ConfigError
-from .eye import InstrumentState, instrument_state
+from .eye import InstrumentState, rcm_point_jacobian, tip_to_rcm_distance_gradient
+from .geometry import cross, dot, scale, skew, sub
 from .kinematics import ArmModel, rpy_placement
 from .resources import resolve
 
@@ -28,10 +30,20 @@ def sphere_point(radius, polar_deg, azimuth_deg) -> np.ndarray:
 
 @dataclass
 class CellState:
-    """Both instruments at one configuration q = [q_1; q_2]."""
+    """Both instruments at one configuration q = [q_1; q_2].
+
+    ``cell.state(q)`` also keeps every Jacobian of the step in two full-width stacks (the
+    per-arm Jacobians ``arms[i].J_t`` ... are views or products of them): ``J_tw`` holds, per
+    arm, the tip frame's linear J_t (3 rows) and angular J_w (3 rows); ``J_points`` holds the
+    linear Jacobian of every collision point (3 rows each). A constraint states the gradient of
+    its distance with respect to the geometry (``gradients``, see ``coefficients``) and the
+    controller forms every row's Jacobian with one matrix product per stack.
+    """
 
     q: np.ndarray
     arms: tuple[InstrumentState, InstrumentState]
+    J_tw: np.ndarray | None = None
+    J_points: np.ndarray | None = None
 
     @property
     def needle(self) -> InstrumentState:
@@ -40,6 +52,117 @@ class CellState:
     @property
     def light_guide(self) -> InstrumentState:
         return self.arms[1]
+
+    def coefficients(self, gradients: dict):
+        """Chain rule from geometric gradients to coefficients on the rows of ``J_tw``.
+
+        ``gradients`` maps ``(arm, X)`` to dD/dX for X = ``"t"`` (tip), ``"l"`` (shaft),
+        ``"p"`` (RCM point), ``"d"`` (tip-to-RCM distance, a scalar) or a collision point name.
+        With J_l = -skew(l) J_w, J_d = a_t'J_t + a_l'J_l and J_p = J_t - l J_d - d J_l (MATH.md
+        sec. 1, 4): g'J_l = (l x g)'J_w and u'J_p = (u - (u.l) a_t)'J_t - ((u.l) a_l + d u)'J_l.
+        Returns ``(coef, point_terms)``: 6 coefficients per arm (on J_t, then J_w) and a list
+        of ``(row in J_points, gradient)``.
+        """
+        coef = [0.0] * (6 * len(self.arms))
+        point_terms = []
+        for (i, key), g in gradients.items():
+            s = self.arms[i]
+            if key == "t":
+                ct, cl = g, None
+            elif key == "l":
+                ct, cl = None, g
+            elif key == "p":
+                ul = dot(g, s.lv)
+                ct = sub(g, scale(ul, s.a_t))
+                cl = sub(scale(-ul, s.a_l), scale(s.d, g))
+            elif key == "d":
+                ct, cl = scale(g, s.a_t), scale(g, s.a_l)
+            else:
+                point_terms.append((s.point_rows[key], g))
+                continue
+            o = 6 * i
+            if ct is not None:
+                coef[o] += ct[0]
+                coef[o + 1] += ct[1]
+                coef[o + 2] += ct[2]
+            if cl is not None:
+                cw = cross(s.lv, cl)
+                coef[o + 3] += cw[0]
+                coef[o + 4] += cw[1]
+                coef[o + 5] += cw[2]
+        return coef, point_terms
+
+    def jacobian(self, gradients: dict) -> np.ndarray:
+        """Full-width Jacobian row J_D = sum_X (dD/dX)' J_X of a distance with these gradients."""
+        if self.J_tw is None:   # a state assembled by hand from instrument_state(): explicit sum
+            J = 0.0
+            for (i, key), g in gradients.items():
+                s = self.arms[i]
+                if key == "d":
+                    J = J + g * s.J_d
+                else:
+                    J_X = {"t": s.J_t, "l": s.J_l, "p": s.J_p}.get(key)
+                    J = J + np.asarray(g) @ (J_X if J_X is not None else s.points[key][1])
+            return J
+        coef, point_terms = self.coefficients(gradients)
+        J = np.asarray(coef) @ self.J_tw
+        for r, g in point_terms:
+            J = J + np.asarray(g) @ self.J_points[r:r + 3]
+        return J
+
+
+class ArmState(InstrumentState):
+    """``InstrumentState`` of ``cell.state``: the geometry in plain floats, Jacobians on demand.
+
+    ``tv, lv, pv`` (t, l, p as float tuples), ``d`` and the gradient of d (``a_t``, ``a_l``,
+    eye.tip_to_rcm_distance_gradient) are evaluated at once; the numpy fields of
+    ``InstrumentState`` (t, l, p, J_t, J_l, J_d, J_p, points) are built on first access
+    from the state's Jacobian stacks.
+    """
+
+    tv = lv = pv = point_positions = None   # plain instance attributes here (properties in InstrumentState)
+
+    def __init__(self, index, t, l, radius, J_tw, J_points, point_rows, point_positions):
+        self.index = index
+        self.tv, self.lv = t, l
+        self.d, self.a_t, self.a_l = tip_to_rcm_distance_gradient(t, l, radius)
+        self.pv = sub(t, scale(self.d, l))          # p = t - d l (paper eq. 10)
+        self.point_rows = point_rows                # name -> first row in J_points
+        self.point_positions = point_positions      # name -> position (float tuple, rel. c)
+        self._J_tw, self._J_points = J_tw, J_points
+
+    @cached_property
+    def t(self):
+        return np.array(self.tv)
+
+    @cached_property
+    def l(self):
+        return np.array(self.lv)
+
+    @cached_property
+    def p(self):
+        return np.array(self.pv)
+
+    @cached_property
+    def J_t(self):
+        return self._J_tw[6 * self.index:6 * self.index + 3]
+
+    @cached_property
+    def J_l(self):
+        return -skew(self.l) @ self._J_tw[6 * self.index + 3:6 * self.index + 6]
+
+    @cached_property
+    def J_d(self):
+        return np.asarray(self.a_t) @ self.J_t + np.asarray(self.a_l) @ self.J_l
+
+    @cached_property
+    def J_p(self):
+        return rcm_point_jacobian(self.l, self.d, self.J_t, self.J_l, self.J_d)
+
+    @cached_property
+    def points(self):
+        return {name: (np.array(self.point_positions[name]), self._J_points[r:r + 3])
+                for name, r in self.point_rows.items()}
 
 
 class Cell:
@@ -63,6 +186,12 @@ class Cell:
         self.upper = np.concatenate([a.upper for a in arms])
         self.velocity_limit = np.concatenate([a.velocity_limit for a in arms])
         self.joint_names = [name for a in arms for name in a.joint_names]
+        self._center = tuple(self.center.tolist())
+        self._point_rows, r = [], 0        # per arm: collision point name -> first row in J_points
+        for a in arms:
+            self._point_rows.append({name: r + 3 * k for k, name in enumerate(a.point_ids)})
+            r += 3 * len(a.point_ids)
+        self._n_points = r // 3
 
     # ------------------------------------------------------------ construction
     @classmethod
@@ -122,21 +251,26 @@ class Cell:
         return [q[s] for s in self.slices]
 
     def state(self, q: np.ndarray) -> CellState:
-        """Everything the constraints need at q, relative to c, with full-width Jacobians."""
+        """Everything the constraints need at q, relative to c: one Pinocchio pass per arm.
+
+        The Jacobians go straight into the state's full-width stacks (``CellState.J_tw``,
+        ``CellState.J_points``); the geometry is kept in plain floats (``ArmState``).
+        """
+        q = np.asarray(q, float)
+        J_tw = np.zeros((6 * len(self.arms), self.n))
+        J_points = np.zeros((3 * self._n_points, self.n))
+        c0, c1, c2 = self._center
         arms = []
-        for arm, sl in zip(self.arms, self.slices):
-            k = arm.kinematics(q[sl])
-            J_t = np.zeros((3, self.n))
-            J_l = np.zeros((3, self.n))
-            J_t[:, sl] = k.J_tip
-            J_l[:, sl] = k.J_shaft
-            points = {}
-            for name, (x, J_x) in k.points.items():
-                J = np.zeros((3, self.n))
-                J[:, sl] = J_x
-                points[name] = (x - self.center, J)
-            arms.append(instrument_state(k.tip - self.center, k.shaft, J_t, J_l, self.radius, points))
-        return CellState(q=np.asarray(q, float), arms=tuple(arms))
+        for i, (arm, sl) in enumerate(zip(self.arms, self.slices)):
+            tip, l, J, pts = arm.jacobians(q[sl])
+            J_tw[6 * i:6 * i + 6, sl] = J
+            rows, positions = self._point_rows[i], {}
+            for (name, r), (x, J_x) in zip(rows.items(), pts):
+                J_points[r:r + 3, sl] = J_x[:3]
+                positions[name] = (x[0] - c0, x[1] - c1, x[2] - c2)
+            arms.append(ArmState(i, (tip[0] - c0, tip[1] - c1, tip[2] - c2), tuple(l), self.radius,
+                                 J_tw, J_points, rows, positions))
+        return CellState(q=q, arms=tuple(arms), J_tw=J_tw, J_points=J_points)
 
     def tips(self, q):
         """World tip positions and shaft directions of both arms."""

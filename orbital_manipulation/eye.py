@@ -8,6 +8,7 @@ are the corrected ones, proven against finite differences in test/test_eye.py.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,6 +32,22 @@ def tip_to_rcm_distance_jacobian(t, l, J_t, J_l, g, h1):
     J_g = l @ J_t + t @ J_l
     J_h1 = (g * J_g - t @ J_t) / h1
     return J_g + J_h1
+
+
+def tip_to_rcm_distance_gradient(t, l, radius: float):
+    """d_i (paper eq. 11) and its gradient on plain 3-vectors: J_d = a_t' J_t + a_l' J_l.
+
+    From J_g = l'J_t + t'J_l (eq. 16) and J_h1 = (g J_g - t'J_t)/h1 (corrected eq. 17):
+    a_t = (1 + g/h1) l - t/h1,  a_l = (1 + g/h1) t.  Returns ``(d, a_t, a_l)``.
+    """
+    g = t[0] * l[0] + t[1] * l[1] + t[2] * l[2]
+    h1_sq = g * g - (t[0] * t[0] + t[1] * t[1] + t[2] * t[2]) + radius * radius
+    if h1_sq <= 0.0:
+        raise ValueError("shaft line misses the eye sphere (tip outside the eye)")
+    h1 = math.sqrt(h1_sq)
+    k = 1.0 + g / h1
+    a_t = (k * l[0] - t[0] / h1, k * l[1] - t[1] / h1, k * l[2] - t[2] / h1)
+    return g + h1, a_t, (k * t[0], k * t[1], k * t[2])
 
 
 def rcm_point(t, l, d):
@@ -67,6 +84,23 @@ class InstrumentState:
     J_d: np.ndarray
     J_p: np.ndarray
     points: dict  # name -> (x relative to c, full-width J_x)
+
+    # plain-float views of the geometry (what the constraints' gradients work on)
+    @property
+    def tv(self) -> tuple:
+        return tuple(np.asarray(self.t, float).tolist())
+
+    @property
+    def lv(self) -> tuple:
+        return tuple(np.asarray(self.l, float).tolist())
+
+    @property
+    def pv(self) -> tuple:
+        return tuple(np.asarray(self.p, float).tolist())
+
+    @property
+    def point_positions(self) -> dict:
+        return {name: tuple(np.asarray(x, float).tolist()) for name, (x, _) in self.points.items()}
 
 
 def instrument_state(t, l, J_t, J_l, radius, points=None) -> InstrumentState:

@@ -74,20 +74,35 @@ class ArmModel:
             if not model.existFrame(p):
                 raise ValueError(f"{name}: URDF has no frame '{p}' (collision point)")
             self.point_ids[p] = model.getFrameId(p)
+        # Live numpy views of the frame placements in ``data`` (indexing data.oMf costs ~3 us
+        # per call from Python; these views follow every Pinocchio pass at no cost).
+        tip = self.data.oMf[self.tip_id]
+        self._tip_position, self._tip_rotation = tip.translation, tip.rotation
+        self._point_positions = [self.data.oMf[f].translation for f in self.point_ids.values()]
 
-    def kinematics(self, q: np.ndarray) -> ArmKinematics:
-        """Tip t, shaft l, J_t, J_l and every collision point with its linear Jacobian."""
+    def jacobians(self, q: np.ndarray):
+        """One Pinocchio pass at q (computeJointJacobians + updateFramePlacements).
+
+        Returns ``(tip, l, J_tip, points)``: tip position and shaft direction l (tip z axis) as
+        float tuples (world), the tip frame's 6 x n_i Jacobian in LOCAL_WORLD_ALIGNED (rows 0-2:
+        J_t, rows 3-5: the angular J_w, so that J_l = -skew(l) J_w) and, for every collision
+        point in ``point_ids`` order, ``(position tuple, 6 x n_i Jacobian)``.
+        """
         m, d = self.model, self.data
         pin.computeJointJacobians(m, d, q)
         pin.updateFramePlacements(m, d)
         J = pin.getFrameJacobian(m, d, self.tip_id, LWA)
-        oMt = d.oMf[self.tip_id]
-        l = oMt.rotation[:, 2].copy()
-        points = {}
-        for name, fid in self.point_ids.items():
-            points[name] = (d.oMf[fid].translation.copy(), pin.getFrameJacobian(m, d, fid, LWA)[:3])
-        return ArmKinematics(q=np.array(q, dtype=float), tip=oMt.translation.copy(), shaft=l,
-                             J_tip=J[:3].copy(), J_shaft=-skew(l) @ J[3:], rotation=oMt.rotation.copy(),
+        points = [(x.tolist(), pin.getFrameJacobian(m, d, fid, LWA))
+                  for x, fid in zip(self._point_positions, self.point_ids.values())]
+        return self._tip_position.tolist(), self._tip_rotation[:, 2].tolist(), J, points
+
+    def kinematics(self, q: np.ndarray) -> ArmKinematics:
+        """Tip t, shaft l, J_t, J_l and every collision point with its linear Jacobian."""
+        tip, l, J, pts = self.jacobians(q)
+        l = np.array(l)
+        points = {name: (np.array(x), Jx[:3]) for name, (x, Jx) in zip(self.point_ids, pts)}
+        return ArmKinematics(q=np.array(q, dtype=float), tip=np.array(tip), shaft=l,
+                             J_tip=J[:3].copy(), J_shaft=-skew(l) @ J[3:], rotation=self._tip_rotation.copy(),
                              points=points)
 
     def tip_pose(self, q):

@@ -1,7 +1,10 @@
 """The vector-field inequality (paper eq. 2, 3): a distance, its Jacobian, a zone.
 
-A constraint yields ``(d, J_d)`` for the current ``CellState``. ``row`` turns it into one
-inequality ``W_k qdot <= w_k`` of the QP:
+A constraint states its distance ``d`` and the gradient of d with respect to the geometry it
+depends on (``gradient``: tips t_i, shafts l_i, RCM points p_i, tip-to-RCM distances d_i,
+collision points); the chain rule through the arms' Jacobians gives ``J_d``
+(``CellState.jacobian``; the controller does it for every row in one matrix product).
+``row`` turns it into one inequality ``W_k qdot <= w_k`` of the QP:
 
 * safe zone (stay inside, d <= d_safe):       J_d qdot <= eta (d_safe - d)
 * restricted zone (stay outside, d >= d_safe): -J_d qdot <= eta (d - d_safe)
@@ -18,6 +21,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..geometry import vec
+
 SAFE = "safe"
 RESTRICTED = "restricted"
 
@@ -33,20 +38,29 @@ class Registration:
 
 
 class VFI:
-    """Base class: subclasses set name/zone/gain/squared and implement ``evaluate``."""
+    """Base class: subclasses set name/zone/gain/squared and implement ``gradient``."""
 
     name: str = "VFI"
     zone: str = RESTRICTED
     squared: bool = False   # distance and safe value are squared distances (m^2)
     unit: str = "m"
+    constant_gradient: bool = False   # the gradient does not depend on the state (plane rows)
 
     def __init__(self, gain: float, safe_value: float):
         self.gain = float(gain)
         self.safe_value = float(safe_value)
 
+    def gradient(self, state):
+        """Return ``(d, {(arm, X): dd/dX})`` at ``state``; X in t, l, p, d or a collision point."""
+        raise NotImplementedError
+
+    def distance(self, state) -> float:
+        return self.gradient(state)[0]
+
     def evaluate(self, state):
         """Return ``(d, J_d)``: the distance (float) and its Jacobian (n,) at ``state``."""
-        raise NotImplementedError
+        d, gradients = self.gradient(state)
+        return d, state.jacobian(gradients)
 
     def error(self, d: float) -> float:
         """The signed error d~ of paper section III-C: >= 0 inside the allowed set."""
@@ -68,3 +82,17 @@ class VFI:
 
     def __repr__(self):
         return f"{type(self).__name__}({self.name}, {self.zone}, safe={self.safe_value:g}, eta={self.gain:g})"
+
+
+class Registered:
+    """A registered 3-vector (numpy, may be replaced on re-registration) as a float tuple, cached."""
+
+    __slots__ = ("_source", "_value")
+
+    def __init__(self):
+        self._source, self._value = None, None
+
+    def __call__(self, array) -> tuple:
+        if array is not self._source:
+            self._source, self._value = array, vec(array)
+        return self._value

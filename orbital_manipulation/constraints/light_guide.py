@@ -7,9 +7,7 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
-
-from ..geometry import points_squared
+from ..geometry import dot, points_squared_gradient, scale, sub
 from .base import RESTRICTED, SAFE, VFI
 
 
@@ -21,9 +19,10 @@ class TipDistanceConstraint(VFI):
     def __init__(self, safe_distance, gain):
         super().__init__(gain, safe_distance ** 2)
 
-    def evaluate(self, state):
+    def gradient(self, state):
         a, b = state.arms
-        return points_squared(a.t, a.J_t, b.t, b.J_t)
+        D, g_1, g_2 = points_squared_gradient(a.tv, b.tv)
+        return D, {(0, "t"): g_1, (1, "t"): g_2}
 
 
 class IlluminationConstraint(VFI):
@@ -42,15 +41,16 @@ class IlluminationConstraint(VFI):
         self.cos2 = math.cos(half_angle) ** 2
         self._last_angle = 0.0
 
-    def evaluate(self, state):
+    def gradient(self, state):
         a, b = state.arms
-        v = a.t - b.t
-        lv = float(b.l @ v)
-        av = lv * b.l - self.cos2 * v
-        J = 2.0 * av @ (a.J_t - b.J_t) + 2.0 * lv * (v @ b.J_l)
-        norm = float(np.linalg.norm(v))
+        v = sub(a.tv, b.tv)
+        l2 = b.lv
+        lv, vv = dot(l2, v), dot(v, v)
+        av = sub(scale(lv, l2), scale(self.cos2, v))
+        norm = math.sqrt(vv)
         self._last_angle = math.acos(max(-1.0, min(1.0, lv / norm))) if norm > 0 else 0.0
-        return lv * lv - self.cos2 * float(v @ v), J
+        return lv * lv - self.cos2 * vv, {(0, "t"): scale(2.0, av), (1, "t"): scale(-2.0, av),
+                                          (1, "l"): scale(2.0 * lv, v)}
 
     def margin(self, d):
         return self.half_angle - self._last_angle
@@ -67,7 +67,8 @@ class ForwardConeConstraint(VFI):
     def __init__(self, gain):
         super().__init__(gain, 0.0)
 
-    def evaluate(self, state):
+    def gradient(self, state):
         a, b = state.arms
-        v = a.t - b.t
-        return float(b.l @ v), b.l @ (a.J_t - b.J_t) + v @ b.J_l
+        v = sub(a.tv, b.tv)
+        l2 = b.lv
+        return dot(l2, v), {(0, "t"): l2, (1, "t"): scale(-1.0, l2), (1, "l"): v}

@@ -2,9 +2,8 @@
 
 from __future__ import annotations
 
-from ..eye import orbital_distance, orbital_distance_jacobian
-from ..geometry import point_to_plane
-from .base import RESTRICTED, SAFE, VFI
+from ..geometry import dot, scale, sub
+from .base import RESTRICTED, SAFE, VFI, Registered
 
 
 class OrbitalDistance(VFI):
@@ -12,7 +11,8 @@ class OrbitalDistance(VFI):
 
     ``side='lower'``: -J_OM qdot <= eta_OM (D_OM - (D_OM,init - D_safe))   (restricted zone)
     ``side='upper'``:  J_OM qdot <= eta_OM ((D_OM,init + D_safe) - D_OM)   (safe zone)
-    with D_OM = |p_1 - p_2|^2 and J_OM = 2 (p_1 - p_2)' [J_p1, -J_p2] (eq. 20).
+    with D_OM = |p_1 - p_2|^2 and J_OM = 2 (p_1 - p_2)' [J_p1, -J_p2] (eq. 20): the gradient
+    is 2 (p_1 - p_2) on p_1 and its negative on p_2.
     """
 
     squared = True
@@ -23,15 +23,19 @@ class OrbitalDistance(VFI):
         self.zone = RESTRICTED if side == "lower" else SAFE
         self.name = f"D_OM.{side}"
 
-    def evaluate(self, state):
+    def gradient(self, state):
         init = self.registration.orbital_distance_init
         self.safe_value = init - self.band if self.side == "lower" else init + self.band
         a, b = state.arms
-        return orbital_distance(a.p, b.p), orbital_distance_jacobian(a.p, b.p, a.J_p, b.J_p)
+        u = sub(a.pv, b.pv)
+        return dot(u, u), {(0, "p"): scale(2.0, u), (1, "p"): scale(-2.0, u)}
 
 
 class RotationLimit(VFI):
-    """C_rot1 / C_rot2 (paper eq. 21): an RCM stays on the positive side of a registered plane."""
+    """C_rot1 / C_rot2 (paper eq. 21): an RCM stays on the positive side of a registered plane.
+
+    d = n' p_i - o, J = n' J_p_i.
+    """
 
     zone, squared = RESTRICTED, False
 
@@ -39,11 +43,12 @@ class RotationLimit(VFI):
         super().__init__(gain, 0.0)
         self.plane, self.arm, self.registration = plane, arm, registration
         self.name = f"{plane}.{arm_name}"
+        self._normal = Registered()
 
-    def evaluate(self, state):
+    def gradient(self, state):
         normal, offset = self.registration.planes[self.plane]
-        s = state.arms[self.arm]
-        return point_to_plane(s.p, s.J_p, normal, offset)
+        n = self._normal(normal)
+        return dot(n, state.arms[self.arm].pv) - offset, {(self.arm, "p"): n}
 
 
 class OrbitalTrocarConstraint(VFI):
@@ -58,6 +63,6 @@ class OrbitalTrocarConstraint(VFI):
         super().__init__(gain, safe_distance ** 2)
         self.arm, self.name = arm, f"C'_tr.{arm_name}"
 
-    def evaluate(self, state):
-        s = state.arms[self.arm]
-        return s.d * s.d, 2.0 * s.d * s.J_d
+    def gradient(self, state):
+        d = state.arms[self.arm].d
+        return d * d, {(self.arm, "d"): 2.0 * d}

@@ -8,9 +8,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..geometry import (moving_point_to_line_squared, point_to_line_squared, point_to_plane,
-                        point_to_point_squared)
-from .base import RESTRICTED, SAFE, VFI
+from ..geometry import (moving_point_to_line_squared_gradient, point_to_line_squared_gradient,
+                        point_to_plane_gradient, point_to_point_squared_gradient, vec)
+from .base import RESTRICTED, SAFE, VFI, Registered
+
+ORIGIN = (0.0, 0.0, 0.0)
 
 
 class RCMConstraint(VFI):
@@ -24,10 +26,13 @@ class RCMConstraint(VFI):
     def __init__(self, arm: int, arm_name: str, registration, safe_distance, gain):
         super().__init__(gain, safe_distance ** 2)
         self.arm, self.registration, self.name = arm, registration, f"C_R.{arm_name}"
+        self._insertion = Registered()
 
-    def evaluate(self, state):
+    def gradient(self, state):
         s = state.arms[self.arm]
-        return point_to_line_squared(self.registration.insertion_points[self.arm], s.t, s.J_t, s.l, s.J_l)
+        p = self._insertion(self.registration.insertion_points[self.arm])
+        D, g_t, g_l = point_to_line_squared_gradient(p, s.tv, s.lv)
+        return D, {(self.arm, "t"): g_t, (self.arm, "l"): g_l}
 
 
 class RetinaConstraint(VFI):
@@ -39,9 +44,9 @@ class RetinaConstraint(VFI):
         super().__init__(gain, (radius - margin) ** 2)
         self.arm = arm
 
-    def evaluate(self, state):
-        s = state.arms[self.arm]
-        return point_to_point_squared(s.t, s.J_t, np.zeros(3))
+    def gradient(self, state):
+        D, g_t = point_to_point_squared_gradient(state.arms[self.arm].tv, ORIGIN)
+        return D, {(self.arm, "t"): g_t}
 
 
 class ShaftConstraint(VFI):
@@ -52,9 +57,10 @@ class ShaftConstraint(VFI):
     def __init__(self, safe_distance, gain):
         super().__init__(gain, safe_distance ** 2)
 
-    def evaluate(self, state):
+    def gradient(self, state):
         a, b = state.arms  # a: needle (line), b: light-guide tip (point)
-        return moving_point_to_line_squared(b.t, b.J_t, a.t, a.J_t, a.l, a.J_l)
+        D, g_b, g_a, g_la = moving_point_to_line_squared_gradient(b.tv, a.tv, a.lv)
+        return D, {(1, "t"): g_b, (0, "t"): g_a, (0, "l"): g_la}
 
 
 class TrocarConstraint(VFI):
@@ -65,25 +71,37 @@ class TrocarConstraint(VFI):
     def __init__(self, arm: int, arm_name: str, registration, safe_distance, gain):
         super().__init__(gain, safe_distance ** 2)
         self.arm, self.registration, self.name = arm, registration, f"C_tr.{arm_name}"
+        self._insertion = Registered()
 
-    def evaluate(self, state):
-        s = state.arms[self.arm]
-        return point_to_point_squared(s.t, s.J_t, self.registration.insertion_points[self.arm])
+    def gradient(self, state):
+        p = self._insertion(self.registration.insertion_points[self.arm])
+        D, g_t = point_to_point_squared_gradient(state.arms[self.arm].tv, p)
+        return D, {(self.arm, "t"): g_t}
 
 
 class PlanePointConstraint(VFI):
-    """A point of an arm kept on the positive side of a fixed plane (restricted zone, signed distance)."""
+    """A point of an arm kept on the positive side of a fixed plane (restricted zone, signed distance).
 
-    zone, squared = RESTRICTED, False
+    d = n' x - o, J = n' J_x: the gradient n is constant (the controller writes it once).
+    """
+
+    zone, squared, constant_gradient = RESTRICTED, False, True
 
     def __init__(self, name, arm: int, point: str, normal, offset, safe_distance, gain):
         super().__init__(gain, safe_distance)
         self.name, self.arm, self.point = name, arm, point
         self.normal, self.offset = np.asarray(normal, float), float(offset)
+        self._normal = vec(self.normal)
 
-    def evaluate(self, state):
-        x, J = state.arms[self.arm].points[self.point]
-        return point_to_plane(x, J, self.normal, self.offset)
+    def gradient(self, state):
+        x = state.arms[self.arm].point_positions[self.point]
+        d, g = point_to_plane_gradient(x, self._normal, self.offset)
+        return d, {(self.arm, self.point): g}
+
+    def distance(self, state) -> float:
+        x = state.arms[self.arm].point_positions[self.point]
+        n = self._normal
+        return n[0] * x[0] + n[1] * x[1] + n[2] * x[2] - self.offset
 
 
 def microscope_constraint(arm, arm_name, point, objective_height, safe_distance, gain):
