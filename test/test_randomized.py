@@ -59,21 +59,23 @@ def cell_and_params():
 # ------------------------------------------------------------------ operator motions
 @dataclass(frozen=True)
 class Segment:
-    kind: str            # still | move | jump | circle | release | silent | nan
+    kind: str            # still | move | push | jump | circle | release | silent | nan
     duration: float      # s
     point: tuple         # device offset (m, device frame) for move/jump; circle radius in point[0]
     speed: float         # m/s device speed (move) or Hz (circle)
 
 
-KINDS = ("still", "move", "move", "jump", "circle", "release", "silent", "nan")
+KINDS = ("still", "move", "move", "push", "jump", "circle", "release", "silent", "nan")
 
 
 @st.composite
 def segments(draw):
     kind = draw(st.sampled_from(KINDS))
-    duration = draw(st.floats(0.02, 0.8))
+    # push: a long move towards a point far beyond the eye wall, held there (the bridge clamps
+    # the target to the ball inside the eye; the needle cannot reach most of it)
+    duration = draw(st.floats(0.5, 2.0) if kind == "push" else st.floats(0.02, 0.8))
     # device offsets up to 0.4 m: x 0.1 scale -> needle targets up to 40 mm away, far beyond the eye
-    reach = draw(st.sampled_from((0.02, 0.1, 0.4)))
+    reach = 0.4 if kind == "push" else draw(st.sampled_from((0.02, 0.1, 0.4)))
     point = tuple(draw(st.floats(-reach, reach)) for _ in range(3))
     speed = draw(st.floats(0.005, 2.0))
     return Segment(kind, duration, point, speed)
@@ -102,7 +104,7 @@ def device_motion(segs, steps, T):
         end = min(steps, k + n)
         goal = np.asarray(seg.point, float)
         for j in range(k, end):
-            if seg.kind == "move":
+            if seg.kind in ("move", "push"):
                 d = goal - p
                 step = seg.speed * T
                 p = goal.copy() if np.linalg.norm(d) <= step else p + d * (step / np.linalg.norm(d))
@@ -183,7 +185,13 @@ def _record(session, report, status):
 S = Segment
 
 
+_EDGE = (-0.2468, 0.2667, 0.1672)    # 0.4 m along (-0.62, 0.67, 0.42): beyond the eye wall
+
+
 @given(sessions())
+# found with the step check disabled: C_R.light_guide_arm -1.24 mm, C_i -0.042 rad (fixed mode)
+@example({"mode": "fixed", "switch_at": None, "light_guide_task": "damp",
+          "segments": [S("push", 2.0, _EDGE, 0.1)]})
 @example({"mode": "fixed", "switch_at": None, "light_guide_task": "damp",
           "segments": [S("jump", 0.5, (0.0, 0.0, 0.4), 1.0), S("move", 1.0, (0.4, 0.4, -0.4), 2.0)]})
 @example({"mode": "orbital", "switch_at": 1.0, "light_guide_task": "hold",
