@@ -1,0 +1,336 @@
+"""The full node graph through `orbital_manipulation launch`: real processes over DDS (localhost),
+real Pinocchio/ProxSuite, real rosbag2 bags read back with rosbags' AnyReader.
+
+Two launches (module-scoped, each bag reused by every assertion):
+- orbital mode, scripted circle, with a clutch schedule that releases the clutch for 1.5 s while
+  the device keeps moving (no motion while released, no jump on re-engage);
+- fixed mode, scripted raster, switched to orbital manipulation at run time through the
+  /controller/set_orbital service once the needle has moved.
+
+The graph runs at 250 Hz here (controller and arm interfaces; the scripted device at 100 Hz:
+the override file written below) so that seven Python nodes fit on a shared 2-core machine. The
+closed-loop simulation of both patterns at T = 4 ms keeps every margin positive (orbital circle:
+worst D_OM 1.4 um; fixed raster switched to orbital: worst D_OM 6.5 um); the safety replay of the
+recorded joint states must find no margin crossed either (no tolerance is loosened: a crossing
+fails the test). The README's default stays 1 kHz.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+EXE = Path(sys.executable).parent / "orbital_manipulation"
+DURATION = 10.0
+RATE = 250.0
+CONTRACT = {
+    "/touch/measured_cp": "geometry_msgs/msg/PoseStamped",
+    "/touch/buttons": "sensor_msgs/msg/Joy",
+    "/needle_arm/servo_cp": "geometry_msgs/msg/PoseStamped",
+    "/needle_arm/measured_js": "sensor_msgs/msg/JointState",
+    "/light_guide_arm/measured_js": "sensor_msgs/msg/JointState",
+    "/needle_arm/servo_jp": "sensor_msgs/msg/JointState",
+    "/light_guide_arm/servo_jp": "sensor_msgs/msg/JointState",
+    "/needle_arm/measured_cp": "geometry_msgs/msg/PoseStamped",
+    "/light_guide_arm/measured_cp": "geometry_msgs/msg/PoseStamped",
+    "/eye/measured_cp": "geometry_msgs/msg/PoseStamped",
+    "/eye/markers": "visualization_msgs/msg/MarkerArray",
+    "/controller/mode": "std_msgs/msg/String",
+    "/controller/status": "std_msgs/msg/String",
+    "/controller/margins": "std_msgs/msg/Float64MultiArray",
+    "/robot_description": "std_msgs/msg/String",
+}
+CLUTCH = [0.5, 4.5, 6.0, 1.0e9]        # released in [4.5, 6.0) s of the pattern clock
+
+
+def write_config(path: Path, extra: dict) -> Path:
+    arm = {"ros__parameters": {"rate_hz": RATE}}
+    data = {"/**": {"ros__parameters": {"controller": {"rate_hz": RATE}}},
+            "/needle_arm/arm_interface": arm, "/light_guide_arm/arm_interface": arm,
+            "/**/touch_device": {"ros__parameters": {"rate_hz": 100.0}}}
+    for key, section in extra.items():
+        data.setdefault(key, {"ros__parameters": {}})["ros__parameters"].update(section["ros__parameters"])
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+class Launch:
+    """`orbital_manipulation launch` as a subprocess; its output collected by a thread."""
+
+    def __init__(self, args, cwd):
+        self.lines: list[str] = []
+        self.connected = threading.Event()
+        self.proc = subprocess.Popen([str(EXE), "launch", *args], cwd=cwd, stdout=subprocess.PIPE,
+                                     stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, text=True)
+        self.thread = threading.Thread(target=self._read, daemon=True)
+        self.thread.start()
+
+    def _read(self):
+        for line in self.proc.stdout:
+            self.lines.append(line.rstrip())
+            if line.startswith("graph connected"):
+                self.connected.set()
+
+    def finish(self, timeout):
+        try:
+            self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.proc.send_signal(signal.SIGINT)
+            self.proc.wait(30)
+        self.thread.join(5)
+        return self.proc.returncode
+
+    @property
+    def output(self):
+        return "\n".join(self.lines)
+
+
+@pytest.fixture(scope="module")
+def ros():
+    import rclpy
+
+    rclpy.init()
+    node = rclpy.create_node("graph_test_probe")
+    yield rclpy, node
+    node.destroy_node()
+    rclpy.shutdown()
+
+
+def wait_for_motion(rclpy, node, launch, distance, timeout):
+    """Spin until /needle_arm/measured_cp has moved ``distance`` from its first sample."""
+    from geometry_msgs.msg import PoseStamped
+
+    from orbital_manipulation.nodes.common import STREAM_SUB
+
+    first, moved = [], [0.0]
+
+    def cb(msg):
+        p = np.array([msg.pose.position.x, msg.pose.position.y, msg.pose.position.z])
+        if not first:
+            first.append(p)
+        moved[0] = max(moved[0], float(np.linalg.norm(p - first[0])))
+
+    sub = node.create_subscription(PoseStamped, "/needle_arm/measured_cp", cb, STREAM_SUB)
+    deadline = time.monotonic() + timeout
+    try:
+        while moved[0] < distance and time.monotonic() < deadline and launch.proc.poll() is None:
+            rclpy.spin_once(node, timeout_sec=0.05)
+    finally:
+        node.destroy_subscription(sub)
+    return moved[0]
+
+
+def run(tmp, ros, name, mode, pattern, extra, switch_to=None):
+    rclpy, node = ros
+    cfg = write_config(tmp / f"{name}.yaml", extra)
+    bag = tmp / name
+    launch = Launch(["--mode", mode, "--pattern", pattern, "--config", str(cfg), "--bag", str(bag),
+                     "--duration", str(DURATION), "--quiet"], cwd=tmp)
+    info = {"bag": bag, "switch": None, "switch_error": None, "moved_before_switch": None}
+    try:
+        # failures here are recorded, and asserted by the tests that need them
+        if not launch.connected.wait(90):
+            info["switch_error"] = "graph never connected"
+        elif switch_to is not None:
+            from std_srvs.srv import SetBool
+
+            # switch once the needle has moved 1 mm in the first mode (or after 6 s)
+            info["moved_before_switch"] = wait_for_motion(rclpy, node, launch, 0.001, 6.0)
+            client = node.create_client(SetBool, "/controller/set_orbital")
+            if not client.wait_for_service(timeout_sec=20.0):
+                info["switch_error"] = "no /controller/set_orbital service"
+            else:
+                future = client.call_async(SetBool.Request(data=switch_to == "orbital"))
+                rclpy.spin_until_future_complete(node, future, timeout_sec=20.0)
+                if future.done():
+                    info["switch"] = future.result()
+                else:
+                    info["switch_error"] = "set_orbital call did not complete"
+            node.destroy_client(client)
+    finally:
+        info["rc"] = launch.finish(DURATION + 120)
+    info["output"] = launch.output
+    return info
+
+
+@pytest.fixture(scope="module")
+def orbital(tmp_path_factory, ros):
+    tmp = tmp_path_factory.mktemp("graph_orbital")
+    return run(tmp, ros, "orbital", "orbital", "circle",
+               {"/**/touch_device": {"ros__parameters": {"clutch_schedule": CLUTCH}}})
+
+
+@pytest.fixture(scope="module")
+def fixed(tmp_path_factory, ros):
+    tmp = tmp_path_factory.mktemp("graph_fixed")
+    return run(tmp, ros, "fixed", "fixed", "raster", {}, switch_to="orbital")
+
+
+def read(bag, topics):
+    """{topic: [(log time ns, msg)]} for ``topics``."""
+    from rosbags.highlevel import AnyReader
+
+    out = {t: [] for t in topics}
+    with AnyReader([Path(bag)]) as reader:
+        conns = [c for c in reader.connections if c.topic in topics]
+        for conn, t, raw in reader.messages(connections=conns):
+            out[conn.topic].append((t, reader.deserialize(raw, conn.msgtype)))
+    return out
+
+
+def xyz(msg):
+    p = msg.pose.position
+    return np.array([p.x, p.y, p.z])
+
+
+def stamp(msg):
+    return msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+
+
+# ------------------------------------------------------------------ both runs
+@pytest.mark.parametrize("run_name", ["orbital", "fixed"])
+def test_launch_succeeds_and_summarises_the_bag(run_name, request):
+    info = request.getfixturevalue(run_name)
+    assert info["rc"] == 0, info["output"]
+    out = info["output"]
+    assert "summary (from the recorded bag)" in out and "no margin crossed" in out, out
+    assert "control rate" in out and "eye rotation" in out and "tracking error" in out, out
+    summary = json.loads((info["bag"] / "summary.json").read_text())
+    assert summary["exit_code"] == 0 and not summary["violations"]
+
+
+@pytest.mark.parametrize("run_name", ["orbital", "fixed"])
+def test_bag_holds_every_contracted_topic_with_the_standard_types(run_name, request):
+    from rosbags.highlevel import AnyReader
+
+    bag = request.getfixturevalue(run_name)["bag"]
+    assert (bag / "metadata.yaml").is_file() and (bag / "params.yaml").is_file()
+    with AnyReader([bag]) as reader:
+        types = {c.topic: c.msgtype for c in reader.connections}
+        counts = {c.topic: c.msgcount for c in reader.connections}
+    for topic, msgtype in CONTRACT.items():
+        assert types.get(topic) == msgtype, f"{topic}: {types.get(topic)} (want {msgtype})"
+        assert counts[topic] > 0, f"{topic}: no messages"
+
+
+@pytest.mark.parametrize("run_name", ["orbital", "fixed"])
+def test_replayed_joint_states_satisfy_every_constraint(run_name, request):
+    from orbital_manipulation.safety_check import check_bag
+
+    report = check_bag(request.getfixturevalue(run_name)["bag"])
+    assert report.samples > RATE * DURATION * 0.5, report.samples
+    assert report.ok, report.summary()
+
+
+@pytest.mark.parametrize("run_name", ["orbital", "fixed"])
+def test_needle_follows_the_scripted_device(run_name, request):
+    bag = request.getfixturevalue(run_name)["bag"]
+    m = read(bag, ["/touch/measured_cp", "/touch/buttons", "/needle_arm/servo_cp", "/needle_arm/measured_cp"])
+    tip = np.array([xyz(msg) for _, msg in m["/needle_arm/measured_cp"]])
+    t_tip = np.array([t for t, _ in m["/needle_arm/measured_cp"]])
+    target = np.array([xyz(msg) for _, msg in m["/needle_arm/servo_cp"]])
+    t_target = np.array([t for t, _ in m["/needle_arm/servo_cp"]])
+    dev = np.array([xyz(msg) for _, msg in m["/touch/measured_cp"]])
+    # the device moved in its x-y plane; the needle moved with it, 10 times smaller, horizontally
+    dev_extent = dev.max(axis=0) - dev.min(axis=0)
+    tip_extent = tip.max(axis=0) - tip.min(axis=0)
+    assert dev_extent[0] > 0.04 and dev_extent[1] > 0.04, dev_extent
+    for k in (0, 1):
+        assert tip_extent[k] >= 0.8 * 0.1 * dev_extent[k], (tip_extent, dev_extent)
+        assert tip_extent[k] <= 1.1 * 0.1 * dev_extent[k] + 1e-4, (tip_extent, dev_extent)
+    # the needle tracks the bridge's target (latest target before each tip sample)
+    k = np.searchsorted(t_target, t_tip, side="right") - 1
+    ok = k >= 0
+    err = np.linalg.norm(tip[ok] - target[k[ok]], axis=1)
+    assert np.median(err) < 2e-4, f"median tracking error {np.median(err) * 1e3:.3f} mm"
+
+
+# ------------------------------------------------------------------ orbital run: clutch
+def test_released_clutch_stops_the_needle_and_reengaging_does_not_jump(orbital):
+    m = read(orbital["bag"], ["/touch/buttons", "/touch/measured_cp", "/needle_arm/servo_cp",
+                              "/needle_arm/measured_cp"])
+    buttons = [(t, bool(msg.buttons[0])) for t, msg in m["/touch/buttons"]]
+    changes = [(t, b) for (t, b), (_, prev) in zip(buttons[1:], buttons[:-1]) if b != prev]
+    releases = [t for t, b in changes if not b]
+    engages = [t for t, b in changes if b]
+    assert releases, "the clutch was never released"
+    t_rel = releases[0]
+    t_eng = next((t for t in engages if t > t_rel), None)
+    assert t_eng is not None, "the clutch was not engaged again after the release"
+    tip = [(t, xyz(msg)) for t, msg in m["/needle_arm/measured_cp"]]
+    target = [(t, xyz(msg)) for t, msg in m["/needle_arm/servo_cp"]]
+    dev = np.array([xyz(msg) for t, msg in m["/touch/measured_cp"] if t_rel <= t < t_eng])
+    # the device kept moving while released ...
+    assert np.linalg.norm(dev.max(axis=0) - dev.min(axis=0)) > 0.02
+    # ... the needle did not (the bridge holds the tip measured at the release instant; allow
+    # the last samples in flight: 50 ms after the release)
+    held = np.array([p for t, p in tip if t_rel + 50_000_000 <= t < t_eng])
+    assert len(held) > 10
+    excursion = np.linalg.norm(held - held[0], axis=1).max()
+    assert excursion < 1e-4, f"needle moved {excursion * 1e3:.3f} mm with the clutch released"
+    # no jump on engage: the command right after the engage continues from the held one
+    before = [p for t, p in target if t < t_eng]
+    after = [p for t, p in target if t >= t_eng]
+    assert before and len(after) > 10
+    jump = max(np.linalg.norm(p - before[-1]) for p in after[:5])
+    assert jump < 1e-4, f"target jumped {jump * 1e3:.3f} mm on engage"
+    # and afterwards the needle moves again with the device
+    later = np.array([p for t, p in tip if t > t_eng + 500_000_000])
+    assert np.linalg.norm(later.max(axis=0) - later.min(axis=0)) > 1e-3
+
+
+# ------------------------------------------------------------------ fixed run: mode switch
+def test_mode_switch_at_run_time_is_visible_in_the_bag(fixed):
+    assert fixed["switch_error"] is None, fixed["switch_error"]
+    assert fixed["switch"] is not None and fixed["switch"].success, fixed["switch"]
+    m = read(fixed["bag"], ["/controller/mode", "/controller/status", "/eye/measured_cp"])
+    modes = [msg.data for _, msg in m["/controller/mode"]]
+    assert modes[0] == "fixed" and "orbital" in modes, modes
+    t_switch = next(t for t, msg in m["/controller/mode"] if msg.data == "orbital")
+    status_modes = [(t, json.loads(msg.data)["mode"]) for t, msg in m["/controller/status"]]
+    assert any(md == "fixed" for t, md in status_modes if t < t_switch)
+    assert any(md == "orbital" for t, md in status_modes if t > t_switch)
+    assert all(md == "orbital" for t, md in status_modes if t > t_switch + 100_000_000)
+
+
+# ------------------------------------------------------------------ bad parameters
+@pytest.fixture(scope="module")
+def bad_params(tmp_path_factory):
+    from orbital_manipulation.config import merge_files
+
+    tmp = tmp_path_factory.mktemp("bad_params")
+    user = tmp / "user.yaml"
+    user.write_text(yaml.safe_dump({
+        "/**/haptic_bridge": {"ros__parameters": {"max_speed": -0.5}},
+        "/**/touch_device": {"ros__parameters": {"circle": {"radius": 0.03, "period": 0.0}}},
+    }))
+    full = tmp / "full.yaml"
+    full.write_text(yaml.safe_dump(merge_files(user)))
+    return user, full
+
+
+@pytest.mark.parametrize("node, key", [("haptic_bridge", "max_speed"), ("touch_device", "circle.period")])
+def test_node_alone_with_a_bad_parameter_file_exits_naming_the_parameter(node, key, bad_params):
+    exe = Path(sys.executable).parent / node
+    proc = subprocess.run([str(exe), "--ros-args", "--params-file", str(bad_params[1])],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode != 0
+    assert f"parameter '{key}'" in proc.stdout + proc.stderr, proc.stdout + proc.stderr
+
+
+def test_launcher_refuses_a_bad_config_before_starting_anything(bad_params, tmp_path):
+    proc = subprocess.run([str(EXE), "launch", "--config", str(bad_params[0]), "--bag", str(tmp_path / "b"),
+                           "--duration", "1"], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    assert "parameter 'max_speed'" in proc.stderr and "haptic_bridge" in proc.stderr, proc.stderr
+    assert not (tmp_path / "b").exists()
