@@ -252,6 +252,10 @@ class Controller:
             return self._hold(f"rejected joint state (expected {self.cell.n} finite values)", mode)
         if target.shape != (3,) or not math.isfinite(target.sum()):
             return self._hold("rejected needle target (expected 3 finite values)", mode)
+        if light_guide_target is not None:
+            light_guide_target = np.asarray(light_guide_target, float)
+            if light_guide_target.shape != (3,) or not math.isfinite(light_guide_target.sum()):
+                return self._hold("rejected light-guide target (expected 3 finite values)", mode)
         clock = time.perf_counter
         t0 = clock()
         cached, self._next_state = self._next_state, None
