@@ -26,6 +26,14 @@ from .eye import EyeModel, orbital_distance
 from .step_check import check_step
 
 MODES = ("fixed", "orbital")
+# ProxSuite numerics besides MATH.md section 2 (measured on closed-loop runs, both modes):
+# - no ProxSuite equilibration (compute_preconditioner=False): the rows are normalised here, and
+#   an equilibration computed once at init freezes the scaling of the first problem, whose C_R
+#   rows are exactly zero (insertion points registered at the current RCMs): in fixed mode the
+#   warm-started solver then hit max_iter (~2000 inner iterations, tens of ms) every ~100 steps;
+# - warm starts begin with the inequality proximal parameter mu_in = 1e-6 instead of ProxSuite's
+#   cold-start 0.1: the previous solution is already close, and this halves the iterations.
+WARM_MU_IN = 1e-6
 _SOLVED = proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
 
 
@@ -290,9 +298,7 @@ class Controller:
                 self._next_state = (q + self.period * qdot, next_state)
         if status != "solved":
             self._qps.pop(mode, None)  # cold start next time
-        t5 = clock()
-        timing = {"kinematics": t1 - t0, "constraints": t2 - t1, "setup": t3 - t2, "solve": t4 - t3,
-                  "check": t5 - t4}
+        timing = {"kinematics": t1 - t0, "constraints": t2 - t1, "setup": t3 - t2, "solve": t4 - t3}
         common = dict(mode=mode, margins=margins, solve_time=t4 - t3, iterations=iters, timing=timing,
                       state=state, rows=qp.m)
         if status != "solved":
@@ -458,10 +464,10 @@ class _StackQP:
             s.max_iter = int(self.settings["max_iter"])
             s.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
             s.verbose = False
-            qp.init(H, g, None, None, W, self.lower, w, lb, ub)
+            qp.init(H, g, None, None, W, self.lower, w, lb, ub, compute_preconditioner=False)
             self.solver = qp
         else:
-            self.solver.update(H=H, g=g, C=W, u=w, l_box=lb, u_box=ub)
+            self.solver.update(H=H, g=g, C=W, u=w, l_box=lb, u_box=ub, mu_in=WARM_MU_IN)
 
     def result(self):
         """(qdot, status, iterations); checks the solution against W qdot <= w and the box."""
