@@ -84,6 +84,7 @@
 /**/vfi_controller:
   ros__parameters:
     state_timeout: 0.05              # s: older joint states -> hold still
+    step_timeout: 0.05               # s: lockstep, wait at most this for an arm to reach its set-point
     publish_rate_hz: 100.0           # /controller/margins, /controller/status, /controller/rcm
     publish_description: true        # latched /robot_description
 /**/eye_model:
@@ -113,7 +114,7 @@
 /**/touch_device:
   ros__parameters:
     pattern: circle                  # circle | raster | csv
-    rate_hz: 200.0                   # /touch/measured_cp
+    rate_hz: 100.0                   # /touch/measured_cp (a real Touch: up to 1 kHz)
     buttons_rate_hz: 50.0            # /touch/buttons
     home: [0.0, 0.0, 0.0]            # m, device frame (motion is relative: the bridge anchors)
     clutch_schedule: [0.5, 1.0e+9]    # s: [t_on, t_off, ...], clutch held in between
