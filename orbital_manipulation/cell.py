@@ -15,7 +15,7 @@ import numpy as np
 
 from .config import ConfigError
 from .eye import InstrumentState, rcm_point_jacobian, tip_to_rcm_distance_gradient
-from .geometry import cross, dot, scale, skew, sub
+from .geometry import scale, skew, sub
 from .kinematics import ArmModel, rpy_placement
 from .resources import resolve
 
@@ -53,43 +53,50 @@ class CellState:
     def light_guide(self) -> InstrumentState:
         return self.arms[1]
 
-    def coefficients(self, gradients: dict):
+    def coefficients(self, gradients: dict, coef: list | None = None, offset: int = 0):
         """Chain rule from geometric gradients to coefficients on the rows of ``J_tw``.
 
         ``gradients`` maps ``(arm, X)`` to dD/dX for X = ``"t"`` (tip), ``"l"`` (shaft),
         ``"p"`` (RCM point), ``"d"`` (tip-to-RCM distance, a scalar) or a collision point name.
         With J_l = -skew(l) J_w, J_d = a_t'J_t + a_l'J_l and J_p = J_t - l J_d - d J_l (MATH.md
         sec. 1, 4): g'J_l = (l x g)'J_w and u'J_p = (u - (u.l) a_t)'J_t - ((u.l) a_l + d u)'J_l.
-        Returns ``(coef, point_terms)``: 6 coefficients per arm (on J_t, then J_w) and a list
-        of ``(row in J_points, gradient)``.
+        Returns ``(coef, point_terms)``: 6 coefficients per arm (on J_t, then J_w; added into
+        ``coef[offset:]`` when given) and a list of ``(row in J_points, gradient)``.
+        (Written out in plain floats: this runs for every state-dependent row of every step.)
         """
-        coef = [0.0] * (6 * len(self.arms))
+        if coef is None:
+            coef, offset = [0.0] * (6 * len(self.arms)), 0
         point_terms = []
         for (i, key), g in gradients.items():
             s = self.arms[i]
+            o = offset + 6 * i
             if key == "t":
-                ct, cl = g, None
-            elif key == "l":
-                ct, cl = None, g
+                coef[o] += g[0]
+                coef[o + 1] += g[1]
+                coef[o + 2] += g[2]
+                continue
+            if key == "l":
+                c0, c1, c2 = g
             elif key == "p":
-                ul = dot(g, s.lv)
-                ct = sub(g, scale(ul, s.a_t))
-                cl = sub(scale(-ul, s.a_l), scale(s.d, g))
+                l, a_t, a_l, d = s.lv, s.a_t, s.a_l, s.d
+                ul = g[0] * l[0] + g[1] * l[1] + g[2] * l[2]
+                coef[o] += g[0] - ul * a_t[0]
+                coef[o + 1] += g[1] - ul * a_t[1]
+                coef[o + 2] += g[2] - ul * a_t[2]
+                c0, c1, c2 = -ul * a_l[0] - d * g[0], -ul * a_l[1] - d * g[1], -ul * a_l[2] - d * g[2]
             elif key == "d":
-                ct, cl = scale(g, s.a_t), scale(g, s.a_l)
+                a_t, a_l = s.a_t, s.a_l
+                coef[o] += g * a_t[0]
+                coef[o + 1] += g * a_t[1]
+                coef[o + 2] += g * a_t[2]
+                c0, c1, c2 = g * a_l[0], g * a_l[1], g * a_l[2]
             else:
                 point_terms.append((s.point_rows[key], g))
                 continue
-            o = 6 * i
-            if ct is not None:
-                coef[o] += ct[0]
-                coef[o + 1] += ct[1]
-                coef[o + 2] += ct[2]
-            if cl is not None:
-                cw = cross(s.lv, cl)
-                coef[o + 3] += cw[0]
-                coef[o + 4] += cw[1]
-                coef[o + 5] += cw[2]
+            l = s.lv                      # coefficient on J_w: l x (coefficient on J_l)
+            coef[o + 3] += l[1] * c2 - l[2] * c1
+            coef[o + 4] += l[2] * c0 - l[0] * c2
+            coef[o + 5] += l[0] * c1 - l[1] * c0
         return coef, point_terms
 
     def jacobian(self, gradients: dict) -> np.ndarray:

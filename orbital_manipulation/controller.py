@@ -318,11 +318,11 @@ class Controller:
     def _rows(self, qp, state):
         """Every VFI row at once: W = C_v J_tw (state-dependent gradients) and C_c J_points (constant
         gradients), then w_k = eta_k * error_k, each row normalised by |W_k| (MATH.md section 2)."""
-        coef, dist = [], qp.dist
+        width = state.J_tw.shape[0]
+        coef, dist = [0.0] * (width * len(qp.variable)), qp.dist
         for k, c in enumerate(qp.variable):
             d, gradients = c.gradient(state)
-            cf, point_terms = state.coefficients(gradients)
-            coef += cf
+            _, point_terms = state.coefficients(gradients, coef, width * k)
             dist[k] = d
             if point_terms:
                 qp.point_terms[k] = point_terms
@@ -330,17 +330,15 @@ class Controller:
             dist[k] = c.distance(state)
         W = qp.W
         if qp.variable:
-            np.dot(np.array(coef).reshape(len(qp.variable), -1), state.J_tw, out=W[:len(qp.variable)])
+            np.dot(np.array(coef).reshape(len(qp.variable), width), state.J_tw, out=W[:len(qp.variable)])
             for k, terms in qp.point_terms.items():
                 for r, g in terms:
                     W[k] += np.asarray(g) @ state.J_points[r:r + 3]
             qp.point_terms.clear()
         if qp.constant:
             np.dot(qp.C_constant, state.J_points, out=W[len(qp.variable):])
-        # signed errors (>= 0 inside the allowed set); safe zone rows keep +J_d, restricted -J_d
-        D = np.array(dist)
-        safe = np.array([c.safe_value for c in qp.ordered])
-        err = qp.sign * (D - safe)
+        # safe zone rows keep +J_d, restricted ones -J_d; w_k = eta_k * error_k; normalise by |W_k|
+        err, values = qp.margins(dist)
         W *= qp.zone_sign[:, None]
         norm = np.sqrt(np.einsum("ij,ij->i", W, W))
         norm[norm <= 1e-12] = 1.0
@@ -348,15 +346,14 @@ class Controller:
         w = qp.w
         np.multiply(qp.gain, err, out=w)
         w /= norm
-        # margins in metres: squared distances back to plain ones; custom margins (C_i, in rad)
-        m = err.copy()
-        sq = qp.squared
-        if sq.size:
-            m[sq] = qp.sign[sq] * (np.sqrt(np.maximum(D[sq], 0.0)) - np.sqrt(np.maximum(safe[sq], 0.0)))
-        values = m.tolist()
-        for k, c in qp.custom_margin:
-            values[k] = c.margin(dist[k])
         return W, w, {name: values[k] for name, k in qp.margin_order}
+
+    def stack_margins(self, state) -> list:
+        """Margins of the active stack at ``state`` in stack order (``margins`` without the dict;
+        distances only, no Jacobians: what the discrete-time step check needs)."""
+        qp = self._bind(self._mode, state)
+        _, values = qp.margins([c.distance(state) for c in qp.ordered])
+        return [values[k] for _, k in qp.margin_order]
 
     def _objective(self, qp, state, target_world, t2d):
         """H, g of eq. 4 from the tip rows of J_tw (block diagonal: one arm per block)."""
@@ -429,6 +426,21 @@ class _StackQP:
         self.cell, self.joint_gain = cell, ctl.joint_gain
         self.solver, self.tol = None, 1e-6
         self.settings = ctl.params["qp"]
+
+    def margins(self, dist):
+        """Signed errors (>= 0 inside the allowed set) and margins (``VFI.margin``: metres, squared
+        distances back to plain ones; C_i in rad) of distances in row order, all rows at once."""
+        D = np.array(dist)
+        safe = np.array([c.safe_value for c in self.ordered])
+        err = self.sign * (D - safe)
+        m = err.copy()
+        sq = self.squared
+        if sq.size:
+            m[sq] = self.sign[sq] * (np.sqrt(np.maximum(D[sq], 0.0)) - np.sqrt(np.maximum(safe[sq], 0.0)))
+        values = m.tolist()
+        for k, c in self.custom_margin:
+            values[k] = c.margin(dist[k])
+        return err, values
 
     def box(self, q):
         """C_j in the box (joint_limit_box), written into the preallocated bounds."""

@@ -50,10 +50,12 @@ def step_violation(controller, q_next, margins_now):
         return f"kinematics ({exc})", None
     r2 = cell.radius * cell.radius
     for name, arm in zip(cell.names, state.arms):
-        if float(arm.t @ arm.t) >= r2:
+        t = arm.tv                      # the tip as plain floats (cheaper than arm.t @ arm.t)
+        if t[0] * t[0] + t[1] * t[1] + t[2] * t[2] >= r2:
             return f"the {name} tip would leave the eye", state
-    for c, m0 in zip(controller.stack, margins_now):
-        if c.margin(c.distance(state)) < min(m0, 0.0) - ROUND_OFF:
+    # all margins at once (Controller.stack_margins: distances only, vectorised margins)
+    for c, m0, m1 in zip(controller.stack, margins_now, controller.stack_margins(state)):
+        if m1 < min(m0, 0.0) - ROUND_OFF:
             return c.name, state
     return None, state
 
