@@ -84,6 +84,7 @@
 /**/vfi_controller:
   ros__parameters:
     state_timeout: 0.05              # s: older joint states -> hold still
+    step_timeout: 0.05               # s: lockstep, wait at most this for an arm to reach its set-point
     publish_rate_hz: 100.0           # /controller/margins, /controller/status, /controller/rcm
     publish_description: true        # latched /robot_description
 /**/eye_model:

@@ -9,12 +9,14 @@ implements the same three methods; none ships with this package.
 ``SimBackend`` is a kinematic simulation: it integrates the commanded joint velocity with the
 arm's velocity limits (the direction is kept, the whole vector scaled down) and position
 limits (clamped), and holds still when no command arrived for ``command_timeout`` seconds.
-``servo_jp`` semantics (as on a position-servoed industrial arm, e.g. a Denso in slave mode):
-the position is the set-point of this cycle and is approached at up to the velocity limits
-(the direction kept, the whole step scaled down), so the arm always ends at a configuration
-the QP planned (position = q + T qdot from a measured q), whatever the controller's actual
-rate; the velocity is the feed-forward, used only when no position is given (then integrated
-until the command times out).
+``servo_jp`` semantics: the position is the set-point of this control step. The sim arm makes
+the step at once when the command arrives (a kinematic simulation: the controller's period T
+is its time step; a real arm executes the step over T), limited to what the velocity limits
+allow in ``command_timeout`` (the rest follows at the velocity limits in the next ticks), and
+then stands still until the next command. So every executed step is exactly the one the QP
+planned (position = q + T qdot), both arms' halves of a coordinated step complete in full,
+and a controller slower than its nominal rate makes the arms slower, never further than
+planned. A velocity without position is integrated at the node's rate until the timeout.
 """
 
 from __future__ import annotations
@@ -97,10 +99,23 @@ class SimBackend(Backend):
             return checked
         self._cmd_q, self._cmd_qdot = checked
         self._age = 0.0
+        if self._cmd_q is not None:
+            self._towards(self._cmd_q, self.command_timeout)
+            self.qdot = self._cmd_qdot if self._cmd_qdot is not None else np.zeros(self.n)
         return None
 
+    def _towards(self, q_des, horizon: float) -> None:
+        """Move to ``q_des`` as far as the velocity limits allow in ``horizon`` (direction kept)."""
+        e = q_des - self.q
+        ratio = np.max(np.abs(e) / (self.velocity_limit * horizon)) if e.size else 0.0
+        if ratio > 1.0:
+            e = e / ratio
+        q = np.clip(self.q + e, self.lower, self.upper)
+        self.limited = bool(ratio > 1.0 + 1e-9 or np.any(q != self.q + e))
+        self.q = q
+
     def desired_velocity(self, dt: float) -> np.ndarray:
-        """Velocity that reaches the set-point in this step (position command) or the commanded one."""
+        """The velocity of this tick: towards the set-point (if any), else the commanded one."""
         if self.holding:
             return np.zeros(self.n)
         if self._cmd_q is not None:

@@ -24,6 +24,7 @@ NODE_SCHEMAS: dict[str, dict] = {
     },
     "vfi_controller": {
         "state_timeout": SECONDS,              # joint states older than this -> hold still
+        "step_timeout": SECONDS,               # lockstep: wait at most this for both arms to finish a step
         "publish_rate_hz": RATE,               # /controller/margins, status, rcm
         "publish_description": Bool(),         # latch /robot_description (the cell URDF)
     },

@@ -7,6 +7,7 @@ messages and waits on conditions with a timeout (never fixed sleeps).
 
 from __future__ import annotations
 
+import atexit
 import os
 import signal
 import subprocess
@@ -27,6 +28,17 @@ def write_params(path: Path, sections: dict) -> Path:
     return path
 
 
+_STARTED: list = []
+
+
+@atexit.register
+def _kill_leftovers():
+    """A failed test must not leave node processes behind (they would load the machine)."""
+    for proc in _STARTED:
+        if proc.poll() is None:
+            proc.kill()
+
+
 class NodeProcess:
     def __init__(self, node: str, log_dir: Path, *params_files, ns: str | None = None, remap=(), label=None,
                  base=DEFAULT):
@@ -41,6 +53,7 @@ class NodeProcess:
             args += ["-r", r]
         self._log = open(self.log_path, "w")
         self.proc = subprocess.Popen(args, stdout=self._log, stderr=subprocess.STDOUT, env=dict(os.environ))
+        _STARTED.append(self.proc)
 
     def output(self) -> str:
         if not self._log.closed:
@@ -55,6 +68,7 @@ class NodeProcess:
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait(5)
+                self._log.close()
                 raise AssertionError(f"{self.label} did not stop within {timeout} s on {sig!r}:\n{self.output()}")
         self._log.close()
         return self.proc.returncode
@@ -62,6 +76,10 @@ class NodeProcess:
     def wait(self, timeout=30.0) -> int:
         try:
             return self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait(5)
+            raise AssertionError(f"{self.label} still running after {timeout} s:\n{self.output()}")
         finally:
             self._log.close()
 

@@ -22,26 +22,29 @@ def test_holds_still_before_any_command():
     np.testing.assert_array_equal(b.read(), np.zeros(N))
 
 
-def test_reaches_a_reachable_set_point_in_one_step_and_stays_there():
+def test_a_set_point_step_is_made_at_once_and_kept():
+    """servo_jp from the controller: position = q + T qdot (T = 1 ms), velocity = qdot."""
     b = sim()
-    target = np.array([1e-4, -2e-4, 3e-4])       # within vmax * dt for every joint
-    assert b.command(target, None) is None
-    b.step(0.001)
-    np.testing.assert_allclose(b.read(), target, atol=1e-15)
-    for _ in range(5):                             # never past the set-point
+    qdot = np.array([0.1, -0.2, 0.05])
+    target = 1e-3 * qdot
+    assert b.command(target, qdot) is None
+    np.testing.assert_array_equal(b.read(), target)      # exactly the planned step
+    np.testing.assert_array_equal(b.qdot, qdot)
+    for _ in range(5):                                   # never past the set-point
         b.step(0.001)
-    np.testing.assert_allclose(b.read(), target, atol=1e-15)
+    np.testing.assert_array_equal(b.read(), target)
+    np.testing.assert_array_equal(b.qdot, np.zeros(N))
 
 
 def test_far_set_point_is_approached_at_the_velocity_limit_keeping_the_direction():
-    b = sim()
+    b = sim(timeout=0.01)
     target = np.array([0.5, 0.1, 0.0])
-    b.command(target, np.zeros(N))
-    b.step(0.01)
-    dq = b.read()
-    # joint 0 limits: 0.2 rad/s -> 2 mrad in 10 ms; joint 1 scaled by the same factor
-    np.testing.assert_allclose(dq, [0.002, 0.0004, 0.0], atol=1e-12)
+    b.command(target, None)
+    # at once: what joint 0 (0.2 rad/s) allows in the 10 ms timeout; joint 1 scaled alike
+    np.testing.assert_allclose(b.read(), [0.002, 0.0004, 0.0], atol=1e-12)
     assert b.limited
+    b.step(0.005)
+    np.testing.assert_allclose(b.read(), [0.003, 0.0006, 0.0], atol=1e-12)
     assert np.all(np.abs(b.qdot) <= VMAX + 1e-12)
 
 

@@ -147,9 +147,10 @@ def graph(logs):
              NodeProcess("arm_interface", logs, ns="/light_guide_arm"),
              NodeProcess("vfi_controller", logs),
              NodeProcess("eye_model", logs)]
-    yield {n.label: n for n in nodes}
-    codes = {n.label: n.stop() for n in nodes}
-    assert all(c == 0 for c in codes.values()), (codes, [n.output() for n in nodes])
+    running = {n.label: n for n in nodes}
+    yield running                     # tests may replace a node (restart): stop what runs at the end
+    codes = {label: n.stop() for label, n in running.items()}
+    assert all(c == 0 for c in codes.values()), (codes, [n.output() for n in running.values()])
 
 
 def test_controller_latches_description_mode_and_margin_names(probe, graph):
@@ -186,14 +187,10 @@ def test_needle_tip_moves_to_the_target_within_every_margin(probe, graph, cell):
     assert len(values) > 3
     names = json.loads(probe.msgs["/controller/margin_names"][-1].data)
     worst = {n: float(np.nanmin(values[:, k])) for k, n in enumerate(names) if not np.all(np.isnan(values[:, k]))}
-    # Every geometric safety margin holds. The D_OM band (|p1 - p2|^2 within D_safe of its initial
-    # value: +-7.8 um of RCM distance with the defaults) is left out here: two arm processes apply
-    # their parts of one coordinated step up to a scheduling delay apart, and on this loaded 2-core
-    # machine that asynchrony moves the measured RCM distance by a few um (reported, not hidden:
-    # the test prints it; safety_check / the launcher judge full runs).
-    crossed = {n: v for n, v in worst.items() if v < 0.0 and not n.startswith("D_OM")}
+    # every margin holds, the D_OM band too (+-7.8 um of RCM distance with the defaults): the
+    # controller's lockstep makes both arms finish each coordinated step before the next
+    crossed = {n: v for n, v in worst.items() if v < 0.0}
     assert not crossed, f"margins crossed (m): {crossed}"
-    print("worst D_OM margins (m):", {n: v for n, v in worst.items() if n.startswith("D_OM")})
 
 
 def test_eye_model_publishes_pose_angle_and_markers(probe, graph, cell):

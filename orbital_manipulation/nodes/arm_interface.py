@@ -11,9 +11,8 @@ Publishes (relative names, so in the node's namespace, e.g. /needle_arm/...):
                   published on every change (also logged)
 Subscribes:
     servo_jp      sensor_msgs/JointState   position and/or velocity (names optional; if given they
-                                           must name every joint, any order). Each accepted command
-                                           is applied at once (a backend step + measured_js), the
-                                           timer ticks in between.
+                                           must name every joint, any order). The sim backend moves
+                                           at the velocity, never past the position (arm_backend).
 
 The arm itself is a ``arm_backend.Backend`` (parameter ``backend``; ``sim`` = kinematic
 integration within the URDF/YAML position and velocity limits). A command with the wrong length,
@@ -94,20 +93,17 @@ class ArmInterface(OMNode):
         if reason is not None:
             return self.reject(f"servo_jp rejected: {reason}")
         self._rejected = None
-        # apply the set-point now (not at the next timer tick): both arms of the cell then move
-        # within the transport latency of each other, which keeps their coordinated motion
-        # (orbital manipulation moves both RCMs together) from drifting apart for up to a period
-        self.tick(from_command=True)
+        if pos:   # the sim made the step at once: report it now (the controller waits for it)
+            self.pub_js.publish(joint_state_msg(self.names, self.backend.read(), self.backend.qdot,
+                                                stamp=self.get_clock().now().to_msg()))
 
     def reject(self, reason: str) -> None:
         self._rejected = reason
         self.log_state("reject", reason, "warn")
 
     # ------------------------------------------------------------ the loop
-    def tick(self, from_command: bool = False) -> None:
+    def tick(self) -> None:
         now = time.monotonic()
-        if not from_command and now - self._last < 0.5 * self.period:
-            return                       # a command has just stepped and published
         dt = min(now - self._last, self.max_dt)
         self._last = now
         self.backend.step(dt)

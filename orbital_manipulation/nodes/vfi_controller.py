@@ -4,7 +4,11 @@
 
 Every ``1 / controller.rate_hz`` s (default 1 kHz, T = 1 ms) it takes the newest joint states of
 both arms and the desired needle tip, solves the QP (paper eq. 4) in the active mode and sends
-``servo_jp`` (position = q + T qdot, velocity = qdot) to both arms.
+``servo_jp`` (position = q + T qdot, velocity = qdot) to both arms. Lockstep: a tick is skipped
+(counted in ``lockstep_waits``) until both arms have published joint states stamped after the
+last command and at its set-point (or ``step_timeout`` passed), so each coordinated step is
+executed in full by both arms before the next is planned (see ``step_done``). The achieved rate
+(``rate_hz`` in the status, steps per second) is therefore below 1 / (T + round trip).
 
 Subscribes (relative names; root namespace -> /needle_arm/...):
     needle_arm/measured_js, light_guide_arm/measured_js   sensor_msgs/JointState
@@ -14,8 +18,8 @@ Publishes:
                              while holding: velocity 0 and no position = stop where you are)
     controller/status        std_msgs/String JSON, at ``publish_rate_hz`` and on every change:
         {"mode", "ok", "status" (solver status or why the arms hold), "held": reason or null,
-         "solve_time_us", "iterations", "rows", "rate_hz" (achieved over the last second),
-         "steps", "target": [x, y, z] world, "worst": [constraint, margin]}
+         "solve_time_us", "iterations", "rows", "rate_hz" (control steps over the last second),
+         "steps", "lockstep_waits", "target": [x, y, z] world, "worst": [constraint, margin]}
     controller/margins       std_msgs/Float64MultiArray, at ``publish_rate_hz``: one margin per
                              constraint (m or rad; >= 0 holds) in the fixed order of
                              controller/margin_names (the union of both modes' stacks); NaN =
@@ -44,6 +48,7 @@ from __future__ import annotations
 import json
 import math
 import time
+import traceback
 
 import numpy as np
 from geometry_msgs.msg import Pose, PoseArray, PoseStamped
@@ -54,7 +59,7 @@ from std_srvs.srv import SetBool, Trigger
 from ..cell import Cell
 from ..controller import MODES, Controller, StartupError
 from .common import (EXIT_STARTUP, LATCHED, STREAM_PUB, STREAM_SUB, OMNode, joint_positions,
-                     joint_state_msg, log_at, main_for, pose_from_msg)
+                     joint_state_msg, log_at, main_for, pose_from_msg, stamp_ns)
 
 
 def margin_names(controller: Controller) -> list[str]:
@@ -82,6 +87,12 @@ class VFIController(OMNode):
         self.names = [list(self.cell.joint_names[s]) for s in self.cell.slices]
         self.q = [None, None]             # newest joint positions per arm
         self.q_time = [None, None]        # monotonic receipt time
+        self.q_stamp = [0, 0]             # header stamps (ns) of the newest joint states
+        self.sent_ns = None               # stamp of the last command sent (lockstep, see tick)
+        self.sent_q = None                # its set-points per arm (None for a hold)
+        self.sent_time = 0.0
+        self.step_timeout = p["step_timeout"]
+        self.lockstep_waits = 0
         self.target = None                # newest desired needle tip (world)
         self.hold_target = None
         self.hold_request = False
@@ -120,6 +131,7 @@ class VFIController(OMNode):
             return
         self.q[i] = q
         self.q_time[i] = time.monotonic()
+        self.q_stamp[i] = stamp_ns(msg.header.stamp)
 
     def on_target(self, msg: PoseStamped) -> None:
         try:
@@ -169,19 +181,27 @@ class VFIController(OMNode):
     def hold(self, reason: str) -> None:
         """Both arms stop where they are: zero velocity and no position set-point (a position would
         send an arm back to its last measured joint state, which may be older than where it is)."""
-        stamp = self.get_clock().now().to_msg()
+        now = self.get_clock().now()
+        stamp = now.to_msg()
         for i, pub in enumerate(self.pub_servo):
             pub.publish(joint_state_msg(self.names[i], [], np.zeros(len(self.names[i])), stamp=stamp))
+        self.sent_ns, self.sent_q, self.sent_time = now.nanoseconds, None, time.monotonic()
         self.report(False, reason, reason)
+
+    def step_done(self, now: float) -> bool:
+        """Lockstep: has each arm finished the last step (joint states stamped after the command,
+        at its set-point), or has ``step_timeout`` passed? Planning only then makes both arms
+        execute every coordinated step in full, as in the simulation: an arm that made only part
+        of its half (it got the command later) would break the orbital-manipulation constraints,
+        which need both RCMs to move together."""
+        if min(self.q_stamp) < self.sent_ns:
+            return False
+        if self.sent_q is None or now - self.sent_time > self.step_timeout:
+            return True
+        return all(np.max(np.abs(q - qd)) < 1e-9 for q, qd in zip(self.q, self.sent_q))
 
     def tick(self) -> None:
         now = time.monotonic()
-        self._ticks.append(now)
-        if now - self._ticks[0] > 1.0:
-            cut = 0
-            while now - self._ticks[cut] > 1.0:
-                cut += 1
-            del self._ticks[:cut]
         missing = [a for a, t in zip(self.cell.names, self.q_time) if t is None]
         if missing:
             return self.report(False, f"waiting for joint states of {missing}", "waiting")
@@ -199,20 +219,38 @@ class VFIController(OMNode):
             self.hold_target = self.cell.tips(q)[0][0]
             self.get_logger().info("controller registered the RCMs at the measured joint states")
         stale = [a for a, t in zip(self.cell.names, self.q_time) if now - t > self.state_timeout]
+        if not stale and self.sent_ns is not None and not self.step_done(now):
+            self.lockstep_waits += 1
+            return
+        self._ticks.append(now)          # a step (command or hold) is sent: the achieved rate
+        if now - self._ticks[0] > 1.0:
+            cut = 0
+            while now - self._ticks[cut] > 1.0:
+                cut += 1
+            del self._ticks[:cut]
         if stale:
             return self.hold(f"stale joint states of {stale} (older than {1e3 * self.state_timeout:.0f} ms)")
         if self.hold_request:
             return self.hold("hold requested (controller/resume releases it)")
         target = self.target if self.target is not None else self.hold_target
-        result = self.controller.step(q, target)
+        try:
+            result = self.controller.step(q, target)
+        except Exception as exc:  # a bug in the core must not leave the arms moving: hold, say why
+            if self.throttle("step-exception", type(exc).__name__):
+                self.get_logger().error("controller step raised:\n" + traceback.format_exc())
+            return self.hold(f"controller error: {type(exc).__name__}: {exc}")
         self.steps += 1
         self.last_result, self.last_target = result, target
         if not result.ok:
             return self.hold(f"solver: {result.status}")
         qdot = result.qdot
-        stamp = self.get_clock().now().to_msg()
+        now = self.get_clock().now()
+        stamp = now.to_msg()
+        q_des = q + self.period * qdot
         for i, (pub, sl) in enumerate(zip(self.pub_servo, self.cell.slices)):
-            pub.publish(joint_state_msg(self.names[i], q[sl] + self.period * qdot[sl], qdot[sl], stamp=stamp))
+            pub.publish(joint_state_msg(self.names[i], q_des[sl], qdot[sl], stamp=stamp))
+        self.sent_ns, self.sent_time = now.nanoseconds, time.monotonic()
+        self.sent_q = [q_des[sl] for sl in self.cell.slices]
         self.report(True, "solved" if self.target is not None else "solved (holding the start tip: no servo_cp yet)",
                     None if self.target is not None else "no target")
 
@@ -234,7 +272,8 @@ class VFIController(OMNode):
         rate = (len(self._ticks) - 1) / (self._ticks[-1] - self._ticks[0]) if len(self._ticks) > 1 and \
             self._ticks[-1] > self._ticks[0] else 0.0
         st = {"mode": self.controller.mode if self.controller else self.cparams["mode"], "ok": ok,
-              "status": status, "held": None if ok else status, "rate_hz": round(rate, 1), "steps": self.steps}
+              "status": status, "held": None if ok else status, "rate_hz": round(rate, 1), "steps": self.steps,
+              "lockstep_waits": self.lockstep_waits}
         if res is not None:
             worst = min(res.margins.items(), key=lambda kv: kv[1]) if res.margins else (None, None)
             st.update(solve_time_us=round(1e6 * res.solve_time, 1), iterations=res.iterations, rows=res.rows,
