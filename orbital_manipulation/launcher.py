@@ -531,9 +531,13 @@ def summarize_bag(path, safety: bool = True) -> Summary:
         tc = np.array([r[1] for r in servo_cp])          # servo_cp header stamps (= device stamps)
         tl = np.array([r[0] for r in servo_cp])
         order = np.argsort(tl)
-        tl, targets = tl[order], np.array([servo_cp[i][2] for i in order])
-        tt = np.array([r[0] for r in tip])
-        k = np.searchsorted(tl, tt, side="right") - 1
+        tl = tl[order]
+        # tracking: each measured tip (header stamp) against the latest target stamped before it
+        # (header stamps: the recorder's receive times lag under load)
+        by_stamp = np.argsort(tc, kind="stable")
+        ts, targets = tc[by_stamp], np.array([servo_cp[i][2] for i in by_stamp])
+        tt = np.array([r[1] for r in tip])
+        k = np.searchsorted(ts, tt, side="right") - 1
         ok = k >= 0
         err = np.linalg.norm(np.array([r[2] for r in tip])[ok] - targets[k[ok]], axis=1) * 1e3
         if err.size:

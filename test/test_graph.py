@@ -177,14 +177,20 @@ def fixed(tmp_path_factory, ros):
 
 
 def read(bag, topics):
-    """{topic: [(log time ns, msg)]} for ``topics``."""
+    """{topic: [(time ns, msg)]} for ``topics``, sorted by time: the header stamp where the
+    message has one (when it was measured or sent; the recorder's receive time lags under
+    load), else the bag's receive time."""
     from rosbags.highlevel import AnyReader
 
     out = {t: [] for t in topics}
     with AnyReader([Path(bag)]) as reader:
         conns = [c for c in reader.connections if c.topic in topics]
         for conn, t, raw in reader.messages(connections=conns):
-            out[conn.topic].append((t, reader.deserialize(raw, conn.msgtype)))
+            msg = reader.deserialize(raw, conn.msgtype)
+            header = getattr(msg, "header", None)
+            out[conn.topic].append((stamp(msg) if header is not None else t, msg))
+    for rows in out.values():
+        rows.sort(key=lambda r: r[0])
     return out
 
 
@@ -248,7 +254,7 @@ def test_needle_follows_the_scripted_device(run_name, request):
     for k in (0, 1):
         assert tip_extent[k] >= 0.8 * 0.1 * dev_extent[k], (tip_extent, dev_extent)
         assert tip_extent[k] <= 1.1 * 0.1 * dev_extent[k] + 1e-4, (tip_extent, dev_extent)
-    # the needle tracks the bridge's target (latest target before each tip sample)
+    # the needle tracks the bridge's target (latest target sent before each tip sample)
     k = np.searchsorted(t_target, t_tip, side="right") - 1
     ok = k >= 0
     err = np.linalg.norm(tip[ok] - target[k[ok]], axis=1)
