@@ -140,17 +140,20 @@ def time_control(cell, params, stack: str, steps: int, warmup: int = 500) -> dic
     target = target_circle(cell)
     T = ctl.period
     q = cell.q0.copy()
-    total, kin_floor, solve = [], [], []
+    total, cpu, kin_floor, solve = [], [], [], []
     parts = {"kinematics": [], "constraints": [], "setup": [], "solve": []}
     failures, rows, statuses = 0, 0, {}
-    clock = time.perf_counter
+    clock, cpu_clock = time.perf_counter, time.thread_time
     for k in range(warmup + steps):
         tgt = target(k * T)
+        c0 = cpu_clock()
         t0 = clock()
         res = ctl.step(q, tgt)
         t1 = clock()
+        c1 = cpu_clock()
         if k >= warmup:
             total.append(t1 - t0)
+            cpu.append(c1 - c0)
             for key in parts:
                 parts[key].append(res.timing.get(key, 0.0))
             solve.append(res.solve_time)
@@ -161,6 +164,7 @@ def time_control(cell, params, stack: str, steps: int, warmup: int = 500) -> dic
         rows = res.rows
         q = q + T * res.qdot
     out = summary_us(total)
+    out["cpu"] = summary_us(cpu)      # CPU time of the step's thread: what preemption by other load leaves out
     out.update(rows=int(rows), variables=int(cell.n), steps=steps, failures=failures, failure_status=statuses)
     med = {k: float(np.median(v) * 1e6) for k, v in parts.items()}
     breakdown = {"kinematics": med["kinematics"], "constraints": med["constraints"], "qp_setup": med["setup"],
@@ -211,12 +215,164 @@ def scaling_dof(shared: dict, steps: int) -> dict:
 
 
 def seven_dof_cell(shared: dict):
-    raise NotImplementedError("7-DOF cell not built yet")
+    """The default cell with the needle arm replaced by an xArm7 (7 DOF, example-robot-data)
+    holding a 150 mm instrument on its flange; its initial joints put the tip where the VS050's
+    is, with the shaft through the same insertion point (``ArmModel.place_instrument``)."""
+    import importlib.metadata
+
+    from .cell import Cell
+    from .controller import Controller
+    from .kinematics import ArmModel, rpy_placement
+
+    dist = importlib.metadata.distribution("example-robot-data")
+    urdf = Path(dist.locate_file("cmeel.prefix/share/example-robot-data/robots/xarm_description/urdf/xarm7.urdf"))
+    if not urdf.is_file():
+        raise FileNotFoundError(urdf)
+    base_xyz, base_rpy_deg, offset = [0.0, 0.35, 0.1], [0.0, 0.0, -90.0], 0.15
+    points = {"microscope_points": ["link5", "link7"], "robot_points": ["link3", "link5", "link7"]}
+    cell0 = Cell.from_config(shared["cell"])
+    tip = cell0.state(cell0.q0).arms[0].t + cell0.center
+    through = cell0.insertion_points[0] + cell0.center
+    arm = ArmModel(urdf, "link_eef", rpy_placement(base_xyz, np.radians(base_rpy_deg)), tip_offset=offset,
+                   name="xarm7")
+    rng = np.random.default_rng(0)
+    best = (math.inf, None)
+    for _ in range(20):
+        seed = np.clip(rng.normal(scale=0.8, size=arm.n), arm.lower + 0.1, arm.upper - 0.1)
+        q, res = arm.place_instrument(tip, through, seed, margin=0.1)
+        if res < best[0]:
+            best = (res, q)
+        if res < 1e-9:
+            break
+    if best[0] > 1e-6:
+        raise RuntimeError(f"no 7-DOF pose places the instrument (residual {best[0]:.2e})")
+    cfg = copy.deepcopy(shared)
+    a = cfg["cell"]["needle_arm"]
+    a.update(urdf=str(urdf), tip_frame="link_eef", tip_offset=offset, base_xyz=base_xyz, base_rpy_deg=base_rpy_deg,
+             initial_joints_deg=np.degrees(best[1]).tolist(), joint_lower_deg=[], joint_upper_deg=[],
+             velocity_limit=[0.2] * arm.n, **points)
+    cell = Cell.from_config(cfg["cell"])
+    Controller(cell, cfg["controller"], mode="orbital")       # start-up check: every VFI holds
+    return cell, cfg["controller"], f"xArm7 (7 DOF) needle arm + VS050 light-guide arm, {cell.n} joints"
 
 
 # ---------------------------------------------------------------- graph
-def graph_bench(rate_hz: float, seconds: float) -> dict:
-    raise NotImplementedError("graph benchmark not written yet")
+def _proc_sample(pid: int):
+    """(cpu seconds user+system, RSS bytes, command line) of a process from /proc, or None."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+        fields = stat[stat.rindex(")") + 2:].split()
+        tick = os.sysconf("SC_CLK_TCK")
+        cpu = (int(fields[11]) + int(fields[12])) / tick
+        rss = int(fields[21]) * os.sysconf("SC_PAGE_SIZE")
+        cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        return cpu, rss, cmd
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def _descendants(pid: int) -> list[int]:
+    out, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        try:
+            kids = Path(f"/proc/{p}/task/{p}/children").read_text().split()
+        except OSError:
+            kids = []
+        for k in map(int, kids):
+            out.append(k)
+            todo.append(k)
+    return out
+
+
+def _node_label(cmd: str) -> str | None:
+    for name in ("arm_interface", "vfi_controller", "eye_model", "haptic_bridge", "touch_device", "recorder"):
+        if name in cmd:
+            if name == "arm_interface":
+                return "light_guide_arm/arm_interface" if "light_guide_arm" in cmd else "needle_arm/arm_interface"
+            return name
+    return None
+
+
+def _servo_log_times(bag: Path) -> np.ndarray:
+    from rosbags.highlevel import AnyReader
+
+    with AnyReader([bag]) as reader:
+        conns = [c for c in reader.connections if c.topic == "/needle_arm/servo_jp"]
+        return np.array([t for _, t, _ in reader.messages(connections=conns)], dtype=np.int64)
+
+
+def graph_bench(rate_hz: float, seconds: float, workdir: Path | None = None) -> dict:
+    """The full node graph (``orbital_manipulation launch``) at ``rate_hz`` for ``seconds``.
+
+    From the bag: achieved rate, fraction of control cycles on time (interval between
+    consecutive arm commands <= 1.5 T), device-message-to-arm-command latency (the launcher's
+    bag summary); from /proc: CPU use (% of one core) and RSS at start and end of every node.
+    """
+    import tempfile
+
+    workdir = Path(workdir or tempfile.mkdtemp(prefix="om_bench_graph_"))
+    bag = workdir / f"bag_{int(rate_hz)}hz"
+    env = dict(os.environ)
+    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    env.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
+    cmd = [sys.executable, "-m", "orbital_manipulation.cli", "launch", "--rate-hz", str(rate_hz),
+           "--duration", str(seconds), "--bag", str(bag), "--quiet"]
+    log = (workdir / f"launch_{int(rate_hz)}hz.log").open("w")
+    proc = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT)
+    first, last, t_first, t_last = {}, {}, None, None
+    t_start = time.monotonic()
+    try:
+        while proc.poll() is None:
+            time.sleep(0.25)   # a sampling interval of the /proc monitor, not synchronisation
+            samples = {}
+            for pid in _descendants(proc.pid):
+                smp = _proc_sample(pid)
+                label = _node_label(smp[2]) if smp else None
+                if label and label not in samples:
+                    samples[label] = smp[:2]
+            if len(samples) >= 6 and not (bag / "metadata.yaml").exists():
+                now = time.monotonic()
+                if t_first is None and "graph connected" in Path(log.name).read_text():
+                    first, t_first = samples, now                # every node up, first commands out
+                elif t_first is not None:
+                    last, t_last = samples, now
+            if time.monotonic() - t_start > seconds + 120:
+                proc.terminate()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait()
+        log.close()
+    out = {"rate_hz": rate_hz, "seconds": seconds, "exit_code": proc.returncode, "log": str(log.name)}
+    summary_path = bag / "summary.json"
+    if not summary_path.is_file():
+        out["error"] = f"no bag summary (launcher exit code {proc.returncode}; see {log.name})"
+        return out
+    summary = json.loads(summary_path.read_text())
+    times = _servo_log_times(bag)
+    T = 1.0 / rate_hz
+    if times.size > 2:
+        dt = np.diff(times) * 1e-9
+        out["achieved_rate_hz"] = float((times.size - 1) / ((times[-1] - times[0]) * 1e-9))
+        out["on_time_fraction"] = float(np.mean(dt <= 1.5 * T))
+        out["period_ms"] = {"median": float(np.median(dt) * 1e3), "p99": float(np.percentile(dt, 99) * 1e3),
+                            "max": float(dt.max() * 1e3)}
+        out["cycles"] = int(dt.size)
+    lat = summary.get("latency_ms") or {}
+    out["latency_ms_median"] = lat.get("command_median", float("nan"))
+    out["latency_ms_p99"] = lat.get("command_p99", float("nan"))
+    out["latency_bridge_ms"] = {"median": lat.get("bridge_median"), "p99": lat.get("bridge_p99")}
+    out["safety_violations"] = len(summary.get("violations", []))
+    nodes = {}
+    if t_first is not None and t_last is not None and t_last > t_first:
+        for label, (cpu1, rss1) in last.items():
+            if label in first:
+                cpu0, rss0 = first[label]
+                nodes[label] = {"cpu_percent": 100.0 * (cpu1 - cpu0) / (t_last - t_first),
+                                "rss_start_mb": rss0 / 1e6, "rss_end_mb": rss1 / 1e6}
+    out["nodes"] = nodes
+    return out
 
 
 # ---------------------------------------------------------------- main
@@ -224,10 +380,24 @@ def print_control(name, r):
     s, b, f = r["step"], r["breakdown"], r["floor"]
     print(f"  {name:16s} {s['variables']:2d} vars {s['rows']:2d} rows | median {s['median']:7.1f}  p90 {s['p90']:7.1f}  "
           f"p99 {s['p99']:7.1f}  max {s['max']:8.1f} us | failures {s['failures']}")
+    print(f"  {'':16s} CPU time of the step: median {s['cpu']['median']:.1f}, p99 {s['cpu']['p99']:.1f} us")
     print(f"  {'':16s} breakdown: kinematics {b['kinematics']:.1f}, constraints {b['constraints']:.1f}, "
           f"QP set-up {b['qp_setup']:.1f}, QP solve {b['qp_solve']:.1f}, other {b['other']:.1f} us")
     print(f"  {'':16s} floor {f['total']:.1f} us (kinematics alone {f['kinematics']:.1f} + QP solve alone "
           f"{f['qp_solve']:.1f}); overhead above the floor {r['overhead_ratio']:.2f}x the floor")
+
+
+def print_graph(rate, g):
+    if "error" in g:
+        print(f"  {rate:5d} Hz: not run ({g['error']})")
+        return
+    print(f"  {rate:5d} Hz: achieved {g.get('achieved_rate_hz', float('nan')):.1f} Hz, on time "
+          f"{100 * g.get('on_time_fraction', float('nan')):.2f} % of {g.get('cycles', 0)} cycles (period p99 "
+          f"{g.get('period_ms', {}).get('p99', float('nan')):.2f} ms), device -> arm command latency median "
+          f"{g['latency_ms_median']:.2f} ms, p99 {g['latency_ms_p99']:.2f} ms, safety violations "
+          f"{g['safety_violations']}")
+    for label, n in g.get("nodes", {}).items():
+        print(f"         {label:32s} CPU {n['cpu_percent']:5.1f} %  RSS {n['rss_start_mb']:.1f} -> {n['rss_end_mb']:.1f} MB")
 
 
 def run(args) -> dict:
@@ -269,15 +439,42 @@ def run(args) -> dict:
                   f"{d['median']:.1f} us, p99 {d['p99']:.1f} us (floor {d['floor']:.1f})")
     result["graph"] = {}
     if args.graph:
-        seconds = args.graph_seconds or (5.0 if args.quick else 20.0)
+        seconds = args.graph_seconds or (5.0 if args.quick else 30.0)
+        print(f"node graph (orbital_manipulation launch, {seconds:g} s per rate):")
         for rate in (250, 1000):
             try:
-                result["graph"][str(rate)] = graph_bench(rate, seconds)
+                g = graph_bench(rate, seconds)
             except Exception as exc:  # noqa: BLE001 - report, keep the control-step figures
-                result["graph"][str(rate)] = {"error": f"{type(exc).__name__}: {exc}"}
-                print(f"graph at {rate} Hz: not run ({exc})")
+                g = {"error": f"{type(exc).__name__}: {exc}"}
+            result["graph"][str(rate)] = g
+            print_graph(rate, g)
+    blas_env = {k: os.environ[k] for k in OPENBLAS_VARS if k in os.environ}
+    if blas_env and not args.no_scaling:
+        result["control_step_us_openblas_unset"] = openblas_unset_run(steps)
+        print(f"with {', '.join(blas_env)} unset (BLAS kernel "
+              f"{result['control_step_us_openblas_unset'].get('blas', '?')}):")
+        for stack, st in result["control_step_us_openblas_unset"].get("control_step_us", {}).items():
+            print(f"  {stack:16s} median {st['median']:7.1f}  p90 {st['p90']:7.1f}  p99 {st['p99']:7.1f} us")
     result["machine"]["load_average_end"] = list(os.getloadavg())
     return result
+
+
+def openblas_unset_run(steps: int) -> dict:
+    """The control-step figures again in a child process with OPENBLAS_CORETYPE and
+    OPENBLAS_L2_SIZE both unset (for that command only), and which BLAS kernel it then runs."""
+    import tempfile
+
+    env = {k: v for k, v in os.environ.items() if k not in OPENBLAS_VARS}
+    out = Path(tempfile.mkdtemp(prefix="om_bench_")) / "openblas_unset.json"
+    cmd = [sys.executable, "-m", "orbital_manipulation.cli", "bench", "--no-graph", "--no-scaling",
+           "--steps", str(steps), "--json", str(out)]
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    if proc.returncode != 0 or not out.is_file():
+        return {"error": proc.stderr[-500:]}
+    data = json.loads(out.read_text())
+    blas = data["machine"].get("blas")
+    return {"control_step_us": data["control_step_us"],
+            "blas": blas[0].get("architecture") if isinstance(blas, list) and blas else blas}
 
 
 def main(args) -> int:

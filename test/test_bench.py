@@ -22,6 +22,7 @@ def test_bench_quick_json_has_the_documented_keys(tmp_path):
         for key in ("median", "p90", "p99", "max"):
             assert math.isfinite(s[key]) and s[key] > 0, (stack, key, s[key])
         assert s["median"] <= s["p90"] <= s["p99"] <= s["max"]
+        assert 0 < s["cpu"]["median"] <= s["cpu"]["max"]
         assert s["variables"] == 12
         assert s["steps"] == 300
         assert s["failures"] == 0, s["failure_status"]
@@ -39,3 +40,25 @@ def test_bench_quick_json_has_the_documented_keys(tmp_path):
     assert rows["fixed_full"] > 4
     assert data["graph"] == {}
     assert data["machine"]["cores"] >= 1
+
+
+def test_the_timed_fast_rows_equal_the_reference_rows(cell, params, rng):
+    """What the benchmark times is the same QP: the one-product rows of ``Controller.step`` equal
+    the per-constraint reference ``constraint_rows`` (every VFI's own ``row``), margins included."""
+    import numpy as np
+
+    from orbital_manipulation.controller import Controller
+
+    for mode in ("fixed", "orbital"):
+        ctl = Controller(cell, params, mode=mode)
+        for _ in range(5):
+            state = cell.state(cell.q0 + rng.normal(scale=0.003, size=cell.n))
+            W_ref, w_ref, m_ref = ctl.constraint_rows(state)
+            qp = ctl._bind(mode, state)
+            W, w, m = ctl._rows(qp, state)
+            order = [k for _, k in qp.margin_order]
+            assert np.allclose(W[order], W_ref, rtol=0, atol=1e-12)
+            assert np.allclose(w[order], w_ref, rtol=1e-10, atol=1e-15)
+            assert list(m) == list(m_ref)
+            assert np.allclose(list(m.values()), list(m_ref.values()), rtol=0, atol=1e-14)
+            assert np.allclose(ctl.stack_margins(state), list(m_ref.values()), rtol=0, atol=1e-14)
