@@ -190,6 +190,14 @@ class Child:
     def poll(self):
         return self.proc.poll()
 
+    def cpu_seconds(self) -> float | None:
+        """User + system CPU time of the node so far (Linux /proc), None if unknown."""
+        try:
+            fields = Path(f"/proc/{self.proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
+            return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+        except (OSError, ValueError, IndexError):
+            return None
+
     def signal(self, sig):
         if self.proc.poll() is None:
             try:
@@ -405,6 +413,8 @@ class Summary:
     tracking_mm: dict = field(default_factory=dict)
     latency_ms: dict = field(default_factory=dict)
     live_latency_ms: dict = field(default_factory=dict)
+    cpu: dict = field(default_factory=dict)        # node -> share of one core over the run
+    load: float = math.nan                         # 1-minute load average at the end
     bag_bytes: int = 0
     topics: dict = field(default_factory=dict)
     errors: list = field(default_factory=list)
@@ -440,6 +450,11 @@ class Summary:
             lines.append(f"  latency (live) device sample -> its servo_cp at a subscriber median {lat['median']:.2f} ms, "
                          f"p99 {lat['p99']:.2f} ms ({lat['samples']} samples; + up to one control period until "
                          "the controller's next command)")
+        if self.cpu:
+            cores = os.cpu_count() or 1
+            lines.append(f"  CPU            nodes used {100 * sum(self.cpu.values()):.0f}% of one core ("
+                         + ", ".join(f"{k.replace('/arm_interface', ' arm')} {100 * v:.0f}%" for k, v in self.cpu.items())
+                         + f"); load average {self.load:.1f} on {cores} cores")
         lines.append(f"  safety         {self.safety_samples} joint samples replayed (safety_check): "
                      + ("no margin crossed" if not self.violations else f"{len(self.violations)} CROSSED"))
         for v in self.violations:
@@ -621,6 +636,7 @@ def main(args) -> int:
     interrupted = False
     tty = sys.stdout.isatty() and not args.quiet
     started = None
+    t_start = time.monotonic()
     try:
         for spec in specs:
             children.append(Child(spec, node_command(spec, str(params_path)), env,
@@ -684,6 +700,12 @@ def main(args) -> int:
     finally:
         wall = time.monotonic() - started if started else 0.0
         monitor.measuring = False
+        cpu = {c.spec.label: c.cpu_seconds() for c in children}
+        cpu_wall = time.monotonic() - t_start
+        try:
+            load = os.getloadavg()[0]
+        except OSError:
+            load = math.nan
         for c, rc in died:
             print(f"error: node {c.spec.label} exited with code {rc}; last output:", file=sys.stderr)
             for line in c.tail[-8:]:
@@ -711,6 +733,8 @@ def main(args) -> int:
         return code or EXIT_NODE
     summary = summarize_bag(bag)
     summary.run_time = wall
+    summary.cpu = {k: v / cpu_wall for k, v in cpu.items() if v is not None and cpu_wall > 0}
+    summary.load = load
     if monitor.latency_ns:
         lat = np.asarray(monitor.latency_ns) * 1e-6
         summary.live_latency_ms = {"median": float(np.median(lat)), "p99": float(np.percentile(lat, 99)),
