@@ -32,9 +32,14 @@ Public API (ROS-free; the bag reader imports ``rosbags`` only):
     the same for a ``simulation.Trajectory``.
 ``check_bag(path, tolerance=TOLERANCE) -> SafetyReport``
     a rosbag2 folder recorded by the node graph: joint samples from
-    ``/needle_arm/measured_js`` and ``/light_guide_arm/measured_js`` (paired by time), the
-    mode from the controller's mode topic (``MODE_TOPICS``), the parameters from the
-    ``params.yaml`` the recorder stores in the bag folder.
+    ``/needle_arm/measured_js`` and ``/light_guide_arm/measured_js`` (paired by header stamp:
+    each needle sample with the nearest light-guide sample), the joint velocities the arms
+    report in those messages, the mode from the controller's latched ``/controller/mode``
+    (before its first message: the ``controller.mode`` parameter; a switch re-registers at
+    the first sample after it, which may be up to a sample later than the controller's own
+    registration), the parameters from the ``params.yaml`` the recorder stores in the bag.
+    The registration at start is the first joint sample: record from before the controller
+    starts moving the arms (the launcher starts the recorder first).
 
 ``SafetyReport``: ``worst`` {constraint: worst margin}, ``worst_index`` {constraint: sample
 index}, ``violations`` (list of ``Violation``: margin < -tolerance, one per constraint with
@@ -204,16 +209,21 @@ def _modes_array(modes, N):
 
 # ------------------------------------------------------------------ the check
 def check_trajectory(cell, params: dict, q, modes, times=None, tolerance: float = TOLERANCE,
-                     registrations=None) -> SafetyReport:
+                     registrations=None, velocities=None, start_q=None) -> SafetyReport:
     """Recompute every safety constraint along ``q`` (N x n) and report worst margins and violations.
 
     ``params``: the validated ``controller`` parameters. ``modes``: a mode or one per sample.
-    ``times``: sample times (s), optional; with them the joint velocities are checked too.
+    ``times``: sample times (s), optional; with them the joint velocities are checked too
+    (finite differences of consecutive samples), or ``velocities`` (N x n, rad/s) are checked
+    when given (a bag: the velocity each arm reports it executed, since finite differences of
+    header stamps carry the publishing jitter, not the motion).
     ``registrations``: sample indices at which the insertion points / D_OM,init are registered;
     default: sample 0 and every sample whose mode differs from the previous one (the controller
     registers at the configuration where the switch happens). A mode segment's own constraints
     (C_R/C_tr or the D_OM band/C'_tr/C_rot) are checked on its samples and on the first sample
-    after it (the result of its last step).
+    after it (the result of its last step). ``start_q``: the configuration the controller
+    registered at when it started, if that is not the first sample (a recording started
+    mid-run): the first registration and the rotation planes are then taken there.
     """
     q = np.asarray(q, float)
     if q.ndim != 2 or q.shape[1] != cell.n:
@@ -240,10 +250,17 @@ def check_trajectory(cell, params: dict, q, modes, times=None, tolerance: float 
         times = np.asarray(times, float)
         if times.shape != (N,):
             raise ValueError(f"times must have {N} values, got {times.shape}")
+    vel = None
+    if velocities is not None:
+        vel = np.asarray(velocities, float)
+        if vel.shape != q.shape:
+            raise ValueError(f"velocities must be {q.shape}, got {vel.shape}")
+    elif times is not None:
         dt = np.diff(times)
         ok_dt = dt > 0
         vel = np.full((N, cell.n), np.nan)
         vel[:-1][ok_dt] = np.diff(q, axis=0)[ok_dt] / dt[ok_dt, None]
+    if vel is not None:
         for j, jn in enumerate(cell.joint_names):
             put(f"velocity.{jn}", cell.velocity_limit[j] - np.abs(vel[:, j]))
 
@@ -284,12 +301,16 @@ def check_trajectory(cell, params: dict, q, modes, times=None, tolerance: float 
     if registrations is None:
         registrations = [0] + [k for k in range(1, N) if modes[k] != modes[k - 1]]
     registrations = sorted(set(int(k) for k in registrations) | {0})
-    planes = _rotation_planes(rcm[0][1][0], rcm[1][1][0], r, con["rotation"]["height_fraction"])
+    start_rcm = [rcm[i][1][0] for i in range(2)]
+    if start_q is not None:
+        (s1, sh1, _), (s2, sh2, _) = _forward_kinematics(cell, np.asarray(start_q, float).reshape(1, -1))
+        start_rcm = [(tt - _rcm_distance(tt, ll, r)[:, None] * ll)[0] for tt, ll in ((s1, sh1), (s2, sh2))]
+    planes = _rotation_planes(start_rcm[0], start_rcm[1], r, con["rotation"]["height_fraction"])
     bounds = registrations + [N]
     for a, b in zip(bounds[:-1], bounds[1:]):
         seg = np.arange(a, min(b + 1, N))          # the segment plus the result of its last step
         mode = modes[a]
-        P = [rcm[i][1][a] for i in range(2)]       # registered RCMs (insertion points)
+        P = [rcm[i][1][a] for i in range(2)] if a > 0 else start_rcm   # registered RCMs (insertion points)
         if mode == "fixed":
             for i in range(2):
                 put(f"C_R.{names[i]}", con["rcm"]["safe_distance"] - _line_distance(
@@ -361,8 +382,8 @@ def common_margins(report: SafetyReport, controller_margins: dict) -> dict:
 # ------------------------------------------------------------------ bags
 def _pair_joint_samples(series, cell):
     """Pair the two arms' measured_js by time: for each needle sample, the light-guide sample
-    nearest in time (header stamps). Returns (times, q)."""
-    (ta, qa), (tb, qb) = series
+    nearest in time (header stamps). Returns (times, q, velocities, |time skew|)."""
+    (ta, qa, va), (tb, qb, vb) = series
     idx = np.searchsorted(tb, ta)
     idx = np.clip(idx, 1, len(tb) - 1) if len(tb) > 1 else np.zeros_like(idx)
     if len(tb) > 1:
@@ -370,11 +391,11 @@ def _pair_joint_samples(series, cell):
         choose_left = np.abs(ta - tb[left]) <= np.abs(tb[idx] - ta)
         idx = np.where(choose_left, left, idx)
     q = np.hstack([qa, qb[idx]])
-    return ta, q, np.abs(ta - tb[idx])
+    return ta, q, np.hstack([va, vb[idx]]), np.abs(ta - tb[idx])
 
 
 def read_bag(path, cell=None):
-    """Joint samples, modes and parameters of a graph bag: returns (cell, params, times, q, modes).
+    """Joint samples, modes and parameters of a graph bag: (cell, params, times, q, modes, velocities).
 
     Joint states are ordered by the cell's joint names (a message missing a joint is skipped);
     the mode is the last message on the first of ``MODE_TOPICS`` present at or before each
@@ -394,7 +415,7 @@ def read_bag(path, cell=None):
         cell = Cell.from_config(shared["cell"])
     params = shared["controller"]
     joints = [list(cell.joint_names[s]) for s in cell.slices]
-    series = [([], []), ([], [])]
+    series = [([], [], []), ([], [], [])]
     mode_msgs = []
     with AnyReader([path]) as reader:
         topics = {c.topic for c in reader.connections}
@@ -411,14 +432,22 @@ def read_bag(path, cell=None):
                 continue
             series[i][0].append(int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec))
             series[i][1].append([pos[n] for n in joints[i]])
+            vel = dict(zip(msg.name, msg.velocity)) if len(msg.velocity) == len(msg.name) else {}
+            series[i][2].append([vel.get(n, math.nan) for n in joints[i]])
     if not series[0][0] or not series[1][0]:
         raise ValueError(f"{path}: no joint states on {JOINT_TOPICS}")
     arrays = []
-    for ts, qs in series:
-        ts, qs = np.asarray(ts, dtype=np.int64), np.asarray(qs, float)
+    for ts, qs, vs in series:
+        ts, qs, vs = np.asarray(ts, dtype=np.int64), np.asarray(qs, float), np.asarray(vs, float)
         order = np.argsort(ts, kind="stable")
-        arrays.append((ts[order], qs[order]))
-    stamps, q, _ = _pair_joint_samples(arrays, cell)     # int nanoseconds
+        ts, qs, vs = ts[order], qs[order], vs[order]
+        # without a reported velocity: finite differences of the arm's own samples
+        dt = np.diff(ts) * 1e-9
+        fd = np.full_like(qs, np.nan)
+        good = dt > 0
+        fd[:-1][good] = np.diff(qs, axis=0)[good] / dt[good, None]
+        arrays.append((ts, qs, np.where(np.isnan(vs), fd, vs)))
+    stamps, q, velocities, _ = _pair_joint_samples(arrays, cell)     # int nanoseconds
     modes = [params["mode"]] * len(stamps)
     if mode_msgs:
         mt = np.array([m[0] for m in mode_msgs], dtype=np.int64)
@@ -428,10 +457,14 @@ def read_bag(path, cell=None):
         modes = [params["mode"] if j < 0 else mv[j] for j in k]
         modes = [m if m in MODES else params["mode"] for m in modes]
     times = (stamps - stamps[0]) * 1e-9                    # s since the first sample
-    return cell, params, times, q, modes
+    return cell, params, times, q, modes, velocities
 
 
-def check_bag(path, tolerance: float = TOLERANCE, cell=None) -> SafetyReport:
-    """Run ``check_trajectory`` over a rosbag2 folder recorded by the node graph."""
-    cell, params, times, q, modes = read_bag(path, cell)
-    return check_trajectory(cell, params, q, modes, times=times, tolerance=tolerance)
+def check_bag(path, tolerance: float = TOLERANCE, cell=None, start_q=None) -> SafetyReport:
+    """Run ``check_trajectory`` over a rosbag2 folder recorded by the node graph.
+
+    ``start_q``: where the controller registered, for a bag started after the controller
+    (default: the bag's first joint sample)."""
+    cell, params, times, q, modes, velocities = read_bag(path, cell)
+    return check_trajectory(cell, params, q, modes, times=times, tolerance=tolerance, velocities=velocities,
+                            start_q=start_q)

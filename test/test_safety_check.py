@@ -200,3 +200,15 @@ def test_check_bag_reads_joint_states_modes_and_parameters(cell, params, tmp_pat
 def test_check_bag_refuses_a_folder_without_parameters(tmp_path):
     with pytest.raises(FileNotFoundError, match="params.yaml"):
         sc.check_bag(tmp_path)
+
+
+def test_a_recording_started_mid_run_is_checked_against_the_start_registration(cell, params):
+    ctl = Controller(cell, params, mode="fixed")
+    traj = simulate(ctl, circle(_needle_tip(cell), 0.002, 0.4), 0.4)
+    full = sc.check_simulation(ctl, params, traj)
+    tail = sc.check_trajectory(cell, params, traj.q[200:], "fixed", start_q=traj.q[0])
+    for name in ("C_R.needle_arm", "C_R.light_guide_arm", "C_tr.needle_arm"):
+        np.testing.assert_allclose(tail.margins[name], full.margins[name][200:], atol=1e-15, rtol=0)
+    # registering at the first recorded sample instead would move the insertion points
+    wrong = sc.check_trajectory(cell, params, traj.q[200:], "fixed")
+    assert np.max(np.abs(wrong.margins["C_R.needle_arm"] - full.margins["C_R.needle_arm"][200:])) > 1e-6
