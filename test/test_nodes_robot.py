@@ -239,6 +239,25 @@ def test_stale_joint_states_hold_and_recover(probe, graph, logs):
     probe.spin_until(lambda: status(st).get("ok"), 40, "the controller tracking again")
 
 
+def test_controller_exits_naming_the_constraint_violated_at_start(graph, logs, cell):
+    """A second controller whose C_t (tip distance) is below the arms' current tip distance."""
+    import yaml
+
+    from node_helpers import DEFAULT
+
+    tips = cell.tips(cell.q0)
+    distance = float(np.linalg.norm(tips[0][0] - tips[1][0]))
+    data = yaml.safe_load(DEFAULT.read_text())
+    data["/**"]["ros__parameters"]["controller"]["constraints"]["tip"]["safe_distance"] = 0.5 * distance
+    bad = logs / "tight_tip.yaml"
+    bad.write_text(yaml.safe_dump(data, sort_keys=False))
+    proc = NodeProcess("vfi_controller", logs, bad, label="startup_error", base=None,
+                       remap=["robot_description:=/startup_check/robot_description"])
+    assert proc.wait(90) == 3, proc.output()
+    out = proc.output()
+    assert "start-up check failed" in out and "constraint C_t" in out and "Traceback" not in out, out
+
+
 # ------------------------------------------------------------------ bad parameter files
 BAD = [  # node, namespace, section, dotted key, bad value, the key the error must name
     ("arm_interface", "/needle_arm", "/needle_arm/arm_interface", "rate_hz", -5.0, "rate_hz"),

@@ -81,8 +81,7 @@ class VFIController(OMNode):
         self.period = 1.0 / self.cparams["rate_hz"]
         self.state_timeout = p["state_timeout"]
         self.publish_period = 1.0 / p["publish_rate_hz"]
-        # a first check of the configured start (the real one runs at the first measured q)
-        Controller(self.cell, self.cparams)
+        # the start-up check (Controller.check_start) runs at the first measured joint states
         self.controller: Controller | None = None
         self.names = [list(self.cell.joint_names[s]) for s in self.cell.slices]
         self.q = [None, None]             # newest joint positions per arm
