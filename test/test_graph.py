@@ -284,12 +284,23 @@ def test_released_clutch_stops_the_needle_and_reengaging_does_not_jump(orbital):
     assert len(held) > 10
     excursion = np.linalg.norm(held - held[0], axis=1).max()
     assert excursion < 1e-4, f"needle moved {excursion * 1e3:.3f} mm with the clutch released"
-    # no jump on engage: the command right after the engage continues from the held one
+    # no jump on engage: the commands start where the needle is (the bridge anchors at its
+    # measured tip; a hold command may still be in flight, off by the tracking error before the
+    # engage) and move away no faster than the speed limit (10 mm/s) plus 0.2 mm (two device
+    # samples); the tip makes no step either. Without the anchor they would jump by the
+    # device's motion while released (~3 mm).
     before = [p for t, p in target if t < t_eng]
-    after = [p for t, p in target if t >= t_eng]
-    assert before and len(after) > 10
-    jump = max(np.linalg.norm(p - before[-1]) for p in after[:5])
-    assert jump < 1e-4, f"target jumped {jump * 1e3:.3f} mm on engage"
+    after = [(t, p) for t, p in target if t_eng <= t <= t_eng + 300_000_000]
+    assert before and len(after) > 5
+    tip_at_engage = [p for t, p in tip if t <= t_eng][-1]
+    offset = np.linalg.norm(before[-1] - tip_at_engage)
+    for t, p in after:
+        allowed = 0.01 * (t - t_eng) * 1e-9 + offset + 2e-4
+        d = np.linalg.norm(p - tip_at_engage)
+        assert d <= allowed, f"command {d * 1e3:.3f} mm from the needle {1e-6 * (t - t_eng):.0f} ms after the engage"
+    window = np.array([p for t, p in tip if t_eng - 100_000_000 <= t <= t_eng + 500_000_000])
+    tip_steps = np.linalg.norm(np.diff(window, axis=0), axis=1)
+    assert tip_steps.max() < 3e-4, f"needle tip stepped {tip_steps.max() * 1e3:.3f} mm around the engage"
     # and afterwards the needle moves again with the device
     later = np.array([p for t, p in tip if t > t_eng + 500_000_000])
     assert np.linalg.norm(later.max(axis=0) - later.min(axis=0)) > 1e-3
