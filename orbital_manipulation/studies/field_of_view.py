@@ -283,7 +283,7 @@ def plot(microscope, grid, masks, runs, path, title_suffix=""):
     import matplotlib.pyplot as plt
     from matplotlib.colors import ListedColormap
 
-    fig, axes = plt.subplots(1, 2, figsize=(13, 6), gridspec_kw={"width_ratios": [1.15, 1]})
+    fig, axes = plt.subplots(1, 2, figsize=(13, 7), gridspec_kw={"width_ratios": [1.15, 1]})
     ax = axes[0]
     ext = 1e3 * np.array([grid.axis[0], grid.axis[-1], grid.axis[0], grid.axis[-1]])
     img = np.zeros(grid.shape)
@@ -306,11 +306,13 @@ def plot(microscope, grid, masks, runs, path, title_suffix=""):
 
     handles = [Patch(color="#d95f02", label="seen with fixed RCMs"),
                Patch(color="#8ecae6", label="seen only with orbital manipulation")]
-    ax.legend(handles=handles + ax.get_legend_handles_labels()[0], loc="lower left", fontsize=8)
+    lines, labels = ax.get_legend_handles_labels()
+    ax.legend(handles=handles + lines, labels=[h.get_label() for h in handles] + labels, loc="upper center",
+              bbox_to_anchor=(0.5, -0.1), ncol=2, fontsize=8)
     ax.set_xlabel("x (mm, eye frame; seen from above)")
     ax.set_ylabel("y (mm, eye frame)")
     ax.set_aspect("equal")
-    ax.set_title("fundus seen through the pupil" + title_suffix)
+    ax.set_title("fundus seen through the pupil (eye coordinates)" + title_suffix)
     ax = axes[1]
     for m, color in (("fixed", "#d95f02"), ("orbital", "tab:blue")):
         r = runs.get(m)

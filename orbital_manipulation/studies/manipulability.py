@@ -392,7 +392,7 @@ def plot(results, cell, path):
     if orb:
         sc = ax.scatter([r.x_mm for r in orb], [r.y_mm for r in orb], c=[scale * r.w for r in orb], s=110,
                         marker="s", cmap="viridis")
-        fig.colorbar(sc, ax=ax, label=r"$w$ of $J_{with}$ ($\times 10^{-6}$)")
+        fig.colorbar(sc, ax=ax, label=r"$w$ of $J_{with}$ ($\times 10^{-6}$)", fraction=0.046)
         for r in orb:
             if not r.reached:
                 ax.plot(r.x_mm, r.y_mm, "rx", ms=8)
@@ -406,7 +406,7 @@ def plot(results, cell, path):
     ax.set_aspect("equal")
     ax.set_xlabel("x (mm, eye frame)")
     ax.set_ylabel("y (mm, eye frame)")
-    ax.set_title("(b) $w$ of $J_{with}$ over the 14 mm disc (arrows: RCM directions)")
+    ax.set_title("(b) $w$ of $J_{with}$ over the disc\n(arrows: RCM directions, x: not reached)", fontsize=10)
 
     ax = axes[2]
     if orb:
@@ -415,11 +415,14 @@ def plot(results, cell, path):
     if fixed:
         ax.plot([r.target_id for r in fixed], [1e3 ** 3 * r.w_nullspace for r in fixed], "s-", ms=3, color="tab:red",
                 label="fixed RCMs (null space of the $C_R$ rows)")
+    if orb:
+        ax.plot([r.target_id for r in orb], [1e3 ** 3 * r.w_nullspace_lg_still for r in orb], "--", lw=1,
+                color="tab:cyan", label="orbital, light-guide tip also still")
     ax.set_xlabel("target index")
     ax.set_ylabel(r"$w_{ns}=\sqrt{\det(J_{t1}NN^TJ_{t1}^T)}$  (mm$^3$/rad$^3$)")
     ax.set_yscale("log")
     ax.set_title("(c) needle-tip manipulability in the RCM null space")
-    ax.legend(loc="best")
+    ax.legend(loc="center right", fontsize=8)
     ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
