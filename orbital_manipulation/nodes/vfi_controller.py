@@ -90,6 +90,7 @@ class VFIController(OMNode):
         self.sent_ns = None               # stamp of the last command sent (lockstep, see tick)
         self.sent_q = None                # its set-points per arm (None for a hold)
         self.sent_time = 0.0
+        self._hold_reason = None
         self.step_timeout = p["step_timeout"]
         self.lockstep_waits = 0
         self.target = None                # newest desired needle tip (world)
@@ -180,11 +181,18 @@ class VFIController(OMNode):
     def hold(self, reason: str) -> None:
         """Both arms stop where they are: zero velocity and no position set-point (a position would
         send an arm back to its last measured joint state, which may be older than where it is)."""
+        mono = time.monotonic()
+        if self.sent_q is None and reason == self._hold_reason and mono - self.sent_time < 0.1:
+            # already holding for this reason: repeat at 10 Hz only, so an arm that lags (the
+            # reason we may hold) does not find its queue of commands flooded with holds and
+            # lose the last step (its other half was made by the other arm)
+            return self.report(False, reason, reason)
         now = self.get_clock().now()
         stamp = now.to_msg()
         for i, pub in enumerate(self.pub_servo):
             pub.publish(joint_state_msg(self.names[i], [], np.zeros(len(self.names[i])), stamp=stamp))
-        self.sent_ns, self.sent_q, self.sent_time = now.nanoseconds, None, time.monotonic()
+        self.sent_ns, self.sent_q, self.sent_time = now.nanoseconds, None, mono
+        self._hold_reason = reason
         self.report(False, reason, reason)
 
     def step_done(self, now: float) -> bool:
