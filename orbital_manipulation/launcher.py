@@ -415,6 +415,7 @@ class Summary:
     live_latency_ms: dict = field(default_factory=dict)
     cpu: dict = field(default_factory=dict)        # node -> share of one core over the run
     load: float = math.nan                         # 1-minute load average at the end
+    configured_rate: float = 0.0
     bag_bytes: int = 0
     topics: dict = field(default_factory=dict)
     errors: list = field(default_factory=list)
@@ -450,6 +451,10 @@ class Summary:
             lines.append(f"  latency (live) device sample -> its servo_cp at a subscriber median {lat['median']:.2f} ms, "
                          f"p99 {lat['p99']:.2f} ms ({lat['samples']} samples; + up to one control period until "
                          "the controller's next command)")
+        if self.configured_rate and self.control_rate < 0.9 * self.configured_rate:
+            lines.append(f"  WARNING        control rate {self.control_rate:.0f} Hz is below the configured "
+                         f"{self.configured_rate:.0f} Hz: the machine is overloaded (the margins below are what "
+                         "this run achieved)")
         if self.cpu:
             cores = os.cpu_count() or 1
             lines.append(f"  CPU            nodes used {100 * sum(self.cpu.values()):.0f}% of one core ("
@@ -735,6 +740,7 @@ def main(args) -> int:
     summary.run_time = wall
     summary.cpu = {k: v / cpu_wall for k, v in cpu.items() if v is not None and cpu_wall > 0}
     summary.load = load
+    summary.configured_rate = float(shared["rate_hz"])
     if monitor.latency_ns:
         lat = np.asarray(monitor.latency_ns) * 1e-6
         summary.live_latency_ms = {"median": float(np.median(lat)), "p99": float(np.percentile(lat, 99)),

@@ -18,7 +18,6 @@ fails the test). The README's default stays 1 kHz.
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
