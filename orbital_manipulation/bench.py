@@ -71,6 +71,17 @@ def summary_us(samples_s) -> dict:
             "mean": float(x.mean())}
 
 
+def speed_index() -> dict:
+    """Two fixed micro-benchmarks (best of 5), to compare runs made under different load: a pure
+    Python loop and one small numpy product, in us."""
+    import timeit
+
+    a, J = np.ones(3), np.ones((3, 12))
+    py = min(timeit.repeat("x = 0.0\nfor i in range(100): x += i * 0.5", number=2000, repeat=5)) / 2000
+    nc = min(timeit.repeat(lambda: a @ J, number=20000, repeat=5)) / 20000
+    return {"python_loop_100_us": py * 1e6, "numpy_small_matmul_us": nc * 1e6}
+
+
 def machine_info() -> dict:
     cpu = platform.processor() or ""
     try:
@@ -85,7 +96,7 @@ def machine_info() -> dict:
     import proxsuite
     info = {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(),
             "numpy": numpy.__version__, "pinocchio": pinocchio.__version__, "proxsuite": proxsuite.__version__,
-            "load_average": list(os.getloadavg()),
+            "load_average": list(os.getloadavg()), "speed_index": speed_index(),
             "openblas_env": {k: os.environ[k] for k in OPENBLAS_VARS if k in os.environ}}
     try:
         from threadpoolctl import threadpool_info
@@ -410,8 +421,11 @@ def run(args) -> dict:
     cell = Cell.from_config(shared["cell"])
     result = {"machine": machine_info(), "steps": steps, "quick": bool(args.quick),
               "control_step_us": {}, "floor_us": {}, "breakdown": {}, "overhead_ratio": {}}
+    si = result["machine"]["speed_index"]
     print(f"control step (closed loop, {steps} steps after warm-up; load average "
-          f"{result['machine']['load_average'][0]:.2f} on {result['machine']['cores']} cores):")
+          f"{result['machine']['load_average'][0]:.2f} on {result['machine']['cores']} cores; speed index: "
+          f"100-step Python loop {si['python_loop_100_us']:.1f} us, small numpy product "
+          f"{si['numpy_small_matmul_us']:.2f} us):")
     gc_was = gc.isenabled()
     for stack in STACKS:
         r = time_control(cell, copy.deepcopy(shared["controller"]), stack, steps)
@@ -456,6 +470,7 @@ def run(args) -> dict:
         for stack, st in result["control_step_us_openblas_unset"].get("control_step_us", {}).items():
             print(f"  {stack:16s} median {st['median']:7.1f}  p90 {st['p90']:7.1f}  p99 {st['p99']:7.1f} us")
     result["machine"]["load_average_end"] = list(os.getloadavg())
+    result["machine"]["speed_index_end"] = speed_index()
     return result
 
 
