@@ -109,13 +109,13 @@
     max_jump: 0.02                   # m of device motion between two samples -> reject
     max_age: 0.5                     # s: device samples stamped earlier -> reject (stale)
     clutch_button: 0                 # Joy button held = engaged
-    watchdog_rate_hz: 50.0
+    watchdog_rate_hz: 20.0           # silence check; holds re-sent while not following
     frame_id: world
 /**/touch_device:
   ros__parameters:
     pattern: circle                  # circle | raster | csv
     rate_hz: 100.0                   # /touch/measured_cp (a real Touch: up to 1 kHz)
-    buttons_rate_hz: 50.0            # /touch/buttons
+    buttons_rate_hz: 10.0            # /touch/buttons (and at once on every change)
     home: [0.0, 0.0, 0.0]            # m, device frame (motion is relative: the bridge anchors)
     clutch_schedule: [0.5, 1.0e+9]    # s: [t_on, t_off, ...], clutch held in between
     frame_id: touch_base

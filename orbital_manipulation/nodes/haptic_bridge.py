@@ -10,7 +10,7 @@ Publishes:
     /needle_arm/servo_cp   geometry_msgs/PoseStamped  desired needle tip (world; orientation = the
                            needle's measured one, only the position is a command), one per device
                            sample (header stamp = the device sample's stamp, for latency tracing)
-                           and at ``watchdog_rate_hz`` while holding
+                           and at ``watchdog_rate_hz`` while holding with no device samples
     /haptic/status         std_msgs/String (latched)  JSON {"state": engaged|released|silent|
                            rejected|waiting, "rejected": count}, on every change
 
@@ -48,7 +48,9 @@ class HapticBridgeNode(OMNode):
         self.create_subscription(PoseStamped, "/touch/measured_cp", self.on_device, STREAM_SUB)
         self.create_subscription(Joy, "/touch/buttons", self.on_buttons, STREAM_SUB)
         self.create_subscription(PoseStamped, "/needle_arm/measured_cp", self.on_tip, STREAM_SUB)
-        self.create_timer(1.0 / p["watchdog_rate_hz"], self.watchdog)
+        self._last_pub = -1e9
+        self._watchdog_period = 1.0 / p["watchdog_rate_hz"]
+        self.create_timer(self._watchdog_period, self.watchdog)
         self.set_status("waiting")
         self.get_logger().info(
             f"scale {p['scale']}, rotation rpy {p['rotation_rpy_deg']} deg, low-pass {p['cutoff_hz']} Hz, "
@@ -102,8 +104,8 @@ class HapticBridgeNode(OMNode):
     def watchdog(self) -> None:
         out = self.core.check(self.now())
         self.log(out.messages)
-        if not out.engaged:                  # holding: keep the controller's target alive
-            self.publish(out, None)
+        if not out.engaged and time.monotonic() - self._last_pub > 0.5 * self._watchdog_period:
+            self.publish(out, None)          # holding, device silent: keep the target alive
         else:
             self.set_status(out.status)
 
@@ -112,6 +114,7 @@ class HapticBridgeNode(OMNode):
         if out.target is None:
             return
         stamp = stamp if stamp is not None else self.get_clock().now().to_msg()
+        self._last_pub = time.monotonic()
         self.pub.publish(pose_msg(out.target, self._rot, stamp=stamp, frame_id=self.frame_id))
 
 
