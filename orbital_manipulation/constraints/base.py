@@ -45,6 +45,7 @@ class VFI:
     squared: bool = False   # distance and safe value are squared distances (m^2)
     unit: str = "m"
     constant_gradient: bool = False   # the gradient does not depend on the state (plane rows)
+    # ``distance(state)``: d alone (the step check needs no gradient); subclasses with a cheap d override it
 
     def __init__(self, gain: float, safe_value: float):
         self.gain = float(gain)

@@ -24,6 +24,10 @@ class TipDistanceConstraint(VFI):
         D, g_1, g_2 = points_squared_gradient(a.tv, b.tv)
         return D, {(0, "t"): g_1, (1, "t"): g_2}
 
+    def distance(self, state) -> float:
+        v = sub(state.arms[0].tv, state.arms[1].tv)
+        return dot(v, v)
+
 
 class IlluminationConstraint(VFI):
     """C_i: the needle tip inside the light cone of half-angle gamma (restricted zone).
@@ -72,3 +76,6 @@ class ForwardConeConstraint(VFI):
         v = sub(a.tv, b.tv)
         l2 = b.lv
         return dot(l2, v), {(0, "t"): l2, (1, "t"): scale(-1.0, l2), (1, "l"): v}
+
+    def distance(self, state) -> float:
+        return dot(state.arms[1].lv, sub(state.arms[0].tv, state.arms[1].tv))

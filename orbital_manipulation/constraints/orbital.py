@@ -30,6 +30,12 @@ class OrbitalDistance(VFI):
         u = sub(a.pv, b.pv)
         return dot(u, u), {(0, "p"): scale(2.0, u), (1, "p"): scale(-2.0, u)}
 
+    def distance(self, state) -> float:
+        init = self.registration.orbital_distance_init
+        self.safe_value = init - self.band if self.side == "lower" else init + self.band
+        u = sub(state.arms[0].pv, state.arms[1].pv)
+        return dot(u, u)
+
 
 class RotationLimit(VFI):
     """C_rot1 / C_rot2 (paper eq. 21): an RCM stays on the positive side of a registered plane.
@@ -50,6 +56,10 @@ class RotationLimit(VFI):
         n = self._normal(normal)
         return dot(n, state.arms[self.arm].pv) - offset, {(self.arm, "p"): n}
 
+    def distance(self, state) -> float:
+        normal, offset = self.registration.planes[self.plane]
+        return dot(self._normal(normal), state.arms[self.arm].pv) - offset
+
 
 class OrbitalTrocarConstraint(VFI):
     """C'_tr: in orbital mode the tip stays deep enough behind its moving RCM, d_i^2 >= d_tr^2.
@@ -66,3 +76,7 @@ class OrbitalTrocarConstraint(VFI):
     def gradient(self, state):
         d = state.arms[self.arm].d
         return d * d, {(self.arm, "d"): 2.0 * d}
+
+    def distance(self, state) -> float:
+        d = state.arms[self.arm].d
+        return d * d

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..geometry import (moving_point_to_line_squared_gradient, point_to_line_squared_gradient,
+from ..geometry import (dot, moving_point_to_line_squared_gradient, point_to_line_squared_gradient,
                         point_to_plane_gradient, point_to_point_squared_gradient, vec)
 from .base import RESTRICTED, SAFE, VFI, Registered
 
@@ -47,6 +47,10 @@ class RetinaConstraint(VFI):
     def gradient(self, state):
         D, g_t = point_to_point_squared_gradient(state.arms[self.arm].tv, ORIGIN)
         return D, {(self.arm, "t"): g_t}
+
+    def distance(self, state) -> float:
+        t = state.arms[self.arm].tv
+        return dot(t, t)
 
 
 class ShaftConstraint(VFI):
