@@ -126,6 +126,12 @@ class VFIController(OMNode):
     def on_joint_state(self, i: int, msg: JointState) -> None:
         try:
             q = joint_positions(msg, self.names[i])
+            sl = self.cell.slices[i]
+            out = np.flatnonzero((q < self.cell.lower[sl] - 1e-9) | (q > self.cell.upper[sl] + 1e-9))
+            if out.size:   # never act on a configuration outside the joint limits (issue 4)
+                j = int(out[0])
+                raise ValueError(f"{self.names[i][j]} = {q[j]:.4f} rad outside its joint limits "
+                                 f"[{self.cell.lower[sl][j]:.4f}, {self.cell.upper[sl][j]:.4f}]")
         except ValueError as exc:
             self.log_state(f"js{i}", f"rejected {self.cell.names[i]}/measured_js: {exc}")
             return
