@@ -277,12 +277,15 @@ def test_released_clutch_stops_the_needle_and_reengaging_does_not_jump(orbital):
     dev = np.array([xyz(msg) for t, msg in m["/touch/measured_cp"] if t_rel <= t < t_eng])
     # the device kept moving while released ...
     assert np.linalg.norm(dev.max(axis=0) - dev.min(axis=0)) > 0.02
-    # ... the needle did not (the bridge holds the tip measured at the release instant; allow
-    # the last samples in flight: 50 ms after the release)
-    held = np.array([p for t, p in tip if t_rel + 50_000_000 <= t < t_eng])
+    # ... the needle did not: the bridge holds the tip measured at the release instant, so the
+    # needle only settles back by its lag (a few 10 um at 1 kHz, up to ~0.1 mm when the graph is
+    # starved of CPU) within 0.3 s, then stands still. Following the device it would move ~3 mm.
+    settle = np.array([p for t, p in tip if t_rel <= t < t_eng])
+    held = np.array([p for t, p in tip if t_rel + 300_000_000 <= t < t_eng])
     assert len(held) > 10
+    assert np.linalg.norm(settle - settle[0], axis=1).max() < 5e-4
     excursion = np.linalg.norm(held - held[0], axis=1).max()
-    assert excursion < 1e-4, f"needle moved {excursion * 1e3:.3f} mm with the clutch released"
+    assert excursion < 2e-5, f"needle moved {excursion * 1e3:.3f} mm with the clutch released"
     # no jump on engage: the commands start where the needle is (the bridge anchors at its
     # measured tip; a hold command may still be in flight, off by the tracking error before the
     # engage) and move away no faster than the speed limit (10 mm/s) plus 0.2 mm (two device
