@@ -174,6 +174,45 @@ def test_recorder_sigterm_leaves_a_complete_bag_that_passes_the_safety_check(pro
     assert report.ok, report.summary()
 
 
+# ------------------------------------------------------------------ a target beyond reach
+def _check_recorded(probe, cell, params, since_ns, start_q):
+    """The independent safety check over the joint states the probe received since ``since_ns``."""
+    from orbital_manipulation import safety_check as sc
+
+    series = []
+    for arm in ARMS:
+        msgs = [m for m in probe.msgs[f"/{arm}/measured_js"] if stamp_ns(m.header.stamp) > since_ns]
+        ts = np.array([stamp_ns(m.header.stamp) for m in msgs], dtype=np.int64)
+        series.append((ts, np.array([m.position for m in msgs]), np.array([m.velocity for m in msgs])))
+    stamps, q, vel, _ = sc._pair_joint_samples(series, cell)
+    return sc.check_trajectory(cell, params, q, "fixed", times=(stamps - stamps[0]) * 1e-9, velocities=vel,
+                               start_q=start_q)
+
+
+def test_a_target_outside_the_eye_is_refused_without_a_violation(probe, graph, cell, params):
+    params = dict(params, mode="fixed")
+    driver = probe.driver
+    drive_until(probe, driver, lambda: moving(probe), 30, "motion")
+    since = time.time_ns()
+    far = cell.center + np.array([0.0, 0.0, -0.05])       # 5 cm below the eye centre: through the retina
+    t_end = time.monotonic() + 1.5
+
+    def push():
+        probe.pub.publish(pose_msg(far))
+        return time.monotonic() > t_end and "held: the step would cross" in (status(probe).get("held") or "")
+    probe.spin_until(push, 60, "the controller refusing the step towards a target outside the eye")
+    probe.spin_until(lambda: all(stamp_ns(probe.msgs[f"/{a}/measured_js"][-1].header.stamp) > since + 10**9
+                                 for a in ARMS), 30, "the joint states of the push received")
+    last = {a: (stamp_ns(probe.msgs[f"/{a}/measured_js"][-1].header.stamp) - since) * 1e-9 for a in ARMS}
+    report = _check_recorded(probe, cell, params, since, cell.q0)
+    assert report.samples > 100, (report.samples, last)
+    assert report.ok, report.summary()
+    tip = position_from_msg(probe.msgs["/needle_arm/measured_cp"][-1]) - cell.center
+    assert np.linalg.norm(tip) < cell.radius
+    drive_until(probe, driver, lambda: status(probe).get("ok") and moving(probe, since=time.time_ns() - 10**8),
+                60, "tracking the circle again")
+
+
 # ------------------------------------------------------------------ controller stalled / killed
 def _arm_standstill(probe, t_ns, what):
     stops = {}
