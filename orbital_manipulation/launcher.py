@@ -355,6 +355,11 @@ class Monitor:
             out.append("haptic_bridge: not subscribed to /touch/measured_cp")
         return out
 
+    def recorder_ready(self) -> bool:
+        """The recorder subscribes to both arms' joint states and the needle commands."""
+        return all("recorder" in {i.node_name for i in self.node.get_subscriptions_info_by_topic(t)}
+                   for t in ("/needle_arm/measured_js", "/light_guide_arm/measured_js", "/needle_arm/servo_jp"))
+
     def device_present(self) -> bool:
         return self.node.count_publishers("/touch/measured_cp") > 0
 
@@ -643,9 +648,18 @@ def main(args) -> int:
     started = None
     t_start = time.monotonic()
     try:
-        for spec in specs:
+        def start(spec):
             children.append(Child(spec, node_command(spec, str(params_path)), env,
                                   logs / (spec.label.replace("/", "_") + ".log"), echo=not args.quiet))
+
+        # the recorder first, and the rest only once it subscribes to the joint states: the bag
+        # then holds the configuration the controller registers at (its first joint states)
+        start(specs[0])
+        deadline = time.monotonic() + args.connect_timeout
+        while not monitor.recorder_ready() and time.monotonic() < deadline and children[0].poll() is None:
+            monitor.spin(0.1)
+        for spec in specs[1:]:
+            start(spec)
 
         def check_children():
             for c in children:
