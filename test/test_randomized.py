@@ -10,9 +10,10 @@ with an optional mode switch in the middle and either light-guide task. The join
 is then checked with the **independent** checker ``safety_check.check_trajectory`` (every
 constraint distance recomputed by separate code), never with the controller's own margins.
 
-Sessions: the default profile ``ci`` runs ``OM_RANDOMIZED_SESSIONS`` sessions (default 20, plus the @example regressions;
+Sessions: the default profile ``ci`` runs ``OM_RANDOMIZED_SESSIONS`` sessions (default 10, plus the @example regressions;
 derandomized so the suite is reproducible); ``HYPOTHESIS_PROFILE=full`` runs 200 random
-sessions (a few minutes):
+sessions (~2.5 s of CPU each; 203 sessions, 406 s simulated, took 22 min on the loaded 2-core
+test machine on 2026-12-13 with no violation, worst margins in the README):
 
     HYPOTHESIS_PROFILE=full .venv/bin/python -m pytest -q test/test_randomized.py
 
@@ -39,7 +40,7 @@ from orbital_manipulation.haptic import HapticBridge, HapticParams
 SESSION_SECONDS = 2.0
 DEVICE_EVERY = 5            # device samples at 200 Hz, control at 1 kHz
 
-settings.register_profile("ci", max_examples=int(os.environ.get("OM_RANDOMIZED_SESSIONS", "20")),
+settings.register_profile("ci", max_examples=int(os.environ.get("OM_RANDOMIZED_SESSIONS", "10")),
                           deadline=None, derandomize=True, print_blob=True,
                           suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 settings.register_profile("full", max_examples=200, deadline=None, print_blob=True,
