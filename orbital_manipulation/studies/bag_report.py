@@ -86,7 +86,8 @@ def read_bag(path) -> BagData:
     from ..bagging import read_bag as read_all
 
     path = Path(path)
-    cell, params, times, q, modes = safety_check.read_bag(path)
+    # (cell, params, times, q, modes, ...): later items (e.g. velocities) are not needed here
+    cell, params, times, q, modes = safety_check.read_bag(path)[:5]
     topics = bag_topics(path)
     wanted = ["/needle_arm/servo_cp", "/eye/measured_cp", "/controller/status", "/controller/margins",
               "/controller/margin_names", "/needle_arm/servo_jp", "/light_guide_arm/servo_jp",

@@ -118,28 +118,35 @@ class Microscope:
 # ---------------------------------------------------------------- the fundus grid
 @dataclass
 class FundusGrid:
-    """Cartesian grid of the lower eye hemisphere seen from above (eye frame).
+    """The fundus on an azimuthal-equidistant map about the bottom pole (eye frame).
 
-    Cell (x, y) stands for the fundus point (x, y, -sqrt(r^2 - x^2 - y^2)) and the area
-    ``spacing^2 r / |z|`` (the sphere's area element over its projection).
+    Map coordinates ``(X, Y) = r theta (cos phi, sin phi)`` (mm along the sphere from the
+    bottom pole, like a fundus chart), a Cartesian grid of ``spacing`` out to ``max_polar_deg``.
+    Cell (X, Y) stands for the fundus point ``r (sin theta cos phi, sin theta sin phi, -cos theta)``
+    and the sphere area ``spacing^2 sin(theta) / theta`` (dA = r^2 sin theta dtheta dphi,
+    dX dY = r^2 theta dtheta dphi). Tilting the microscope by tau relative to the eye moves the
+    seen region by about 2 tau on the fundus (the chord from the pupil, inscribed angle), so the
+    map reaches beyond the equator.
     """
 
     radius: float
     spacing: float
-    max_rho_fraction: float = 0.97
+    max_polar_deg: float = 100.0
 
     def __post_init__(self):
-        n = int(math.ceil(self.radius / self.spacing))
+        rmax = self.radius * math.radians(self.max_polar_deg)
+        n = int(math.ceil(rmax / self.spacing))
         c = (np.arange(-n, n) + 0.5) * self.spacing
         X, Y = np.meshgrid(c, c, indexing="xy")
         self.axis = c
         self.shape = X.shape
-        rho2 = X ** 2 + Y ** 2
-        self.inside = rho2 <= (self.max_rho_fraction * self.radius) ** 2
-        z = -np.sqrt(np.maximum(self.radius ** 2 - rho2, 0.0))
-        self.points = np.column_stack([X[self.inside], Y[self.inside], z[self.inside]])
-        self.weights = self.spacing ** 2 * self.radius / np.abs(self.points[:, 2])
-        self.edge = rho2[self.inside] >= ((self.max_rho_fraction * self.radius) - 2 * self.spacing) ** 2
+        rho = np.hypot(X, Y)
+        self.inside = rho <= rmax
+        th = rho[self.inside] / self.radius
+        ph = np.arctan2(Y[self.inside], X[self.inside])
+        self.points = self.radius * np.column_stack([np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), -np.cos(th)])
+        self.weights = self.spacing ** 2 * np.where(th > 1e-12, np.sin(th) / np.maximum(th, 1e-12), 1.0)
+        self.edge = rho[self.inside] >= rmax - 2 * self.spacing
 
     def area(self, mask) -> float:
         return float(self.weights[mask].sum())
@@ -148,6 +155,25 @@ class FundusGrid:
         img = np.zeros(self.shape, bool)
         img[self.inside] = mask
         return img
+
+    def map_xy(self, x_eye) -> np.ndarray:
+        """Map coordinates (m) of eye-frame points (N, 3)."""
+        x = np.atleast_2d(x_eye)
+        th = np.arccos(np.clip(-x[:, 2] / np.linalg.norm(x, axis=1), -1, 1))
+        ph = np.arctan2(x[:, 1], x[:, 0])
+        return self.radius * th[:, None] * np.column_stack([np.cos(ph), np.sin(ph)])
+
+
+def axis_on_fundus(microscope, ups) -> np.ndarray:
+    """Where the microscope axis through the pupil centre meets the fundus (eye frame), per up vector."""
+    c0 = np.array([0.0, 0.0, microscope.pupil_height])
+    out = []
+    for u in ups:
+        d = -np.asarray(u) / np.linalg.norm(u)
+        b = c0 @ d
+        s = -b + math.sqrt(max(b * b - (c0 @ c0 - microscope.radius ** 2), 0.0))
+        out.append(c0 + s * d)
+    return np.array(out)
 
 
 def distinct_up_vectors(rotations, min_angle_deg: float = 0.1) -> np.ndarray:
@@ -295,13 +321,16 @@ def plot(microscope, grid, masks, runs, path, title_suffix=""):
     cmap = ListedColormap(["white", "#f2efe9", "#d95f02", "#8ecae6"])
     ax.imshow(img, origin="lower", extent=ext, cmap=cmap, vmin=0, vmax=3, interpolation="nearest")
     th = np.linspace(0, 2 * np.pi, 200)
-    rho = 1e3 * microscope.radius * math.sin(microscope.static_cap_angle)
+    rho = 1e3 * microscope.radius * microscope.static_cap_angle
     ax.plot(rho * np.cos(th), rho * np.sin(th), "k--", lw=0.8, label="static visible cap (analytic)")
-    ax.plot(7 * np.cos(th), 7 * np.sin(th), ":", color="grey", lw=0.8, label="14 mm target disc")
+    rho7 = 1e3 * microscope.radius * math.asin(7e-3 / microscope.radius)
+    ax.plot(rho7 * np.cos(th), rho7 * np.sin(th), ":", color="grey", lw=0.8, label="14 mm target disc")
+    eq = 1e3 * microscope.radius * math.pi / 2
+    ax.plot(eq * np.cos(th), eq * np.sin(th), "-", color="grey", lw=0.5, label="equator")
     if "orbital" in runs and "rotations" in runs["orbital"]:
         ups = distinct_up_vectors(runs["orbital"]["rotations"])
-        ax.plot(-1e3 * microscope.radius * ups[:, 0], -1e3 * microscope.radius * ups[:, 1], "-", color="navy",
-                lw=0.8, label="microscope axis on the fundus (orbital)")
+        xy = 1e3 * grid.map_xy(axis_on_fundus(microscope, ups))
+        ax.plot(xy[:, 0], xy[:, 1], "-", color="navy", lw=0.8, label="microscope axis on the fundus (orbital)")
     from matplotlib.patches import Patch
 
     handles = [Patch(color="#d95f02", label="seen with fixed RCMs"),
@@ -309,8 +338,8 @@ def plot(microscope, grid, masks, runs, path, title_suffix=""):
     lines, labels = ax.get_legend_handles_labels()
     ax.legend(handles=handles + lines, labels=[h.get_label() for h in handles] + labels, loc="upper center",
               bbox_to_anchor=(0.5, -0.1), ncol=2, fontsize=8)
-    ax.set_xlabel("x (mm, eye frame; seen from above)")
-    ax.set_ylabel("y (mm, eye frame)")
+    ax.set_xlabel("mm along the fundus from the bottom pole, towards eye x (seen from above)")
+    ax.set_ylabel("mm along the fundus, towards eye y")
     ax.set_aspect("equal")
     ax.set_title("fundus seen through the pupil (eye coordinates)" + title_suffix)
     ax = axes[1]
@@ -329,7 +358,7 @@ def plot(microscope, grid, masks, runs, path, title_suffix=""):
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
 
 

@@ -1,0 +1,126 @@
+"""`orbital_manipulation report` (and `study fov --bag`) on a small bag written by the real
+recorder node (a separate process over DDS), fed with a short closed-loop simulation."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from node_helpers import DEFAULT, NodeProcess, Probe, write_params
+from orbital_manipulation.cli import main as cli_main
+from orbital_manipulation.controller import Controller
+from orbital_manipulation.simulation import circle, simulate
+
+EVERY = 2          # publish every 2nd control step (stamps 2 ms apart)
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory, cell_and_params):
+    """(bag path, trajectory, published step indices, controller margin names)."""
+    import rclpy
+    from builtin_interfaces.msg import Time
+    from geometry_msgs.msg import PoseStamped
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
+
+    from orbital_manipulation.nodes.common import LATCHED, RECORD, joint_state_msg, pose_msg
+    from orbital_manipulation.nodes.vfi_controller import margin_names
+
+    cell, params = cell_and_params
+    ctl = Controller(cell, params, mode="orbital")
+    start = cell.state(cell.q0).arms[0].t + cell.center
+    traj = simulate(ctl, circle(start - np.array([2e-3, 0, 0]), 2e-3, 1.0), 0.5)
+    names = margin_names(Controller(cell, params, mode="orbital"))
+
+    tmp = tmp_path_factory.mktemp("bag_report")
+    bag = tmp / "bag"
+    extra = write_params(tmp / "rec.yaml", {"/**/recorder": {"bag_path": str(bag), "config_path": str(DEFAULT)}})
+    probe = Probe("bag_report_probe")
+    node = probe.node
+    pubs = {
+        "js": [node.create_publisher(JointState, f"/{a}/measured_js", RECORD) for a in cell.names],
+        "jp": [node.create_publisher(JointState, f"/{a}/servo_jp", RECORD) for a in cell.names],
+        "cp": node.create_publisher(PoseStamped, "/needle_arm/servo_cp", RECORD),
+        "eye": node.create_publisher(PoseStamped, "/eye/measured_cp", RECORD),
+        "status": node.create_publisher(String, "/controller/status", RECORD),
+        "margins": node.create_publisher(Float64MultiArray, "/controller/margins", RECORD),
+    }
+    mode_pub = node.create_publisher(String, "/controller/mode", LATCHED)
+    names_pub = node.create_publisher(String, "/controller/margin_names", LATCHED)
+    mode_pub.publish(String(data="orbital"))
+    names_pub.publish(String(data=json.dumps(names)))
+    rec = NodeProcess("recorder", tmp, extra, label="recorder_report")
+    streams = [*pubs["js"], *pubs["jp"], pubs["cp"], pubs["eye"], pubs["status"], pubs["margins"]]
+    try:
+        probe.spin_until(lambda: all(p.get_subscription_count() > 0 for p in streams), 60, "the recorder subscribed")
+        from orbital_manipulation.eye import eye_rotation
+        from orbital_manipulation.nodes.common import quat_from_matrix  # noqa: F401  (pose_msg uses it)
+
+        steps = list(range(0, len(traj.status), EVERY))
+        t0 = 1_000_000_000
+        init = [traj.rcm[0, 0], traj.rcm[0, 1]]
+        for k in steps:
+            ns = t0 + int(round(traj.time[k] * 1e9))
+            stamp = Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+            q = traj.q[k]
+            for i, sl in enumerate(cell.slices):
+                names_i = cell.joint_names[sl]
+                pubs["js"][i].publish(joint_state_msg(names_i, q[sl], stamp=stamp))
+                qdot = (traj.q[k + 1, sl] - q[sl]) / ctl.period
+                pubs["jp"][i].publish(joint_state_msg(names_i, traj.q[k + 1, sl], qdot, stamp=stamp))
+            pubs["cp"].publish(pose_msg(traj.target[k], stamp=stamp))
+            R = eye_rotation(init, [traj.rcm[k, 0], traj.rcm[k, 1]])
+            pubs["eye"].publish(pose_msg(cell.center, R, stamp=stamp))
+            pubs["status"].publish(String(data=json.dumps({"mode": "orbital", "ok": True, "status": traj.status[k],
+                                                           "solve_time_us": 50.0 + k % 7, "rate_hz": 1000.0})))
+            m = Float64MultiArray()
+            m.layout.dim = [MultiArrayDimension(label="constraint", size=len(names), stride=len(names))]
+            m.data = [float(traj.margins[n][k]) if n in traj.margins else math.nan for n in names]
+            pubs["margins"].publish(m)
+        for p in streams + [mode_pub, names_pub]:
+            assert p.wait_for_all_acked(timeout=rclpy.duration.Duration(seconds=30))
+        assert rec.stop() == 0, rec.output()
+    finally:
+        if rec.proc.poll() is None:
+            rec.stop()
+        probe.close()
+    return bag, traj, steps, names
+
+
+def test_report_writes_every_figure_and_the_summary(recorded, tmp_path, cell):
+    bag, traj, steps, names = recorded
+    out = tmp_path / "report"
+    assert cli_main(["report", str(bag), "--out", str(out)]) == 0
+    for png in ("trajectories.png", "margins.png", "orbital.png", "timing.png"):
+        assert (out / png).stat().st_size > 20000, png
+    s = json.loads((out / "summary.json").read_text())
+    assert s["joint_samples"] == len(steps)
+    assert s["modes"] == ["orbital"]
+    assert s["duration_s"] == pytest.approx(traj.time[steps[-1]], abs=1e-9)
+    # margins recomputed from the recorded joint states equal the controller's at those steps
+    for n, v in traj.margins.items():
+        assert s["worst_margin_recomputed"][n] == pytest.approx(float(np.min(v[steps])), abs=1e-9), n
+        assert s["worst_margin_recorded"][n] == pytest.approx(float(np.min(v[steps])), abs=1e-12), n
+    assert s["eye_angle_deg"]["max"] == pytest.approx(math.degrees(traj.eye_angle[steps].max()), abs=1e-6)
+    assert s["eye_angle_deg"]["max"] > 0.5
+    dev = s["D_OM_deviation_over_D_safe"]
+    assert -1.0 <= dev["min"] <= dev["max"] <= 1.0 and dev["max"] > dev["min"]
+    assert s["control_period_ms"]["needle_arm"]["median"] == pytest.approx(EVERY * 1e3 * traj.time[1], rel=1e-6)
+    assert 50.0 <= s["solve_time_us"]["median"] <= 56.0
+    md = (out / "summary.md").read_text()
+    for n in traj.margins:
+        assert f"| {n} |" in md
+    assert "VIOLATED" not in md
+
+
+def test_fov_from_the_bag(recorded, tmp_path, cell):
+    bag, traj, steps, _ = recorded
+    out = tmp_path / "fov"
+    assert cli_main(["study", "fov", "--bag", str(bag), "--out", str(out), "--grid-mm", "0.2"]) == 0
+    res = json.loads((out / "fov.json").read_text())
+    assert res["rotation_source"] == "/eye/measured_cp"
+    assert res["max_eye_angle_deg"]["orbital"] == pytest.approx(math.degrees(traj.eye_angle[steps].max()), abs=1e-4)
+    assert res["area_mm2"]["orbital"] > res["area_mm2"]["fixed"]
+    assert res["area_mm2"]["fixed"] == pytest.approx(res["static_cap_area_mm2"], rel=1e-2)
+    assert (out / "fov.png").stat().st_size > 20000
