@@ -30,10 +30,9 @@ MODES = ("fixed", "orbital")
 # - no ProxSuite equilibration (compute_preconditioner=False): the rows are normalised here, and
 #   an equilibration computed once at init freezes the scaling of the first problem, whose C_R
 #   rows are exactly zero (insertion points registered at the current RCMs): in fixed mode the
-#   warm-started solver then hit max_iter (~2000 inner iterations, tens of ms) every ~100 steps;
-# - warm starts begin with the inequality proximal parameter mu_in = 1e-6 instead of ProxSuite's
-#   cold-start 0.1: the previous solution is already close, and this halves the iterations.
-WARM_MU_IN = 1e-6
+#   warm-started solver then hit max_iter (~2000 inner iterations, tens of ms) every ~100 steps.
+# (Starting warm solves from a small mu_in = 1e-6 halves the iterations but lands on measurably
+# less optimal steps in the flat directions of H: closed-loop tests then progress less. Not used.)
 _SOLVED = proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
 
 
@@ -417,7 +416,7 @@ class _StackQP:
         self.lower = np.full(self.m, -1e20)
         # objective constants (eq. 4)
         beta = ctl.beta
-        self.tip_rows = [0, 1, 2, 6, 7, 8]
+        self.tip_rows = np.array([0, 1, 2, 6, 7, 8])   # J_t1, J_t2 in J_tw
         weight = np.array([beta] * 3 + [1.0 - beta] * 3)
         self.sqrt_weight = np.sqrt(weight)[:, None]
         self.g_scale = 2.0 * ctl.eta * np.sqrt(weight)
@@ -479,7 +478,7 @@ class _StackQP:
             qp.init(H, g, None, None, W, self.lower, w, lb, ub, compute_preconditioner=False)
             self.solver = qp
         else:
-            self.solver.update(H=H, g=g, C=W, u=w, l_box=lb, u_box=ub, mu_in=WARM_MU_IN)
+            self.solver.update(H=H, g=g, C=W, u=w, l_box=lb, u_box=ub)
 
     def result(self):
         """(qdot, status, iterations); checks the solution against W qdot <= w and the box."""
