@@ -56,7 +56,7 @@ def add_arguments(parser) -> None:
                         help="also benchmark the ROS 2 node graph (default)")
     parser.add_argument("--no-graph", dest="graph", action="store_false", help="skip the node graph")
     parser.add_argument("--graph-seconds", type=float, default=None, metavar="S",
-                        help="seconds of graph run per rate (default 20, --quick 5)")
+                        help="seconds of graph run per rate once connected (default 30, --quick 3)")
     parser.add_argument("--no-scaling", action="store_true", help="skip the rows / DOF scaling runs")
 
 
@@ -458,7 +458,7 @@ def run(args) -> dict:
                   f"{d['median']:.1f} us, p99 {d['p99']:.1f} us (floor {d['floor']:.1f})")
     result["graph"] = {}
     if args.graph:
-        seconds = args.graph_seconds or (5.0 if args.quick else 30.0)
+        seconds = args.graph_seconds or (3.0 if args.quick else 30.0)
         print(f"node graph (orbital_manipulation launch, {seconds:g} s per rate):")
         for rate in (250, 1000):
             try:
