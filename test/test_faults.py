@@ -233,8 +233,11 @@ def test_stalled_controller_arms_stop_on_command_timeout_and_resume(probe, graph
 
     rec = graph["rec_b"] = recorder(logs, base, "bag_b")
     driver = probe.driver
-    drive_until(probe, driver, lambda: moving(probe) and rec.proc.poll() is None and
-                len(probe.msgs["/needle_arm/measured_js"]) > 0, 30, "motion")
+    # recording: the bag folder exists and the recorder is among the joint-state subscribers
+    # (the controller, this probe and it)
+    drive_until(probe, driver, lambda: moving(probe) and (logs / "bag_b" / "params.yaml").is_file() and
+                probe.node.count_subscribers("/needle_arm/measured_js") >= 3 and
+                probe.node.count_subscribers("/light_guide_arm/measured_js") >= 3, 60, "recorder B recording")
     ctl = graph["controller"]
     t_sig = time.time_ns()
     ctl.proc.send_signal(signal.SIGSTOP)
@@ -302,7 +305,6 @@ def _assert_commands_continue_from_measured(probe, cell, since_ns):
 def test_killed_arm_interface_holds_the_other_arm_and_a_restart_resumes(probe, graph, logs, base, cell):
     driver = probe.driver
     drive_until(probe, driver, lambda: moving(probe), 30, "motion")
-    last = probe.msgs["/needle_arm/measured_js"][-1]
     t_sig = time.time_ns()
     graph["needle_arm"].proc.kill()
     graph["needle_arm"].wait(10)
@@ -314,6 +316,9 @@ def test_killed_arm_interface_holds_the_other_arm_and_a_restart_resumes(probe, g
                      "the light guide at a standstill")
     TIMES["needle arm_interface SIGKILL -> light_guide_arm standstill"] = \
         (standstill_after(probe, "light_guide_arm", t_sig) - t_sig) * 1e-9
+    # the probe may lag behind the stream: by now it has taken in the light guide's samples
+    # stamped after the kill, so the needle's last one is in too
+    last = probe.msgs["/needle_arm/measured_js"][-1]
     # restart with the arm where it was (a real arm reports its position; the sim starts at
     # cell.needle_arm.initial_joints_deg, so give it the last measured position)
     q_deg = [math.degrees(v) for v in last.position]

@@ -49,17 +49,29 @@ def test_step_check_keeps_an_unreachable_target_from_breaking_a_constraint(cell,
 
 
 def test_ordinary_motion_is_unchanged_by_the_step_check(cell, params, monkeypatch):
+    """In ordinary motion every first step passes: no re-solve, no hold, the same trajectory
+    (to round-off: the checked run reuses the state the check computed)."""
     from orbital_manipulation.simulation import circle
 
     tip = cell.state(cell.q0).arms[0].t + cell.center
     target = circle(tip + [0.0, 0.0, -0.001], 0.002, 1.0)
-    ctl = Controller(cell, params, mode="orbital")
-    checked = simulate(ctl, target, 0.4)
+    calls = []
+
+    def counting(*args):
+        out = step_check.check_step(*args)
+        calls.append(out[3])
+        return out
+
+    with monkeypatch.context() as m:
+        m.setattr(controller_module, "check_step", counting)
+        ctl = Controller(cell, params, mode="orbital")
+        checked = simulate(ctl, target, 0.4)
+    assert len(calls) > 300 and not any(calls), "the step check re-solved an ordinary step"
     with monkeypatch.context() as m:
         m.setattr(controller_module, "check_step", _accept_everything)
         ctl = Controller(cell, params, mode="orbital")
         unchecked = simulate(ctl, target, 0.4)
-    np.testing.assert_array_equal(checked.q, unchecked.q)
+    np.testing.assert_allclose(checked.q, unchecked.q, atol=1e-12, rtol=0)
 
 
 def test_check_step_shrinks_the_box_then_holds(cell, params):
