@@ -337,15 +337,19 @@ class Controller:
         if qp.constant:
             np.dot(qp.C_constant, state.J_points, out=W[len(qp.variable):])
         # safe zone rows keep +J_d, restricted ones -J_d; w_k = eta_k * error_k; normalise by |W_k|
+        # (per-row scalars in plain floats: cheaper than a dozen numpy calls on 20-vectors)
         err, values = qp.margins(dist)
-        W *= qp.zone_sign[:, None]
-        norm = np.sqrt(np.einsum("ij,ij->i", W, W))
-        norm[norm <= 1e-12] = 1.0
-        W /= norm[:, None]
-        w = qp.w
-        np.multiply(qp.gain, err, out=w)
-        w /= norm
-        return W, w, {name: values[k] for name, k in qp.margin_order}
+        squared_norms = np.einsum("ij,ij->i", W, W).tolist()
+        scale, w = [], []
+        for k, (_, sign, _, _, gain) in enumerate(qp.row_info):
+            norm = math.sqrt(squared_norms[k])
+            if norm <= 1e-12:
+                norm = 1.0
+            scale.append(-sign / norm)       # zone sign: -sign is +1 for the safe zone, -1 restricted
+            w.append(gain * err[k] / norm)
+        W *= np.array(scale)[:, None]
+        qp.w[:] = w
+        return W, qp.w, {name: values[k] for name, k in qp.margin_order}
 
     def stack_margins(self, state) -> list:
         """Margins of the active stack at ``state`` in stack order (``margins`` without the dict;
@@ -396,6 +400,9 @@ class _StackQP:
         self.zone_sign = -self.sign            # W_k = +J for the safe zone, -J for the restricted zone
         self.gain = np.array([c.gain for c in self.ordered])
         self.squared = np.flatnonzero([c.squared for c in self.ordered])
+        custom = {k for k, _ in self.custom_margin}
+        self.row_info = [(c, -1.0 if c.zone == SAFE else 1.0, c.squared, k in custom, c.gain)
+                         for k, c in enumerate(self.ordered)]
         self.C_constant = np.zeros((len(self.constant), 3 * cell._n_points))
         for k, c in enumerate(self.constant):
             coef, point_terms = state.coefficients(c.gradient(state)[1])
@@ -428,17 +435,18 @@ class _StackQP:
 
     def margins(self, dist):
         """Signed errors (>= 0 inside the allowed set) and margins (``VFI.margin``: metres, squared
-        distances back to plain ones; C_i in rad) of distances in row order, all rows at once."""
-        D = np.array(dist)
-        safe = np.array([c.safe_value for c in self.ordered])
-        err = self.sign * (D - safe)
-        m = err.copy()
-        sq = self.squared
-        if sq.size:
-            m[sq] = self.sign[sq] * (np.sqrt(np.maximum(D[sq], 0.0)) - np.sqrt(np.maximum(safe[sq], 0.0)))
-        values = m.tolist()
-        for k, c in self.custom_margin:
-            values[k] = c.margin(dist[k])
+        distances back to plain ones; C_i in rad) of distances in row order."""
+        err, values = [], []
+        for d, (c, sign, squared, custom, _) in zip(dist, self.row_info):
+            safe = c.safe_value
+            e = sign * (d - safe)
+            err.append(e)
+            if custom:
+                values.append(c.margin(d))
+            elif squared:
+                values.append(sign * (math.sqrt(max(d, 0.0)) - math.sqrt(max(safe, 0.0))))
+            else:
+                values.append(e)
         return err, values
 
     def box(self, q):
