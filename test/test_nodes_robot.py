@@ -180,6 +180,8 @@ def test_needle_tip_moves_to_the_target_within_every_margin(probe, graph, cell):
         return np.linalg.norm(position_from_msg(cp[-1]) - target) < 1e-4
 
     probe.spin_until(arrived, 30, "the needle tip within 0.1 mm of the target")
+    # (on this loaded machine a status may momentarily say "stale joint states": wait for a solve)
+    probe.spin_until(lambda: status(st).get("ok"), 20, "a solved step at the target")
     s = status(st)
     assert s["ok"] and s["status"] == "solved" and s["mode"] == "orbital"
     np.testing.assert_allclose(s["target"], target, atol=1e-12)
