@@ -73,13 +73,15 @@ def test_paper_misprints_fail_finite_differences(cell, configs):
             J_g = a.l @ a.J_t + a.t @ a.J_l                  # J_h2 of the paper, eq. 16 (correct)
             J_d_paper = J_g + (2.0 * J_g - 2.0 * a.t @ a.J_t)   # eq. 17 as printed
             J_d_fd = fd(lambda x: cell.state(x).arms[i].d, q)
-            assert rel_err(J_d_paper, J_d_fd) > 0.1
+            assert rel_err(J_d_paper, J_d_fd) > 0.1                   # measured 91 % to 410 %
             h1 = a.d - g
             assert rel_err(E.tip_to_rcm_distance_jacobian(a.t, a.l, a.J_t, a.J_l, g, h1), J_d_fd) < FD_RTOL
             J_p_paper = a.J_t - np.outer(a.l, a.J_d) + a.d * a.J_l    # eq. 19 as printed
             J_p_fd = fd(lambda x: cell.state(x).arms[i].p, q)
-            assert rel_err(J_p_paper, J_p_fd) > 1e3 * FD_RTOL           # measured 2-3 %: 2 d J_l off
-            assert np.max(np.abs(a.p @ J_p_paper)) > 1e-3 * cell.radius * np.max(np.abs(J_p_fd))  # not tangent
+            # off by 2 d J_l: measured 0.07 % to 7 % of |J_p| over random configurations, >= 1e4 x the
+            # finite-difference error of the corrected form (~1e-8)
+            assert rel_err(J_p_paper, J_p_fd) > 100 * FD_RTOL
+            assert np.max(np.abs(a.p @ J_p_paper)) > 1e6 * np.max(np.abs(a.p @ a.J_p))   # not tangent to the sphere
             assert rel_err(E.rcm_point_jacobian(a.l, a.d, a.J_t, a.J_l, a.J_d), J_p_fd) < FD_RTOL
 
 
