@@ -289,8 +289,9 @@ class Controller:
         t4 = clock()
         qdot, status, iters = qp.result()
         if status == "solved":   # discrete-time step check (step_check.py): no boundary crossed
-            qdot, crossed, next_state, _ = check_step(self, q, qdot, list(margins.values()),
-                                                      lambda scale: qp.resolve(q, scale))
+            qdot, crossed, next_state, _ = check_step(
+                self, q, qdot, list(margins.values()), lambda scale: qp.resolve(q, scale),
+                lambda qdot_tried, state_next: qp.correct(qdot_tried, state_next, self.period))
             if crossed is not None:
                 status = f"held: the step would cross {crossed}"
             elif next_state is not None:
@@ -340,13 +341,15 @@ class Controller:
         # (per-row scalars in plain floats: cheaper than a dozen numpy calls on 20-vectors)
         err, values = qp.margins(dist)
         squared_norms = np.einsum("ij,ij->i", W, W).tolist()
-        scale, w = [], []
+        scale, w, norms = [], [], []
         for k, (_, sign, _, _, gain) in enumerate(qp.row_info):
             norm = math.sqrt(squared_norms[k])
             if norm <= 1e-12:
                 norm = 1.0
+            norms.append(norm)
             scale.append(-sign / norm)       # zone sign: -sign is +1 for the safe zone, -1 restricted
             w.append(gain * err[k] / norm)
+        qp.err, qp.norms = err, norms        # for the second-order correction (step_check)
         W *= np.array(scale)[:, None]
         qp.w[:] = w
         return W, qp.w, {name: values[k] for name, k in qp.margin_order}
@@ -469,6 +472,28 @@ class _StackQP:
         np.minimum(lb, ub, out=lb)
         np.negative(lb, out=self.neg_lb)
         self.solver.update(l_box=lb, u_box=ub)
+        self.solver.solve()
+        return self.result()[0]
+
+    def correct(self, qdot, state_next, period):
+        """Second-order correction (step_check): solve again with every row k that leaked at
+        ``q + T qdot`` bounded by W_k qdot <= (max(e_k, 0) + 2 leak_k) / T (normalised units).
+
+        Returns the new qdot, or None when no row leaked or the tightened QP has no solution.
+        """
+        err_next, _ = self.margins([c.distance(state_next) for c in self.ordered])
+        Wq = self.W.dot(qdot).tolist()
+        bounds = self.solver.model.u.copy()
+        tightened = False
+        for k in range(self.m):
+            leak = (err_next[k] - self.err[k]) / self.norms[k] + period * Wq[k]
+            if leak < 0.0:
+                bound = (max(self.err[k], 0.0) / self.norms[k] + 2.0 * leak) / period
+                if bound < bounds[k]:
+                    bounds[k], tightened = bound, True
+        if not tightened:
+            return None
+        self.solver.update(u=bounds)
         self.solver.solve()
         return self.result()[0]
 

@@ -19,10 +19,15 @@ exact kinematics (``cell.state``), and it is accepted only if
 * both tips stay strictly inside the eye sphere (the needle has no retina constraint in the
   paper; a target beyond the eye wall would otherwise take it through the retina).
 
-Otherwise the QP is solved again with the joint-velocity box shrunk by ``SHRINK`` (up to
-``ATTEMPTS`` times; the second-order leak falls with the square of the step, the first-order
-progress only linearly, so a smaller step passes) and, if no step passes, the arms hold still
-(zero velocity) with the reason. In ordinary motion the first step passes and the only cost is
+Otherwise the step is first corrected (``correct``, up to ``CORRECTIONS`` times): the QP is
+solved again with every row that leaked tightened by twice its measured second-order leak,
+W_k qdot <= (max(e_k, 0) + 2 leak_k) / T, where e_k is the row's (normalised) error now and
+leak_k = e_k(q + T qdot) - (e_k - T W_k qdot) < 0 what the exact kinematics lost against the
+first-order prediction. This lets the arms keep sliding along a boundary (the paper's
+behaviour) instead of stopping on it. If that does not pass, the QP is solved again with the
+joint-velocity box shrunk by ``SHRINK`` (up to ``ATTEMPTS`` times; the second-order leak falls
+with the square of the step, the first-order progress only linearly, so a smaller step passes)
+and, if no step passes, the arms hold still (zero velocity) with the reason. In ordinary motion the first step passes and the only cost is
 the one kinematics evaluation, which ``Controller`` reuses at the next step when the next
 configuration is exactly ``q + T qdot`` (simulation).
 """
@@ -32,6 +37,7 @@ from __future__ import annotations
 import numpy as np
 
 SHRINK = 0.25        # joint-velocity box factor per re-solve
+CORRECTIONS = 3      # second-order corrected re-solves before shrinking the box
 ATTEMPTS = 5         # re-solves before holding (smallest box: 0.25^5 ~ 1e-3 of the limits)
 ROUND_OFF = 1e-15    # errors are compared with this slack (m or m^2): float noise, not motion
 
@@ -60,12 +66,13 @@ def step_violation(controller, q_next, margins_now):
     return None, state
 
 
-def check_step(controller, q, qdot, margins_now, resolve):
+def check_step(controller, q, qdot, margins_now, resolve, correct=None):
     """Accept ``qdot`` or find a smaller step that passes.
 
     Returns ``(qdot, reason, state_next, resolves)``.
     ``resolve(scale)`` solves the QP again with the joint-velocity limits times ``scale`` and
-    returns the new qdot or None. ``reason`` is None when the returned step passed (the first
+    returns the new qdot or None; ``correct(qdot, state_next)`` solves it again with the rows
+    that leaked at ``q + T qdot`` tightened (None: nothing to tighten or no solution). ``reason`` is None when the returned step passed (the first
     one or a re-solved one: then ``qdot`` is the re-solved step), otherwise the constraint the
     step would cross, and ``qdot`` is zero (hold). ``state_next`` is the state at the accepted
     ``q + T qdot`` (None when holding or when the kinematics failed); ``resolves`` counts the
@@ -75,8 +82,18 @@ def check_step(controller, q, qdot, margins_now, resolve):
     reason, state = step_violation(controller, q + T * qdot, margins_now)
     if reason is None:
         return qdot, None, state, 0
+    resolves = 0
+    candidate, candidate_state = qdot, state
+    while correct is not None and candidate_state is not None and resolves < CORRECTIONS:
+        candidate = correct(candidate, candidate_state)
+        resolves += 1
+        if candidate is None:
+            break
+        why, candidate_state = step_violation(controller, q + T * candidate, margins_now)
+        if why is None:
+            return candidate, None, candidate_state, resolves
     scale = 1.0
-    for k in range(1, ATTEMPTS + 1):
+    for k in range(resolves + 1, resolves + ATTEMPTS + 1):
         scale *= SHRINK
         candidate = resolve(scale)
         if candidate is None:
@@ -84,4 +101,4 @@ def check_step(controller, q, qdot, margins_now, resolve):
         why, state = step_violation(controller, q + T * candidate, margins_now)
         if why is None:
             return candidate, None, state, k
-    return np.zeros_like(qdot), reason, None, ATTEMPTS
+    return np.zeros_like(qdot), reason, None, resolves + ATTEMPTS

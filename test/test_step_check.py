@@ -22,7 +22,7 @@ CASES = [
 ]
 
 
-def _accept_everything(controller, q, qdot, margins, resolve):
+def _accept_everything(controller, q, qdot, margins, resolve, correct=None):
     return qdot, None, None, 0
 
 
