@@ -464,33 +464,40 @@ class _StackQP:
         return lb, ub
 
     def resolve(self, q, scale):
-        """Solve again with the joint-velocity limits times ``scale`` (step_check); qdot or None."""
+        """Solve again with the joint-velocity limits times ``scale`` (step_check); qdot or None.
+        The rows are this step's VFIs again (a second-order correction tried before is undone)."""
         cell, ub, lb = self.cell, self.ub, self.lb
         vmax = scale * cell.velocity_limit
         lb[:] = np.maximum(self.joint_gain * (cell.lower - q), -vmax)
         ub[:] = np.minimum(self.joint_gain * (cell.upper - q), vmax)
         np.minimum(lb, ub, out=lb)
         np.negative(lb, out=self.neg_lb)
-        self.solver.update(l_box=lb, u_box=ub)
+        self.solver.update(u=self.w, l_box=lb, u_box=ub)
         self.solver.solve()
         return self.result()[0]
 
     def correct(self, qdot, state_next, period):
-        """Second-order correction (step_check): solve again with every row k that leaked at
-        ``q + T qdot`` bounded by W_k qdot <= (max(e_k, 0) + 2 leak_k) / T (normalised units).
+        """Second-order correction (step_check): solve again with every row k that crossed its
+        boundary at ``q + T qdot`` bounded by
+        W_k qdot <= (max(e_k, 0) + 2 min(leak_k, 0)) / T - 2 eps_abs      (normalised units),
+        leak_k = e_k(q + T qdot) - (e_k - T W_k qdot) what the exact kinematics lost against the
+        first-order prediction; 2 eps_abs keeps the solver's own tolerance inside the boundary.
 
-        Returns the new qdot, or None when no row leaked or the tightened QP has no solution.
+        Returns the new qdot, or None when no row crossed or the tightened QP has no solution.
         """
         err_next, _ = self.margins([c.distance(state_next) for c in self.ordered])
         Wq = self.W.dot(qdot).tolist()
         bounds = self.solver.model.u.copy()
+        slack = 2.0 * self.settings["eps_abs"]
         tightened = False
         for k in range(self.m):
-            leak = (err_next[k] - self.err[k]) / self.norms[k] + period * Wq[k]
-            if leak < 0.0:
-                bound = (max(self.err[k], 0.0) / self.norms[k] + 2.0 * leak) / period
-                if bound < bounds[k]:
-                    bounds[k], tightened = bound, True
+            e_now, e_next = self.err[k] / self.norms[k], err_next[k] / self.norms[k]
+            if e_next >= min(e_now, 0.0):
+                continue
+            leak = min(e_next - (e_now - period * Wq[k]), 0.0)
+            bound = (max(e_now, 0.0) + 2.0 * leak) / period - slack
+            if bound < bounds[k]:
+                bounds[k], tightened = bound, True
         if not tightened:
             return None
         self.solver.update(u=bounds)

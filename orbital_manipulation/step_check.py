@@ -20,14 +20,15 @@ exact kinematics (``cell.state``), and it is accepted only if
   paper; a target beyond the eye wall would otherwise take it through the retina).
 
 Otherwise the step is first corrected (``correct``, up to ``CORRECTIONS`` times): the QP is
-solved again with every row that leaked tightened by twice its measured second-order leak,
-W_k qdot <= (max(e_k, 0) + 2 leak_k) / T, where e_k is the row's (normalised) error now and
-leak_k = e_k(q + T qdot) - (e_k - T W_k qdot) < 0 what the exact kinematics lost against the
-first-order prediction. This lets the arms keep sliding along a boundary (the paper's
+solved again with every row that crossed tightened by twice its measured second-order leak,
+W_k qdot <= (max(e_k, 0) + 2 min(leak_k, 0)) / T - 2 eps_abs, where e_k is the row's
+(normalised) error now and leak_k = e_k(q + T qdot) - (e_k - T W_k qdot) what the exact
+kinematics lost against the first-order prediction (the eps_abs term keeps the solver's own
+tolerance, which matters on a boundary, inside it). This lets the arms keep sliding along a boundary (the paper's
 behaviour) instead of stopping on it. If that does not pass, the QP is solved again with the
 joint-velocity box shrunk by ``SHRINK`` (up to ``ATTEMPTS`` times; the second-order leak falls
-with the square of the step, the first-order progress only linearly, so a smaller step passes)
-and, if no step passes, the arms hold still (zero velocity) with the reason. In ordinary motion the first step passes and the only cost is
+with the square of the step, the first-order progress only linearly, so a smaller step passes),
+each smaller step corrected once more if it still crosses, and, if no step passes, the arms hold still (zero velocity) with the reason. In ordinary motion the first step passes and the only cost is
 the one kinematics evaluation, which ``Controller`` reuses at the next step when the next
 configuration is exactly ``q + T qdot`` (simulation).
 """
@@ -72,7 +73,8 @@ def check_step(controller, q, qdot, margins_now, resolve, correct=None):
     Returns ``(qdot, reason, state_next, resolves)``.
     ``resolve(scale)`` solves the QP again with the joint-velocity limits times ``scale`` and
     returns the new qdot or None; ``correct(qdot, state_next)`` solves it again with the rows
-    that leaked at ``q + T qdot`` tightened (None: nothing to tighten or no solution). ``reason`` is None when the returned step passed (the first
+    that crossed at ``q + T qdot`` tightened (None: nothing to tighten or no solution).
+    ``reason`` is None when the returned step passed (the first
     one or a re-solved one: then ``qdot`` is the re-solved step), otherwise the constraint the
     step would cross, and ``qdot`` is zero (hold). ``state_next`` is the state at the accepted
     ``q + T qdot`` (None when holding or when the kinematics failed); ``resolves`` counts the
@@ -93,12 +95,20 @@ def check_step(controller, q, qdot, margins_now, resolve, correct=None):
         if why is None:
             return candidate, None, candidate_state, resolves
     scale = 1.0
-    for k in range(resolves + 1, resolves + ATTEMPTS + 1):
+    for _ in range(ATTEMPTS):
         scale *= SHRINK
         candidate = resolve(scale)
+        resolves += 1
         if candidate is None:
             continue
-        why, state = step_violation(controller, q + T * candidate, margins_now)
+        why, candidate_state = step_violation(controller, q + T * candidate, margins_now)
         if why is None:
-            return candidate, None, state, k
-    return np.zeros_like(qdot), reason, None, resolves + ATTEMPTS
+            return candidate, None, candidate_state, resolves
+        if correct is not None and candidate_state is not None:   # the smaller step, corrected
+            candidate = correct(candidate, candidate_state)
+            resolves += 1
+            if candidate is not None:
+                why, candidate_state = step_violation(controller, q + T * candidate, margins_now)
+                if why is None:
+                    return candidate, None, candidate_state, resolves
+    return np.zeros_like(qdot), reason, None, resolves

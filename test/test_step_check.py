@@ -95,3 +95,16 @@ def test_check_step_shrinks_the_box_then_holds(cell, params):
     # a harmless step passes at once and returns the next state
     qdot, reason, state, resolves = step_check.check_step(ctl, q, np.zeros(cell.n), margins, None)
     assert reason is None and resolves == 0 and np.array_equal(state.q, q)
+
+
+def test_a_push_along_a_boundary_slides_instead_of_freezing(cell, params):
+    """Fixed mode, the needle pushed towards a target it cannot reach: the light guide ends up on
+    its C_R boundary. The second-order correction keeps it sliding there (the paper's VFI
+    behaviour) rather than holding every later step (measured without it: 1192 of 2000 held)."""
+    target = cell.center + np.array([-0.0062, 0.0067, 0.0042])
+    ctl = Controller(cell, params, mode="fixed")
+    run = simulate(ctl, constant(target), 1.0)
+    assert sc.check_simulation(ctl, params, run).ok
+    held = sum(s.startswith("held") for s in run.status)
+    assert held <= 0.01 * len(run.status), f"{held} of {len(run.status)} steps held"
+    assert min(run.margins["C_R.light_guide_arm"]) < 1e-5   # it really is on the boundary
