@@ -40,12 +40,13 @@ CONTRACT_TOPICS: dict[str, str] = {
     "/controller/margins": "std_msgs/msg/Float64MultiArray",
     "/controller/margin_names": "std_msgs/msg/String",
     "/controller/mode": "std_msgs/msg/String",
+    "/controller/registration": "sensor_msgs/msg/JointState",
     "/controller/rcm": "geometry_msgs/msg/PoseArray",
     "/robot_description": "std_msgs/msg/String",
 }
 
 #: topics published transient local (latched): the recorder subscribes to them the same way
-LATCHED_TOPICS = ("/robot_description", "/controller/margin_names", "/controller/mode", "/haptic/status",
+LATCHED_TOPICS = ("/robot_description", "/controller/margin_names", "/controller/mode", "/controller/registration", "/haptic/status",
                   *(f"/{a}/status" for a in ARMS))
 
 PARAMS_NAME = "params.yaml"

@@ -66,6 +66,8 @@ MODES = ("fixed", "orbital")
 # first match wins; see ``check_bag``.
 MODE_TOPICS = ("/controller/mode",)
 JOINT_TOPICS = ("/needle_arm/measured_js", "/light_guide_arm/measured_js")
+COMMAND_TOPICS = ("/needle_arm/servo_jp", "/light_guide_arm/servo_jp")   # one stamp per coordinated step
+REGISTRATION_TOPIC = "/controller/registration"   # where (and when) the controller registered the RCMs
 
 
 # ------------------------------------------------------------------ report
@@ -380,6 +382,32 @@ def common_margins(report: SafetyReport, controller_margins: dict) -> dict:
 
 
 # ------------------------------------------------------------------ bags
+def executed_steps(series, commands):
+    """The coordinated steps both arms executed, as measured.
+
+    ``commands``: per arm ``{stamp: (set-point, velocity)}`` from ``servo_jp`` (holds excluded).
+    A step k (one stamp, both arms) counts as executed when each arm's measured joint states
+    show its set-point (to 1e-9 rad); its configuration is then a measured one. Returns
+    (times, q, velocities, executed, planned). Why not every measured sample: the sim arms make
+    each set-point step at once in two processes, so between two steps one arm may already
+    stand at step k while the other is still at k - 1 for as long as its process lags (on a
+    starved machine tens of ms); a real pair of arms moves both halves over the same T.
+    """
+    measured = []
+    for ts, qs, _ in series:
+        measured.append({tuple(np.round(x, 9)) for x in qs})
+    stamps = sorted(set(commands[0]) & set(commands[1]))
+    rows, vels, times = [], [], []
+    for st in stamps:
+        (qa, va), (qb, vb) = commands[0][st], commands[1][st]
+        if tuple(np.round(qa, 9)) in measured[0] and tuple(np.round(qb, 9)) in measured[1]:
+            rows.append(np.r_[qa, qb])
+            vels.append(np.r_[va, vb])
+            times.append(st)
+    return (np.asarray(times, dtype=np.int64), np.asarray(rows, float), np.asarray(vels, float),
+            len(rows), len(stamps))
+
+
 def _pair_joint_samples(series, cell):
     """Pair the two arms' measured_js by time: for each needle sample, the light-guide sample
     nearest in time (header stamps). Returns (times, q, velocities, |time skew|)."""
@@ -397,7 +425,9 @@ def _pair_joint_samples(series, cell):
 def read_bag(path, cell=None):
     """Joint samples, modes and parameters of a graph bag: (cell, params, times, q, modes, velocities).
 
-    Joint states are ordered by the cell's joint names (a message missing a joint is skipped);
+    Joint states are ordered by the cell's joint names (a message missing a joint is skipped).
+    When the bag holds the controller's commands, the samples are the coordinated steps both
+    arms executed, as measured (``executed_steps``; counts in ``read_bag.last_counts``).
     the mode is the last message on the first of ``MODE_TOPICS`` present at or before each
     sample (before the first one: the ``controller.mode`` parameter).
     """
@@ -420,9 +450,27 @@ def read_bag(path, cell=None):
     with AnyReader([path]) as reader:
         topics = {c.topic for c in reader.connections}
         mode_topic = next((t for t in MODE_TOPICS if t in topics), None)
-        wanted = [c for c in reader.connections if c.topic in JOINT_TOPICS or c.topic == mode_topic]
+        wanted = [c for c in reader.connections
+                  if c.topic in JOINT_TOPICS or c.topic == mode_topic or c.topic in COMMAND_TOPICS]
+        wanted += [c for c in reader.connections if c.topic == REGISTRATION_TOPIC]
+        commands = ({}, {})
+        registrations = []
         for conn, stamp, raw in reader.messages(connections=wanted):
             msg = reader.deserialize(raw, conn.msgtype)
+            if conn.topic == REGISTRATION_TOPIC:
+                pos = dict(zip(msg.name, msg.position))
+                registrations.append((int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec),
+                                      np.array([pos[n] for n in cell.joint_names]), str(msg.header.frame_id)))
+                continue
+            if conn.topic in COMMAND_TOPICS:
+                i = COMMAND_TOPICS.index(conn.topic)
+                pos = dict(zip(msg.name, msg.position))
+                if len(msg.position) == 0 or not all(n in pos for n in joints[i]):
+                    continue                    # a hold (stop where you are), not a planned step
+                vel = dict(zip(msg.name, msg.velocity)) if len(msg.velocity) == len(msg.name) else {}
+                commands[i][int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)] = (
+                    np.array([pos[n] for n in joints[i]]), np.array([vel.get(n, math.nan) for n in joints[i]]))
+                continue
             if conn.topic == mode_topic:
                 mode_msgs.append((int(stamp), str(msg.data)))
                 continue
@@ -447,7 +495,27 @@ def read_bag(path, cell=None):
         good = dt > 0
         fd[:-1][good] = np.diff(qs, axis=0)[good] / dt[good, None]
         arrays.append((ts, qs, np.where(np.isnan(vs), fd, vs)))
-    stamps, q, velocities, _ = _pair_joint_samples(arrays, cell)     # int nanoseconds
+    stamps = None
+    if commands[0] and commands[1]:   # the graph's bags: the executed coordinated steps (int ns)
+        stamps, q, velocities, executed, planned = executed_steps(arrays, commands)
+        read_bag.last_counts = {"executed_steps": executed, "planned_steps": planned}
+        if executed == 0:
+            stamps = None
+    if stamps is None:                # a recording without the controller's commands: nearest in time
+        stamps, q, velocities, _ = _pair_joint_samples(arrays, cell)
+        read_bag.last_counts = {}
+    elif registrations:               # insert where the controller registered, in its own clock
+        reg_t = np.array([r[0] for r in registrations], dtype=np.int64)
+        stamps = np.concatenate([stamps, reg_t])
+        q = np.vstack([q, [r[1] for r in registrations]])
+        velocities = np.vstack([velocities, np.zeros((len(registrations), cell.n))])
+        order = np.argsort(stamps, kind="stable")
+        stamps, q, velocities = stamps[order], q[order], velocities[order]
+        k = np.searchsorted(reg_t[np.argsort(reg_t)], stamps, side="right") - 1
+        reg_modes = [registrations[j][2] for j in np.argsort(reg_t)]
+        modes = [params["mode"] if j < 0 else reg_modes[j] for j in k]
+        modes = [m if m in MODES else params["mode"] for m in modes]
+        return cell, params, (stamps - stamps[0]) * 1e-9, q, modes, velocities
     modes = [params["mode"]] * len(stamps)
     if mode_msgs:
         mt = np.array([m[0] for m in mode_msgs], dtype=np.int64)

@@ -6,9 +6,13 @@ Every ``1 / controller.rate_hz`` s (default 1 kHz, T = 1 ms) it takes the newest
 both arms and the desired needle tip, solves the QP (paper eq. 4) in the active mode and sends
 ``servo_jp`` (position = q + T qdot, velocity = qdot) to both arms. Lockstep: a tick is skipped
 (counted in ``lockstep_waits``) until both arms have published joint states stamped after the
-last command and at its set-point (or ``step_timeout`` passed), so each coordinated step is
-executed in full by both arms before the next is planned (see ``step_done``). The achieved rate
-(``rate_hz`` in the status, steps per second) is therefore below 1 / (T + round trip).
+last command and at its set-point (an arm that has not after ``step_timeout`` is sent the same
+set-points again), so each coordinated step is executed in full by both arms before the next is
+planned (see ``step_done``); a step a hold interrupted is finished first when the arms return. The achieved rate
+(``rate_hz`` in the status, steps per second) is therefore below 1 / (T + round trip); each step
+integrates the time since the previous one (``step_period_ms`` in the status, between T and
+``MAX_STEP_PERIOD``), so a slow loop does not slow the arms down, and the step check of the
+core verifies each step at that period.
 
 Subscribes (relative names; root namespace -> /needle_arm/...):
     needle_arm/measured_js, light_guide_arm/measured_js   sensor_msgs/JointState
@@ -26,12 +30,15 @@ Publishes:
                              not in the active mode's stack
     controller/margin_names  std_msgs/String (latched) JSON list of constraint names
     controller/mode          std_msgs/String (latched) "orbital" | "fixed"
+    controller/registration  sensor_msgs/JointState (latched) the joint states the RCMs were last
+                             registered at (start, mode switch), stamped; header.frame_id = mode
     controller/rcm           geometry_msgs/PoseArray ("world"), at ``publish_rate_hz``: the RCM
                              points p_1, p_2 (arm order of the cell), identity orientations
     robot_description        std_msgs/String (latched) the cell URDF (``publish_description``)
 Services:
     controller/set_orbital   std_srvs/SetBool  true: orbital manipulation, false: fixed RCMs;
-                             switches at the current q (Controller.set_mode re-registers the RCMs)
+                             switches at the next lockstep boundary (both arms at their set-points;
+                             Controller.set_mode re-registers the RCMs there)
     controller/hold          std_srvs/Trigger  hold still (zero velocity) until controller/resume
     controller/resume        std_srvs/Trigger  release a hold
 
@@ -62,6 +69,9 @@ from .common import (EXIT_STARTUP, LATCHED, STREAM_PUB, STREAM_SUB, OMNode, join
                      joint_state_msg, log_at, main_for, pose_from_msg, stamp_ns)
 
 
+MAX_STEP_PERIOD = 0.01   # s: the longest step integrated at once (= the arms' default command_timeout)
+
+
 def margin_names(controller: Controller) -> list[str]:
     """Union of every mode's constraint names, in stack order (fixed first, then orbital)."""
     names = []
@@ -79,6 +89,11 @@ class VFIController(OMNode):
         self.cell = Cell.from_config(p["cell"])
         self.cparams = p["controller"]
         self.period = 1.0 / self.cparams["rate_hz"]
+        # a step integrates the time since the last planned step (the loop may run slower than
+        # rate_hz on a loaded machine), at most MAX_STEP_PERIOD: what a sim arm makes in one go
+        self.max_step = max(self.period, MAX_STEP_PERIOD)
+        self.last_plan = None
+        self.step_period = self.period
         self.state_timeout = p["state_timeout"]
         self.publish_period = 1.0 / p["publish_rate_hz"]
         # the start-up check (Controller.check_start) runs at the first measured joint states
@@ -90,6 +105,9 @@ class VFIController(OMNode):
         self.sent_ns = None               # stamp of the last command sent (lockstep, see tick)
         self.sent_q = None                # its set-points per arm (None for a hold)
         self.sent_time = 0.0
+        self.sent_qdot = None
+        self.unfinished = None            # set-points of a coordinated step a hold interrupted
+        self.resends = 0                  # set-points sent again (an arm did not report its half in time)
         self._hold_reason = None
         self.step_timeout = p["step_timeout"]
         self.lockstep_waits = 0
@@ -108,6 +126,8 @@ class VFIController(OMNode):
         self.pub_names = self.create_publisher(String, "controller/margin_names", LATCHED)
         self.pub_mode = self.create_publisher(String, "controller/mode", LATCHED)
         self.pub_rcm = self.create_publisher(PoseArray, "controller/rcm", STREAM_PUB)
+        self.pub_registration = self.create_publisher(JointState, "controller/registration", LATCHED)
+        self.pending_mode = None
         if p["publish_description"]:
             self.pub_description = self.create_publisher(String, "robot_description", LATCHED)
             self.pub_description.publish(String(data=self.cell.urdf()))
@@ -157,15 +177,24 @@ class VFIController(OMNode):
         if self.controller is None or q is None:
             res.success, res.message = False, "no joint states yet"
             return res
-        try:
-            self.controller.set_mode(mode, q)
-        except (ValueError, StartupError) as exc:
-            res.success, res.message = False, str(exc)
-            return res
-        self.pub_mode.publish(String(data=mode))
-        self.get_logger().info(f"switched to {mode} mode")
-        res.success, res.message = True, f"mode {mode}"
+        # applied in tick() at the next lockstep boundary, where both arms stand at their set-points:
+        # registering the RCMs at a half-made step would register a deformed eye
+        self.pending_mode = mode
+        res.success, res.message = True, f"mode {mode} from the next control step"
         return res
+
+    def apply_mode(self, mode: str, q) -> None:
+        self.controller.set_mode(mode, q)
+        self.pub_mode.publish(String(data=mode))
+        self.publish_registration(q)
+        self.get_logger().info(f"switched to {mode} mode")
+
+    def publish_registration(self, q) -> None:
+        """controller/registration: the joint states the RCMs were registered at (stamped, mode in
+        frame_id), so a bag replay registers exactly where the controller did."""
+        msg = joint_state_msg(self.cell.joint_names, q, np.zeros(self.cell.n), stamp=self.get_clock().now().to_msg())
+        msg.header.frame_id = self.controller.mode
+        self.pub_registration.publish(msg)
 
     def on_hold(self, req, res):
         self.hold_request = True
@@ -197,21 +226,58 @@ class VFIController(OMNode):
         stamp = now.to_msg()
         for i, pub in enumerate(self.pub_servo):
             pub.publish(joint_state_msg(self.names[i], [], np.zeros(len(self.names[i])), stamp=stamp))
+        if self.sent_q is not None:       # a coordinated step was under way: finish it before the next
+            self.unfinished = self.sent_q
         self.sent_ns, self.sent_q, self.sent_time = now.nanoseconds, None, mono
         self._hold_reason = reason
         self.report(False, reason, reason)
 
     def step_done(self, now: float) -> bool:
         """Lockstep: has each arm finished the last step (joint states stamped after the command,
-        at its set-point), or has ``step_timeout`` passed? Planning only then makes both arms
-        execute every coordinated step in full, as in the simulation: an arm that made only part
-        of its half (it got the command later) would break the orbital-manipulation constraints,
-        which need both RCMs to move together."""
+        at its set-point)? Planning only then makes both arms execute every coordinated step in
+        full, as in the simulation: planning from one arm's step k and the other's step k - 1
+        (an arm that got its command late) breaks the orbital-manipulation constraints, which
+        need both RCMs to move together. An arm that has not reported its set-point after
+        ``step_timeout`` is sent the same set-points again (absolute positions: repeating them
+        is harmless) until it does, or until its joint states go stale and the arms hold."""
         if min(self.q_stamp) < self.sent_ns:
             return False
-        if self.sent_q is None or now - self.sent_time > self.step_timeout:
+        if self.sent_q is None:
             return True
-        return all(np.max(np.abs(q - qd)) < 1e-9 for q, qd in zip(self.q, self.sent_q))
+        if all(np.max(np.abs(q - qd)) < 1e-9 for q, qd in zip(self.q, self.sent_q)):
+            return True
+        if now - self.sent_time > self.step_timeout:
+            self.send(self.sent_q, self.sent_qdot, resend=True)
+        return False
+
+    def send(self, q_des, qdot, resend=False) -> None:
+        """Set-points of one coordinated step (per arm) to both arms, one stamp."""
+        now = self.get_clock().now()
+        stamp = now.to_msg()
+        for i, pub in enumerate(self.pub_servo):
+            pub.publish(joint_state_msg(self.names[i], q_des[i], qdot[i], stamp=stamp))
+        if resend:
+            self.resends += 1
+        else:
+            self.sent_ns = now.nanoseconds
+        self.sent_time = time.monotonic()
+        self.sent_q, self.sent_qdot = [np.asarray(v, float) for v in q_des], [np.asarray(v, float) for v in qdot]
+
+    def finish_interrupted_step(self, q) -> bool:
+        """After a hold: if the arms stand between the set-points a hold interrupted and where they
+        were (each arm at most one step from them), send those set-points again so both halves
+        of that step are made; True if it did (the next plan waits for them)."""
+        pending, self.unfinished = self.unfinished, None
+        if pending is None:
+            return False
+        if all(np.max(np.abs(qa - qd)) < 1e-9 for qa, qd in zip(self.q, pending)):
+            return False
+        reach = [np.all(np.abs(qa - qd) <= self.cell.velocity_limit[sl] * self.max_step + 1e-9)
+                 for qa, qd, sl in zip(self.q, pending, self.cell.slices)]
+        if not all(reach):   # an arm is elsewhere (e.g. restarted): plan from where the arms are
+            return False
+        self.send(pending, [np.zeros(len(n)) for n in self.names])
+        return True
 
     def tick(self) -> None:
         now = time.monotonic()
@@ -230,6 +296,7 @@ class VFIController(OMNode):
             self.pub_mode.publish(String(data=self.controller.mode))
             self.margin_names = margin_names(self.controller)
             self.hold_target = self.cell.tips(q)[0][0]
+            self.publish_registration(q)
             self.get_logger().info("controller registered the RCMs at the measured joint states")
         stale = [a for a, t in zip(self.cell.names, self.q_time) if now - t > self.state_timeout]
         if not stale and self.sent_ns is not None and not self.step_done(now):
@@ -245,7 +312,18 @@ class VFIController(OMNode):
             return self.hold(f"stale joint states of {stale} (older than {1e3 * self.state_timeout:.0f} ms)")
         if self.hold_request:
             return self.hold("hold requested (controller/resume releases it)")
+        if self.finish_interrupted_step(q):
+            return self.report(False, "finishing the coordinated step a hold interrupted", "finishing")
+        if self.pending_mode is not None:
+            mode, self.pending_mode = self.pending_mode, None
+            if mode != self.controller.mode:
+                self.apply_mode(mode, q)
         target = self.target if self.target is not None else self.hold_target
+        mono = time.monotonic()
+        elapsed = self.period if self.last_plan is None else mono - self.last_plan
+        self.step_period = min(max(elapsed, self.period), self.max_step)
+        self.controller.period = self.step_period   # the step check verifies q + T qdot at this T
+        self.last_plan = mono
         try:
             result = self.controller.step(q, target)
         except Exception as exc:  # a bug in the core must not leave the arms moving: hold, say why
@@ -257,13 +335,8 @@ class VFIController(OMNode):
         if not result.ok:
             return self.hold(f"solver: {result.status}")
         qdot = result.qdot
-        now = self.get_clock().now()
-        stamp = now.to_msg()
-        q_des = q + self.period * qdot
-        for i, (pub, sl) in enumerate(zip(self.pub_servo, self.cell.slices)):
-            pub.publish(joint_state_msg(self.names[i], q_des[sl], qdot[sl], stamp=stamp))
-        self.sent_ns, self.sent_time = now.nanoseconds, time.monotonic()
-        self.sent_q = [q_des[sl] for sl in self.cell.slices]
+        q_des = q + self.step_period * qdot
+        self.send([q_des[sl] for sl in self.cell.slices], [qdot[sl] for sl in self.cell.slices])
         self.report(True, "solved" if self.target is not None else "solved (holding the start tip: no servo_cp yet)",
                     None if self.target is not None else "no target")
 
@@ -286,7 +359,8 @@ class VFIController(OMNode):
             self._ticks[-1] > self._ticks[0] else 0.0
         st = {"mode": self.controller.mode if self.controller else self.cparams["mode"], "ok": ok,
               "status": status, "held": None if ok else status, "rate_hz": round(rate, 1), "steps": self.steps,
-              "lockstep_waits": self.lockstep_waits}
+              "lockstep_waits": self.lockstep_waits, "resends": self.resends,
+              "step_period_ms": round(1e3 * self.step_period, 3)}
         if res is not None:
             worst = min(res.margins.items(), key=lambda kv: kv[1]) if res.margins else (None, None)
             st.update(solve_time_us=round(1e6 * res.solve_time, 1), iterations=res.iterations, rows=res.rows,
