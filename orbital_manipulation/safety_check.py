@@ -496,7 +496,7 @@ def read_bag(path, cell=None):
         fd[:-1][good] = np.diff(qs, axis=0)[good] / dt[good, None]
         arrays.append((ts, qs, np.where(np.isnan(vs), fd, vs)))
     stamps = None
-    if commands[0] and commands[1]:   # the graph's bags: the executed coordinated steps (int ns)
+    if commands[0] and commands[1] and registrations:   # the graph's lockstep bags: executed steps
         stamps, q, velocities, executed, planned = executed_steps(arrays, commands)
         read_bag.last_counts = {"executed_steps": executed, "planned_steps": planned}
         if executed == 0:

@@ -272,11 +272,7 @@ def main_for(node_factory, name: str):
 
 
 # ------------------------------------------------------------------ QoS profiles
-# Streams are published reliable with a deep history, so that a subscriber that lags for a while
-# (the recorder on a loaded machine) still gets every sample: with depth 10 a 1 kHz stream lost
-# samples to the recorder after 10 ms of lag, and bags then paired one arm's step k with the
-# other's k - 1. Live consumers subscribe best-effort with depth 1 (newest sample only).
-STREAM_PUB = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
+STREAM_PUB = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
                         history=HistoryPolicy.KEEP_LAST, durability=DurabilityPolicy.VOLATILE)
 STREAM_SUB = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT,
                         history=HistoryPolicy.KEEP_LAST, durability=DurabilityPolicy.VOLATILE)
