@@ -6,6 +6,7 @@ import pytest
 
 from orbital_manipulation.constraints import RESTRICTED, SAFE
 from orbital_manipulation.controller import Controller
+from fd_helpers import random_inside_configs
 
 H = 1e-7          # central differences: truncation error ~1e-8 relative, rounding ~1e-10
 FD_RTOL = 1e-6
@@ -14,19 +15,6 @@ FIXED = {"C_R.needle_arm", "C_R.light_guide_arm", "C_tr.needle_arm", "C_tr.light
 ORBITAL = {"D_OM.lower", "D_OM.upper", "C'_tr.needle_arm", "C'_tr.light_guide_arm", "C_rot1.needle_arm",
            "C_rot1.light_guide_arm", "C_rot2.needle_arm", "C_rot2.light_guide_arm"}
 COMMON = {"C_r", "C_s", "C_t", "C_i", "C_i.forward"}
-
-
-def random_inside_configs(cell, rng, count, scale=0.01):
-    out = []
-    while len(out) < count:
-        q = cell.q0 + rng.normal(0.0, scale, cell.n)
-        try:
-            st = cell.state(q)
-        except ValueError:
-            continue
-        if all(np.linalg.norm(a.t) < cell.radius for a in st.arms):
-            out.append(q)
-    return out
 
 
 @pytest.mark.parametrize("mode", ["fixed", "orbital"])

@@ -4,22 +4,10 @@ central finite differences of the real arm kinematics at random configurations i
 import numpy as np
 
 from orbital_manipulation import geometry as G
+from fd_helpers import random_inside_configs
 
 H = 1e-7          # central differences: truncation error ~1e-8 relative, rounding ~1e-10
 FD_RTOL = 1e-6
-
-
-def random_inside_configs(cell, rng, count, scale=0.01):
-    out = []
-    while len(out) < count:
-        q = cell.q0 + rng.normal(0.0, scale, cell.n)
-        try:
-            st = cell.state(q)
-        except ValueError:
-            continue
-        if all(np.linalg.norm(a.t) < cell.radius for a in st.arms):
-            out.append(q)
-    return out
 
 
 def fd_row(f, q):

@@ -15,6 +15,7 @@ from orbital_manipulation.config import load_shared
 from orbital_manipulation.controller import Controller
 from orbital_manipulation.kinematics import ArmModel, rpy_placement
 from orbital_manipulation.resources import share_path
+from fd_helpers import random_inside_configs
 
 # CELL.md: standard DH Rz(theta + q) Tz(d) Tx(a) Rx(alpha): (theta offset, d, a, alpha)
 VS050_DH = [(-np.pi, 0.345, 0.0, np.pi / 2), (np.pi / 2, 0.0, 0.250, 0.0), (-np.pi / 2, 0.0, 0.010, -np.pi / 2),
@@ -31,20 +32,6 @@ def dh_forward(q):
         M = M @ np.array([[ct, -st * ca, st * sa, a * ct], [st, ct * ca, -ct * sa, a * st],
                           [0.0, sa, ca, d], [0.0, 0.0, 0.0, 1.0]])
     return M
-
-
-def random_inside_configs(cell, rng, count, scale=0.01):
-    """Configurations near q0 where the RCM geometry exists and both tips are inside the eye."""
-    out = []
-    while len(out) < count:
-        q = cell.q0 + rng.normal(0.0, scale, cell.n)
-        try:
-            st = cell.state(q)
-        except ValueError:
-            continue
-        if all(np.linalg.norm(a.t) < cell.radius for a in st.arms):
-            out.append(q)
-    return out
 
 
 def rel_err(J, J_fd):
