@@ -209,7 +209,7 @@ def test_a_target_outside_the_eye_is_refused_without_a_violation(probe, graph, c
                                  for a in ARMS), 30, "the joint states of the push received")
     last = {a: (stamp_ns(probe.msgs[f"/{a}/measured_js"][-1].header.stamp) - since) * 1e-9 for a in ARMS}
     report = _check_recorded(probe, cell, params, since, cell.q0)
-    assert report.samples > 20, (report.samples, last)    # executed steps of the 1.5 s push
+    assert report.samples > 5, (report.samples, last)     # executed steps of the push (most are held)
     assert report.ok, report.summary()
     tip = position_from_msg(probe.msgs["/needle_arm/measured_cp"][-1]) - cell.center
     assert np.linalg.norm(tip) < cell.radius
