@@ -85,30 +85,35 @@ def check_step(controller, q, qdot, margins_now, resolve, correct=None):
     if reason is None:
         return qdot, None, state, 0
     resolves = 0
+
+    def passes(candidate):
+        """(candidate, state) if the step passes, else (None, state at it)."""
+        if candidate is None:
+            return None, None
+        why, st = step_violation(controller, q + T * candidate, margins_now)
+        return (candidate if why is None else None), st
+
     candidate, candidate_state = qdot, state
     while correct is not None and candidate_state is not None and resolves < CORRECTIONS:
         candidate = correct(candidate, candidate_state)
         resolves += 1
         if candidate is None:
             break
-        why, candidate_state = step_violation(controller, q + T * candidate, margins_now)
-        if why is None:
-            return candidate, None, candidate_state, resolves
+        accepted, candidate_state = passes(candidate)
+        if accepted is not None:
+            return accepted, None, candidate_state, resolves
     scale = 1.0
     for _ in range(ATTEMPTS):
         scale *= SHRINK
         candidate = resolve(scale)
         resolves += 1
-        if candidate is None:
-            continue
-        why, candidate_state = step_violation(controller, q + T * candidate, margins_now)
-        if why is None:
-            return candidate, None, candidate_state, resolves
-        if correct is not None and candidate_state is not None:   # the smaller step, corrected
-            candidate = correct(candidate, candidate_state)
+        accepted, candidate_state = passes(candidate)
+        if accepted is not None:
+            return accepted, None, candidate_state, resolves
+        if candidate is not None and correct is not None and candidate_state is not None:
+            candidate = correct(candidate, candidate_state)   # the smaller step, corrected
             resolves += 1
-            if candidate is not None:
-                why, candidate_state = step_violation(controller, q + T * candidate, margins_now)
-                if why is None:
-                    return candidate, None, candidate_state, resolves
+            accepted, candidate_state = passes(candidate)
+            if accepted is not None:
+                return accepted, None, candidate_state, resolves
     return np.zeros_like(qdot), reason, None, resolves
