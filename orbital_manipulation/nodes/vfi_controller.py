@@ -247,6 +247,9 @@ class VFIController(OMNode):
         if all(np.max(np.abs(q - qd)) < 1e-9 for q, qd in zip(self.q, self.sent_q)):
             return True
         if now - self.sent_time > self.step_timeout:
+            off = {a: float(np.max(np.abs(q - qd))) for a, q, qd in zip(self.cell.names, self.q, self.sent_q)}
+            self.log_state("resend", "lockstep: re-sending the step's set-points, distance from them (rad): "
+                           + ", ".join(f"{a} {d:.2e}" for a, d in off.items()))
             self.send(self.sent_q, self.sent_qdot, resend=True)
         return False
 
