@@ -71,14 +71,15 @@
   ros__parameters:
     arm: needle_arm
     backend: sim                     # sim: kinematic integration (a real driver plugs in at arm_backend.Backend)
-    rate_hz: 1000.0                  # integration + measured_js
+    rate_hz: 100.0                   # measured_js (and integration of velocity commands); also at once after
+                                     # every servo_jp set-point, i.e. at the control rate while the controller runs
     cp_rate_hz: 100.0                # measured_cp (tip pose)
     command_timeout: 0.01            # s without servo_jp -> hold still
 /light_guide_arm/arm_interface:
   ros__parameters:
     arm: light_guide_arm
     backend: sim
-    rate_hz: 1000.0
+    rate_hz: 100.0
     cp_rate_hz: 100.0
     command_timeout: 0.01
 /**/vfi_controller:

@@ -119,8 +119,15 @@ class Probe:
         while time.monotonic() < deadline:
             if cond():
                 return
-            self.executor.spin_once(timeout_sec=0.02)
+            self.spin_batch()
         raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+    def spin_batch(self, n: int = 50) -> None:
+        """Take in up to ``n`` ready callbacks (waiting at most 20 ms for the first): the streams of
+        several nodes arrive faster than one callback per condition check could keep up with."""
+        self.executor.spin_once(timeout_sec=0.02)
+        for _ in range(n - 1):
+            self.executor.spin_once(timeout_sec=0.0)
 
     def call(self, srvtype, name, request, timeout=20.0):
         client = self.node.create_client(srvtype, name)

@@ -23,6 +23,7 @@ import pytest
 from geometry_msgs.msg import PoseStamped
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
+from std_srvs.srv import Trigger
 
 from node_helpers import DEFAULT, NodeProcess, Probe, write_params
 from orbital_manipulation.nodes.common import STREAM_PUB, pose_msg, position_from_msg, stamp_ns
@@ -59,6 +60,7 @@ def probe():
         p.latched(String, f"/{a}/status")
     p.record(PoseStamped, "/needle_arm/measured_cp", keep=False)
     p.record(String, "/controller/status")
+    p.latched(String, "/recorder/status")
     p.pub = p.node.create_publisher(PoseStamped, "/needle_arm/servo_cp", STREAM_PUB)
     yield p
     p.close()
@@ -123,10 +125,22 @@ def drive_until(probe, driver, cond, timeout, what):
     probe.spin_until(step, timeout, what)
 
 
-def moving(probe, arm="needle_arm", since=None):
+def moving(probe, arm="needle_arm", since=None, window=0.5):
+    """Did the arm's measured position change within the last ``window`` s of its stamps (and
+    after ``since``)? (Positions, not the velocity field: the sim arm makes each step at once and
+    reports velocity 0 between steps, so on a slow loop most samples say 0 while the arm moves.)"""
     msgs = probe.msgs[f"/{arm}/measured_js"]
-    recent = [m for m in msgs[-50:] if since is None or stamp_ns(m.header.stamp) > since]
-    return bool(recent) and max(np.max(np.abs(m.velocity)) for m in recent) > 1e-4
+    if not msgs:
+        return False
+    start = stamp_ns(msgs[-1].header.stamp) - int(window * 1e9)
+    if since is not None:
+        start = max(start, since)
+    recent = []
+    for m in reversed(msgs):
+        if stamp_ns(m.header.stamp) < start:
+            break
+        recent.append(m.position)
+    return len(recent) > 1 and float(np.max(np.ptp(np.array(recent), axis=0))) > 1e-5
 
 
 def standstill_after(probe, arm, t_ns):
@@ -199,11 +213,14 @@ def test_a_target_outside_the_eye_is_refused_without_a_violation(probe, graph, c
     drive_until(probe, driver, lambda: moving(probe), 30, "motion")
     since = time.time_ns()
     far = cell.center + np.array([0.0, 0.0, -0.05])       # 5 cm below the eye centre: through the retina
-    t_end = time.monotonic() + 1.5
+    start = position_from_msg(probe.msgs["/needle_arm/measured_cp"][-1])
+    t0 = time.monotonic()
+    ramp = 2.5     # s: the target moves from the tip to `far` at 20 mm/s, so the arms move before they hold
 
     def push():
-        probe.pub.publish(pose_msg(far))
-        return time.monotonic() > t_end and "held: the step would cross" in (status(probe).get("held") or "")
+        s = min(1.0, (time.monotonic() - t0) / ramp)
+        probe.pub.publish(pose_msg(start + s * (far - start)))
+        return s >= 1.0 and "held: the step would cross" in (status(probe).get("held") or "")
     probe.spin_until(push, 60, "the controller refusing the step towards a target outside the eye")
     probe.spin_until(lambda: all(stamp_ns(probe.msgs[f"/{a}/measured_js"][-1].header.stamp) > since + 10**9
                                  for a in ARMS), 30, "the joint states of the push received")
@@ -215,12 +232,9 @@ def test_a_target_outside_the_eye_is_refused_without_a_violation(probe, graph, c
     assert np.linalg.norm(tip) < cell.radius
 
 
-@pytest.mark.xfail(reason="known open bug: after the push beyond the eye wall (previous test) the controller "
-                          "reports tracking but stays in its lockstep wait, so the needle does not follow "
-                          "the circle again within 60 s on a quiet 2-core machine", strict=False)
 def test_tracking_resumes_after_a_target_outside_the_eye(probe, graph):
-    drive_until(probe, probe.driver,
-                lambda: status(probe).get("ok") and moving(probe, since=time.time_ns() - 10**8),
+    since = time.time_ns()
+    drive_until(probe, probe.driver, lambda: status(probe).get("ok") and moving(probe, since=since),
                 60, "tracking the circle again")
 
 
@@ -244,11 +258,14 @@ def test_stalled_controller_arms_stop_on_command_timeout_and_resume(probe, graph
 
     rec = graph["rec_b"] = recorder(logs, base, "bag_b")
     driver = probe.driver
-    # recording: the bag folder exists and the recorder is among the joint-state subscribers
-    # (the controller, this probe and it)
-    drive_until(probe, driver, lambda: moving(probe) and (logs / "bag_b" / "params.yaml").is_file() and
-                probe.node.count_subscribers("/needle_arm/measured_js") >= 3 and
-                probe.node.count_subscribers("/light_guide_arm/measured_js") >= 3, 60, "recorder B recording")
+    # recording: recorder B's status says the joint states and commands of both arms arrive
+
+    def recording():
+        msgs = probe.msgs["/recorder/status"]
+        topics = json.loads(msgs[-1].data)["topics"] if msgs else {}
+        return json.loads(msgs[-1].data)["bag"].endswith("bag_b") and all(
+            topics.get(f"/{a}/{t}", 0) > 0 for a in ARMS for t in ("measured_js", "servo_jp"))
+    drive_until(probe, driver, lambda: moving(probe) and recording(), 60, "recorder B recording")
     ctl = graph["controller"]
     t_sig = time.time_ns()
     ctl.proc.send_signal(signal.SIGSTOP)
@@ -265,6 +282,10 @@ def test_stalled_controller_arms_stop_on_command_timeout_and_resume(probe, graph
     drive_until(probe, driver, lambda: moving(probe, since=t_cont) and all(
         json.loads(probe.msgs[f"/{a}/status"][-1].data)["state"] == "following" for a in ARMS), 30,
         "motion after SIGCONT, both arms following")
+    # enough executed steps in bag B for the replay check to mean something (however slow the loop)
+    drive_until(probe, driver, lambda: sum(1 for m in probe.msgs["/needle_arm/servo_jp"]
+                                           if len(m.position) and stamp_ns(m.header.stamp) > t_cont) > 150, 60,
+                "150 control steps after SIGCONT")
     assert rec.stop(signal.SIGINT) == 0, rec.output()
     # this bag starts mid-run: the controller registered at the arms' start, cell.q0
     report = check_bag(logs / "bag_b", start_q=cell.q0)
@@ -293,9 +314,6 @@ def test_killed_controller_arms_stop_and_a_restarted_one_resumes_without_a_jump(
 RESTART = {}
 
 
-@pytest.mark.xfail(reason="known open issue: a restarted controller's first set-points were seen up to "
-                          "5.1e-3 rad from the newest measured position (17 ms at the velocity limit; the "
-                          "bound allows the 10 ms step period plus the sample's age)", strict=False)
 def test_the_restarted_controller_commands_continue_from_the_measured_position(probe, cell):
     assert "controller" in RESTART, "the restart test did not run"
     _assert_commands_continue_from_measured(probe, cell, RESTART["controller"])
@@ -326,9 +344,6 @@ def _assert_commands_continue_from_measured(probe, cell, since_ns):
 
 
 # ------------------------------------------------------------------ an arm interface killed
-@pytest.mark.xfail(reason="known open issue (flaky): the restarted arm's first joint state differed from the "
-                          "probe's last sample of the killed one by 0.01-0.23 rad in 2 of 3 quiet runs (probe lag "
-                          "or motion before the first report: not yet found)", strict=False)
 def test_killed_arm_interface_holds_the_other_arm_and_a_restart_resumes(probe, graph, logs, base, cell):
     driver = probe.driver
     drive_until(probe, driver, lambda: moving(probe), 30, "motion")
@@ -343,17 +358,34 @@ def test_killed_arm_interface_holds_the_other_arm_and_a_restart_resumes(probe, g
                      "the light guide at a standstill")
     TIMES["needle arm_interface SIGKILL -> light_guide_arm standstill"] = \
         (standstill_after(probe, "light_guide_arm", t_sig) - t_sig) * 1e-9
-    # the probe may lag behind the stream: by now it has taken in the light guide's samples
-    # stamped after the kill, so the needle's last one is in too
-    last = probe.msgs["/needle_arm/measured_js"][-1]
+    # the probe may lag behind the streams: take in the light guide's samples of the next 0.5 s
+    # (the needle's last ones, sent before the kill, are in by then) and use the newest stamp
+    probe.spin_until(lambda: stamp_ns(probe.msgs["/light_guide_arm/measured_js"][-1].header.stamp) >
+                     t_sig + 5 * 10**8, 20, "the light guide's joint states of 0.5 s after the kill")
+    last = max(probe.msgs["/needle_arm/measured_js"], key=lambda m: stamp_ns(m.header.stamp))
+    # lockstep: after the needle arm's last report the light guide got at most the one step the
+    # controller planned from it (the needle may have made its half unreported), then nothing
+    # new: the graph held within 2 control cycles of the arm's death
+    after = {tuple(m.position) for m in probe.msgs["/light_guide_arm/servo_jp"]
+             if len(m.position) and stamp_ns(m.header.stamp) > stamp_ns(last.header.stamp)}
+    assert len(after) <= 1, len(after)
+    TIMES["needle arm_interface SIGKILL -> new light-guide set-points after the needle's last report"] = len(after)
     # restart with the arm where it was (a real arm reports its position; the sim starts at
     # cell.needle_arm.initial_joints_deg, so give it the last measured position)
     q_deg = [math.degrees(v) for v in last.position]
     at = write_params(logs / "needle_restart.yaml", {"/**": {"cell": {"needle_arm": {"initial_joints_deg": q_deg}}}})
+    # a hold request keeps the controller still until this probe sees the restarted arm (discovery
+    # matches the controller and the probe at different instants: without it the arm could make
+    # steps before the probe's first sample)
+    assert probe.call(Trigger, "/controller/hold", Trigger.Request()).success
     t_restart = time.time_ns()
     graph["needle_arm"] = NodeProcess("arm_interface", logs, at, ns="/needle_arm", label="needle_arm_2", base=base)
-    drive_until(probe, driver, lambda: status(probe).get("ok") and moving(probe, since=t_restart), 60,
-                "tracking again after the restart")
+    probe.spin_until(lambda: any(stamp_ns(m.header.stamp) > t_restart for m in probe.msgs["/needle_arm/measured_js"]),
+                     30, "the restarted arm's joint states")
     first = next(m for m in probe.msgs["/needle_arm/measured_js"] if stamp_ns(m.header.stamp) > t_restart)
-    np.testing.assert_allclose(first.position, last.position, atol=1e-6)
-    _assert_commands_continue_from_measured(probe, cell, t_restart)
+    np.testing.assert_allclose(first.position, last.position, atol=1e-6)   # restarted where it stopped
+    t_resume = time.time_ns()
+    assert probe.call(Trigger, "/controller/resume", Trigger.Request()).success
+    drive_until(probe, driver, lambda: status(probe).get("ok") and moving(probe, since=t_resume), 60,
+                "tracking again after the restart")
+    _assert_commands_continue_from_measured(probe, cell, t_resume)

@@ -11,7 +11,8 @@ other listed topic is subscribed as soon as a publisher shows its type. Latched 
 /<arm>/status) are subscribed transient local so the bag holds them even if published before
 the recorder started. ``config_path`` (the merged parameter file the launcher gives every node)
 is copied into the bag folder as ``params.yaml``; with "" the recorder stores its own
-parameters. SIGINT/SIGTERM: the messages still queued are taken (until 0.1 s without one,
+parameters. Publishes ``recorder/status`` (std_msgs/String, latched, every second): JSON
+{"bag", "messages", "topics": {topic: messages written}}. SIGINT/SIGTERM: the messages still queued are taken (until 0.1 s without one,
 at most 2 s), then the bag is closed (last chunk + metadata.yaml). Refuses a ``bag_path``
 that exists (rosbags never overwrites).
 """
@@ -63,7 +64,20 @@ class Recorder(OMNode):
                 self._unknown.append(topic)
         if self._unknown:
             self.create_timer(0.5, self.discover)
+        from std_msgs.msg import String
+
+        self._status_msg = String
+        self.pub_status = self.create_publisher(String, "recorder/status", LATCHED)
+        self.create_timer(1.0, self.publish_status)
         self.get_logger().info(f"recording {len(self.topics)} topics into {path}")
+
+    def publish_status(self) -> None:
+        """recorder/status (latched JSON, every second): the bag path and the messages written per
+        topic so far, so a user (or a test) sees that the streams arrive before relying on the bag."""
+        import json
+
+        self.pub_status.publish(self._status_msg(data=json.dumps(
+            {"bag": str(self.path), "messages": sum(self.bag.counts.values()), "topics": dict(self.bag.counts)})))
 
     def subscribe(self, topic: str, msgtype: str) -> None:
         latched = topic in LATCHED_TOPICS

@@ -8,7 +8,9 @@ both arms and the desired needle tip, solves the QP (paper eq. 4) in the active 
 (counted in ``lockstep_waits``) until both arms have published joint states stamped after the
 last command and at its set-point (an arm that has not after ``step_timeout`` is sent the same
 set-points again), so each coordinated step is executed in full by both arms before the next is
-planned (see ``step_done``); a step a hold interrupted is finished first when the arms return. The achieved rate
+planned (see ``step_done``); a step a hold interrupted is finished first when the arms return.
+The next step is planned as soon as the second arm's joint state for the last one arrives
+(event-driven, at most every T; the timer catches the rest: holds, stale inputs). The achieved rate
 (``rate_hz`` in the status, steps per second) is therefore below 1 / (T + round trip); each step
 integrates the time since the previous one (``step_period_ms`` in the status, between T and
 ``MAX_STEP_PERIOD``), so a slow loop does not slow the arms down, and the step check of the
@@ -158,6 +160,11 @@ class VFIController(OMNode):
         self.q[i] = q
         self.q_time[i] = time.monotonic()
         self.q_stamp[i] = stamp_ns(msg.header.stamp)
+        # event-driven: plan the next step as soon as both arms have made the last one (the timer
+        # would add up to one period of latency), never more often than rate_hz
+        if self.controller is not None and self.sent_ns is not None and self.arms_done() and \
+                self.last_plan is not None and self.q_time[i] - self.last_plan >= self.period:
+            self.tick()
 
     def on_target(self, msg: PoseStamped) -> None:
         try:
@@ -240,18 +247,20 @@ class VFIController(OMNode):
         need both RCMs to move together. An arm that has not reported its set-point after
         ``step_timeout`` is sent the same set-points again (absolute positions: repeating them
         is harmless) until it does, or until its joint states go stale and the arms hold."""
-        if min(self.q_stamp) < self.sent_ns:
-            return False
-        if self.sent_q is None:
+        if self.arms_done():
             return True
-        if all(np.max(np.abs(q - qd)) < 1e-9 for q, qd in zip(self.q, self.sent_q)):
-            return True
-        if now - self.sent_time > self.step_timeout:
+        if min(self.q_stamp) >= self.sent_ns and now - self.sent_time > self.step_timeout:
             off = {a: float(np.max(np.abs(q - qd))) for a, q, qd in zip(self.cell.names, self.q, self.sent_q)}
             self.log_state("resend", "lockstep: re-sending the step's set-points, distance from them (rad): "
                            + ", ".join(f"{a} {d:.2e}" for a, d in off.items()))
             self.send(self.sent_q, self.sent_qdot, resend=True)
         return False
+
+    def arms_done(self) -> bool:
+        """Both arms reported joint states stamped after the last command, at its set-points."""
+        if min(self.q_stamp) < self.sent_ns:
+            return False
+        return self.sent_q is None or all(np.max(np.abs(q - qd)) < 1e-9 for q, qd in zip(self.q, self.sent_q))
 
     def send(self, q_des, qdot, resend=False) -> None:
         """Set-points of one coordinated step (per arm) to both arms, one stamp."""
