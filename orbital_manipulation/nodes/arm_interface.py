@@ -8,7 +8,8 @@ Publishes (relative names, so in the node's namespace, e.g. /needle_arm/...):
                                            (needle_arm_joint1 ...), at ``rate_hz``
     measured_cp   geometry_msgs/PoseStamped tip pose in "world" (z axis = shaft), at ``cp_rate_hz``
     status        std_msgs/String (latched) JSON {"arm", "state": "following"|"holding", "reason"},
-                  published on every change (also logged)
+                  published on every change (also logged; a command-timeout hold only once
+                  it lasts 0.1 s, not the gaps between the steps of a slow controller)
 Subscribes:
     servo_jp      sensor_msgs/JointState   position and/or velocity (names optional; if given they
                                            must name every joint, any order). The sim backend moves
@@ -34,6 +35,9 @@ from ..cell import Cell
 from .common import LATCHED, STREAM_PUB, OMNode, joint_state_msg, log_at, main_for, pose_msg
 
 
+LOG_TIMEOUT_AFTER = 0.1   # s: a command-timeout hold is logged once it lasts this long
+
+
 class ArmInterface(OMNode):
     def __init__(self):
         super().__init__("arm_interface")
@@ -57,6 +61,7 @@ class ArmInterface(OMNode):
         self.create_subscription(JointState, "servo_jp", self.on_servo_jp, STREAM_PUB)
         self._rejected = None
         self._state = None
+        self._timeout_since, self._timeout_logged = 0.0, False
         self._last = time.monotonic()
         self.create_timer(self.period, self.tick)
         self.create_timer(1.0 / p["cp_rate_hz"], self.publish_cp)
@@ -66,15 +71,33 @@ class ArmInterface(OMNode):
 
     # ------------------------------------------------------------ state reporting
     def set_state(self, state: str, reason: str) -> None:
+        """Publish every change on ``status``; log it, except the short command-timeout holds
+        between the steps of a controller slower than ``command_timeout`` (logged only when they
+        last ``LOG_TIMEOUT_AFTER`` s: see ``log_long_timeout``)."""
         if self._state == (state, reason):
             return
+        was = self._state
         self._state = (state, reason)
         msg = String()
         msg.data = json.dumps({"arm": self.arm_name, "state": state, "reason": reason})
         self.pub_status.publish(msg)
+        if reason == "command timeout":
+            self._timeout_since, self._timeout_logged = time.monotonic(), False
+            return
+        if was == ("holding", "command timeout") and not self._timeout_logged:
+            return                      # a short gap between two commands: nothing to tell
+        self._log_state(state, reason)
+
+    def _log_state(self, state: str, reason: str) -> None:
         text = f"{self.arm_name}: {state}" + (f" ({reason})" if reason else "")
-        if self.throttle(text, text):   # each distinct line at most every 2 s (flapping timeouts)
+        if self.throttle(text, text):   # each distinct line at most every 2 s
             log_at(self.get_logger(), "info" if state == "following" else "warn", text)
+
+    def log_long_timeout(self) -> None:
+        if self._state == ("holding", "command timeout") and not self._timeout_logged and \
+                time.monotonic() - self._timeout_since >= LOG_TIMEOUT_AFTER:
+            self._timeout_logged = True
+            self._log_state("holding", f"command timeout: no servo_jp for {LOG_TIMEOUT_AFTER:.1f} s")
 
     # ------------------------------------------------------------ commands
     def on_servo_jp(self, msg: JointState) -> None:
@@ -117,6 +140,7 @@ class ArmInterface(OMNode):
             self.set_state("holding", reason)
         else:
             self.set_state("following", "")
+        self.log_long_timeout()
         self.pub_js.publish(joint_state_msg(self.names, self.backend.read(), self.backend.qdot,
                                             stamp=self.get_clock().now().to_msg()))
 
