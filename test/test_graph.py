@@ -256,12 +256,18 @@ def test_needle_follows_the_scripted_device(run_name, request):
     target = np.array([xyz(msg) for _, msg in m["/needle_arm/servo_cp"]])
     t_target = np.array([t for t, _ in m["/needle_arm/servo_cp"]])
     dev = np.array([xyz(msg) for _, msg in m["/touch/measured_cp"]])
-    # the device moved in its x-y plane; the needle moved with it, 10 times smaller, horizontally
+    t_dev = np.array([t for t, _ in m["/touch/measured_cp"]])
+    # the device moved in its x-y plane; the needle moved with it, 10 times smaller, horizontally.
+    # Lower bound: the device's motion up to 1 s before the needle's last sample (the needle lags
+    # by the tremor filter, the speed limit and the loop; the raster's last line starts ~1 s
+    # before the end of the fixed run). Upper bound: all of the device's motion.
     dev_extent = dev.max(axis=0) - dev.min(axis=0)
+    early = dev[t_dev <= t_tip[-1] - 1_000_000_000]
+    followed = early.max(axis=0) - early.min(axis=0)
     tip_extent = tip.max(axis=0) - tip.min(axis=0)
-    assert dev_extent[0] > 0.01 and dev_extent[1] > 0.01, dev_extent   # the device moved in both axes
+    assert followed[0] > 0.01 and followed[1] > 0.01, followed   # the device moved in both axes
     for k in (0, 1):
-        assert tip_extent[k] >= 0.8 * 0.1 * dev_extent[k], (tip_extent, dev_extent)
+        assert tip_extent[k] >= 0.8 * 0.1 * followed[k], (tip_extent, followed)
         assert tip_extent[k] <= 1.1 * 0.1 * dev_extent[k] + 1e-4, (tip_extent, dev_extent)
     # the needle tracks the bridge's target (latest target sent before each tip sample)
     k = np.searchsorted(t_target, t_tip, side="right") - 1
