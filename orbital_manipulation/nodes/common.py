@@ -8,7 +8,8 @@ Start-up (``run_node``)
     ``--params-file`` (readable YAML, homogeneous arrays: rcl refuses ``[0, 1.5]``), calls
     ``rclpy.init`` (without rclpy's signal handlers), builds the node, spins it on rclpy's
     ``EventsExecutor`` (``OM_EXECUTOR=single`` or ``multi`` for the classic ones), and on SIGINT or
-    SIGTERM (its own handlers raise KeyboardInterrupt in the spin loop, the context still valid)
+    SIGTERM (its own handlers end the spin loop between callbacks, the context still valid;
+    a second signal raises KeyboardInterrupt at once)
     calls the node's ``cleanup()``, destroys it and calls ``rclpy.try_shutdown()``.
     A ``ConfigError`` (bad parameter) or ``StartupError`` (start outside the safe set) is
     logged as one ``error`` line naming the key or constraint and the process exits non-zero:
@@ -199,8 +200,12 @@ def run_node(node_factory, name: str, args=None, multithreaded: bool = False) ->
     stopped = []
 
     def stop(signum, frame):
+        # the first signal only asks the spin loop to end (within its 0.1 s spin timeout): raising
+        # here would interrupt whatever callback runs, e.g. the recorder half-way through writing
+        # a record into its MCAP chunk (a corrupt bag, seen once in CI); a second one raises
         stopped.append(signum)
-        raise KeyboardInterrupt(signal.Signals(signum).name)
+        if len(stopped) > 1:
+            raise KeyboardInterrupt(signal.Signals(signum).name)
 
     previous = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)}
     node = None
@@ -228,7 +233,7 @@ def run_node(node_factory, name: str, args=None, multithreaded: bool = False) ->
             executor = SingleThreadedExecutor()
         executor.add_node(node)
         try:
-            while rclpy.ok() and node.exit_code is None:
+            while rclpy.ok() and node.exit_code is None and not stopped:
                 executor.spin_once(timeout_sec=0.1)
         except (KeyboardInterrupt, ExternalShutdownException):
             pass
