@@ -20,9 +20,11 @@ that exists (rosbags never overwrites).
 from __future__ import annotations
 
 import importlib
+import json
 from pathlib import Path
 
 import yaml
+from std_msgs.msg import String
 
 from ..bagging import CONTRACT_TOPICS, LATCHED_TOPICS, BagWriter, default_bag_path, ros_type_name
 from ..config import ConfigError
@@ -64,9 +66,6 @@ class Recorder(OMNode):
                 self._unknown.append(topic)
         if self._unknown:
             self.create_timer(0.5, self.discover)
-        from std_msgs.msg import String
-
-        self._status_msg = String
         self.pub_status = self.create_publisher(String, "recorder/status", LATCHED)
         self.create_timer(1.0, self.publish_status)
         self.get_logger().info(f"recording {len(self.topics)} topics into {path}")
@@ -74,9 +73,7 @@ class Recorder(OMNode):
     def publish_status(self) -> None:
         """recorder/status (latched JSON, every second): the bag path and the messages written per
         topic so far, so a user (or a test) sees that the streams arrive before relying on the bag."""
-        import json
-
-        self.pub_status.publish(self._status_msg(data=json.dumps(
+        self.pub_status.publish(String(data=json.dumps(
             {"bag": str(self.path), "messages": sum(self.bag.counts.values()), "topics": dict(self.bag.counts)})))
 
     def subscribe(self, topic: str, msgtype: str) -> None:
