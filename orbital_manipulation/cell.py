@@ -14,8 +14,7 @@ from functools import cached_property
 import numpy as np
 
 from .config import ConfigError
-from .eye import InstrumentState, rcm_point_jacobian, tip_to_rcm_distance_gradient
-from .geometry import scale, skew, sub
+from .eye import InstrumentState, tip_to_rcm_distance_gradient
 from .kinematics import ArmModel, rpy_placement
 from .resources import resolve
 
@@ -28,22 +27,30 @@ def sphere_point(radius, polar_deg, azimuth_deg) -> np.ndarray:
     return radius * np.array([np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.cos(th)])
 
 
+# rows of one arm's block in the geometry Jacobian stack ``CellState.G``: J_t, J_l, J_p, J_d
+GEOMETRY_ROWS = {"t": (0, 3), "l": (3, 3), "p": (6, 3), "d": (9, 1)}
+ARM_BLOCK = 10
+
+
 @dataclass
 class CellState:
     """Both instruments at one configuration q = [q_1; q_2].
 
-    ``cell.state(q)`` also keeps every Jacobian of the step in two full-width stacks (the
-    per-arm Jacobians ``arms[i].J_t`` ... are views or products of them): ``J_tw`` holds, per
-    arm, the tip frame's linear J_t (3 rows) and angular J_w (3 rows); ``J_points`` holds the
-    linear Jacobian of every collision point (3 rows each). A constraint states the gradient of
-    its distance with respect to the geometry (``gradients``, see ``coefficients``) and the
-    controller forms every row's Jacobian with one matrix product per stack.
+    ``cell.state(q)`` keeps every Jacobian of the step in one full-width stack ``G``, the
+    geometry Jacobian: per arm the rows of J_t, J_l, J_p and J_d (``GEOMETRY_ROWS``, 10 rows
+    per arm), then the linear Jacobian of every collision point (3 rows each). A constraint
+    states the gradient of its distance with respect to this geometry (``gradients``: tips t_i,
+    shafts l_i, RCM points p_i, tip-to-RCM distances d_i, collision points) and its Jacobian row
+    is J_D = sum_X (dD/dX)' J_X, a product with G (``jacobian``; the controller forms every
+    row of the stack in one product). ``slots`` maps ``(arm, X)`` to ``(first row in G, size)``;
+    ``points`` holds the collision points' positions (relative to c) in G's point order.
     """
 
     q: np.ndarray
     arms: tuple[InstrumentState, InstrumentState]
-    J_tw: np.ndarray | None = None
-    J_points: np.ndarray | None = None
+    G: np.ndarray | None = None
+    slots: dict | None = None
+    points: np.ndarray | None = None
 
     @property
     def needle(self) -> InstrumentState:
@@ -53,55 +60,24 @@ class CellState:
     def light_guide(self) -> InstrumentState:
         return self.arms[1]
 
-    def coefficients(self, gradients: dict, coef: list | None = None, offset: int = 0):
-        """Chain rule from geometric gradients to coefficients on the rows of ``J_tw``.
-
-        ``gradients`` maps ``(arm, X)`` to dD/dX for X = ``"t"`` (tip), ``"l"`` (shaft),
-        ``"p"`` (RCM point), ``"d"`` (tip-to-RCM distance, a scalar) or a collision point name.
-        With J_l = -skew(l) J_w, J_d = a_t'J_t + a_l'J_l and J_p = J_t - l J_d - d J_l (MATH.md
-        sec. 1, 4): g'J_l = (l x g)'J_w and u'J_p = (u - (u.l) a_t)'J_t - ((u.l) a_l + d u)'J_l.
-        Returns ``(coef, point_terms)``: 6 coefficients per arm (on J_t, then J_w; added into
-        ``coef[offset:]`` when given) and a list of ``(row in J_points, gradient)``.
-        (Written out in plain floats: this runs for every state-dependent row of every step.)
-        """
-        if coef is None:
-            coef, offset = [0.0] * (6 * len(self.arms)), 0
-        point_terms = []
-        for (i, key), g in gradients.items():
-            s = self.arms[i]
-            o = offset + 6 * i
-            if key == "t":
+    def coefficients(self, gradients: dict, out: list | None = None, offset: int = 0) -> list:
+        """The gradients as one coefficient row on G (added into ``out[offset:]`` when given)."""
+        coef = [0.0] * self.G.shape[0] if out is None else out
+        slots = self.slots
+        for key, g in gradients.items():
+            o, size = slots[key]
+            o += offset
+            if size == 1:
+                coef[o] += g
+            else:
                 coef[o] += g[0]
                 coef[o + 1] += g[1]
                 coef[o + 2] += g[2]
-                continue
-            if key == "l":
-                c0, c1, c2 = g
-            elif key == "p":
-                l, a_t, a_l, d = s.lv, s.a_t, s.a_l, s.d
-                ul = g[0] * l[0] + g[1] * l[1] + g[2] * l[2]
-                coef[o] += g[0] - ul * a_t[0]
-                coef[o + 1] += g[1] - ul * a_t[1]
-                coef[o + 2] += g[2] - ul * a_t[2]
-                c0, c1, c2 = -ul * a_l[0] - d * g[0], -ul * a_l[1] - d * g[1], -ul * a_l[2] - d * g[2]
-            elif key == "d":
-                a_t, a_l = s.a_t, s.a_l
-                coef[o] += g * a_t[0]
-                coef[o + 1] += g * a_t[1]
-                coef[o + 2] += g * a_t[2]
-                c0, c1, c2 = g * a_l[0], g * a_l[1], g * a_l[2]
-            else:
-                point_terms.append((s.point_rows[key], g))
-                continue
-            l = s.lv                      # coefficient on J_w: l x (coefficient on J_l)
-            coef[o + 3] += l[1] * c2 - l[2] * c1
-            coef[o + 4] += l[2] * c0 - l[0] * c2
-            coef[o + 5] += l[0] * c1 - l[1] * c0
-        return coef, point_terms
+        return coef
 
     def jacobian(self, gradients: dict) -> np.ndarray:
         """Full-width Jacobian row J_D = sum_X (dD/dX)' J_X of a distance with these gradients."""
-        if self.J_tw is None:   # a state assembled by hand from instrument_state(): explicit sum
+        if self.G is None:   # a state assembled by hand from instrument_state(): explicit sum
             J = 0.0
             for (i, key), g in gradients.items():
                 s = self.arms[i]
@@ -111,32 +87,26 @@ class CellState:
                     J_X = {"t": s.J_t, "l": s.J_l, "p": s.J_p}.get(key)
                     J = J + np.asarray(g) @ (J_X if J_X is not None else s.points[key][1])
             return J
-        coef, point_terms = self.coefficients(gradients)
-        J = np.asarray(coef) @ self.J_tw
-        for r, g in point_terms:
-            J = J + np.asarray(g) @ self.J_points[r:r + 3]
-        return J
+        return np.asarray(self.coefficients(gradients)) @ self.G
 
 
 class ArmState(InstrumentState):
-    """``InstrumentState`` of ``cell.state``: the geometry in plain floats, Jacobians on demand.
+    """``InstrumentState`` of ``cell.state``: the geometry in plain floats, Jacobians as views of G.
 
     ``tv, lv, pv`` (t, l, p as float tuples), ``d`` and the gradient of d (``a_t``, ``a_l``,
     eye.tip_to_rcm_distance_gradient) are evaluated at once; the numpy fields of
-    ``InstrumentState`` (t, l, p, J_t, J_l, J_d, J_p, points) are built on first access
-    from the state's Jacobian stacks.
+    ``InstrumentState`` (t, l, p, J_t, J_l, J_d, J_p, points) are made on first access.
     """
 
     tv = lv = pv = point_positions = None   # plain instance attributes here (properties in InstrumentState)
 
-    def __init__(self, index, t, l, radius, J_tw, J_points, point_rows, point_positions):
+    def __init__(self, index, t, l, d, a_t, a_l, G, point_rows, point_positions):
         self.index = index
-        self.tv, self.lv = t, l
-        self.d, self.a_t, self.a_l = tip_to_rcm_distance_gradient(t, l, radius)
-        self.pv = sub(t, scale(self.d, l))          # p = t - d l (paper eq. 10)
-        self.point_rows = point_rows                # name -> first row in J_points
+        self.tv, self.lv, self.d, self.a_t, self.a_l = t, l, d, a_t, a_l
+        self.pv = (t[0] - d * l[0], t[1] - d * l[1], t[2] - d * l[2])   # p = t - d l (paper eq. 10)
+        self.point_rows = point_rows                # name -> first row in G
         self.point_positions = point_positions      # name -> position (float tuple, rel. c)
-        self._J_tw, self._J_points = J_tw, J_points
+        self._G, self._o = G, ARM_BLOCK * index
 
     @cached_property
     def t(self):
@@ -152,24 +122,49 @@ class ArmState(InstrumentState):
 
     @cached_property
     def J_t(self):
-        return self._J_tw[6 * self.index:6 * self.index + 3]
+        return self._G[self._o:self._o + 3]
 
     @cached_property
     def J_l(self):
-        return -skew(self.l) @ self._J_tw[6 * self.index + 3:6 * self.index + 6]
-
-    @cached_property
-    def J_d(self):
-        return np.asarray(self.a_t) @ self.J_t + np.asarray(self.a_l) @ self.J_l
+        return self._G[self._o + 3:self._o + 6]
 
     @cached_property
     def J_p(self):
-        return rcm_point_jacobian(self.l, self.d, self.J_t, self.J_l, self.J_d)
+        return self._G[self._o + 6:self._o + 9]
+
+    @cached_property
+    def J_d(self):
+        return self._G[self._o + 9]
 
     @cached_property
     def points(self):
-        return {name: (np.array(self.point_positions[name]), self._J_points[r:r + 3])
+        return {name: (np.array(self.point_positions[name]), self._G[r:r + 3])
                 for name, r in self.point_rows.items()}
+
+
+def geometry_map(t, l, d, a_t, a_l) -> list:
+    """The 10 x 6 matrix M with [J_t; J_l; J_p; J_d] = M [J_t; J_w] for one arm, row by row
+    (MATH.md sec. 1, 4):
+
+    J_l = -[l]x J_w,  J_d = a_t'J_t + a_l'J_l = a_t'J_t + b'J_w with b = l x a_l
+    (eye.tip_to_rcm_distance_gradient), and J_p = J_t - l J_d - d J_l (corrected eq. 19)
+    = (I - l a_t') J_t + (d [l]x - l b') J_w. Plain floats: this runs twice per control step.
+    """
+    l0, l1, l2 = l
+    b0, b1, b2 = l1 * a_l[2] - l2 * a_l[1], l2 * a_l[0] - l0 * a_l[2], l0 * a_l[1] - l1 * a_l[0]
+    at0, at1, at2 = a_t
+    return [
+        1.0, 0.0, 0.0, 0.0, 0.0, 0.0,                 # J_t
+        0.0, 1.0, 0.0, 0.0, 0.0, 0.0,
+        0.0, 0.0, 1.0, 0.0, 0.0, 0.0,
+        0.0, 0.0, 0.0, 0.0, l2, -l1,                  # J_l = -[l]x J_w
+        0.0, 0.0, 0.0, -l2, 0.0, l0,
+        0.0, 0.0, 0.0, l1, -l0, 0.0,
+        1.0 - l0 * at0, -l0 * at1, -l0 * at2, -l0 * b0, -d * l2 - l0 * b1, d * l1 - l0 * b2,   # J_p
+        -l1 * at0, 1.0 - l1 * at1, -l1 * at2, d * l2 - l1 * b0, -l1 * b1, -d * l0 - l1 * b2,
+        -l2 * at0, -l2 * at1, 1.0 - l2 * at2, -d * l1 - l2 * b0, d * l0 - l2 * b1, -l2 * b2,
+        at0, at1, at2, b0, b1, b2,                    # J_d
+    ]
 
 
 class Cell:
@@ -194,11 +189,18 @@ class Cell:
         self.velocity_limit = np.concatenate([a.velocity_limit for a in arms])
         self.joint_names = [name for a in arms for name in a.joint_names]
         self._center = tuple(self.center.tolist())
-        self._point_rows, r = [], 0        # per arm: collision point name -> first row in J_points
-        for a in arms:
+        # the geometry Jacobian stack G (CellState): arm blocks, then the collision points
+        self._slots, self._point_rows, r = {}, [], ARM_BLOCK * len(arms)
+        for i, a in enumerate(arms):
+            for key, (o, size) in GEOMETRY_ROWS.items():
+                self._slots[(i, key)] = (ARM_BLOCK * i + o, size)
             self._point_rows.append({name: r + 3 * k for k, name in enumerate(a.point_ids)})
+            for name, row in self._point_rows[-1].items():
+                self._slots[(i, name)] = (row, 3)
             r += 3 * len(a.point_ids)
-        self._n_points = r // 3
+        self._G_rows = r
+        self._maps = [np.zeros((ARM_BLOCK, 6)) for _ in arms]     # geometry_map, per arm
+        self._n_points = (r - ARM_BLOCK * len(arms)) // 3
 
     # ------------------------------------------------------------ construction
     @classmethod
@@ -260,24 +262,28 @@ class Cell:
     def state(self, q: np.ndarray) -> CellState:
         """Everything the constraints need at q, relative to c: one Pinocchio pass per arm.
 
-        The Jacobians go straight into the state's full-width stacks (``CellState.J_tw``,
-        ``CellState.J_points``); the geometry is kept in plain floats (``ArmState``).
+        The geometry goes into plain floats (``ArmState``), the Jacobians straight into the
+        state's geometry Jacobian stack ``G`` (``CellState``).
         """
         q = np.asarray(q, float)
-        J_tw = np.zeros((6 * len(self.arms), self.n))
-        J_points = np.zeros((3 * self._n_points, self.n))
+        G = np.zeros((self._G_rows, self.n))
         c0, c1, c2 = self._center
-        arms = []
+        arms, points = [], []
         for i, (arm, sl) in enumerate(zip(self.arms, self.slices)):
             tip, l, J, pts = arm.jacobians(q[sl])
-            J_tw[6 * i:6 * i + 6, sl] = J
+            t = (tip[0] - c0, tip[1] - c1, tip[2] - c2)
+            d, a_t, a_l = tip_to_rcm_distance_gradient(t, l, self.radius)
+            o = ARM_BLOCK * i
+            M = self._maps[i]
+            M.flat[:] = geometry_map(t, l, d, a_t, a_l)
+            G[o:o + ARM_BLOCK, sl] = M.dot(J)
             rows, positions = self._point_rows[i], {}
             for (name, r), (x, J_x) in zip(rows.items(), pts):
-                J_points[r:r + 3, sl] = J_x[:3]
-                positions[name] = (x[0] - c0, x[1] - c1, x[2] - c2)
-            arms.append(ArmState(i, (tip[0] - c0, tip[1] - c1, tip[2] - c2), tuple(l), self.radius,
-                                 J_tw, J_points, rows, positions))
-        return CellState(q=q, arms=tuple(arms), J_tw=J_tw, J_points=J_points)
+                G[r:r + 3, sl] = J_x[:3]
+                positions[name] = x = (x[0] - c0, x[1] - c1, x[2] - c2)
+                points += x
+            arms.append(ArmState(i, t, tuple(l), d, a_t, a_l, G, rows, positions))
+        return CellState(q=q, arms=tuple(arms), G=G, slots=self._slots, points=np.array(points))
 
     def tips(self, q):
         """World tip positions and shaft directions of both arms."""

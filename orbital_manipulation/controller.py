@@ -22,6 +22,7 @@ from .constraints import (SAFE, VFI, ForwardConeConstraint, IlluminationConstrai
                           OrbitalTrocarConstraint, RCMConstraint, Registration, RetinaConstraint,
                           RotationLimit, ShaftConstraint, TipDistanceConstraint, TrocarConstraint,
                           microscope_constraint, robots_constraint)
+from .cell import ARM_BLOCK
 from .eye import EyeModel, orbital_distance
 from .step_check import check_step
 
@@ -33,7 +34,15 @@ MODES = ("fixed", "orbital")
 #   warm-started solver then hit max_iter (~2000 inner iterations, tens of ms) every ~100 steps.
 # (Starting warm solves from a small mu_in = 1e-6 halves the iterations but lands on measurably
 # less optimal steps in the flat directions of H: closed-loop tests then progress less. Not used.)
-_SOLVED = proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
+# - primal_infeasibility_solving: ProxSuite 0.8 declares some feasible, degenerate problems of
+#   this cell primal infeasible (C_t and C_i.forward nearly opposite, the instrument rolls in no
+#   row, the light guide's cost 1e-5): it then returned x ~ 0 at a state where 0 is strictly
+#   feasible, the arms held, the next step met the same problem, and the arms held for good.
+#   With it, such a solve ends SOLVED_CLOSEST_PRIMAL_FEASIBLE at the true optimum; a truly
+#   infeasible problem ends there too, and the independent check of the solution (``result``)
+#   rejects it (the arms hold).
+_SOLVED = (proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED,
+           proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED_CLOSEST_PRIMAL_FEASIBLE)
 
 
 class StartupError(RuntimeError):
@@ -184,7 +193,7 @@ class Controller:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
         self.register(np.asarray(q, float))
         self._mode = mode
-        self._qps.pop(mode, None)  # cold start after a switch
+        self._qps.clear()  # cold start after a switch; no rows of the old registration are kept
 
     def check_start(self, q) -> None:
         """Every VFI of the active stack and C_j must hold at q; raise StartupError naming the first that does not."""
@@ -214,7 +223,7 @@ class Controller:
         """(W, w, margins) of the active stack in stack order; each row normalised by |W_k|.
 
         The reference form, one ``row`` per constraint; ``step`` computes the same rows with
-        one matrix product (``_rows``).
+        one matrix product (``_StackQP.rows``).
         """
         stack = self.stack
         W = np.empty((len(stack), self.cell.n))
@@ -273,24 +282,25 @@ class Controller:
             return self._hold(f"kinematics: {exc}", mode)
         t1 = clock()
         qp = self._bind(mode, state)
-        W, w, margins = self._rows(qp, state)
+        rows = qp.rows(state)          # the step check evaluated these already when q = its q + T qdot
+        margins = rows.margin_dict()
         t2 = clock()
         if light_guide_target is not None:
-            t2d = np.asarray(light_guide_target, float) - self.cell.center
+            t2d = light_guide_target - self.cell.center
         elif self.params["light_guide_task"] == "hold":
             t2d = self.registration.light_guide_hold
         else:
             t2d = None
         H, g = self._objective(qp, state, target, t2d)
         lb, ub = qp.box(q)
-        qp.update(H, g, W, w, lb, ub)
+        qp.update(H, g, rows, lb, ub)
         t3 = clock()
         qp.solver.solve()
         t4 = clock()
         qdot, status, iters = qp.result()
         if status == "solved":   # discrete-time step check (step_check.py): no boundary crossed
             qdot, crossed, next_state, _ = check_step(
-                self, q, qdot, list(margins.values()), lambda scale: qp.resolve(q, scale),
+                self, q, qdot, rows.stack_margins(), lambda scale: qp.resolve(q, scale),
                 lambda qdot_tried, state_next: qp.correct(qdot_tried, state_next, self.period))
             if crossed is not None:
                 status = f"held: the step would cross {crossed}"
@@ -315,63 +325,22 @@ class Controller:
             self._qps[mode] = qp
         return qp
 
-    def _rows(self, qp, state):
-        """Every VFI row at once: W = C_v J_tw (state-dependent gradients) and C_c J_points (constant
-        gradients), then w_k = eta_k * error_k, each row normalised by |W_k| (MATH.md section 2)."""
-        width = state.J_tw.shape[0]
-        coef, dist = [0.0] * (width * len(qp.variable)), qp.dist
-        for k, c in enumerate(qp.variable):
-            d, gradients = c.gradient(state)
-            _, point_terms = state.coefficients(gradients, coef, width * k)
-            dist[k] = d
-            if point_terms:
-                qp.point_terms[k] = point_terms
-        for k, c in enumerate(qp.constant, len(qp.variable)):
-            dist[k] = c.distance(state)
-        W = qp.W
-        if qp.variable:
-            np.dot(np.array(coef).reshape(len(qp.variable), width), state.J_tw, out=W[:len(qp.variable)])
-            for k, terms in qp.point_terms.items():
-                for r, g in terms:
-                    W[k] += np.asarray(g) @ state.J_points[r:r + 3]
-            qp.point_terms.clear()
-        if qp.constant:
-            np.dot(qp.C_constant, state.J_points, out=W[len(qp.variable):])
-        # safe zone rows keep +J_d, restricted ones -J_d; w_k = eta_k * error_k; normalise by |W_k|
-        # (per-row scalars in plain floats: cheaper than a dozen numpy calls on 20-vectors)
-        err, values = qp.margins(dist)
-        squared_norms = np.einsum("ij,ij->i", W, W).tolist()
-        scale, w, norms = [], [], []
-        for k, (_, sign, _, _, gain) in enumerate(qp.row_info):
-            norm = math.sqrt(squared_norms[k])
-            if norm <= 1e-12:
-                norm = 1.0
-            norms.append(norm)
-            scale.append(-sign / norm)       # zone sign: -sign is +1 for the safe zone, -1 restricted
-            w.append(gain * err[k] / norm)
-        qp.err, qp.norms = err, norms        # for the second-order correction (step_check)
-        W *= np.array(scale)[:, None]
-        qp.w[:] = w
-        return W, qp.w, {name: values[k] for name, k in qp.margin_order}
-
     def stack_margins(self, state) -> list:
-        """Margins of the active stack at ``state`` in stack order (``margins`` without the dict;
-        distances only, no Jacobians: what the discrete-time step check needs)."""
-        qp = self._bind(self._mode, state)
-        _, values = qp.margins([c.distance(state) for c in qp.ordered])
-        return [values[k] for _, k in qp.margin_order]
+        """Margins of the active stack at ``state`` in stack order (what the discrete-time step
+        check compares); the rows evaluated on the way are kept for the next step."""
+        return self._bind(self._mode, state).rows(state).stack_margins()
 
     def _objective(self, qp, state, target_world, t2d):
-        """H, g of eq. 4 from the tip rows of J_tw (block diagonal: one arm per block)."""
+        """H, g of eq. 4 from the tip rows of G (block diagonal: one arm per block)."""
         a, b = state.arms
         c = self.cell._center
-        t1d = (target_world[0] - c[0], target_world[1] - c[1], target_world[2] - c[2])
-        e = [a.tv[0] - t1d[0], a.tv[1] - t1d[1], a.tv[2] - t1d[2]]
+        t1d = target_world.tolist()
+        e = [a.tv[0] - t1d[0] + c[0], a.tv[1] - t1d[1] + c[1], a.tv[2] - t1d[2] + c[2]]
         if t2d is None:
             e += [0.0, 0.0, 0.0]
         else:
             e += [b.tv[0] - t2d[0], b.tv[1] - t2d[1], b.tv[2] - t2d[2]]
-        A = state.J_tw[qp.tip_rows]               # [J_t1; J_t2], zero-padded
+        A = state.G[qp.tip_rows]                  # [J_t1; J_t2], zero-padded
         A *= qp.sqrt_weight                       # sqrt(beta), sqrt(1 - beta) per row
         H = A.T.dot(A)
         H += qp.H_damping                         # blkdiag(beta lambda I, (1 - beta) lambda I)
@@ -382,12 +351,31 @@ class Controller:
         return H, g
 
 
+class _Rows:
+    """The stack evaluated at one state, in row order: W qdot <= w (each row normalised by
+    |W_k|), the signed errors (>= 0 inside), the norms and the margins."""
+
+    __slots__ = ("qp", "state", "W", "w", "err", "norms", "margins")
+
+    def __init__(self, qp, state, W, w, err, norms, margins):
+        self.qp, self.state, self.W, self.w = qp, state, W, w
+        self.err, self.norms, self.margins = err, norms, margins
+
+    def stack_margins(self) -> list:
+        return self.margins[self.qp.stack_order].tolist()
+
+    def margin_dict(self) -> dict:
+        return dict(zip(self.qp.names, self.stack_margins()))
+
+
 class _StackQP:
-    """A constraint stack bound to preallocated arrays and its ProxSuite dense QP.
+    """A constraint stack bound to its ProxSuite dense QP, updated in place and warm-started.
 
     Rows with state-dependent gradients come first, rows with constant gradients (arm points to
-    fixed planes) last, their coefficients written once; ``margin_order`` restores stack order.
-    The QP is updated in place and warm-started from the previous step.
+    fixed planes) last: their coefficients on G are written once, and their distances, affine in
+    the points (d = n'x - o), are one product. ``rows(state)`` evaluates the whole stack with
+    one product W = C G (C: every row's gradient on the geometry, ``CellState``) and keeps the
+    last evaluation: the step check's evaluation at q + T qdot is the next step's.
     """
 
     def __init__(self, ctl: Controller, stack, state):
@@ -397,24 +385,27 @@ class _StackQP:
         self.constant = [c for c in stack if c.constant_gradient]
         self.ordered = self.variable + self.constant
         position = {id(c): k for k, c in enumerate(self.ordered)}
+        self.names = [c.name for c in stack]
+        self.stack_order = np.array([position[id(c)] for c in stack], dtype=int)
         self.margin_order = [(c.name, position[id(c)]) for c in stack]
         self.custom_margin = [(k, c) for k, c in enumerate(self.ordered) if type(c).margin is not VFI.margin]
         self.sign = np.array([-1.0 if c.zone == SAFE else 1.0 for c in self.ordered])
         self.zone_sign = -self.sign            # W_k = +J for the safe zone, -J for the restricted zone
         self.gain = np.array([c.gain for c in self.ordered])
         self.squared = np.flatnonzero([c.squared for c in self.ordered])
-        custom = {k for k, _ in self.custom_margin}
-        self.row_info = [(c, -1.0 if c.zone == SAFE else 1.0, c.squared, k in custom, c.gain)
-                         for k, c in enumerate(self.ordered)]
-        self.C_constant = np.zeros((len(self.constant), 3 * cell._n_points))
+        self.width = width = state.G.shape[0]
+        self.C = np.zeros((self.m, width))    # every row's coefficients on G
+        mv, first_point = len(self.variable), width - state.points.size
+        self.C_points = self.C[mv:, first_point:]     # constant rows act on collision points only
+        self.offsets = np.zeros(len(self.constant))   # ... and are affine in them: d = C_points x - o
         for k, c in enumerate(self.constant):
-            coef, point_terms = state.coefficients(c.gradient(state)[1])
-            if any(coef):
+            d, gradients = c.gradient(state)
+            self.C[mv + k] = state.coefficients(gradients)
+            if any(self.C[mv + k, :first_point]):
                 raise ValueError(f"{c.name}: a constant-gradient constraint must act on collision points only")
-            for r, g in point_terms:
-                self.C_constant[k, r:r + 3] += g
-        self.point_terms = {}
-        self.dist = [0.0] * self.m
+            self.offsets[k] = self.C_points[k] @ state.points - d
+        self.layout, self.places = None, None
+        self.memo = self.current = None
         # W, then the box rows (I, -I) below it, so that one product checks the solution
         self.A = np.zeros((self.m + 2 * n, n))
         self.A[self.m:self.m + n] = np.eye(n)
@@ -426,7 +417,7 @@ class _StackQP:
         self.lower = np.full(self.m, -1e20)
         # objective constants (eq. 4)
         beta = ctl.beta
-        self.tip_rows = np.array([0, 1, 2, 6, 7, 8])   # J_t1, J_t2 in J_tw
+        self.tip_rows = np.array([0, 1, 2, ARM_BLOCK, ARM_BLOCK + 1, ARM_BLOCK + 2])   # J_t1, J_t2 in G
         weight = np.array([beta] * 3 + [1.0 - beta] * 3)
         self.sqrt_weight = np.sqrt(weight)[:, None]
         self.g_scale = 2.0 * ctl.eta * np.sqrt(weight)
@@ -436,21 +427,54 @@ class _StackQP:
         self.solver, self.tol = None, 1e-6
         self.settings = ctl.params["qp"]
 
-    def margins(self, dist):
-        """Signed errors (>= 0 inside the allowed set) and margins (``VFI.margin``: metres, squared
-        distances back to plain ones; C_i in rad) of distances in row order."""
-        err, values = [], []
-        for d, (c, sign, squared, custom, _) in zip(dist, self.row_info):
-            safe = c.safe_value
-            e = sign * (d - safe)
-            err.append(e)
-            if custom:
-                values.append(c.margin(d))
-            elif squared:
-                values.append(sign * (math.sqrt(max(d, 0.0)) - math.sqrt(max(safe, 0.0))))
-            else:
-                values.append(e)
-        return err, values
+    def _place(self, layout, state):
+        """Where the variable rows' gradients go in C (flat indices, in the order ``rows`` lists
+        them): made on the first evaluation, and again if a constraint changes its gradient keys."""
+        self.C[:len(self.variable)] = 0.0
+        places = []
+        for k, keys in enumerate(layout):
+            for key in keys:
+                o, size = state.slots[key]
+                places.extend(range(k * self.width + o, k * self.width + o + size))
+        self.layout, self.places = layout, np.array(places, dtype=np.intp)
+
+    def rows(self, state) -> _Rows:
+        """Every VFI row at ``state`` (MATH.md section 2): W_k = +-J_d_k / |J_d_k|, w_k = eta_k
+        error_k / |J_d_k|; safe-zone rows keep +J_d, restricted ones -J_d."""
+        memo = self.memo
+        if memo is not None and memo.state is state:
+            return memo
+        values, dist, layout = [], [], []
+        for c in self.variable:
+            d, gradients = c.gradient(state)
+            dist.append(d)
+            layout.append(tuple(gradients))
+            for g in gradients.values():
+                if isinstance(g, float):
+                    values.append(g)
+                else:
+                    values += g
+        C = self.C
+        if layout != self.layout:
+            self._place(layout, state)
+        C.flat[self.places] = values          # each gradient into its row's slots on G
+        W = C.dot(state.G)
+        if self.constant:
+            dist += (self.C_points.dot(state.points) - self.offsets).tolist()
+        d = np.array(dist)
+        safe = np.array([c.safe_value for c in self.ordered])   # the D_OM band's follows the registration
+        err = self.sign * (d - safe)
+        norms = np.sqrt(np.einsum("ij,ij->i", W, W))
+        norms[norms <= 1e-12] = 1.0
+        W *= (self.zone_sign / norms)[:, None]
+        # margins: errors, squared distances back to plain ones, custom ones (C_i in rad)
+        margins = err.copy()
+        sq = self.squared
+        margins[sq] = self.sign[sq] * (np.sqrt(np.maximum(d[sq], 0.0)) - np.sqrt(np.maximum(safe[sq], 0.0)))
+        for k, c in self.custom_margin:
+            margins[k] = c.margin(dist[k])
+        self.memo = _Rows(self, state, W, self.gain * err / norms, err, norms, margins)
+        return self.memo
 
     def box(self, q):
         """C_j in the box (joint_limit_box), written into the preallocated bounds."""
@@ -485,17 +509,17 @@ class _StackQP:
 
         Returns the new qdot, or None when no row crossed or the tightened QP has no solution.
         """
-        err_next, _ = self.margins([c.distance(state_next) for c in self.ordered])
+        now, err_next = self.current, self.rows(state_next).err
+        e_now, e_next = (now.err / now.norms).tolist(), (err_next / now.norms).tolist()
         Wq = self.W.dot(qdot).tolist()
         bounds = self.solver.model.u.copy()
         slack = 2.0 * self.settings["eps_abs"]
         tightened = False
         for k in range(self.m):
-            e_now, e_next = self.err[k] / self.norms[k], err_next[k] / self.norms[k]
-            if e_next >= min(e_now, 0.0):
+            if e_next[k] >= min(e_now[k], 0.0):
                 continue
-            leak = min(e_next - (e_now - period * Wq[k]), 0.0)
-            bound = (max(e_now, 0.0) + 2.0 * leak) / period - slack
+            leak = min(e_next[k] - (e_now[k] - period * Wq[k]), 0.0)
+            bound = (max(e_now[k], 0.0) + 2.0 * leak) / period - slack
             if bound < bounds[k]:
                 bounds[k], tightened = bound, True
         if not tightened:
@@ -504,7 +528,11 @@ class _StackQP:
         self.solver.solve()
         return self.result()[0]
 
-    def update(self, H, g, W, w, lb, ub):
+    def update(self, H, g, rows: _Rows, lb, ub):
+        """Load this step's objective, rows and box into the QP (created on first use)."""
+        self.current = rows
+        self.W[:], self.w[:] = rows.W, rows.w
+        W, w = self.W, self.w
         if self.solver is None:
             qp = proxsuite.proxqp.dense.QP(self.cell.n, 0, self.m, True)
             s = qp.settings
@@ -515,6 +543,7 @@ class _StackQP:
             s.max_iter = int(self.settings["max_iter"])
             s.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
             s.verbose = False
+            s.primal_infeasibility_solving = True
             qp.init(H, g, None, None, W, self.lower, w, lb, ub, compute_preconditioner=False)
             self.solver = qp
         else:
@@ -525,7 +554,7 @@ class _StackQP:
         res = self.solver.results
         info = res.info
         iters = int(info.iter)
-        if info.status != _SOLVED:
+        if info.status not in _SOLVED:
             return None, f"QP not solved ({info.status.name})", iters
         x = res.x
         viol = float((self.A.dot(x) - self.b).max())    # rows W, I, -I against w, ub, -lb

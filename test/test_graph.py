@@ -260,15 +260,31 @@ def test_needle_follows_the_scripted_device(run_name, request):
     # the device moved in its x-y plane; the needle moved with it, 10 times smaller, horizontally.
     # Lower bound: the device's motion up to 1 s before the needle's last sample (the needle lags
     # by the tremor filter, the speed limit and the loop; the raster's last line starts ~1 s
-    # before the end of the fixed run). Upper bound: all of the device's motion.
-    dev_extent = dev.max(axis=0) - dev.min(axis=0)
+    # before the end of the fixed run). Upper bound, per engaged stretch of the clutch (a release
+    # re-anchors the target where the needle stopped, so over a whole clutched run the needle's
+    # path is shifted arcs, whose extent may exceed a tenth of the device's): within a stretch,
+    # the needle moves at most a tenth of the device's motion in that stretch.
     early = dev[t_dev <= t_tip[-1] - 1_000_000_000]
     followed = early.max(axis=0) - early.min(axis=0)
     tip_extent = tip.max(axis=0) - tip.min(axis=0)
     assert followed[0] > 0.01 and followed[1] > 0.01, followed   # the device moved in both axes
     for k in (0, 1):
         assert tip_extent[k] >= 0.8 * 0.1 * followed[k], (tip_extent, followed)
-        assert tip_extent[k] <= 1.1 * 0.1 * dev_extent[k] + 1e-4, (tip_extent, dev_extent)
+    buttons = [(t, bool(msg.buttons[0])) for t, msg in m["/touch/buttons"]]
+    edges = [t for (t, b), (_, prev) in zip(buttons[1:], buttons[:-1]) if b != prev]
+    bounds = [t_dev[0]] + edges + [max(t_dev[-1], t_tip[-1]) + 1]
+    stretches = 0
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        engaged = [on for t, on in buttons if a <= t < b]
+        in_dev, in_tip = (t_dev >= a) & (t_dev < b), (t_tip >= a) & (t_tip < b)
+        if not engaged or not engaged[0] or in_dev.sum() < 2 or in_tip.sum() < 2:
+            continue
+        stretches += 1
+        dev_ext = dev[in_dev].max(axis=0) - dev[in_dev].min(axis=0)
+        tip_ext = tip[in_tip].max(axis=0) - tip[in_tip].min(axis=0)
+        for k in (0, 1):
+            assert tip_ext[k] <= 1.1 * 0.1 * dev_ext[k] + 1e-4, (a, b, tip_ext, dev_ext)
+    assert stretches >= 1
     # the needle tracks the bridge's target (latest target sent before each tip sample)
     k = np.searchsorted(t_target, t_tip, side="right") - 1
     ok = k >= 0
