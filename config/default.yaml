@@ -64,7 +64,7 @@
         orbital: {safe_squared_distance: 2.5e-7, gain: 0.1}   # D_OM band, D_safe = (0.5 mm)^2
         rotation: {gain: 1.0, height_fraction: 0.5, min_start_margin: 0.001}  # C_rot1, C_rot2
         orbital_trocar: {safe_distance: 0.005, gain: 1.0} # C'_tr (orbital mode)
-      qp: {eps_abs: 1.0e-9, max_iter: 1000}
+      qp: {eps_abs: 1.0e-9, max_iter: 1000, rho: 1.0e-7}   # ProxSuite: tolerance, iterations, proximal rho
 
 # ---------------------------------------------------------------- robot-side nodes
 /needle_arm/arm_interface:

@@ -162,7 +162,7 @@ SHARED = {
                          "min_start_margin": NONNEG},
             "orbital_trocar": CONSTRAINT_GAIN_DISTANCE,
         },
-        "qp": {"eps_abs": POS, "max_iter": Num(integer=True, gt=0)},
+        "qp": {"eps_abs": POS, "max_iter": Num(integer=True, gt=0), "rho": POS},
     },
 }
 

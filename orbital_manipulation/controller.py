@@ -32,6 +32,12 @@ MODES = ("fixed", "orbital")
 #   an equilibration computed once at init freezes the scaling of the first problem, whose C_R
 #   rows are exactly zero (insertion points registered at the current RCMs): in fixed mode the
 #   warm-started solver then hit max_iter (~2000 inner iterations, tens of ms) every ~100 steps.
+# - proximal rho = 1e-7 (ProxSuite's default 1e-6): the light guide's cost curvature is
+#   (1 - beta) lambda = 1e-5, so the default proximal term slowed every solve's progress along
+#   it; measured on the bench's closed loop: fixed-RCM stack 9.6 -> 3.8 iterations per solve,
+#   130 -> 68 us, the orbital stack unchanged (5 iterations), tracking the same to 0.1 um.
+#   rho regularises the iterations, not the answer: the tolerance stays eps_abs. (1e-8 gained
+#   little more, 60 us, and in some runs left the needle held short of a target on the eye wall.)
 # (Starting warm solves from a small mu_in = 1e-6 halves the iterations but lands on measurably
 # less optimal steps in the flat directions of H: closed-loop tests then progress less. Not used.)
 # - primal_infeasibility_solving: ProxSuite 0.8 declares some feasible, degenerate problems of
@@ -541,6 +547,7 @@ class _StackQP:
             s.eps_primal_inf = 1e-15
             s.eps_dual_inf = 1e-15
             s.max_iter = int(self.settings["max_iter"])
+            s.default_rho = self.settings["rho"]
             s.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
             s.verbose = False
             s.primal_infeasibility_solving = True
