@@ -305,20 +305,28 @@ def _node_label(cmd: str) -> str | None:
     return None
 
 
-def _servo_log_times(bag: Path) -> np.ndarray:
+def _servo_send_times(bag: Path) -> np.ndarray:
+    """When the controller sent each needle-arm command: the header stamps of /needle_arm/servo_jp
+    (``vfi_controller.send`` stamps a coordinated step when it publishes it). The bag's log times
+    are when the recorder received them, which adds the recorder's own scheduling to every cycle."""
     from rosbags.highlevel import AnyReader
 
     with AnyReader([bag]) as reader:
         conns = [c for c in reader.connections if c.topic == "/needle_arm/servo_jp"]
-        return np.array([t for _, t, _ in reader.messages(connections=conns)], dtype=np.int64)
+        stamps = []
+        for conn, _, raw in reader.messages(connections=conns):
+            st = reader.deserialize(raw, conn.msgtype).header.stamp
+            stamps.append(st.sec * 1_000_000_000 + st.nanosec)
+        return np.sort(np.array(stamps, dtype=np.int64))
 
 
 def graph_bench(rate_hz: float, seconds: float, workdir: Path | None = None) -> dict:
     """The full node graph (``orbital_manipulation launch``) at ``rate_hz`` for ``seconds``.
 
     From the bag: achieved rate, fraction of control cycles on time (interval between
-    consecutive arm commands <= 1.5 T), device-message-to-arm-command latency (the launcher's
-    bag summary); from /proc: CPU use (% of one core) and RSS at start and end of every node.
+    consecutive arm commands, by their send stamps, <= 1.5 T), device-message-to-arm-command
+    latency (the launcher's bag summary); from /proc: CPU use (% of one core) and RSS at start
+    and end of every node.
     """
     import tempfile
 
@@ -361,7 +369,7 @@ def graph_bench(rate_hz: float, seconds: float, workdir: Path | None = None) -> 
         out["error"] = f"no bag summary (launcher exit code {proc.returncode}; see {log.name})"
         return out
     summary = json.loads(summary_path.read_text())
-    times = _servo_log_times(bag)
+    times = _servo_send_times(bag)
     T = 1.0 / rate_hz
     if times.size > 2:
         dt = np.diff(times) * 1e-9

@@ -398,7 +398,6 @@ class _StackQP:
         self.sign = np.array([-1.0 if c.zone == SAFE else 1.0 for c in self.ordered])
         self.zone_sign = -self.sign            # W_k = +J for the safe zone, -J for the restricted zone
         self.gain = np.array([c.gain for c in self.ordered])
-        self.squared = np.flatnonzero([c.squared for c in self.ordered])
         self.width = width = state.G.shape[0]
         self.C = np.zeros((self.m, width))    # every row's coefficients on G
         mv, first_point = len(self.variable), width - state.points.size
@@ -407,9 +406,16 @@ class _StackQP:
         for k, c in enumerate(self.constant):
             d, gradients = c.gradient(state)
             self.C[mv + k] = state.coefficients(gradients)
-            if any(self.C[mv + k, :first_point]):
-                raise ValueError(f"{c.name}: a constant-gradient constraint must act on collision points only")
+            if any(self.C[mv + k, :first_point]) or c.squared or type(c).margin is not VFI.margin:
+                raise ValueError(f"{c.name}: a constant-gradient constraint must be a plain signed distance "
+                                 "affine in collision points")
             self.offsets[k] = self.C_points[k] @ state.points - d
+        # constant rows' signed errors in one product: e = sign (C_points x - o - d_safe)
+        sign_c = self.sign[mv:]
+        self.C_points_err = sign_c[:, None] * self.C_points
+        self.shift_err = sign_c * (self.offsets + np.array([c.safe_value for c in self.constant]))
+        custom = {k for k, _ in self.custom_margin}
+        self.variable_info = [(c, self.sign[k], c.squared, k in custom) for k, c in enumerate(self.variable)]
         self.layout, self.places = None, None
         self.memo = self.current = None
         # W, then the box rows (I, -I) below it, so that one product checks the solution
@@ -450,35 +456,38 @@ class _StackQP:
         memo = self.memo
         if memo is not None and memo.state is state:
             return memo
-        values, dist, layout = [], [], []
-        for c in self.variable:
+        values, layout, err_v, margin_v = [], [], [], []
+        for c, sign, squared, custom in self.variable_info:
             d, gradients = c.gradient(state)
-            dist.append(d)
             layout.append(tuple(gradients))
             for g in gradients.values():
                 if isinstance(g, float):
                     values.append(g)
                 else:
                     values += g
-        C = self.C
+            safe = c.safe_value                 # after gradient: the D_OM band's follows the registration
+            e = sign * (d - safe)               # the signed error, >= 0 inside
+            err_v.append(e)
+            if custom:                          # the margin (VFI.margin): C_i in rad,
+                margin_v.append(c.margin(d))
+            elif squared:                       # squared distances back to plain ones
+                margin_v.append(sign * (math.sqrt(max(d, 0.0)) - math.sqrt(max(safe, 0.0))))
+            else:
+                margin_v.append(e)
+        C, mv = self.C, len(err_v)
         if layout != self.layout:
             self._place(layout, state)
-        C.flat[self.places] = values          # each gradient into its row's slots on G
+        C.flat[self.places] = values            # each gradient into its row's slots on G
         W = C.dot(state.G)
-        if self.constant:
-            dist += (self.C_points.dot(state.points) - self.offsets).tolist()
-        d = np.array(dist)
-        safe = np.array([c.safe_value for c in self.ordered])   # the D_OM band's follows the registration
-        err = self.sign * (d - safe)
+        err, margins = np.empty(self.m), np.empty(self.m)
+        err[:mv], margins[:mv] = err_v, margin_v
+        if self.constant:                       # plane rows: signed distances, margin = error
+            np.dot(self.C_points_err, state.points, out=err[mv:])
+            err[mv:] -= self.shift_err
+            margins[mv:] = err[mv:]
         norms = np.sqrt(np.einsum("ij,ij->i", W, W))
         norms[norms <= 1e-12] = 1.0
         W *= (self.zone_sign / norms)[:, None]
-        # margins: errors, squared distances back to plain ones, custom ones (C_i in rad)
-        margins = err.copy()
-        sq = self.squared
-        margins[sq] = self.sign[sq] * (np.sqrt(np.maximum(d[sq], 0.0)) - np.sqrt(np.maximum(safe[sq], 0.0)))
-        for k, c in self.custom_margin:
-            margins[k] = c.margin(dist[k])
         self.memo = _Rows(self, state, W, self.gain * err / norms, err, norms, margins)
         return self.memo
 
