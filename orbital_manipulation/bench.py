@@ -443,10 +443,11 @@ def run(args) -> dict:
         result["overhead_ratio"][stack] = r["overhead_ratio"]
         print_control(stack, r)
     assert gc.isenabled() == gc_was
-    result["notes"] = ("breakdown 'other' holds the discrete-time step check (step_check.py: the kinematics and "
-                       "every margin at q + T qdot), the solution check and the result; the next step reuses "
-                       "that kinematics when q is exactly q + T qdot (as in this closed loop), so 'kinematics' "
-                       "is then only the reuse test")
+    result["notes"] = ("each step evaluates the kinematics and every constraint row once, in the discrete-time "
+                       "step check at q + T qdot (step_check.py), and the next step reuses them when q is "
+                       "exactly q + T qdot (as in this closed loop): 'kinematics' and 'constraints' count that "
+                       "evaluation; 'other' holds the rest of the step (the check's comparison, the solution "
+                       "check, the result)")
     print("  (" + result["notes"] + ")")
     if not args.no_scaling:
         n = 600 if args.quick else 2000

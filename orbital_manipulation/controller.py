@@ -70,7 +70,7 @@ class StepResult:
     margins: dict = field(default_factory=dict)     # constraint name -> margin (m or rad, >= 0 holds)
     solve_time: float = 0.0          # ProxSuite solve (s)
     iterations: int = 0
-    timing: dict = field(default_factory=dict)      # kinematics / constraints / setup / solve (s)
+    timing: dict = field(default_factory=dict)      # kinematics / constraints / setup / solve / check (s)
     state: object = None             # CellState at q (None when the input was rejected)
     rows: int = 0
 
@@ -158,6 +158,7 @@ class Controller:
         self.registration = Registration()
         self.stacks = {m: build_stack(cell, m, params, self.registration) for m in MODES}
         self._qps = {}
+        self._spent = {"kinematics": 0.0, "constraints": 0.0}
         self._next_state = None           # (q + T qdot, its CellState) from the last step check
         self._mode = mode or params["mode"]
         if self._mode not in MODES:
@@ -304,6 +305,7 @@ class Controller:
         qp.solver.solve()
         t4 = clock()
         qdot, status, iters = qp.result()
+        self._spent = {"kinematics": 0.0, "constraints": 0.0}     # in the step check (next_state, stack_margins)
         if status == "solved":   # discrete-time step check (step_check.py): no boundary crossed
             qdot, crossed, next_state, _ = check_step(
                 self, q, qdot, rows.stack_margins(), lambda scale: qp.resolve(q, scale),
@@ -314,7 +316,13 @@ class Controller:
                 self._next_state = (q + self.period * qdot, next_state)
         if status != "solved":
             self._qps.pop(mode, None)  # cold start next time
-        timing = {"kinematics": t1 - t0, "constraints": t2 - t1, "setup": t3 - t2, "solve": t4 - t3}
+        t5 = clock()
+        # the step check's kinematics and rows at q + T qdot are the next step's (reused when q is
+        # exactly that): counted here as this step's kinematics and constraints
+        spent = self._spent
+        timing = {"kinematics": t1 - t0 + spent["kinematics"], "constraints": t2 - t1 + spent["constraints"],
+                  "setup": t3 - t2, "solve": t4 - t3,
+                  "check": t5 - t4 - spent["kinematics"] - spent["constraints"]}
         common = dict(mode=mode, margins=margins, solve_time=t4 - t3, iterations=iters, timing=timing,
                       state=state, rows=qp.m)
         if status != "solved":
@@ -331,10 +339,22 @@ class Controller:
             self._qps[mode] = qp
         return qp
 
+    def next_state(self, q):
+        """``cell.state(q)`` for the step check (timed into the step's kinematics)."""
+        t0 = time.perf_counter()
+        try:
+            return self.cell.state(q)
+        finally:
+            self._spent["kinematics"] += time.perf_counter() - t0
+
     def stack_margins(self, state) -> list:
         """Margins of the active stack at ``state`` in stack order (what the discrete-time step
         check compares); the rows evaluated on the way are kept for the next step."""
-        return self._bind(self._mode, state).rows(state).stack_margins()
+        t0 = time.perf_counter()
+        try:
+            return self._bind(self._mode, state).rows(state).stack_margins()
+        finally:
+            self._spent["constraints"] += time.perf_counter() - t0
 
     def _objective(self, qp, state, target_world, t2d):
         """H, g of eq. 4 from the tip rows of G (block diagonal: one arm per block)."""
@@ -406,10 +426,10 @@ class _StackQP:
         for k, c in enumerate(self.constant):
             d, gradients = c.gradient(state)
             self.C[mv + k] = state.coefficients(gradients)
+            self.offsets[k] = self.C_points[k] @ state.points - d
             if any(self.C[mv + k, :first_point]) or c.squared or type(c).margin is not VFI.margin:
                 raise ValueError(f"{c.name}: a constant-gradient constraint must be a plain signed distance "
                                  "affine in collision points")
-            self.offsets[k] = self.C_points[k] @ state.points - d
         # constant rows' signed errors in one product: e = sign (C_points x - o - d_safe)
         sign_c = self.sign[mv:]
         self.C_points_err = sign_c[:, None] * self.C_points

@@ -52,7 +52,7 @@ def step_violation(controller, q_next, margins_now):
     """
     cell = controller.cell
     try:
-        state = cell.state(q_next)
+        state = controller.next_state(q_next)
     except ValueError as exc:       # a shaft line that misses the eye sphere
         return f"kinematics ({exc})", None
     r2 = cell.radius * cell.radius
@@ -60,10 +60,11 @@ def step_violation(controller, q_next, margins_now):
         t = arm.tv                      # the tip as plain floats (cheaper than arm.t @ arm.t)
         if t[0] * t[0] + t[1] * t[1] + t[2] * t[2] >= r2:
             return f"the {name} tip would leave the eye", state
-    # all margins at once (Controller.stack_margins: distances only, vectorised margins)
-    for c, m0, m1 in zip(controller.stack, margins_now, controller.stack_margins(state)):
-        if m1 < min(m0, 0.0) - ROUND_OFF:
-            return c.name, state
+    # every margin at once (Controller.stack_margins: the rows at q_next, kept for the next step)
+    now = np.asarray(margins_now, float)
+    crossed = np.flatnonzero(np.asarray(controller.stack_margins(state)) < np.minimum(now, 0.0) - ROUND_OFF)
+    if crossed.size:
+        return controller.stack[int(crossed[0])].name, state
     return None, state
 
 
