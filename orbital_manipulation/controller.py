@@ -40,15 +40,19 @@ MODES = ("fixed", "orbital")
 #   little more, 60 us, and in some runs left the needle held short of a target on the eye wall.)
 # (Starting warm solves from a small mu_in = 1e-6 halves the iterations but lands on measurably
 # less optimal steps in the flat directions of H: closed-loop tests then progress less. Not used.)
-# - primal_infeasibility_solving: ProxSuite 0.8 declares some feasible, degenerate problems of
-#   this cell primal infeasible (C_t and C_i.forward nearly opposite, the instrument rolls in no
-#   row, the light guide's cost 1e-5): it then returned x ~ 0 at a state where 0 is strictly
-#   feasible, the arms held, the next step met the same problem, and the arms held for good.
-#   With it, such a solve ends SOLVED_CLOSEST_PRIMAL_FEASIBLE at the true optimum; a truly
-#   infeasible problem ends there too, and the independent check of the solution (``result``)
-#   rejects it (the arms hold).
+# - ProxSuite 0.8 declares some feasible, degenerate problems of this cell primal infeasible
+#   (C_t and C_i.forward nearly opposite, the instrument rolls in no row, the light guide's cost
+#   1e-5): it returned x ~ 0 at a state where 0 is strictly feasible, the arms held, the next step
+#   met the same problem, and the arms held for good. Such a solve is retried once with
+#   primal_infeasibility_solving (``_StackQP.retry_infeasible``), which ends
+#   SOLVED_CLOSEST_PRIMAL_FEASIBLE at the true optimum in ~30 iterations; the independent check
+#   of the solution (``result``) still rejects a truly infeasible one. Not on for every solve: on
+#   a truly infeasible problem it runs to max_iter (12 ms instead of 0.3 ms), and the step
+#   check's shrunk-box re-solves meet such problems by design (the controller then crawled).
 _SOLVED = (proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED,
            proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED_CLOSEST_PRIMAL_FEASIBLE)
+_INFEASIBLE = proxsuite.proxqp.QPSolverOutput.PROXQP_PRIMAL_INFEASIBLE
+RETRY_MAX_ITER = 100     # the spurious cases converge in ~30 iterations
 
 
 class StartupError(RuntimeError):
@@ -305,6 +309,8 @@ class Controller:
         qp.solver.solve()
         t4 = clock()
         qdot, status, iters = qp.result()
+        if qp.solver.results.info.status == _INFEASIBLE:
+            qdot, status, iters = qp.retry_infeasible()
         self._spent = {"kinematics": 0.0, "constraints": 0.0}     # in the step check (next_state, stack_margins)
         if status == "solved":   # discrete-time step check (step_check.py): no boundary crossed
             qdot, crossed, next_state, _ = check_step(
@@ -579,11 +585,21 @@ class _StackQP:
             s.default_rho = self.settings["rho"]
             s.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
             s.verbose = False
-            s.primal_infeasibility_solving = True
             qp.init(H, g, None, None, W, self.lower, w, lb, ub, compute_preconditioner=False)
             self.solver = qp
         else:
             self.solver.update(H=H, g=g, C=W, u=w, l_box=lb, u_box=ub)
+
+    def retry_infeasible(self, max_iter: int = RETRY_MAX_ITER):
+        """Solve again, once, with ProxSuite's primal_infeasibility_solving (see the note at
+        ``_SOLVED``): (qdot, status, iterations) as ``result``; the settings are restored."""
+        s = self.solver.settings
+        s.primal_infeasibility_solving, s.max_iter = True, max_iter
+        try:
+            self.solver.solve()
+        finally:
+            s.primal_infeasibility_solving, s.max_iter = False, int(self.settings["max_iter"])
+        return self.result()
 
     def result(self):
         """(qdot, status, iterations); checks the solution against W qdot <= w and the box."""
