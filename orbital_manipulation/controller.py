@@ -419,7 +419,6 @@ class _StackQP:
         position = {id(c): k for k, c in enumerate(self.ordered)}
         self.names = [c.name for c in stack]
         self.stack_order = np.array([position[id(c)] for c in stack], dtype=int)
-        self.margin_order = [(c.name, position[id(c)]) for c in stack]
         self.custom_margin = [(k, c) for k, c in enumerate(self.ordered) if type(c).margin is not VFI.margin]
         self.sign = np.array([-1.0 if c.zone == SAFE else 1.0 for c in self.ordered])
         self.zone_sign = -self.sign            # W_k = +J for the safe zone, -J for the restricted zone
