@@ -60,13 +60,12 @@ class CellState:
     def light_guide(self) -> InstrumentState:
         return self.arms[1]
 
-    def coefficients(self, gradients: dict, out: list | None = None, offset: int = 0) -> list:
-        """The gradients as one coefficient row on G (added into ``out[offset:]`` when given)."""
-        coef = [0.0] * self.G.shape[0] if out is None else out
+    def coefficients(self, gradients: dict) -> list:
+        """The gradients as one coefficient row on G."""
+        coef = [0.0] * self.G.shape[0]
         slots = self.slots
         for key, g in gradients.items():
             o, size = slots[key]
-            o += offset
             if size == 1:
                 coef[o] += g
             else:
