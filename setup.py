@@ -52,6 +52,6 @@ setup(
     tests_require=["pytest"],
     entry_points={
         "console_scripts": [f"{PACKAGE} = {PACKAGE}.cli:main"]
-        + [f"{n} = {PACKAGE}.nodes.{n}:main" for n in NODES],
+        + [f"{n} = {PACKAGE}.ros.nodes.{n}:main" for n in NODES],
     },
 )

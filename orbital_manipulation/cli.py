@@ -12,11 +12,11 @@ import os
 import sys
 
 SUBCOMMANDS = {
-    "launch": ("orbital_manipulation.launcher", "start the full ROS 2 node graph (sim arms, scripted device, bag)"),
-    "simulate": ("orbital_manipulation.simulate_cli", "closed-loop kinematic simulation without ROS"),
-    "study": ("orbital_manipulation.studies.cli", "reproduce the paper's studies (manipulability, fov)"),
-    "report": ("orbital_manipulation.studies.bag_report", "plots and a summary from an experiment bag"),
-    "bench": ("orbital_manipulation.bench", "benchmark the control step and the node graph"),
+    "launch": ("orbital_manipulation.ros.launcher", "start the full ROS 2 node graph (sim arms, scripted device, bag)"),
+    "simulate": ("orbital_manipulation.tools.simulate_cli", "closed-loop kinematic simulation without ROS"),
+    "study": ("orbital_manipulation.tools.studies.cli", "reproduce the paper's studies (manipulability, fov)"),
+    "report": ("orbital_manipulation.tools.studies.bag_report", "plots and a summary from an experiment bag"),
+    "bench": ("orbital_manipulation.tools.bench", "benchmark the control step and the node graph"),
 }
 
 

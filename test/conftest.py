@@ -13,7 +13,7 @@ import pytest  # noqa: E402
 
 @pytest.fixture(scope="session")
 def cell_and_params():
-    from orbital_manipulation.cell import load_cell
+    from orbital_manipulation.core.cell import load_cell
 
     return load_cell()
 

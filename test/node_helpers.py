@@ -99,7 +99,7 @@ class Probe:
         self.msgs: dict[str, list] = {}
 
     def record(self, msgtype, topic, qos=None, keep=True):
-        from orbital_manipulation.nodes.common import LATCHED, RECORD
+        from orbital_manipulation.ros.nodes.common import LATCHED, RECORD
 
         self.msgs.setdefault(topic, [])
         store = self.msgs[topic]
@@ -110,7 +110,7 @@ class Probe:
         return self.node.create_subscription(msgtype, topic, cb, qos or RECORD)
 
     def latched(self, msgtype, topic):
-        from orbital_manipulation.nodes.common import LATCHED
+        from orbital_manipulation.ros.nodes.common import LATCHED
 
         return self.record(msgtype, topic, LATCHED)
 

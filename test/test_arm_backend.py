@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from orbital_manipulation.arm_backend import Backend, SimBackend, make_backend
+from orbital_manipulation.devices.arm_backend import Backend, SimBackend, make_backend
 
 N = 3
 LOWER, UPPER = np.full(N, -1.0), np.full(N, 1.0)

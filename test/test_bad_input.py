@@ -26,7 +26,7 @@ from sensor_msgs.msg import JointState, Joy
 from std_msgs.msg import String
 
 from node_helpers import DEFAULT, NodeProcess, Probe, write_params
-from orbital_manipulation.nodes.common import STREAM_PUB, joint_state_msg, pose_msg, position_from_msg
+from orbital_manipulation.ros.nodes.common import STREAM_PUB, joint_state_msg, pose_msg, position_from_msg
 
 
 @pytest.fixture(scope="module")

@@ -9,8 +9,8 @@ import pytest
 
 from node_helpers import DEFAULT, NodeProcess, Probe, write_params
 from orbital_manipulation.cli import main as cli_main
-from orbital_manipulation.controller import Controller
-from orbital_manipulation.simulation import circle, simulate
+from orbital_manipulation.core.controller import Controller
+from orbital_manipulation.core.simulation import circle, simulate
 
 EVERY = 2          # publish every 2nd control step (stamps 2 ms apart)
 
@@ -24,8 +24,8 @@ def recorded(tmp_path_factory, cell_and_params):
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
 
-    from orbital_manipulation.nodes.common import LATCHED, RECORD, joint_state_msg, pose_msg
-    from orbital_manipulation.nodes.vfi_controller import margin_names
+    from orbital_manipulation.ros.nodes.common import LATCHED, RECORD, joint_state_msg, pose_msg
+    from orbital_manipulation.ros.nodes.vfi_controller import margin_names
 
     cell, params = cell_and_params
     ctl = Controller(cell, params, mode="orbital")
@@ -54,8 +54,8 @@ def recorded(tmp_path_factory, cell_and_params):
     streams = [*pubs["js"], *pubs["jp"], pubs["cp"], pubs["eye"], pubs["status"], pubs["margins"]]
     try:
         probe.spin_until(lambda: all(p.get_subscription_count() > 0 for p in streams), 60, "the recorder subscribed")
-        from orbital_manipulation.eye import eye_rotation
-        from orbital_manipulation.nodes.common import quat_from_matrix  # noqa: F401  (pose_msg uses it)
+        from orbital_manipulation.core.eye import eye_rotation
+        from orbital_manipulation.ros.nodes.common import quat_from_matrix  # noqa: F401  (pose_msg uses it)
 
         steps = list(range(0, len(traj.status), EVERY))
         t0 = 1_000_000_000

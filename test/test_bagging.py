@@ -9,7 +9,7 @@ from rosbags.highlevel import AnyReader
 from rosbags.rosbag2 import WriterError
 
 from node_helpers import DEFAULT, NodeProcess, Probe, write_params
-from orbital_manipulation.bagging import (CONTRACT_TOPICS, LATCHED_TOPICS, BagWriter, bag_topics, read_bag,
+from orbital_manipulation.ros.bag import (CONTRACT_TOPICS, LATCHED_TOPICS, BagWriter, bag_topics, read_bag,
                                           read_params, typestore)
 
 
@@ -59,7 +59,7 @@ def test_recorder_writes_a_readable_bag_and_closes_it_on_signal(tmp_path, probe,
     from sensor_msgs.msg import JointState
     from std_msgs.msg import String
 
-    from orbital_manipulation.nodes.common import LATCHED, RECORD, joint_state_msg, pose_msg
+    from orbital_manipulation.ros.nodes.common import LATCHED, RECORD, joint_state_msg, pose_msg
 
     # a latched description published before the recorder exists must still land in the bag
     desc = probe.node.create_publisher(String, "/robot_description", LATCHED)

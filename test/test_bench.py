@@ -47,7 +47,7 @@ def test_the_timed_fast_rows_equal_the_reference_rows(cell, params, rng):
     the per-constraint reference ``constraint_rows`` (every VFI's own ``row``), margins included."""
     import numpy as np
 
-    from orbital_manipulation.controller import Controller
+    from orbital_manipulation.core.controller import Controller
 
     for mode in ("fixed", "orbital"):
         ctl = Controller(cell, params, mode=mode)

@@ -13,9 +13,9 @@ import copy
 import numpy as np
 import pytest
 
-from orbital_manipulation.cell import load_cell
-from orbital_manipulation.controller import Controller
-from orbital_manipulation.simulation import eye_fixed, simulate
+from orbital_manipulation.core.cell import load_cell
+from orbital_manipulation.core.controller import Controller
+from orbital_manipulation.core.simulation import eye_fixed, simulate
 
 TOL_M = 1e-6       # m
 TOL_RAD = 1e-5     # rad (C_i)

@@ -6,9 +6,9 @@ import copy
 import numpy as np
 import pytest
 
-from orbital_manipulation.cell import Cell, sphere_point
-from orbital_manipulation.config import SHARED, ConfigError, default_config_path, load_shared, validate
-from orbital_manipulation.controller import Controller, StartupError
+from orbital_manipulation.core.cell import Cell, sphere_point
+from orbital_manipulation.core.config import SHARED, ConfigError, default_config_path, load_shared, validate
+from orbital_manipulation.core.controller import Controller, StartupError
 
 # CELL.md, relative to the eye centre c (m)
 NEEDLE_TIP = np.array([3.0, -2.0, -7.0]) * 1e-3

@@ -4,8 +4,8 @@ finite differences of its distance, and the row/margin conventions of paper eq. 
 import numpy as np
 import pytest
 
-from orbital_manipulation.constraints import RESTRICTED, SAFE
-from orbital_manipulation.controller import Controller
+from orbital_manipulation.core.constraints import RESTRICTED, SAFE
+from orbital_manipulation.core.controller import Controller
 from fd_helpers import random_inside_configs
 
 H = 1e-7          # central differences: truncation error ~1e-8 relative, rounding ~1e-10

@@ -26,7 +26,7 @@ from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
 from node_helpers import DEFAULT, NodeProcess, Probe, write_params
-from orbital_manipulation.nodes.common import STREAM_PUB, pose_msg, position_from_msg, stamp_ns
+from orbital_manipulation.ros.nodes.common import STREAM_PUB, pose_msg, position_from_msg, stamp_ns
 
 ARMS = ("needle_arm", "light_guide_arm")
 TIMES: dict[str, float] = {}
@@ -166,7 +166,7 @@ def wait_tracking(probe, driver, timeout=60):
 def test_recorder_sigterm_leaves_a_complete_bag_that_passes_the_safety_check(probe, graph, logs):
     from rosbags.highlevel import AnyReader
 
-    from orbital_manipulation.safety_check import check_bag
+    from orbital_manipulation.core.safety_check import check_bag
 
     driver = probe.driver = Driver(probe)
     wait_tracking(probe, driver)
@@ -192,7 +192,7 @@ def test_recorder_sigterm_leaves_a_complete_bag_that_passes_the_safety_check(pro
 def _check_recorded(probe, cell, params, since_ns, start_q):
     """The independent safety check over the coordinated steps both arms executed (their joint
     states reached the set-points), as the probe received them since ``since_ns``."""
-    from orbital_manipulation import safety_check as sc
+    from orbital_manipulation.core import safety_check as sc
 
     series, commands = [], []
     for i, arm in enumerate(ARMS):
@@ -254,7 +254,7 @@ def _last_command_ns(probe, before_ns=None):
 
 
 def test_stalled_controller_arms_stop_on_command_timeout_and_resume(probe, graph, logs, base, cell):
-    from orbital_manipulation.safety_check import check_bag
+    from orbital_manipulation.core.safety_check import check_bag
 
     rec = graph["rec_b"] = recorder(logs, base, "bag_b")
     driver = probe.driver
@@ -322,7 +322,7 @@ def test_the_restarted_controller_commands_continue_from_the_measured_position(p
 def _assert_commands_continue_from_measured(probe, cell, since_ns):
     """Every set-point after ``since_ns`` is within one control step at the velocity limits of
     the newest measured position before it (the arms never get a jump)."""
-    from orbital_manipulation.nodes.vfi_controller import MAX_STEP_PERIOD
+    from orbital_manipulation.ros.nodes.vfi_controller import MAX_STEP_PERIOD
 
     T = max(1.0 / 1000.0, MAX_STEP_PERIOD)   # a step integrates the elapsed period, at most this
     for i, arm in enumerate(ARMS):

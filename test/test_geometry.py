@@ -3,7 +3,7 @@ central finite differences of the real arm kinematics at random configurations i
 
 import numpy as np
 
-from orbital_manipulation import geometry as G
+from orbital_manipulation.core import geometry as G
 from fd_helpers import random_inside_configs
 
 H = 1e-7          # central differences: truncation error ~1e-8 relative, rounding ~1e-10

@@ -112,7 +112,7 @@ def wait_for_motion(rclpy, node, launch, distance, timeout):
     """Spin until /needle_arm/measured_cp has moved ``distance`` from its first sample."""
     from geometry_msgs.msg import PoseStamped
 
-    from orbital_manipulation.nodes.common import STREAM_SUB
+    from orbital_manipulation.ros.nodes.common import STREAM_SUB
 
     first, moved = [], [0.0]
 
@@ -237,9 +237,9 @@ def test_bag_holds_every_contracted_topic_with_the_standard_types(run_name, requ
 
 @pytest.mark.parametrize("run_name", ["orbital", "fixed"])
 def test_replayed_joint_states_satisfy_every_constraint(run_name, request):
-    from orbital_manipulation.safety_check import check_bag
+    from orbital_manipulation.core.safety_check import check_bag
 
-    from orbital_manipulation.safety_check import read_bag
+    from orbital_manipulation.core.safety_check import read_bag
 
     report = check_bag(request.getfixturevalue(run_name)["bag"])
     counts = read_bag.last_counts          # the replay is over the coordinated steps the arms made
@@ -361,7 +361,7 @@ def test_mode_switch_at_run_time_is_visible_in_the_bag(fixed):
 # ------------------------------------------------------------------ bad parameters
 @pytest.fixture(scope="module")
 def bad_params(tmp_path_factory):
-    from orbital_manipulation.config import merge_files
+    from orbital_manipulation.core.config import merge_files
 
     tmp = tmp_path_factory.mktemp("bad_params")
     user = tmp / "user.yaml"

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from orbital_manipulation.haptic import HapticBridge, HapticParams, rpy_matrix
+from orbital_manipulation.devices.haptic import HapticBridge, HapticParams, rpy_matrix
 
 C = np.array([0.0, 0.0, 0.3])
 TIP0 = C + np.array([0.003, -0.002, -0.007])

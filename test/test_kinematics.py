@@ -10,11 +10,11 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from orbital_manipulation.cell import Cell
-from orbital_manipulation.config import load_shared
-from orbital_manipulation.controller import Controller
-from orbital_manipulation.kinematics import ArmModel, rpy_placement
-from orbital_manipulation.resources import share_path
+from orbital_manipulation.core.cell import Cell
+from orbital_manipulation.core.config import load_shared
+from orbital_manipulation.core.controller import Controller
+from orbital_manipulation.core.kinematics import ArmModel, rpy_placement
+from orbital_manipulation.core.resources import share_path
 from fd_helpers import random_inside_configs
 
 # CELL.md: standard DH Rz(theta + q) Tz(d) Tx(a) Rx(alpha): (theta offset, d, a, alpha)
@@ -181,7 +181,7 @@ def ur3_cell_config(cell):
 
 @pytest.mark.parametrize("mode", ["fixed", "orbital"])
 def test_two_ur3_cell_tracks_a_target_inside_every_constraint(cell, params, mode):
-    from orbital_manipulation.simulation import constant, simulate
+    from orbital_manipulation.core.simulation import constant, simulate
 
     ur3 = Cell.from_config(ur3_cell_config(cell))
     assert ur3.n == 12 and ur3.joint_names[0] == "needle_arm_ur3_shoulder_pan_joint"

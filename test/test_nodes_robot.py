@@ -16,7 +16,7 @@ from std_srvs.srv import SetBool, Trigger
 from visualization_msgs.msg import MarkerArray
 
 from node_helpers import NodeProcess, Probe, write_params
-from orbital_manipulation.nodes.common import STREAM_PUB, joint_state_msg, pose_msg, position_from_msg
+from orbital_manipulation.ros.nodes.common import STREAM_PUB, joint_state_msg, pose_msg, position_from_msg
 
 
 @pytest.fixture(scope="module")

@@ -32,10 +32,10 @@ import numpy as np
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
-from orbital_manipulation import safety_check as sc
-from orbital_manipulation.cell import load_cell
-from orbital_manipulation.controller import Controller
-from orbital_manipulation.haptic import HapticBridge, HapticParams
+from orbital_manipulation.core import safety_check as sc
+from orbital_manipulation.core.cell import load_cell
+from orbital_manipulation.core.controller import Controller
+from orbital_manipulation.devices.haptic import HapticBridge, HapticParams
 
 SESSION_SECONDS = 2.0
 DEVICE_EVERY = 5            # device samples at 200 Hz, control at 1 kHz

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 import yaml
 
-from orbital_manipulation import safety_check as sc
-from orbital_manipulation.controller import Controller
-from orbital_manipulation.simulation import circle, simulate
+from orbital_manipulation.core import safety_check as sc
+from orbital_manipulation.core.controller import Controller
+from orbital_manipulation.core.simulation import circle, simulate
 
 AGREE = 1e-9
 
@@ -170,7 +170,7 @@ def _write_graph_like_bag(path, cell, traj, params_data, mode_switch_time=None, 
 
 
 def test_check_bag_reads_joint_states_modes_and_parameters(cell, params, tmp_path):
-    from orbital_manipulation.config import default_config_path, read_parameter_file
+    from orbital_manipulation.core.config import default_config_path, read_parameter_file
 
     ctl = Controller(cell, params, mode="fixed")
     traj = simulate(ctl, circle(_needle_tip(cell), 0.002, 0.3), 0.3, events={150: _switch("orbital")})

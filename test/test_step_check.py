@@ -10,11 +10,11 @@ shipped (no violation, and the arms are not simply frozen).
 import numpy as np
 import pytest
 
-import orbital_manipulation.controller as controller_module
-from orbital_manipulation import safety_check as sc
-from orbital_manipulation import step_check
-from orbital_manipulation.controller import Controller
-from orbital_manipulation.simulation import constant, simulate
+import orbital_manipulation.core.controller as controller_module
+from orbital_manipulation.core import safety_check as sc
+from orbital_manipulation.core import step_check
+from orbital_manipulation.core.controller import Controller
+from orbital_manipulation.core.simulation import constant, simulate
 
 CASES = [
     ("fixed", (-0.0062, 0.0067, 0.0042), "C_R.light_guide_arm"),
@@ -51,7 +51,7 @@ def test_step_check_keeps_an_unreachable_target_from_breaking_a_constraint(cell,
 def test_ordinary_motion_is_unchanged_by_the_step_check(cell, params, monkeypatch):
     """In ordinary motion every first step passes: no re-solve, no hold, the same trajectory
     (to round-off: the checked run reuses the state the check computed)."""
-    from orbital_manipulation.simulation import circle
+    from orbital_manipulation.core.simulation import circle
 
     tip = cell.state(cell.q0).arms[0].t + cell.center
     target = circle(tip + [0.0, 0.0, -0.001], 0.002, 1.0)

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from orbital_manipulation.cli import main as cli_main
-from orbital_manipulation.studies import field_of_view as fov
-from orbital_manipulation.studies import manipulability as man
+from orbital_manipulation.tools.studies import field_of_view as fov
+from orbital_manipulation.tools.studies import manipulability as man
 
 
 def test_the_149_targets_are_the_integer_mm_disc_projected_on_the_fundus(cell):

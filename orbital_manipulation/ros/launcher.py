@@ -1,0 +1,769 @@
+"""`orbital_manipulation launch`: run the whole ROS 2 node graph from one parameter file.
+
+    orbital_manipulation launch [--mode orbital|fixed] [--pattern circle|raster|csv]
+        [--csv FILE] [--config FILE] [--bag DIR] [--duration S] [--input scripted|topic]
+        [--rate-hz HZ] [--connect-timeout S] [--quiet]
+
+What it does, in order:
+
+1. Layers the user's (partial) parameter file over config/default.yaml (``config.merge_files``),
+   applies the command-line overrides, validates every node's parameters (an error names the
+   key; nothing is started) and writes the merged file, which every node gets as
+   ``--params-file`` and the recorder stores in the bag as ``params.yaml``.
+2. Sets the safe ROS environment for the children: ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``
+   unless the user set it, ``ROS_LOG_DIR`` if missing; the rest of the environment is passed
+   through (the ROS wheels re-exec the interpreter with it).
+3. Starts each node as its own process (the console scripts next to ``sys.executable``, or
+   ``python -c 'from orbital_manipulation.ros.nodes.<name> import main; main()'``): the recorder
+   first, two ``arm_interface`` (namespaces /needle_arm, /light_guide_arm), ``vfi_controller``,
+   ``eye_model``, ``haptic_bridge`` and ``touch_device`` (not with ``--input topic``: then it
+   waits for a real device on /touch/measured_cp). Each node's output goes to
+   ``<bag>/logs/<node>.log``; warnings and errors are echoed here.
+4. Waits until the graph is connected (a small rclpy node in this process: every node in the
+   graph, first joint states of both arms, first controller command and status, first needle
+   target, the recorder subscribed); on timeout it names what is missing.
+5. Runs for ``--duration`` s or until Ctrl-C, with a progress line; a node that dies is named
+   and the rest are stopped.
+6. Stops every node (SIGINT; SIGTERM then SIGKILL after a timeout), the recorder last so that
+   the bag is complete, then prints a summary computed from the recorded bag: duration,
+   control rate achieved, worst margin per constraint (``safety_check.check_bag``: the joint
+   states replayed through an independent kinematic check), eye rotation range, tracking error,
+   device-to-command latency, bag size.
+
+Exit code: 0 all good; 1 a node died or failed to connect; 2 bad configuration; 4 a safety
+margin was crossed in the recorded run.
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import math
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+EXIT_OK, EXIT_NODE, EXIT_CONFIG, EXIT_SAFETY = 0, 1, 2, 4
+
+
+@dataclass
+class NodeSpec:
+    label: str            # what the user reads (needle_arm/arm_interface)
+    executable: str       # console script / node module name
+    name: str             # ROS node name (schema key)
+    namespace: str = ""
+
+    def ros_args(self, params_file: str) -> list[str]:
+        args = ["--ros-args", "--params-file", params_file]
+        if self.namespace:
+            args += ["-r", f"__ns:={self.namespace}"]
+        return args
+
+
+def graph_nodes(input_mode: str = "scripted") -> list[NodeSpec]:
+    """The graph in start order (the recorder first, so it records from the start)."""
+    nodes = [
+        NodeSpec("recorder", "recorder", "recorder"),
+        NodeSpec("needle_arm/arm_interface", "arm_interface", "arm_interface", "/needle_arm"),
+        NodeSpec("light_guide_arm/arm_interface", "arm_interface", "arm_interface", "/light_guide_arm"),
+        NodeSpec("vfi_controller", "vfi_controller", "vfi_controller"),
+        NodeSpec("eye_model", "eye_model", "eye_model"),
+        NodeSpec("haptic_bridge", "haptic_bridge", "haptic_bridge"),
+    ]
+    if input_mode == "scripted":
+        nodes.append(NodeSpec("touch_device", "touch_device", "touch_device"))
+    return nodes
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--mode", choices=("orbital", "fixed"), default=None,
+                        help="controller mode (default: controller.mode of the configuration, orbital)")
+    parser.add_argument("--pattern", choices=("circle", "raster", "csv"), default=None,
+                        help="scripted device pattern (default: touch_device.pattern, circle)")
+    parser.add_argument("--csv", metavar="FILE", default=None,
+                        help="play device poses from a CSV file (t,x,y,z[,qx,qy,qz,qw][,clutch]; implies --pattern csv)")
+    parser.add_argument("--config", metavar="FILE", default=None,
+                        help="a (partial) ROS 2 parameter file layered over config/default.yaml")
+    parser.add_argument("--bag", metavar="DIR", default=None,
+                        help="bag folder to write (default: runs/<UTC date-time>); must not exist")
+    parser.add_argument("--duration", type=float, default=30.0, metavar="S",
+                        help="seconds to run once the graph is connected (default 30; 0 = until Ctrl-C)")
+    parser.add_argument("--input", choices=("scripted", "topic"), default="scripted",
+                        help="scripted: the scripted touch_device; topic: wait for a real device on /touch/*")
+    parser.add_argument("--rate-hz", type=float, default=None, metavar="HZ",
+                        help="control rate (default: controller.rate_hz, 1000)")
+    parser.add_argument("--connect-timeout", type=float, default=30.0, metavar="S",
+                        help="seconds to wait for the graph to connect (default 30)")
+    parser.add_argument("--quiet", action="store_true", help="no progress line, no echoed node warnings")
+
+
+# ------------------------------------------------------------------ configuration
+def build_config(args, bag: Path, params_path: Path) -> dict:
+    """Merged parameter data with the command-line overrides; validated per node."""
+    from orbital_manipulation.core.config import ConfigError, deep_merge, merge_files, node_parameters, validate_node
+    from orbital_manipulation.ros.node_config import NODE_SCHEMAS
+
+    data = merge_files(args.config)
+    over = {"/**": {"ros__parameters": {"controller": {}}}}
+    if args.mode:
+        over["/**"]["ros__parameters"]["controller"]["mode"] = args.mode
+    if args.rate_hz:
+        over["/**"]["ros__parameters"]["controller"]["rate_hz"] = float(args.rate_hz)
+    if args.pattern or args.csv:
+        over["/**/touch_device"] = {"ros__parameters": {"pattern": "csv" if args.csv else args.pattern}}
+    if args.csv:
+        over["/**/touch_device"]["ros__parameters"]["csv"] = {"file": str(Path(args.csv).resolve())}
+    over["/**/recorder"] = {"ros__parameters": {"bag_path": str(bag), "config_path": str(params_path)}}
+    data = deep_merge(data, over)
+    for spec in graph_nodes(args.input):
+        if spec.name not in NODE_SCHEMAS:
+            continue
+        try:
+            p = validate_node(node_parameters(data, spec.name, spec.namespace), NODE_SCHEMAS[spec.name])
+            if spec.name == "touch_device":
+                from orbital_manipulation.devices.patterns import PatternError, make_pattern
+
+                try:
+                    make_pattern(p["pattern"], p)
+                except PatternError as exc:
+                    raise ConfigError(exc.key, str(exc).split(": ", 1)[1]) from exc
+        except ConfigError as exc:
+            raise ConfigError(exc.key, f"{str(exc).split(': ', 1)[1]} (node {spec.label})") from exc
+    return data
+
+
+def child_environment(log_dir: Path) -> dict:
+    env = os.environ.copy()
+    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    env.setdefault("ROS_LOG_DIR", str(log_dir / "ros"))
+    env.setdefault("PYTHONUNBUFFERED", "1")
+    return env
+
+
+def node_command(spec: NodeSpec, params_file: str) -> list[str]:
+    script = Path(sys.executable).parent / spec.executable
+    if script.is_file() and os.access(script, os.X_OK):
+        cmd = [str(script)]
+    else:
+        cmd = [sys.executable, "-c",
+               f"import sys; from orbital_manipulation.ros.nodes.{spec.executable} import main; sys.exit(main())",
+               spec.executable]
+    return cmd + spec.ros_args(params_file)
+
+
+# ------------------------------------------------------------------ child processes
+class Child:
+    """One node process; its merged stdout/stderr goes to a log file and WARN/ERROR lines to us."""
+
+    def __init__(self, spec: NodeSpec, cmd, env, log_path: Path, echo: bool):
+        self.spec = spec
+        self.log_path = log_path
+        self.log = log_path.open("w")
+        self.tail: list[str] = []
+        self.proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                     stdin=subprocess.DEVNULL, text=True, bufsize=1,
+                                     start_new_session=True)   # Ctrl-C reaches only the launcher
+        self.echo = echo
+        self.stopping = False
+        self.thread = threading.Thread(target=self._pump, daemon=True)
+        self.thread.start()
+
+    def _pump(self):
+        for line in self.proc.stdout:
+            self.log.write(line)
+            self.tail = (self.tail + [line.rstrip()])[-20:]
+            if self.echo and not self.stopping and ("[ERROR]" in line or "[WARN]" in line or "Traceback" in line):
+                sys.stderr.write(f"\r\033[K[{self.spec.label}] {line.strip()}\n")
+        self.log.flush()
+
+    def poll(self):
+        return self.proc.poll()
+
+    def cpu_seconds(self) -> float | None:
+        """User + system CPU time of the node so far (Linux /proc), None if unknown."""
+        try:
+            fields = Path(f"/proc/{self.proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
+            return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+        except (OSError, ValueError, IndexError):
+            return None
+
+    def signal(self, sig):
+        if self.proc.poll() is None:
+            try:
+                os.kill(self.proc.pid, sig)
+            except ProcessLookupError:
+                pass
+
+    def wait(self, timeout):
+        try:
+            return self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            return None
+
+    def close(self):
+        self.thread.join(timeout=2.0)
+        try:
+            self.log.close()
+        except Exception:
+            pass
+
+
+def stop_children(children: list[Child], timeout: float = 8.0) -> dict:
+    """SIGINT, then SIGTERM, then SIGKILL; every node before the recorder. Returns {label: code}."""
+    codes = {}
+    groups = [[c for c in children if c.spec.name != "recorder"], [c for c in children if c.spec.name == "recorder"]]
+    for c in children:
+        c.stopping = True                 # shutdown tracebacks of half-started nodes are noise
+    for group in groups:
+        for sig, wait in ((signal.SIGINT, timeout), (signal.SIGTERM, 3.0), (signal.SIGKILL, 3.0)):
+            alive = [c for c in group if c.poll() is None]
+            if not alive:
+                break
+            for c in alive:
+                c.signal(sig)
+            deadline = time.monotonic() + wait
+            for c in alive:
+                c.wait(max(0.0, deadline - time.monotonic()))
+            if sig != signal.SIGINT:
+                for c in alive:
+                    if c.poll() is not None:
+                        print(f"  {c.spec.label} needed {signal.Signals(sig).name}", file=sys.stderr)
+        for c in group:
+            codes[c.spec.label] = c.poll()
+            c.close()
+    return codes
+
+
+# ------------------------------------------------------------------ the monitor node
+class Monitor:
+    """A small rclpy node in the launcher: connection conditions and live progress."""
+
+    def __init__(self, input_mode: str):
+        import rclpy
+        from geometry_msgs.msg import PoseStamped
+        from sensor_msgs.msg import JointState
+        from std_msgs.msg import String
+
+        from orbital_manipulation.ros.nodes.common import STREAM_SUB, LATCHED
+
+        self.rclpy = rclpy
+        self.node = rclpy.create_node("om_launcher")
+        self.count = {}
+        self.last = {}
+        self.input_mode = input_mode
+        self._once = {}
+        self._done = []
+
+        def counter(topic, keep=False, once=False):
+            def cb(msg):
+                self.count[topic] = self.count.get(topic, 0) + 1
+                if keep:
+                    self.last[topic] = msg
+                if once and topic in self._once:      # only the first message matters: stop
+                    self._done.append(self._once.pop(topic))
+            return cb
+
+        def sub(msgtype, topic, qos=STREAM_SUB, keep=False, once=False, raw=False):
+            s = self.node.create_subscription(msgtype, topic, counter(topic, keep, once), qos, raw=raw)
+            if once:
+                self._once[topic] = s
+
+        # high-rate streams: only their first message (the monitor must not load the machine)
+        for topic in ("/needle_arm/measured_js", "/light_guide_arm/measured_js", "/needle_arm/servo_jp"):
+            sub(JointState, topic, once=True, raw=True)
+        # live latency: device sample stamp -> its servo_cp arriving here (the bridge stamps
+        # servo_cp with the device sample's stamp); the controller uses it at its next tick
+        self.touch_stamps = collections.deque(maxlen=4000)
+        self.touch_set = set()
+        self.latency_ns: list[int] = []
+
+        def on_touch(msg):
+            st = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+            if len(self.touch_stamps) == self.touch_stamps.maxlen:
+                self.touch_set.discard(self.touch_stamps[0])
+            self.touch_stamps.append(st)
+            self.touch_set.add(st)
+            self.count["/touch/measured_cp"] = self.count.get("/touch/measured_cp", 0) + 1
+
+        def on_target(msg):
+            now = self.node.get_clock().now().nanoseconds
+            st = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+            if st in self.touch_set and self.measuring:
+                self.latency_ns.append(now - st)
+            self.count["/needle_arm/servo_cp"] = self.count.get("/needle_arm/servo_cp", 0) + 1
+            self.last["/needle_arm/servo_cp"] = msg
+
+        self.measuring = False
+        self.node.create_subscription(PoseStamped, "/touch/measured_cp", on_touch, STREAM_SUB)
+        self.node.create_subscription(PoseStamped, "/needle_arm/servo_cp", on_target, STREAM_SUB)
+        sub(PoseStamped, "/needle_arm/measured_cp", keep=True)
+        sub(PoseStamped, "/eye/measured_cp", keep=True)
+        sub(String, "/controller/status", keep=True)
+        sub(String, "/haptic/status", LATCHED, keep=True)
+        from rclpy.executors import SingleThreadedExecutor
+
+        self.executor = SingleThreadedExecutor()
+        self.executor.add_node(self.node)
+
+    def spin(self, seconds: float):
+        end = time.monotonic() + seconds
+        while True:
+            left = end - time.monotonic()
+            if left <= 0:
+                break
+            self.executor.spin_once(timeout_sec=min(left, 0.05))
+            while self._done:
+                self.node.destroy_subscription(self._done.pop())
+
+    def missing(self, specs: list[NodeSpec]) -> list[str]:
+        """What the connected graph still lacks, each naming the node responsible."""
+        out = []
+        present = {(ns.rstrip("/") or "") + "/" + n for n, ns in self.node.get_node_names_and_namespaces()}
+        for s in specs:
+            full = (s.namespace or "") + "/" + s.name
+            if full not in present:
+                out.append(f"{s.label}: not in the ROS graph")
+        firsts = {
+            "/needle_arm/measured_js": "needle_arm/arm_interface: no /needle_arm/measured_js",
+            "/light_guide_arm/measured_js": "light_guide_arm/arm_interface: no /light_guide_arm/measured_js",
+            "/needle_arm/servo_jp": "vfi_controller: no /needle_arm/servo_jp",
+            "/controller/status": "vfi_controller: no /controller/status",
+            "/needle_arm/servo_cp": "haptic_bridge: no /needle_arm/servo_cp (needs /needle_arm/measured_cp)",
+            "/eye/measured_cp": "eye_model: no /eye/measured_cp",
+        }
+        if self.input_mode == "scripted":
+            firsts["/touch/measured_cp"] = "touch_device: no /touch/measured_cp"
+        for topic, text in firsts.items():
+            if not self.count.get(topic):
+                out.append(text)
+        subs = {i.node_name for i in self.node.get_subscriptions_info_by_topic("/needle_arm/servo_jp")}
+        if "recorder" not in subs:
+            out.append("recorder: not subscribed to /needle_arm/servo_jp")
+        subs = {i.node_name for i in self.node.get_subscriptions_info_by_topic("/touch/measured_cp")}
+        if "haptic_bridge" not in subs:
+            out.append("haptic_bridge: not subscribed to /touch/measured_cp")
+        return out
+
+    def recorder_ready(self) -> bool:
+        """The recorder subscribes to both arms' joint states and the needle commands."""
+        return all("recorder" in {i.node_name for i in self.node.get_subscriptions_info_by_topic(t)}
+                   for t in ("/needle_arm/measured_js", "/light_guide_arm/measured_js", "/needle_arm/servo_jp"))
+
+    def device_present(self) -> bool:
+        return self.node.count_publishers("/touch/measured_cp") > 0
+
+    def progress(self) -> str:
+        parts = []
+        st = self.last.get("/controller/status")
+        status = {}
+        if st is not None:
+            try:
+                status = json.loads(st.data)
+            except ValueError:
+                pass
+        if "rate_hz" in status:
+            parts.append(f"control {float(status['rate_hz']):6.0f} Hz")
+        tgt, tip = self.last.get("/needle_arm/servo_cp"), self.last.get("/needle_arm/measured_cp")
+        if tgt is not None and tip is not None:
+            a = np.array([tgt.pose.position.x, tgt.pose.position.y, tgt.pose.position.z])
+            b = np.array([tip.pose.position.x, tip.pose.position.y, tip.pose.position.z])
+            parts.append(f"tip error {1e3 * np.linalg.norm(a - b):5.2f} mm")
+        eye = self.last.get("/eye/measured_cp")
+        if eye is not None:
+            w = min(1.0, abs(eye.pose.orientation.w))
+            parts.append(f"eye {math.degrees(2 * math.acos(w)):5.1f} deg")
+        if status:
+            parts.append(f"{status.get('mode', '?')} {status.get('held') or status.get('status', '')}"[:40])
+        hs = self.last.get("/haptic/status")
+        if hs is not None:
+            try:
+                parts.append("clutch " + json.loads(hs.data).get("state", "?"))
+            except ValueError:
+                pass
+        return "  ".join(parts)
+
+    def close(self):
+        try:
+            self.executor.remove_node(self.node)
+            self.node.destroy_node()
+        except Exception:
+            pass
+
+
+# ------------------------------------------------------------------ bag summary
+@dataclass
+class Summary:
+    bag: str
+    duration: float = 0.0
+    run_time: float = 0.0
+    control_rate: float = 0.0
+    period_p99_ms: float = math.nan
+    modes: list = field(default_factory=list)
+    worst: dict = field(default_factory=dict)
+    violations: list = field(default_factory=list)
+    safety_samples: int = 0
+    eye_angle_deg: tuple = (math.nan, math.nan)
+    eye_tilt_deg: tuple = (math.nan, math.nan)
+    tracking_mm: dict = field(default_factory=dict)
+    latency_ms: dict = field(default_factory=dict)
+    live_latency_ms: dict = field(default_factory=dict)
+    cpu: dict = field(default_factory=dict)        # node -> share of one core over the run
+    load: float = math.nan                         # 1-minute load average at the end
+    configured_rate: float = 0.0
+    bag_bytes: int = 0
+    topics: dict = field(default_factory=dict)
+    errors: list = field(default_factory=list)
+
+    @property
+    def safe(self) -> bool:
+        return not self.violations and not self.errors
+
+    def text(self) -> str:
+        mb = self.bag_bytes / 1e6
+        per_min = mb / self.duration * 60 if self.duration > 0 else math.nan
+        lines = [
+            "summary (from the recorded bag)",
+            f"  bag            {self.bag}  ({mb:.1f} MB, {per_min:.1f} MB/min)",
+            f"  duration       {self.duration:.2f} s recorded"
+            + (f" ({self.run_time:.1f} s after the graph connected)" if self.run_time else ""),
+            f"  control rate   {self.control_rate:.1f} Hz (servo_jp of the needle arm; p99 period {self.period_p99_ms:.2f} ms)",
+            f"  mode(s)        {', '.join(self.modes) or '?'}",
+            f"  eye rotation   angle {self.eye_angle_deg[0]:.2f}..{self.eye_angle_deg[1]:.2f} deg, "
+            f"tilt {self.eye_tilt_deg[0]:.2f}..{self.eye_tilt_deg[1]:.2f} deg",
+        ]
+        if self.tracking_mm:
+            t = self.tracking_mm
+            lines.append(f"  tracking error median {t['median']:.3f} mm, p95 {t['p95']:.3f} mm, max {t['max']:.3f} mm "
+                         "(needle tip vs servo_cp)")
+        if self.latency_ms:
+            lat = self.latency_ms
+            lines.append(f"  latency (bag)  device -> servo_cp median {lat['bridge_median']:.2f} ms, p99 {lat['bridge_p99']:.2f} ms; "
+                         f"device -> arm command median {lat['command_median']:.2f} ms, p99 {lat['command_p99']:.2f} ms "
+                         "(recorder receive times)")
+        if self.live_latency_ms:
+            lat = self.live_latency_ms
+            lines.append(f"  latency (live) device sample -> its servo_cp at a subscriber median {lat['median']:.2f} ms, "
+                         f"p99 {lat['p99']:.2f} ms ({lat['samples']} samples; + up to one control period until "
+                         "the controller's next command)")
+        if self.configured_rate and self.control_rate < 0.9 * self.configured_rate:
+            lines.append(f"  WARNING        control rate {self.control_rate:.0f} Hz is below the configured "
+                         f"{self.configured_rate:.0f} Hz: the machine is overloaded (the margins below are what "
+                         "this run achieved)")
+        if self.cpu:
+            cores = os.cpu_count() or 1
+            lines.append(f"  CPU            nodes used {100 * sum(self.cpu.values()):.0f}% of one core ("
+                         + ", ".join(f"{k.replace('/arm_interface', ' arm')} {100 * v:.0f}%" for k, v in self.cpu.items())
+                         + f"); load average {self.load:.1f} on {cores} cores")
+        lines.append(f"  safety         {self.safety_samples} joint samples replayed (safety_check): "
+                     + ("no margin crossed" if not self.violations else f"{len(self.violations)} CROSSED"))
+        for v in self.violations:
+            lines.append(f"    CROSSED {v}")
+        if self.worst:
+            lines.append("  worst margin per constraint (mm; mrad for C_i, joint limits; mrad/s for velocity):")
+            groups = {}
+            for name, m in self.worst.items():
+                group = name.split(".")[0] if name.startswith(("C_j.", "velocity.")) else name
+                if group not in groups or m < groups[group][1]:
+                    groups[group] = (name, m)
+            for group, (name, m) in sorted(groups.items(), key=lambda kv: kv[1][1]):
+                shown = name if group == name else f"{group} (worst: {name.split('.', 1)[1]})"
+                lines.append(f"    {shown:44s} {1e3 * m:10.4f}")
+        for e in self.errors:
+            lines.append(f"  ERROR {e}")
+        return "\n".join(lines)
+
+    def to_dict(self):
+        d = dict(vars(self))
+        d["violations"] = [str(v) for v in self.violations]
+        return d
+
+
+def _stamp(msg) -> int:
+    return int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+
+
+def _angle_tilt(q):
+    """Eye rotation angle and tilt (angle between R(-e_z) and -e_z) of a quaternion (x, y, z, w)."""
+    x, y, z, w = q / np.linalg.norm(q)
+    angle = 2.0 * math.acos(min(1.0, abs(w)))
+    # third column of R -> R e_z; tilt is the angle between R e_z and e_z
+    rz = np.array([2 * (x * z + y * w), 2 * (y * z - x * w), 1 - 2 * (x * x + y * y)])
+    tilt = math.acos(max(-1.0, min(1.0, rz[2])))
+    return math.degrees(angle), math.degrees(tilt)
+
+
+def summarize_bag(path, safety: bool = True) -> Summary:
+    """Everything the launcher reports, computed from the bag (the truth of the record)."""
+    from rosbags.highlevel import AnyReader
+
+    path = Path(path)
+    s = Summary(bag=str(path))
+    s.bag_bytes = sum(f.stat().st_size for f in path.rglob("*") if f.is_file() and f.parent.name != "logs")
+    servo_log, servo_cp, touch, tip, eye, modes = [], [], [], [], [], []
+    eye_model = {"/eye/angle": [], "/eye/tilt": []}
+    wanted = {"/needle_arm/servo_jp", "/needle_arm/servo_cp", "/touch/measured_cp",
+              "/needle_arm/measured_cp", "/eye/measured_cp", "/controller/mode", "/eye/angle", "/eye/tilt"}
+    with AnyReader([path]) as reader:
+        s.topics = {c.topic: c.msgtype for c in reader.connections}
+        s.duration = (reader.end_time - reader.start_time) * 1e-9 if reader.message_count else 0.0
+        conns = [c for c in reader.connections if c.topic in wanted]
+        for conn, t_log, raw in reader.messages(connections=conns):
+            topic = conn.topic
+            if topic == "/needle_arm/servo_jp":
+                servo_log.append(t_log)
+                continue
+            msg = reader.deserialize(raw, conn.msgtype)
+            if topic in eye_model:
+                eye_model[topic].append(math.degrees(float(msg.data)))
+            elif topic == "/controller/mode":
+                modes.append(str(msg.data))
+            elif topic == "/eye/measured_cp":
+                o = msg.pose.orientation
+                eye.append(_angle_tilt(np.array([o.x, o.y, o.z, o.w])))
+            else:
+                p = msg.pose.position
+                row = (t_log, _stamp(msg), np.array([p.x, p.y, p.z]))
+                {"/needle_arm/servo_cp": servo_cp, "/touch/measured_cp": touch,
+                 "/needle_arm/measured_cp": tip}[topic].append(row)
+    s.modes = list(dict.fromkeys(modes))
+    servo_log = np.asarray(servo_log, dtype=np.int64)
+    if len(servo_log) > 1:
+        span = (servo_log[-1] - servo_log[0]) * 1e-9
+        s.control_rate = (len(servo_log) - 1) / span if span > 0 else 0.0
+        s.period_p99_ms = float(np.percentile(np.diff(servo_log), 99) * 1e-6)
+    else:
+        s.errors.append("no /needle_arm/servo_jp in the bag: the controller never commanded the arm")
+    if eye_model["/eye/angle"] and eye_model["/eye/tilt"]:     # the eye model's own numbers
+        a, t = np.array(eye_model["/eye/angle"]), np.array(eye_model["/eye/tilt"])
+        s.eye_angle_deg = (float(a.min()), float(a.max()))
+        s.eye_tilt_deg = (float(t.min()), float(t.max()))
+    elif eye:
+        e = np.array(eye)
+        s.eye_angle_deg = (float(e[:, 0].min()), float(e[:, 0].max()))
+        s.eye_tilt_deg = (float(e[:, 1].min()), float(e[:, 1].max()))
+    if servo_cp and tip:
+        tc = np.array([r[1] for r in servo_cp])          # servo_cp header stamps (= device stamps)
+        tl = np.array([r[0] for r in servo_cp])
+        order = np.argsort(tl)
+        tl = tl[order]
+        # tracking: each measured tip (header stamp) against the latest target stamped before it
+        # (header stamps: the recorder's receive times lag under load)
+        by_stamp = np.argsort(tc, kind="stable")
+        ts, targets = tc[by_stamp], np.array([servo_cp[i][2] for i in by_stamp])
+        tt = np.array([r[1] for r in tip])
+        k = np.searchsorted(ts, tt, side="right") - 1
+        ok = k >= 0
+        err = np.linalg.norm(np.array([r[2] for r in tip])[ok] - targets[k[ok]], axis=1) * 1e3
+        if err.size:
+            s.tracking_mm = {"median": float(np.median(err)), "p95": float(np.percentile(err, 95)),
+                             "max": float(err.max())}
+        touch_stamps = {r[1] for r in touch}
+        from_device = np.array([r[1] in touch_stamps for r in servo_cp])
+        if from_device.any():
+            bridge = (tl - tc[order])[from_device[order]] * 1e-6
+            j = np.searchsorted(servo_log, tl[from_device[order]], side="left")
+            good = j < len(servo_log)
+            cmd = (servo_log[j[good]] - tc[order][from_device[order]][good]) * 1e-6
+            s.latency_ms = {"bridge_median": float(np.median(bridge)), "bridge_p99": float(np.percentile(bridge, 99)),
+                            "command_median": float(np.median(cmd)) if cmd.size else math.nan,
+                            "command_p99": float(np.percentile(cmd, 99)) if cmd.size else math.nan,
+                            "samples": int(from_device.sum())}
+    if safety:
+        try:
+            from orbital_manipulation.core.safety_check import check_bag
+
+            report = check_bag(path)
+            s.worst = dict(report.worst)
+            s.violations = list(report.violations)
+            s.safety_samples = report.samples
+        except Exception as exc:  # noqa: BLE001 - a summary must still be printed
+            s.errors.append(f"safety replay failed: {type(exc).__name__}: {exc}")
+    return s
+
+
+# ------------------------------------------------------------------ main
+def default_bag() -> Path:
+    return Path("runs") / datetime.now(timezone.utc).strftime("%Y%m%d_%H%M%S")
+
+
+def main(args) -> int:
+    from orbital_manipulation.core.config import ConfigError
+
+    bag = Path(args.bag) if args.bag else default_bag()
+    bag = bag.resolve()
+    if bag.exists():
+        print(f"error: bag folder {bag} exists; choose another --bag", file=sys.stderr)
+        return EXIT_CONFIG
+    bag.parent.mkdir(parents=True, exist_ok=True)
+    work = Path(tempfile.mkdtemp(prefix="om_launch_"))
+    params_path = work / "params.yaml"
+    try:
+        data = build_config(args, bag, params_path)
+    except ConfigError as exc:
+        print(f"error: bad configuration: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    params_path.write_text("# merged by `orbital_manipulation launch` (config/default.yaml"
+                           + (f" + {args.config}" if args.config else "") + " + command line)\n"
+                           + yaml.safe_dump(data, sort_keys=False, default_flow_style=None))
+    env = child_environment(work)
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    os.environ.setdefault("ROS_LOG_DIR", env["ROS_LOG_DIR"])
+
+    import rclpy
+    from rclpy.signals import SignalHandlerOptions
+
+    shared = data["/**"]["ros__parameters"]["controller"]
+    specs = graph_nodes(args.input)
+    print(f"orbital_manipulation launch: mode {shared['mode']}, {shared['rate_hz']:.0f} Hz, input {args.input}"
+          + (f" (pattern {data['/**/touch_device']['ros__parameters']['pattern']})" if args.input == "scripted" else "")
+          + f", bag {bag}", flush=True)
+
+    def on_term(signum, frame):
+        raise KeyboardInterrupt
+
+    # SIGINT (Ctrl-C) and SIGTERM stop the run; also when started in the background by a
+    # non-interactive shell, which would leave SIGINT ignored.
+    old_int = signal.signal(signal.SIGINT, signal.default_int_handler)
+    old_term = signal.signal(signal.SIGTERM, on_term)
+    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
+    monitor = Monitor(args.input)
+    children: list[Child] = []
+    logs = work / "logs"
+    logs.mkdir()
+    code = EXIT_OK
+    died = []
+    interrupted = False
+    tty = sys.stdout.isatty() and not args.quiet
+    started = None
+    t_start = time.monotonic()
+    try:
+        def start(spec):
+            children.append(Child(spec, node_command(spec, str(params_path)), env,
+                                  logs / (spec.label.replace("/", "_") + ".log"), echo=not args.quiet))
+
+        # the recorder first, and the rest only once it subscribes to the joint states: the bag
+        # then holds the configuration the controller registers at (its first joint states)
+        start(specs[0])
+        deadline = time.monotonic() + args.connect_timeout
+        while not monitor.recorder_ready() and time.monotonic() < deadline and children[0].poll() is None:
+            monitor.spin(0.1)
+        for spec in specs[1:]:
+            start(spec)
+
+        def check_children():
+            for c in children:
+                rc = c.poll()
+                if rc is not None and c not in [d for d, _ in died]:
+                    died.append((c, rc))
+            return died
+
+        # ---- wait for the graph
+        t0 = time.monotonic()
+        device_wait_said = 0.0
+        while True:
+            monitor.spin(0.1)
+            if check_children():
+                break
+            missing = monitor.missing(specs)
+            if args.input == "topic" and not monitor.device_present():
+                if time.monotonic() - device_wait_said > 5.0:
+                    print("waiting for a haptic device publishing /touch/measured_cp (Ctrl-C to stop) ...", flush=True)
+                    device_wait_said = time.monotonic()
+                t0 = time.monotonic()          # the connect timeout starts once a device is there
+                continue
+            if not missing:
+                break
+            if time.monotonic() - t0 > args.connect_timeout:
+                print(f"error: the graph did not connect within {args.connect_timeout:.0f} s:", file=sys.stderr)
+                for m in missing:
+                    print(f"  missing: {m}", file=sys.stderr)
+                code = EXIT_NODE
+                break
+        if not died and code == EXIT_OK:
+            print(f"graph connected in {time.monotonic() - t0:.1f} s; running "
+                  + (f"{args.duration:.0f} s" if args.duration > 0 else "until Ctrl-C"), flush=True)
+            started = time.monotonic()
+            monitor.measuring = True
+            last_print = 0.0
+            while args.duration <= 0 or time.monotonic() - started < args.duration:
+                monitor.spin(0.1)
+                if check_children():
+                    break
+                now = time.monotonic()
+                if not args.quiet and (now - last_print >= (0.5 if tty else 5.0)):
+                    last_print = now
+                    el = now - started
+                    head = f"t {el:5.1f}" + (f"/{args.duration:.0f} s" if args.duration > 0 else " s")
+                    line = f"{head}  {monitor.progress()}"
+                    if tty:
+                        sys.stdout.write("\r\033[K" + line)
+                        sys.stdout.flush()
+                    else:
+                        print(line, flush=True)
+            if tty:
+                print()
+    except KeyboardInterrupt:
+        interrupted = True
+        print("\ninterrupted: stopping the graph", flush=True)
+    finally:
+        wall = time.monotonic() - started if started else 0.0
+        monitor.measuring = False
+        cpu = {c.spec.label: c.cpu_seconds() for c in children}
+        cpu_wall = time.monotonic() - t_start
+        try:
+            load = os.getloadavg()[0]
+        except OSError:
+            load = math.nan
+        for c, rc in died:
+            print(f"error: node {c.spec.label} exited with code {rc}; last output:", file=sys.stderr)
+            for line in c.tail[-8:]:
+                print(f"    {line}", file=sys.stderr)
+        if died:
+            code = EXIT_NODE
+        signal.signal(signal.SIGINT, signal.SIG_IGN)      # a second Ctrl-C must not orphan the nodes
+        codes = stop_children(children)
+        signal.signal(signal.SIGINT, old_int)
+        signal.signal(signal.SIGTERM, old_term)
+        monitor.close()
+        rclpy.try_shutdown()
+        bad_exit = {k: v for k, v in codes.items() if v not in (0, None) and k not in [c.spec.label for c, _ in died]}
+        for label, rc in bad_exit.items():
+            if rc not in (-signal.SIGINT, 130):
+                print(f"warning: node {label} exited with code {rc} on shutdown", file=sys.stderr)
+        if bag.exists():
+            shutil.copytree(logs, bag / "logs", dirs_exist_ok=True)
+        else:
+            print(f"node logs: {logs}", file=sys.stderr)
+    if started is None and code == EXIT_OK and not interrupted:
+        code = EXIT_NODE
+    if not (bag / "metadata.yaml").is_file():
+        print(f"error: no complete bag at {bag} (metadata.yaml missing)", file=sys.stderr)
+        return code or EXIT_NODE
+    summary = summarize_bag(bag)
+    summary.run_time = wall
+    summary.cpu = {k: v / cpu_wall for k, v in cpu.items() if v is not None and cpu_wall > 0}
+    summary.load = load
+    summary.configured_rate = float(shared["rate_hz"])
+    if monitor.latency_ns:
+        lat = np.asarray(monitor.latency_ns) * 1e-6
+        summary.live_latency_ms = {"median": float(np.median(lat)), "p99": float(np.percentile(lat, 99)),
+                                   "samples": int(lat.size)}
+    (bag / "summary.json").write_text(json.dumps({**summary.to_dict(), "wall_duration": wall, "exit_code": code}, indent=1,
+                                                 default=str))
+    print(summary.text(), flush=True)
+    if code == EXIT_OK and not summary.safe:
+        code = EXIT_SAFETY
+    print("result: " + {EXIT_OK: "ok", EXIT_NODE: "a node died or did not connect",
+                        EXIT_SAFETY: "SAFETY MARGIN CROSSED"}.get(code, str(code)), flush=True)
+    return code

@@ -1,0 +1,69 @@
+"""Parameter schemas of the nodes (ROS-free): ``NODE_SCHEMAS[node] = {key: spec}``.
+
+A node validates the parameters rclpy gives it (the ``/**`` section plus every section that
+addresses it, see ``config.node_parameters``) with ``config.validate_node(params,
+NODE_SCHEMAS[node])``: the shared ``cell`` + ``controller`` schema plus the node's own keys.
+Each entry is a plain dict; each helper adds its nodes' schemas here. Units: SI.
+"""
+
+from __future__ import annotations
+
+from orbital_manipulation.core.config import Bool, Num, NumList, Str, StrList
+
+RATE = Num(gt=0.0, max=10000.0)
+SECONDS = Num(gt=0.0, max=3600.0)
+
+NODE_SCHEMAS: dict[str, dict] = {
+    # one instance per arm, namespaced: /needle_arm/arm_interface, /light_guide_arm/arm_interface
+    "arm_interface": {
+        "arm": Str(choices=("needle_arm", "light_guide_arm")),   # which arm of the cell
+        "backend": Str(choices=("sim",)),      # the seam where a real driver plugs in (arm_backend.py)
+        "rate_hz": RATE,                       # integration + measured_js rate
+        "cp_rate_hz": RATE,                    # measured_cp (tip pose) rate
+        "command_timeout": SECONDS,            # no servo_jp for this long -> hold still
+    },
+    "vfi_controller": {
+        "state_timeout": SECONDS,              # joint states older than this -> hold still
+        "step_timeout": SECONDS,               # lockstep: wait at most this for both arms to finish a step
+        "publish_rate_hz": RATE,               # /controller/margins, status, rcm
+        "publish_description": Bool(),         # latch /robot_description (the cell URDF)
+    },
+    "eye_model": {
+        "rate_hz": RATE,                       # /eye/measured_cp, /eye/angle, /eye/markers
+        "instrument_length": Num(gt=0.0, max=1.0),   # shaft length drawn from the tip (m)
+    },
+    "recorder": {
+        "bag_path": Str(),                     # "" -> bags/om_<UTC date-time> in the working directory
+        "topics": StrList(),                   # [] -> every contracted topic (bagging.CONTRACT_TOPICS)
+        "config_path": Str(),                  # file copied into the bag as params.yaml ("" -> own parameters)
+    },
+    # desired needle tip from the haptic device (orbital_manipulation.devices.haptic, node haptic_bridge)
+    "haptic_bridge": {
+        "scale": Num(gt=0.0, max=10.0),        # needle motion / device motion (0.1: 100 mm -> 10 mm)
+        "rotation_rpy_deg": NumList(length=3),  # device frame -> world (microscope) frame
+        "cutoff_hz": Num(gt=0.0, max=10000.0),  # tremor low-pass, first order
+        "max_speed": Num(gt=0.0, max=1.0),      # m/s of the needle target
+        "clamp_margin": Num(min=0.0, max=0.1),  # target kept in the ball |x - c| <= r - margin
+        "timeout": SECONDS,                     # s without a good device sample -> hold
+        "max_jump": Num(gt=0.0, max=10.0),      # m of device motion between two samples -> reject
+        "max_age": SECONDS,                     # s: older device stamps are stale -> reject
+        "clutch_button": Num(integer=True, min=0, max=63),   # Joy button index of the clutch
+        "watchdog_rate_hz": RATE,               # silence check + hold output rate
+        "frame_id": Str(allow_empty=False),     # frame of /needle_arm/servo_cp (world)
+    },
+    # the scripted haptic device (orbital_manipulation.devices.patterns, node touch_device)
+    "touch_device": {
+        "pattern": Str(choices=("circle", "raster", "csv")),
+        "rate_hz": RATE,                        # /touch/measured_cp rate (a real Touch: up to 1 kHz)
+        "buttons_rate_hz": RATE,                # /touch/buttons rate
+        "home": NumList(length=3),              # device position at t = 0 (m, device frame)
+        "clutch_schedule": NumList(min=0.0),    # [t_on, t_off, ...] s, clutch held in between
+        "frame_id": Str(allow_empty=False),
+        "wait_for_subscriber": Bool(),          # pattern clock starts when the bridge listens
+        "circle": {"radius": Num(gt=0.0, max=1.0), "period": Num(gt=0.0, max=3600.0)},
+        "raster": {"width": Num(gt=0.0, max=1.0), "height": Num(gt=0.0, max=1.0),
+                   "spacing": Num(gt=0.0, max=1.0), "speed": Num(gt=0.0, max=1.0),
+                   "center_offset": NumList(length=3)},
+        "csv": {"file": Str(), "loop": Bool()},   # t,x,y,z[,qx,qy,qz,qw][,clutch] (s, m)
+    },
+}

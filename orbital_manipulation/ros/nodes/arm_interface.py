@@ -1,0 +1,152 @@
+"""arm_interface: one arm of the cell behind CRTK-style topics (one instance per arm, namespaced).
+
+    ros2 run orbital_manipulation arm_interface --ros-args --params-file config/default.yaml \
+        -r __ns:=/needle_arm
+
+Publishes (relative names, so in the node's namespace, e.g. /needle_arm/...):
+    measured_js   sensor_msgs/JointState   position + velocity, names = cell.joint_names of the arm
+                                           (needle_arm_joint1 ...), at ``rate_hz``
+    measured_cp   geometry_msgs/PoseStamped tip pose in "world" (z axis = shaft), at ``cp_rate_hz``
+    status        std_msgs/String (latched) JSON {"arm", "state": "following"|"holding", "reason"},
+                  published on every change (also logged; a command-timeout hold only once
+                  it lasts 0.1 s, not the gaps between the steps of a slow controller)
+Subscribes:
+    servo_jp      sensor_msgs/JointState   position and/or velocity (names optional; if given they
+                                           must name every joint, any order). The sim backend moves
+                                           at the velocity, never past the position (arm_backend).
+
+The arm itself is a ``arm_backend.Backend`` (parameter ``backend``; ``sim`` = kinematic
+integration within the URDF/YAML position and velocity limits). A command with the wrong length,
+NaN, or unknown names is rejected with a logged reason and the arm holds; no command for
+``command_timeout`` seconds -> hold still; commands resume motion as soon as they return.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+
+from geometry_msgs.msg import PoseStamped
+from sensor_msgs.msg import JointState
+from std_msgs.msg import String
+
+from orbital_manipulation.devices.arm_backend import make_backend
+from orbital_manipulation.core.cell import Cell
+from orbital_manipulation.ros.nodes.common import LATCHED, STREAM_PUB, OMNode, joint_state_msg, log_at, main_for, pose_msg
+
+
+LOG_TIMEOUT_AFTER = 0.1   # s: a command-timeout hold is logged once it lasts this long
+
+
+class ArmInterface(OMNode):
+    def __init__(self):
+        super().__init__("arm_interface")
+        p = self.params
+        self.cell = Cell.from_config(p["cell"])
+        self.arm_name = p["arm"]
+        i = self.cell.names.index(self.arm_name)
+        self.arm = self.cell.arms[i]
+        sl = self.cell.slices[i]
+        self.names = list(self.cell.joint_names[sl])
+        self._index = {n: k for k, n in enumerate(self.names)}
+        self.period = 1.0 / p["rate_hz"]
+        self.backend = make_backend(p["backend"], q0=self.cell.q0[sl], lower=self.cell.lower[sl],
+                                    upper=self.cell.upper[sl], velocity_limit=self.cell.velocity_limit[sl],
+                                    command_timeout=p["command_timeout"])
+        self.max_dt = max(p["command_timeout"], 2.0 * self.period)
+        self.pub_js = self.create_publisher(JointState, "measured_js", STREAM_PUB)
+        self.pub_cp = self.create_publisher(PoseStamped, "measured_cp", STREAM_PUB)
+        self.pub_status = self.create_publisher(String, "status", LATCHED)
+        # reliable: a dropped command would let the other arm make its half of a coordinated step alone
+        self.create_subscription(JointState, "servo_jp", self.on_servo_jp, STREAM_PUB)
+        self._rejected = None
+        self._state = None
+        self._timeout_since, self._timeout_logged = 0.0, False
+        self._last = time.monotonic()
+        self.create_timer(self.period, self.tick)
+        self.create_timer(1.0 / p["cp_rate_hz"], self.publish_cp)
+        self.set_state("holding", "no command yet")
+        self.get_logger().info(f"{self.arm_name}: {p['backend']} backend, {len(self.names)} joints, "
+                               f"{p['rate_hz']:.0f} Hz, command timeout {1e3 * p['command_timeout']:.0f} ms")
+
+    # ------------------------------------------------------------ state reporting
+    def set_state(self, state: str, reason: str) -> None:
+        """Publish every change on ``status``; log it, except the short command-timeout holds
+        between the steps of a controller slower than ``command_timeout`` (logged only when they
+        last ``LOG_TIMEOUT_AFTER`` s: see ``log_long_timeout``)."""
+        if self._state == (state, reason):
+            return
+        was = self._state
+        self._state = (state, reason)
+        msg = String()
+        msg.data = json.dumps({"arm": self.arm_name, "state": state, "reason": reason})
+        self.pub_status.publish(msg)
+        if reason == "command timeout":
+            self._timeout_since, self._timeout_logged = time.monotonic(), False
+            return
+        if was == ("holding", "command timeout") and not self._timeout_logged:
+            return                      # a short gap between two commands: nothing to tell
+        self._log_state(state, reason)
+
+    def _log_state(self, state: str, reason: str) -> None:
+        text = f"{self.arm_name}: {state}" + (f" ({reason})" if reason else "")
+        if self.throttle(text, text):   # each distinct line at most every 2 s
+            log_at(self.get_logger(), "info" if state == "following" else "warn", text)
+
+    def log_long_timeout(self) -> None:
+        if self._state == ("holding", "command timeout") and not self._timeout_logged and \
+                time.monotonic() - self._timeout_since >= LOG_TIMEOUT_AFTER:
+            self._timeout_logged = True
+            self._log_state("holding", f"command timeout: no servo_jp for {LOG_TIMEOUT_AFTER:.1f} s")
+
+    # ------------------------------------------------------------ commands
+    def on_servo_jp(self, msg: JointState) -> None:
+        pos, vel = list(msg.position), list(msg.velocity)
+        if msg.name and list(msg.name) != self.names:
+            missing = [n for n in self.names if n not in msg.name]
+            if missing or len(msg.name) != len(self.names):
+                return self.reject(f"servo_jp names {list(msg.name)} do not match {self.names}")
+            order = [list(msg.name).index(n) for n in self.names]
+            try:
+                pos = [pos[k] for k in order] if pos else pos
+                vel = [vel[k] for k in order] if vel else vel
+            except IndexError:
+                return self.reject("servo_jp has fewer values than names")
+        reason = self.backend.command(pos, vel)
+        if reason is not None:
+            return self.reject(f"servo_jp rejected: {reason}")
+        self._rejected = None
+        if pos:   # the sim made the step at once: report it now (the controller waits for it)
+            self.pub_js.publish(joint_state_msg(self.names, self.backend.read(), self.backend.qdot,
+                                                stamp=self.get_clock().now().to_msg()))
+
+    def reject(self, reason: str) -> None:
+        self._rejected = reason
+        self.log_state("reject", reason, "warn")
+
+    # ------------------------------------------------------------ the loop
+    def tick(self) -> None:
+        now = time.monotonic()
+        dt = min(now - self._last, self.max_dt)
+        self._last = now
+        self.backend.step(dt)
+        if self.backend.holding:
+            if self._rejected:
+                reason = self._rejected
+            elif self._state and self._state[1] == "no command yet":
+                reason = "no command yet"
+            else:
+                reason = "command timeout"
+            self.set_state("holding", reason)
+        else:
+            self.set_state("following", "")
+        self.log_long_timeout()
+        self.pub_js.publish(joint_state_msg(self.names, self.backend.read(), self.backend.qdot,
+                                            stamp=self.get_clock().now().to_msg()))
+
+    def publish_cp(self) -> None:
+        p, R = self.arm.tip_pose(self.backend.read())
+        self.pub_cp.publish(pose_msg(p, R, stamp=self.get_clock().now().to_msg()))
+
+
+main = main_for(ArmInterface, "arm_interface")

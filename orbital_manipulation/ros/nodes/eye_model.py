@@ -1,0 +1,149 @@
+"""eye_model: the eye's rotation about its centre from both instruments (core: eye.EyeModel).
+
+    ros2 run orbital_manipulation eye_model --ros-args --params-file config/default.yaml
+
+From both arms' joint states it computes the RCM points p_i = t_i - d_i l_i (paper eq. 10) and
+the eye rotation R_e that maps the insertion points registered at the first joint states onto
+the current RCMs (MATH.md section 7, Kabsch on the RCM directions). In fixed-RCM mode the eye
+does not rotate (R_e is kept), so the node follows the controller's latched ``controller/mode``
+(before it arrives: ``controller.mode`` of the parameter file).
+
+Subscribes: needle_arm/measured_js, light_guide_arm/measured_js (JointState), controller/mode (String, latched)
+Publishes at ``rate_hz``:
+    eye/measured_cp  geometry_msgs/PoseStamped  eye centre c and rotation R_e ("world")
+    eye/angle        std_msgs/Float64           rotation angle of R_e (rad)
+    eye/tilt         std_msgs/Float64           angle between R_e(-z) and -z (rad): fundus turned away
+    eye/markers      visualization_msgs/MarkerArray ("world"), namespace "eye":
+        0 eye sphere, 1 fundus (disk at the back of the eye, rotating with it), 2 RCM points,
+        3 instruments (lines from each tip along the shaft, ``instrument_length``),
+        4 microscope view region (where the view cone from the pupil meets the fundus), 5 tips
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from geometry_msgs.msg import Point, PoseStamped
+from sensor_msgs.msg import JointState
+from std_msgs.msg import ColorRGBA, Float64, String
+from visualization_msgs.msg import Marker, MarkerArray
+
+from orbital_manipulation.core.cell import Cell
+from orbital_manipulation.core.eye import EyeModel
+from orbital_manipulation.ros.nodes.common import LATCHED, STREAM_PUB, STREAM_SUB, OMNode, joint_positions, main_for, pose_msg, quat_from_matrix
+
+
+def view_region(center, radius, R, half_angle, n=48) -> list[np.ndarray]:
+    """Where the microscope's view cone (apex at the pupil centre, axis -z world, ``half_angle``)
+    meets the eye sphere: the far intersection of each cone ray."""
+    apex = center + R @ np.array([0.0, 0.0, radius])
+    out = []
+    for phi in np.linspace(0.0, 2.0 * math.pi, n + 1):
+        d = np.array([math.sin(half_angle) * math.cos(phi), math.sin(half_angle) * math.sin(phi), -math.cos(half_angle)])
+        m = apex - center
+        b = m @ d
+        disc = b * b - (m @ m - radius * radius)
+        s = -b + math.sqrt(max(disc, 0.0))
+        out.append(apex + s * d)
+    return out
+
+
+def _point(v) -> Point:
+    p = Point()
+    p.x, p.y, p.z = (float(x) for x in v)
+    return p
+
+
+def _color(r, g, b, a) -> ColorRGBA:
+    return ColorRGBA(r=float(r), g=float(g), b=float(b), a=float(a))
+
+
+class EyeModelNode(OMNode):
+    def __init__(self):
+        super().__init__("eye_model")
+        p = self.params
+        self.cell = Cell.from_config(p["cell"])
+        self.mode = p["controller"]["mode"]
+        self.length = p["instrument_length"]
+        self.names = [list(self.cell.joint_names[s]) for s in self.cell.slices]
+        self.q = [None, None]
+        self.eye = None
+        self.pub_cp = self.create_publisher(PoseStamped, "eye/measured_cp", STREAM_PUB)
+        self.pub_angle = self.create_publisher(Float64, "eye/angle", STREAM_PUB)
+        self.pub_tilt = self.create_publisher(Float64, "eye/tilt", STREAM_PUB)
+        self.pub_markers = self.create_publisher(MarkerArray, "eye/markers", STREAM_PUB)
+        for i, a in enumerate(self.cell.names):
+            self.create_subscription(JointState, f"{a}/measured_js", lambda m, i=i: self.on_js(i, m), STREAM_SUB)
+        self.create_subscription(String, "controller/mode", self.on_mode, LATCHED)
+        self.create_timer(1.0 / p["rate_hz"], self.tick)
+
+    def on_js(self, i, msg) -> None:
+        try:
+            self.q[i] = joint_positions(msg, self.names[i])
+        except ValueError as exc:
+            self.log_state(f"js{i}", f"rejected {self.cell.names[i]}/measured_js: {exc}")
+
+    def on_mode(self, msg) -> None:
+        if msg.data in ("orbital", "fixed") and msg.data != self.mode:
+            self.get_logger().info(f"mode {msg.data}")
+            self.mode = msg.data
+
+    def tick(self) -> None:
+        if self.q[0] is None or self.q[1] is None:
+            return
+        q = np.concatenate(self.q)
+        state = self.cell.state(q)
+        rcms = [a.p for a in state.arms]
+        if self.eye is None:
+            self.eye = EyeModel(self.cell.center, self.cell.radius, rcms)
+            self.get_logger().info("registered the insertion points at the first joint states")
+        R = self.eye.update(rcms, self.mode == "orbital")
+        stamp = self.get_clock().now().to_msg()
+        self.pub_cp.publish(pose_msg(self.cell.center, R, stamp=stamp))
+        self.pub_angle.publish(Float64(data=float(self.eye.angle)))
+        self.pub_tilt.publish(Float64(data=float(self.eye.tilt)))
+        self.pub_markers.publish(self.markers(state, R, stamp))
+
+    def markers(self, state, R, stamp) -> MarkerArray:
+        c, r = self.cell.center, self.cell.radius
+        qx, qy, qz, qw = (float(v) for v in quat_from_matrix(R))
+
+        def marker(mid, mtype, color, scale):
+            m = Marker()
+            m.header.frame_id = "world"
+            m.header.stamp = stamp
+            m.ns, m.id, m.type, m.action = "eye", mid, mtype, Marker.ADD
+            m.pose.orientation.w = 1.0
+            m.color = color
+            m.scale.x, m.scale.y, m.scale.z = scale
+            return m
+
+        out = MarkerArray()
+        sphere = marker(0, Marker.SPHERE, _color(0.9, 0.9, 0.9, 0.25), (2 * r, 2 * r, 2 * r))
+        sphere.pose.position = _point(c)
+        sphere.pose.orientation.x, sphere.pose.orientation.y = qx, qy
+        sphere.pose.orientation.z, sphere.pose.orientation.w = qz, qw
+        out.markers.append(sphere)
+        rho = 0.6 * r
+        fundus = marker(1, Marker.CYLINDER, _color(0.8, 0.3, 0.2, 0.8), (2 * rho, 2 * rho, 2e-4))
+        fundus.pose.position = _point(c + R @ np.array([0.0, 0.0, -math.sqrt(r * r - rho * rho)]))
+        fundus.pose.orientation = sphere.pose.orientation
+        out.markers.append(fundus)
+        rcm = marker(2, Marker.SPHERE_LIST, _color(1.0, 1.0, 0.0, 1.0), (8e-4, 8e-4, 8e-4))
+        rcm.points = [_point(c + a.p) for a in state.arms]
+        out.markers.append(rcm)
+        lines = marker(3, Marker.LINE_LIST, _color(0.6, 0.6, 1.0, 1.0), (3e-4, 0.0, 0.0))
+        for a in state.arms:
+            lines.points += [_point(c + a.t), _point(c + a.t - self.length * a.l)]
+        out.markers.append(lines)
+        view = marker(4, Marker.LINE_STRIP, _color(0.2, 1.0, 0.2, 1.0), (2e-4, 0.0, 0.0))
+        view.points = [_point(x) for x in view_region(c, r, R, self.cell.view_half_angle)]
+        out.markers.append(view)
+        tips = marker(5, Marker.SPHERE_LIST, _color(0.2, 0.4, 1.0, 1.0), (5e-4, 5e-4, 5e-4))
+        tips.points = [_point(c + a.t) for a in state.arms]
+        out.markers.append(tips)
+        return out
+
+
+main = main_for(EyeModelNode, "eye_model")

@@ -1,0 +1,121 @@
+"""haptic_bridge: the haptic device's pose and clutch -> the desired needle tip.
+
+    ros2 run orbital_manipulation haptic_bridge --ros-args --params-file config/default.yaml
+
+Subscribes:
+    /touch/measured_cp     geometry_msgs/PoseStamped  device pose (device frame, m)
+    /touch/buttons         sensor_msgs/Joy            button ``clutch_button`` (0) held = engaged
+    /needle_arm/measured_cp geometry_msgs/PoseStamped the needle tip (world): the clutch anchor
+Publishes:
+    /needle_arm/servo_cp   geometry_msgs/PoseStamped  desired needle tip (world; orientation = the
+                           needle's measured one, only the position is a command), one per device
+                           sample (header stamp = the device sample's stamp, for latency tracing)
+                           and at ``watchdog_rate_hz`` while holding with no device samples
+    /haptic/status         std_msgs/String (latched)  JSON {"state": engaged|released|silent|
+                           rejected|waiting, "rejected": count}, on every change
+
+The maths is orbital_manipulation.devices.haptic.HapticBridge (clutch without a jump, scaling, rotation,
+tremor low-pass, speed limit, clamp to the ball |x - c| <= r - clamp_margin, silent/bad input
+-> hold). A real Geomagic Touch driver connects by remapping its topics onto /touch/measured_cp
+and /touch/buttons (``-r /phantom/pose:=/touch/measured_cp`` style, or in the driver).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+
+from geometry_msgs.msg import PoseStamped
+from sensor_msgs.msg import Joy
+from std_msgs.msg import String
+
+from orbital_manipulation.devices.haptic import HapticBridge, HapticParams
+from orbital_manipulation.ros.nodes.common import LATCHED, STREAM_PUB, STREAM_SUB, OMNode, main_for, pose_from_msg, pose_msg, stamp_ns
+
+
+class HapticBridgeNode(OMNode):
+    def __init__(self):
+        super().__init__("haptic_bridge")
+        p = self.params
+        eye = p["cell"]["eye"]
+        self.core = HapticBridge(HapticParams.from_config(p, eye["center"], eye["radius"]))
+        self.frame_id = p["frame_id"]
+        self._rot = None                     # the needle's measured orientation
+        self._last_log = {}
+        self._status = None
+        self.pub = self.create_publisher(PoseStamped, "/needle_arm/servo_cp", STREAM_PUB)
+        self.pub_status = self.create_publisher(String, "/haptic/status", LATCHED)
+        self.create_subscription(PoseStamped, "/touch/measured_cp", self.on_device, STREAM_SUB)
+        self.create_subscription(Joy, "/touch/buttons", self.on_buttons, STREAM_SUB)
+        self.create_subscription(PoseStamped, "/needle_arm/measured_cp", self.on_tip, STREAM_SUB)
+        self._last_pub = -1e9
+        self._watchdog_period = 1.0 / p["watchdog_rate_hz"]
+        self.create_timer(self._watchdog_period, self.watchdog)
+        self.set_status("waiting")
+        self.get_logger().info(
+            f"scale {p['scale']}, rotation rpy {p['rotation_rpy_deg']} deg, low-pass {p['cutoff_hz']} Hz, "
+            f"speed limit {1e3 * p['max_speed']:.1f} mm/s, clamp radius "
+            f"{1e3 * (eye['radius'] - p['clamp_margin']):.1f} mm, timeout {1e3 * p['timeout']:.0f} ms")
+
+    def now(self) -> float:
+        return self.get_clock().now().nanoseconds * 1e-9
+
+    def log(self, messages) -> None:
+        """Log each line, at most once per second per kind (the text before the first ':')."""
+        for m in messages:
+            kind = m.split(":")[0][:40]
+            t = time.monotonic()
+            if t - self._last_log.get(kind, -1e9) >= 1.0 or not m.startswith("rejected"):
+                self._last_log[kind] = t
+                if m.startswith(("rejected", "device silent")):
+                    self.get_logger().warn(m)
+                else:
+                    self.get_logger().info(m)
+
+    def set_status(self, state: str) -> None:
+        if state != self._status:
+            self._status = state
+            msg = String()
+            msg.data = json.dumps({"state": state, "rejected": self.core.rejected})
+            self.pub_status.publish(msg)
+
+    # ------------------------------------------------------------ inputs
+    def on_tip(self, msg: PoseStamped) -> None:
+        try:
+            p, R = pose_from_msg(msg)
+        except ValueError as exc:
+            return self.log([f"rejected needle measured tip: {exc}"])
+        reason = self.core.set_tip(p)
+        if reason:
+            return self.log([reason])
+        self._rot = R
+
+    def on_buttons(self, msg: Joy) -> None:
+        self.log(self.core.set_buttons(list(msg.buttons), self.now()))
+        self.set_status(self.core.status)
+
+    def on_device(self, msg: PoseStamped) -> None:
+        p = msg.pose.position
+        stamp = stamp_ns(msg.header.stamp) * 1e-9
+        out = self.core.device([p.x, p.y, p.z], self.now(), stamp or None)
+        self.log(out.messages)
+        self.publish(out, msg.header.stamp if stamp else None)
+
+    def watchdog(self) -> None:
+        out = self.core.check(self.now())
+        self.log(out.messages)
+        if not out.engaged and time.monotonic() - self._last_pub > 0.5 * self._watchdog_period:
+            self.publish(out, None)          # holding, device silent: keep the target alive
+        else:
+            self.set_status(out.status)
+
+    def publish(self, out, stamp) -> None:
+        self.set_status(out.status if out.target is not None else "waiting")
+        if out.target is None:
+            return
+        stamp = stamp if stamp is not None else self.get_clock().now().to_msg()
+        self._last_pub = time.monotonic()
+        self.pub.publish(pose_msg(out.target, self._rot, stamp=stamp, frame_id=self.frame_id))
+
+
+main = main_for(HapticBridgeNode, "haptic_bridge")

@@ -1,0 +1,514 @@
+"""`orbital_manipulation bench`: how long one control step takes, and how the node graph keeps time.
+
+    orbital_manipulation bench [--quick] [--json FILE] [--steps N] [--graph/--no-graph]
+        [--graph-seconds S] [--no-scaling]
+
+Control step (issue 6): one complete ``Controller.step`` (kinematics of both arms, every
+constraint row, QP set-up and the warm-started ProxSuite solve) timed from Python over a
+closed-loop run along a scripted needle-target circle, after a warm-up, for three stacks:
+
+* ``fixed_full``      the conventional fixed-RCM stack (MATH.md section 5),
+* ``orbital_full``    the orbital-manipulation stack,
+* ``orbital_minimal`` the D_OM band and the two tips-inside-the-eye rows (C'_tr) only: the
+  constraints the authors' public example code solves.
+
+For each: median / p90 / p99 / max of the step, the QP size, the breakdown (kinematics,
+constraints, QP set-up, QP solve, other = the rest of ``step``) and the **floor**: the same run's
+Pinocchio calls alone (one Jacobian pass per arm plus the frame Jacobians) plus the ProxSuite
+solve alone. ``overhead_ratio = (median - floor) / floor``.
+
+Scaling: the full orbital step against the number of constraint rows (more arm collision
+points) and against arm DOF (a 7-DOF needle arm from example-robot-data).
+
+Graph: the full node graph (``orbital_manipulation launch``) at 250 Hz and 1 kHz for a few
+seconds each; from the recorded bag: achieved rate, fraction of cycles on time, device-message
+to arm-command latency, and CPU / RSS of every node (from /proc).
+
+Timings are wall-clock on whatever else runs on the machine: the load average is recorded.
+"""
+
+from __future__ import annotations
+
+import copy
+import gc
+import json
+import math
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+STACKS = ("fixed_full", "orbital_full", "orbital_minimal")
+MINIMAL = ("D_OM.", "C'_tr.")     # name prefixes of the minimal orbital stack
+OPENBLAS_VARS = ("OPENBLAS_CORETYPE", "OPENBLAS_L2_SIZE")
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--quick", action="store_true", help="shortened run (whole bench under a minute)")
+    parser.add_argument("--json", metavar="FILE", default=None, help="write every figure to FILE")
+    parser.add_argument("--steps", type=int, default=None, metavar="N",
+                        help="timed control steps per stack (default 5000, --quick 1500)")
+    parser.add_argument("--graph", dest="graph", action="store_true", default=True,
+                        help="also benchmark the ROS 2 node graph (default)")
+    parser.add_argument("--no-graph", dest="graph", action="store_false", help="skip the node graph")
+    parser.add_argument("--graph-seconds", type=float, default=None, metavar="S",
+                        help="seconds of graph run per rate once connected (default 30, --quick 3)")
+    parser.add_argument("--no-scaling", action="store_true", help="skip the rows / DOF scaling runs")
+
+
+# ---------------------------------------------------------------- statistics
+def summary_us(samples_s) -> dict:
+    x = np.asarray(samples_s, float) * 1e6
+    if x.size == 0:
+        return {"median": float("nan"), "p90": float("nan"), "p99": float("nan"), "max": float("nan"),
+                "mean": float("nan")}
+    p50, p90, p99 = np.percentile(x, [50, 90, 99])
+    return {"median": float(p50), "p90": float(p90), "p99": float(p99), "max": float(x.max()),
+            "mean": float(x.mean())}
+
+
+def speed_index() -> dict:
+    """Two fixed micro-benchmarks (best of 5), to compare runs made under different load: a pure
+    Python loop and one small numpy product, in us."""
+    import timeit
+
+    a, J = np.ones(3), np.ones((3, 12))
+    py = min(timeit.repeat("x = 0.0\nfor i in range(100): x += i * 0.5", number=2000, repeat=5)) / 2000
+    nc = min(timeit.repeat(lambda: a @ J, number=20000, repeat=5)) / 20000
+    return {"python_loop_100_us": py * 1e6, "numpy_small_matmul_us": nc * 1e6}
+
+
+def machine_info() -> dict:
+    cpu = platform.processor() or ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    import numpy
+    import pinocchio
+    import proxsuite
+    info = {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(),
+            "numpy": numpy.__version__, "pinocchio": pinocchio.__version__, "proxsuite": proxsuite.__version__,
+            "load_average": list(os.getloadavg()), "speed_index": speed_index(),
+            "openblas_env": {k: os.environ[k] for k in OPENBLAS_VARS if k in os.environ}}
+    try:
+        from threadpoolctl import threadpool_info
+        info["blas"] = [{k: d.get(k) for k in ("internal_api", "architecture", "num_threads", "version")}
+                        for d in threadpool_info() if d.get("user_api") == "blas"]
+    except ImportError:
+        info["blas"] = "threadpoolctl not installed"
+    return info
+
+
+# ---------------------------------------------------------------- control step
+def make_controller(cell, params, stack: str):
+    from orbital_manipulation.core.controller import Controller
+
+    mode = "fixed" if stack.startswith("fixed") else "orbital"
+    ctl = Controller(cell, params, mode=mode)
+    if stack == "orbital_minimal":
+        ctl.stacks["orbital"] = [c for c in ctl.stacks["orbital"] if c.name.startswith(MINIMAL)]
+    return ctl
+
+
+def kinematics_floor(cell, q) -> float:
+    """Time of the Pinocchio calls alone at q: one Jacobian pass per arm, the tip and point Jacobians."""
+    import pinocchio as pin
+
+    lwa = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+    t0 = time.perf_counter()
+    for arm, sl in zip(cell.arms, cell.slices):
+        m, d = arm.model, arm.data
+        pin.computeJointJacobians(m, d, q[sl])
+        pin.updateFramePlacements(m, d)
+        pin.getFrameJacobian(m, d, arm.tip_id, lwa)
+        for fid in arm.point_ids.values():
+            pin.getFrameJacobian(m, d, fid, lwa)
+    return time.perf_counter() - t0
+
+
+def target_circle(cell, radius=0.002, period=2.0):
+    """Needle target: a horizontal circle through the initial tip (world coordinates)."""
+    tip0 = cell.state(cell.q0).arms[0].t + cell.center
+
+    def f(t):
+        a = 2.0 * math.pi * t / period
+        return tip0 + radius * np.array([math.cos(a) - 1.0, math.sin(a), 0.0])
+
+    return f
+
+
+def time_control(cell, params, stack: str, steps: int, warmup: int = 500) -> dict:
+    """Closed loop q <- q + T qdot along the target circle; every step timed."""
+    ctl = make_controller(cell, params, stack)
+    target = target_circle(cell)
+    T = ctl.period
+    q = cell.q0.copy()
+    total, cpu, kin_floor, solve = [], [], [], []
+    parts = {"kinematics": [], "constraints": [], "setup": [], "solve": []}
+    failures, rows, statuses = 0, 0, {}
+    clock, cpu_clock = time.perf_counter, time.thread_time
+    for k in range(warmup + steps):
+        tgt = target(k * T)
+        c0 = cpu_clock()
+        t0 = clock()
+        res = ctl.step(q, tgt)
+        t1 = clock()
+        c1 = cpu_clock()
+        if k >= warmup:
+            total.append(t1 - t0)
+            cpu.append(c1 - c0)
+            for key in parts:
+                parts[key].append(res.timing.get(key, 0.0))
+            solve.append(res.solve_time)
+            kin_floor.append(kinematics_floor(cell, q))
+            if not res.ok:
+                failures += 1
+                statuses[res.status] = statuses.get(res.status, 0) + 1
+        rows = res.rows
+        q = q + T * res.qdot
+    out = summary_us(total)
+    out["cpu"] = summary_us(cpu)      # CPU time of the step's thread: what preemption by other load leaves out
+    out.update(rows=int(rows), variables=int(cell.n), steps=steps, failures=failures, failure_status=statuses)
+    med = {k: float(np.median(v) * 1e6) for k, v in parts.items()}
+    breakdown = {"kinematics": med["kinematics"], "constraints": med["constraints"], "qp_setup": med["setup"],
+                 "qp_solve": med["solve"]}
+    breakdown["other"] = max(0.0, out["median"] - sum(breakdown.values()))
+    floor = {"kinematics": float(np.median(kin_floor) * 1e6), "qp_solve": float(np.median(solve) * 1e6)}
+    floor["total"] = floor["kinematics"] + floor["qp_solve"]
+    return {"step": out, "breakdown": breakdown, "floor": floor,
+            "overhead_ratio": (out["median"] - floor["total"]) / floor["total"]}
+
+
+# ---------------------------------------------------------------- scaling
+ROW_POINT_SETS = ([], ["flange"], ["joint3", "joint5", "flange"], ["joint3", "joint4", "joint5", "joint6", "flange"],
+                  ["joint2", "joint3", "joint4", "joint5", "joint6", "flange", "instrument_shaft"])
+
+
+def scaling_rows(shared: dict, steps: int) -> list[dict]:
+    """Full orbital step against the number of rows: more C_ro points per arm."""
+    from orbital_manipulation.core.cell import Cell
+    from orbital_manipulation.core.controller import StartupError
+
+    out = []
+    for pts in ROW_POINT_SETS:
+        cfg = copy.deepcopy(shared)
+        for key in ("needle_arm", "light_guide_arm"):
+            cfg["cell"][key]["robot_points"] = list(pts)
+        try:
+            cell = Cell.from_config(cfg["cell"])
+            r = time_control(cell, cfg["controller"], "orbital_full", steps, warmup=200)
+        except (StartupError, ValueError) as exc:
+            out.append({"robot_points_per_arm": len(pts), "error": str(exc)})
+            continue
+        out.append({"robot_points_per_arm": len(pts), "rows": r["step"]["rows"], "median": r["step"]["median"],
+                    "p99": r["step"]["p99"], "floor": r["floor"]["total"], "failures": r["step"]["failures"]})
+    return out
+
+
+def scaling_dof(shared: dict, steps: int) -> dict:
+    """Full orbital step with a 7-DOF needle arm (xArm7 from example-robot-data); see ``seven_dof_cell``."""
+    try:
+        cell, params, how = seven_dof_cell(shared)
+    except Exception as exc:  # noqa: BLE001 - the scaling run is optional; say why it did not run
+        return {"error": f"{type(exc).__name__}: {exc}"}
+    r = time_control(cell, params, "orbital_full", steps, warmup=200)
+    return {"arm": how, "variables": cell.n, "rows": r["step"]["rows"], "median": r["step"]["median"],
+            "p99": r["step"]["p99"], "floor": r["floor"]["total"], "failures": r["step"]["failures"],
+            "breakdown": r["breakdown"]}
+
+
+def seven_dof_cell(shared: dict):
+    """The default cell with the needle arm replaced by an xArm7 (7 DOF, example-robot-data)
+    holding a 150 mm instrument on its flange; its initial joints put the tip where the VS050's
+    is, with the shaft through the same insertion point (``ArmModel.place_instrument``)."""
+    import importlib.metadata
+
+    from orbital_manipulation.core.cell import Cell
+    from orbital_manipulation.core.controller import Controller
+    from orbital_manipulation.core.kinematics import ArmModel, rpy_placement
+
+    dist = importlib.metadata.distribution("example-robot-data")
+    urdf = Path(dist.locate_file("cmeel.prefix/share/example-robot-data/robots/xarm_description/urdf/xarm7.urdf"))
+    if not urdf.is_file():
+        raise FileNotFoundError(urdf)
+    base_xyz, base_rpy_deg, offset = [0.0, 0.35, 0.1], [0.0, 0.0, -90.0], 0.15
+    points = {"microscope_points": ["link5", "link7"], "robot_points": ["link3", "link5", "link7"]}
+    cell0 = Cell.from_config(shared["cell"])
+    tip = cell0.state(cell0.q0).arms[0].t + cell0.center
+    through = cell0.insertion_points[0] + cell0.center
+    arm = ArmModel(urdf, "link_eef", rpy_placement(base_xyz, np.radians(base_rpy_deg)), tip_offset=offset,
+                   name="xarm7")
+    rng = np.random.default_rng(0)
+    best = (math.inf, None)
+    for _ in range(20):
+        seed = np.clip(rng.normal(scale=0.8, size=arm.n), arm.lower + 0.1, arm.upper - 0.1)
+        q, res = arm.place_instrument(tip, through, seed, margin=0.1)
+        if res < best[0]:
+            best = (res, q)
+        if res < 1e-9:
+            break
+    if best[0] > 1e-6:
+        raise RuntimeError(f"no 7-DOF pose places the instrument (residual {best[0]:.2e})")
+    cfg = copy.deepcopy(shared)
+    a = cfg["cell"]["needle_arm"]
+    a.update(urdf=str(urdf), tip_frame="link_eef", tip_offset=offset, base_xyz=base_xyz, base_rpy_deg=base_rpy_deg,
+             initial_joints_deg=np.degrees(best[1]).tolist(), joint_lower_deg=[], joint_upper_deg=[],
+             velocity_limit=[0.2] * arm.n, **points)
+    cell = Cell.from_config(cfg["cell"])
+    Controller(cell, cfg["controller"], mode="orbital")       # start-up check: every VFI holds
+    return cell, cfg["controller"], f"xArm7 (7 DOF) needle arm + VS050 light-guide arm, {cell.n} joints"
+
+
+# ---------------------------------------------------------------- graph
+def _proc_sample(pid: int):
+    """(cpu seconds user+system, RSS bytes, command line) of a process from /proc, or None."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+        fields = stat[stat.rindex(")") + 2:].split()
+        tick = os.sysconf("SC_CLK_TCK")
+        cpu = (int(fields[11]) + int(fields[12])) / tick
+        rss = int(fields[21]) * os.sysconf("SC_PAGE_SIZE")
+        cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        return cpu, rss, cmd
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def _descendants(pid: int) -> list[int]:
+    out, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        try:
+            kids = Path(f"/proc/{p}/task/{p}/children").read_text().split()
+        except OSError:
+            kids = []
+        for k in map(int, kids):
+            out.append(k)
+            todo.append(k)
+    return out
+
+
+def _node_label(cmd: str) -> str | None:
+    for name in ("arm_interface", "vfi_controller", "eye_model", "haptic_bridge", "touch_device", "recorder"):
+        if name in cmd:
+            if name == "arm_interface":
+                return "light_guide_arm/arm_interface" if "light_guide_arm" in cmd else "needle_arm/arm_interface"
+            return name
+    return None
+
+
+def _servo_send_times(bag: Path) -> np.ndarray:
+    """When the controller sent each needle-arm command: the header stamps of /needle_arm/servo_jp
+    (``vfi_controller.send`` stamps a coordinated step when it publishes it). The bag's log times
+    are when the recorder received them, which adds the recorder's own scheduling to every cycle."""
+    from rosbags.highlevel import AnyReader
+
+    with AnyReader([bag]) as reader:
+        conns = [c for c in reader.connections if c.topic == "/needle_arm/servo_jp"]
+        stamps = []
+        for conn, _, raw in reader.messages(connections=conns):
+            st = reader.deserialize(raw, conn.msgtype).header.stamp
+            stamps.append(st.sec * 1_000_000_000 + st.nanosec)
+        return np.sort(np.array(stamps, dtype=np.int64))
+
+
+def graph_bench(rate_hz: float, seconds: float, workdir: Path | None = None) -> dict:
+    """The full node graph (``orbital_manipulation launch``) at ``rate_hz`` for ``seconds``.
+
+    From the bag: achieved rate, fraction of control cycles on time (interval between
+    consecutive arm commands, by their send stamps, <= 1.5 T), device-message-to-arm-command
+    latency (the launcher's bag summary); from /proc: CPU use (% of one core) and RSS at start
+    and end of every node.
+    """
+    import tempfile
+
+    workdir = Path(workdir or tempfile.mkdtemp(prefix="om_bench_graph_"))
+    bag = workdir / f"bag_{int(rate_hz)}hz"
+    env = dict(os.environ)
+    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    env.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
+    cmd = [sys.executable, "-m", "orbital_manipulation.cli", "launch", "--rate-hz", str(rate_hz),
+           "--duration", str(seconds), "--bag", str(bag), "--quiet"]
+    log = (workdir / f"launch_{int(rate_hz)}hz.log").open("w")
+    proc = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT)
+    first, last, t_first, t_last = {}, {}, None, None
+    t_start = time.monotonic()
+    try:
+        while proc.poll() is None:
+            time.sleep(0.25)   # a sampling interval of the /proc monitor, not synchronisation
+            samples = {}
+            for pid in _descendants(proc.pid):
+                smp = _proc_sample(pid)
+                label = _node_label(smp[2]) if smp else None
+                if label and label not in samples:
+                    samples[label] = smp[:2]
+            if len(samples) >= 6 and not (bag / "metadata.yaml").exists():
+                now = time.monotonic()
+                if t_first is None and "graph connected" in Path(log.name).read_text():
+                    first, t_first = samples, now                # every node up, first commands out
+                elif t_first is not None:
+                    last, t_last = samples, now
+            if time.monotonic() - t_start > seconds + 120:
+                proc.terminate()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait()
+        log.close()
+    out = {"rate_hz": rate_hz, "seconds": seconds, "exit_code": proc.returncode, "log": str(log.name)}
+    summary_path = bag / "summary.json"
+    if not summary_path.is_file():
+        out["error"] = f"no bag summary (launcher exit code {proc.returncode}; see {log.name})"
+        return out
+    summary = json.loads(summary_path.read_text())
+    times = _servo_send_times(bag)
+    T = 1.0 / rate_hz
+    if times.size > 2:
+        dt = np.diff(times) * 1e-9
+        out["achieved_rate_hz"] = float((times.size - 1) / ((times[-1] - times[0]) * 1e-9))
+        out["on_time_fraction"] = float(np.mean(dt <= 1.5 * T))
+        out["period_ms"] = {"median": float(np.median(dt) * 1e3), "p99": float(np.percentile(dt, 99) * 1e3),
+                            "max": float(dt.max() * 1e3)}
+        out["cycles"] = int(dt.size)
+    lat = summary.get("latency_ms") or {}
+    out["latency_ms_median"] = lat.get("command_median", float("nan"))
+    out["latency_ms_p99"] = lat.get("command_p99", float("nan"))
+    out["latency_bridge_ms"] = {"median": lat.get("bridge_median"), "p99": lat.get("bridge_p99")}
+    out["safety_violations"] = len(summary.get("violations", []))
+    nodes = {}
+    if t_first is not None and t_last is not None and t_last > t_first:
+        for label, (cpu1, rss1) in last.items():
+            if label in first:
+                cpu0, rss0 = first[label]
+                nodes[label] = {"cpu_percent": 100.0 * (cpu1 - cpu0) / (t_last - t_first),
+                                "rss_start_mb": rss0 / 1e6, "rss_end_mb": rss1 / 1e6}
+    out["nodes"] = nodes
+    return out
+
+
+# ---------------------------------------------------------------- main
+def print_control(name, r):
+    s, b, f = r["step"], r["breakdown"], r["floor"]
+    print(f"  {name:16s} {s['variables']:2d} vars {s['rows']:2d} rows | median {s['median']:7.1f}  p90 {s['p90']:7.1f}  "
+          f"p99 {s['p99']:7.1f}  max {s['max']:8.1f} us | failures {s['failures']}")
+    print(f"  {'':16s} CPU time of the step: median {s['cpu']['median']:.1f}, p99 {s['cpu']['p99']:.1f} us")
+    print(f"  {'':16s} breakdown: kinematics {b['kinematics']:.1f}, constraints {b['constraints']:.1f}, "
+          f"QP set-up {b['qp_setup']:.1f}, QP solve {b['qp_solve']:.1f}, other {b['other']:.1f} us")
+    print(f"  {'':16s} floor {f['total']:.1f} us (kinematics alone {f['kinematics']:.1f} + QP solve alone "
+          f"{f['qp_solve']:.1f}); overhead above the floor {r['overhead_ratio']:.2f}x the floor")
+
+
+def print_graph(rate, g):
+    if "error" in g:
+        print(f"  {rate:5d} Hz: not run ({g['error']})")
+        return
+    print(f"  {rate:5d} Hz: achieved {g.get('achieved_rate_hz', float('nan')):.1f} Hz, on time "
+          f"{100 * g.get('on_time_fraction', float('nan')):.2f} % of {g.get('cycles', 0)} cycles (period p99 "
+          f"{g.get('period_ms', {}).get('p99', float('nan')):.2f} ms), device -> arm command latency median "
+          f"{g['latency_ms_median']:.2f} ms, p99 {g['latency_ms_p99']:.2f} ms, safety violations "
+          f"{g['safety_violations']}")
+    for label, n in g.get("nodes", {}).items():
+        print(f"         {label:32s} CPU {n['cpu_percent']:5.1f} %  RSS {n['rss_start_mb']:.1f} -> {n['rss_end_mb']:.1f} MB")
+
+
+def run(args) -> dict:
+    from orbital_manipulation.core.config import load_shared
+
+    steps = args.steps or (1500 if args.quick else 5000)
+    shared = load_shared()
+    from orbital_manipulation.core.cell import Cell
+
+    cell = Cell.from_config(shared["cell"])
+    result = {"machine": machine_info(), "steps": steps, "quick": bool(args.quick),
+              "control_step_us": {}, "floor_us": {}, "breakdown": {}, "overhead_ratio": {}}
+    si = result["machine"]["speed_index"]
+    print(f"control step (closed loop, {steps} steps after warm-up; load average "
+          f"{result['machine']['load_average'][0]:.2f} on {result['machine']['cores']} cores; speed index: "
+          f"100-step Python loop {si['python_loop_100_us']:.1f} us, small numpy product "
+          f"{si['numpy_small_matmul_us']:.2f} us):")
+    gc_was = gc.isenabled()
+    for stack in STACKS:
+        r = time_control(cell, copy.deepcopy(shared["controller"]), stack, steps)
+        result["control_step_us"][stack] = r["step"]
+        result["floor_us"][stack] = r["floor"]
+        result["breakdown"][stack] = r["breakdown"]
+        result["overhead_ratio"][stack] = r["overhead_ratio"]
+        print_control(stack, r)
+    assert gc.isenabled() == gc_was
+    result["notes"] = ("each step evaluates the kinematics and every constraint row once, in the discrete-time "
+                       "step check at q + T qdot (step_check.py), and the next step reuses them when q is "
+                       "exactly q + T qdot (as in this closed loop): 'kinematics' and 'constraints' count that "
+                       "evaluation; 'other' holds the rest of the step (the check's comparison, the solution "
+                       "check, the result)")
+    print("  (" + result["notes"] + ")")
+    if not args.no_scaling:
+        n = 600 if args.quick else 2000
+        result["scaling"] = {"rows": scaling_rows(shared, n), "dof": scaling_dof(shared, n)}
+        print("scaling (orbital_full):")
+        for s in result["scaling"]["rows"]:
+            if "error" in s:
+                print(f"  {s['robot_points_per_arm']} C_ro points per arm: not run ({s['error']})")
+            else:
+                print(f"  {s['robot_points_per_arm']} C_ro points per arm: {s['rows']:2d} rows, median "
+                      f"{s['median']:.1f} us, p99 {s['p99']:.1f} us (floor {s['floor']:.1f})")
+        d = result["scaling"]["dof"]
+        if "error" in d:
+            print(f"  7-DOF needle arm: not run ({d['error']})")
+        else:
+            print(f"  7-DOF needle arm ({d['arm']}): {d['variables']} vars, {d['rows']} rows, median "
+                  f"{d['median']:.1f} us, p99 {d['p99']:.1f} us (floor {d['floor']:.1f})")
+    result["graph"] = {}
+    if args.graph:
+        seconds = args.graph_seconds or (3.0 if args.quick else 30.0)
+        print(f"node graph (orbital_manipulation launch, {seconds:g} s per rate):")
+        for rate in (250, 1000):
+            try:
+                g = graph_bench(rate, seconds)
+            except Exception as exc:  # noqa: BLE001 - report, keep the control-step figures
+                g = {"error": f"{type(exc).__name__}: {exc}"}
+            result["graph"][str(rate)] = g
+            print_graph(rate, g)
+    blas_env = {k: os.environ[k] for k in OPENBLAS_VARS if k in os.environ}
+    if blas_env and not args.no_scaling:
+        result["control_step_us_openblas_unset"] = openblas_unset_run(steps)
+        print(f"with {', '.join(blas_env)} unset (BLAS kernel "
+              f"{result['control_step_us_openblas_unset'].get('blas', '?')}):")
+        for stack, st in result["control_step_us_openblas_unset"].get("control_step_us", {}).items():
+            print(f"  {stack:16s} median {st['median']:7.1f}  p90 {st['p90']:7.1f}  p99 {st['p99']:7.1f} us")
+    result["machine"]["load_average_end"] = list(os.getloadavg())
+    result["machine"]["speed_index_end"] = speed_index()
+    return result
+
+
+def openblas_unset_run(steps: int) -> dict:
+    """The control-step figures again in a child process with OPENBLAS_CORETYPE and
+    OPENBLAS_L2_SIZE both unset (for that command only), and which BLAS kernel it then runs."""
+    import tempfile
+
+    env = {k: v for k, v in os.environ.items() if k not in OPENBLAS_VARS}
+    out = Path(tempfile.mkdtemp(prefix="om_bench_")) / "openblas_unset.json"
+    cmd = [sys.executable, "-m", "orbital_manipulation.cli", "bench", "--no-graph", "--no-scaling",
+           "--steps", str(steps), "--json", str(out)]
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    if proc.returncode != 0 or not out.is_file():
+        return {"error": proc.stderr[-500:]}
+    data = json.loads(out.read_text())
+    blas = data["machine"].get("blas")
+    return {"control_step_us": data["control_step_us"],
+            "blas": blas[0].get("architecture") if isinstance(blas, list) and blas else blas}
+
+
+def main(args) -> int:
+    result = run(args)
+    if args.json:
+        Path(args.json).write_text(json.dumps(result, indent=2, default=float) + "\n")
+        print(f"figures written to {args.json}")
+    return 0

@@ -1,0 +1,44 @@
+"""`orbital_manipulation simulate`: the closed-loop core on the embedded default, without ROS."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from orbital_manipulation.core.cell import load_cell
+from orbital_manipulation.core.controller import Controller
+from orbital_manipulation.core.simulation import circle, simulate
+
+
+def add_arguments(p):
+    p.add_argument("--config", help="complete parameter file (default: the embedded config/default.yaml)")
+    p.add_argument("--mode", choices=("orbital", "fixed"), default=None)
+    p.add_argument("--duration", type=float, default=4.0, help="simulated seconds (default 4)")
+    p.add_argument("--radius-mm", type=float, default=3.0, help="radius of the needle-tip circle")
+    p.add_argument("--json", help="write the summary here")
+
+
+def main(args) -> int:
+    cell, params = load_cell(args.config)
+    ctl = Controller(cell, params, mode=args.mode)
+    start = cell.state(cell.q0).arms[0].t + cell.center
+    target = circle(start - np.array([args.radius_mm * 1e-3, 0, 0]), args.radius_mm * 1e-3, args.duration)
+    traj = simulate(ctl, target, args.duration)
+    err = np.linalg.norm(traj.needle_tip[1:] - traj.target, axis=1)
+    worst = traj.worst_margins()
+    summary = {
+        "mode": ctl.mode, "steps": len(traj.status), "failed_steps": traj.failures,
+        "tracking_error_mm": {"median": 1e3 * float(np.median(err)), "max": 1e3 * float(err.max())},
+        "max_eye_angle_deg": float(np.degrees(traj.eye_angle.max())),
+        "worst_margin_mm": {k: 1e3 * v for k, v in worst.items()},
+    }
+    print(f"mode {ctl.mode}: {summary['steps']} steps, {traj.failures} held, "
+          f"tracking error median {summary['tracking_error_mm']['median']:.3f} mm, "
+          f"max eye angle {summary['max_eye_angle_deg']:.2f} deg")
+    name, value = min(worst.items(), key=lambda kv: kv[1])
+    print(f"tightest constraint: {name} margin {1e3 * value:.4f} (mm or mrad)")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(summary, f, indent=2)
+    return 0 if min(worst.values()) >= -1e-6 else 1

@@ -1,0 +1,471 @@
+"""Manipulability study (paper section VI-B, Fig. 7; MATH.md section 8).
+
+From the same initial pose the real VFI controller (ProxSuite QP with the mode's whole
+constraint stack) positions the needle tip on each of the 149 fundus targets, once with fixed
+RCMs and once with orbital manipulation, the light-guide tip commanded to stay still
+(``light_guide_task = hold``). In orbital mode the target is eye-fixed (it follows R_e).
+At the final pose two measures are computed from ``cell.state(q)``:
+
+* Yoshikawa's measure ``w = sqrt(det(J J'))`` of the paper's augmented Jacobians
+  (computed as the product of the singular values, which is the same number without the
+  round-off of a 12 x 12 determinant)::
+
+      J_without = [[J_t1, 0], [0, J_t2], [J_p1, 0], [0, J_p2]]      (12 x 12, fixed RCMs)
+      J_with    = [[J_t1, 0], [0, J_t2], J'_OM]                    (7 x 12, orbital)
+      J'_OM     = (p_1 - p_2)' (J_p1 - J_p2) / |p_1 - p_2|          (d|p_1 - p_2|/dt)
+
+  ``p_i' J_p_i = 0`` (the RCM slides on the sphere), so each 3-row J_p block has rank 2,
+  J_without has rank <= 10 < 12 and ``w_without = 0`` at every pose, as the paper reports.
+
+* the null-space tip manipulability ``w_ns`` (see :func:`nullspace_manipulability`), which is
+  not trivially zero and compares the two modes on equal terms.
+"""
+
+from __future__ import annotations
+
+import copy
+import csv
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from orbital_manipulation.core.controller import Controller
+
+CSV_COLUMNS = ("target_id", "mode", "i_mm", "j_mm", "x_mm", "y_mm", "z_mm", "reached", "tip_error_mm",
+               "eye_angle_deg", "eye_tilt_deg", "w", "w_nullspace", "w_nullspace_lg_still", "w_without", "w_with",
+               "sigma_min_rel", "sim_time_s", "held_steps", "worst_constraint", "worst_margin_mm",
+               "light_guide_drift_mm")
+TARGET_DISC_RADIUS_MM = 7
+
+
+# ---------------------------------------------------------------- the 149 targets
+def fundus_targets(radius: float, disc_radius_mm: int = TARGET_DISC_RADIUS_MM):
+    """The paper's targets (MATH.md section 8): every integer-mm (i, j) with i^2 + j^2 <= 7^2,
+    projected onto the fundus sphere: ``r * normalize((i, j, -sqrt(r^2 - i^2 - j^2)))``.
+
+    Returns ``(ij, points)``: ``ij`` (149, 2) integers in mm, ``points`` (149, 3) in metres,
+    relative to c in the eye frame (|point| = r). Ordered by j then i (row by row).
+    """
+    r_mm = radius * 1e3
+    ij = np.array([(i, j) for j in range(-disc_radius_mm, disc_radius_mm + 1)
+                   for i in range(-disc_radius_mm, disc_radius_mm + 1)
+                   if i * i + j * j <= disc_radius_mm ** 2], dtype=int)
+    v = np.column_stack([ij[:, 0], ij[:, 1], -np.sqrt(r_mm ** 2 - (ij ** 2).sum(axis=1))]).astype(float)
+    points = radius * v / np.linalg.norm(v, axis=1, keepdims=True)
+    return ij, points
+
+
+# ---------------------------------------------------------------- the measures
+def yoshikawa(J: np.ndarray) -> float:
+    """Yoshikawa's manipulability sqrt(det(J J')) = product of the singular values of J (rows <= cols)."""
+    return float(np.prod(np.linalg.svd(J, compute_uv=False)))
+
+
+def orbital_jacobian(state) -> np.ndarray:
+    """J'_OM = (p_1 - p_2)' (J_p1 - J_p2) / |p_1 - p_2| (1 x n): derivative of the plain chord."""
+    a, b = state.arms
+    u = a.p - b.p
+    return (u @ (a.J_p - b.J_p)) / np.linalg.norm(u)
+
+
+def augmented_jacobians(state):
+    """``(J_without, J_with)`` of the paper (full-width Jacobians already hold the zero blocks)."""
+    a, b = state.arms
+    J_without = np.vstack([a.J_t, b.J_t, a.J_p, b.J_p])
+    J_with = np.vstack([a.J_t, b.J_t, orbital_jacobian(state)[None, :]])
+    return J_without, J_with
+
+
+def rcm_constraint_rows(state, mode: str) -> np.ndarray:
+    """Jacobian rows of the active RCM constraints at ``state``.
+
+    * fixed: for each arm, the velocity of the shaft point at the insertion point (distance d_i
+      behind the tip, ``J_t - d J_l``) projected on two unit vectors orthogonal to the shaft:
+      2 rows per arm (4 rows). These are the directions C_R restricts (the point-to-line
+      distance grows exactly when this velocity is non-zero); sliding along the shaft is free.
+      Their null space equals that of J_p (J_p = (I - l p'/(p'l)) (J_t - d J_l), whose kernel
+      of the oblique projector is span(l)), i.e. "both RCMs stand still".
+    * orbital: the one row J'_OM (the chord between the RCMs is kept: the eye stays rigid).
+    """
+    if mode == "orbital":
+        return orbital_jacobian(state)[None, :]
+    rows = []
+    for s in state.arms:
+        # two unit vectors orthogonal to the shaft
+        e = np.eye(3)[int(np.argmin(np.abs(s.l)))]
+        e1 = np.cross(s.l, e)
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(s.l, e1)
+        V = s.J_t - s.d * s.J_l
+        rows += [e1 @ V, e2 @ V]
+    return np.vstack(rows)
+
+
+def nullspace_basis(A: np.ndarray, rtol: float = 1e-10) -> np.ndarray:
+    """Orthonormal basis (n x k) of the null space of A (SVD)."""
+    _, s, Vt = np.linalg.svd(A)
+    rank = int(np.sum(s > rtol * (s[0] if s.size else 1.0)))
+    return Vt[rank:].T
+
+
+def nullspace_manipulability(state, mode: str, light_guide_still: bool = False) -> float:
+    """Tip manipulability in the null space of the active RCM constraints.
+
+        w_ns = sqrt(det(J_t1 N N' J_t1'))
+
+    with ``N`` an orthonormal basis of the null space of ``A`` = :func:`rcm_constraint_rows`
+    (fixed: the 4 C_R rows; orbital: J'_OM), optionally stacked with ``J_t2`` when
+    ``light_guide_still`` (the study's light-guide tip is commanded still). It is Yoshikawa's
+    measure of the needle-tip velocities the arms can produce without violating the RCM
+    constraints to first order (J_t1 N maps orthonormal null-space coordinates to tip velocity),
+    in m^3 (per rad^3). Justification: J_without is singular by construction (its J_p rows are
+    constraints, not tasks), so its w says nothing; w_ns asks the question the paper means,
+    how freely the tip moves while the RCMs are respected. Because every motion that keeps both
+    RCMs still also keeps their chord, null(A_fixed) is a subspace of null(J'_OM), so at one
+    configuration w_ns(orbital) >= w_ns(fixed).
+    """
+    A = rcm_constraint_rows(state, mode)
+    if light_guide_still:
+        A = np.vstack([A, state.arms[1].J_t])
+    N = nullspace_basis(A)
+    M = state.arms[0].J_t @ N
+    return float(math.sqrt(max(np.linalg.det(M @ M.T), 0.0)))
+
+
+# ---------------------------------------------------------------- positioning
+@dataclass
+class Positioning:
+    target_id: int
+    mode: str
+    i_mm: int
+    j_mm: int
+    x_mm: float
+    y_mm: float
+    z_mm: float
+    reached: bool
+    tip_error_mm: float
+    eye_angle_deg: float
+    eye_tilt_deg: float
+    w: float
+    w_nullspace: float
+    w_nullspace_lg_still: float
+    w_without: float
+    w_with: float
+    sigma_min_rel: float
+    sim_time_s: float
+    held_steps: int
+    worst_constraint: str
+    worst_margin_mm: float
+    light_guide_drift_mm: float
+    rcm_eye: list | None = None       # final RCM points in the eye frame (mm), for the plot
+
+
+def study_params(params: dict) -> dict:
+    """The study's controller parameters: the light guide holds its initial tip."""
+    p = copy.deepcopy(params)
+    p["light_guide_task"] = "hold"
+    return p
+
+
+def position(cell, params, mode: str, target_eye, *, max_time=4.0, tol=1e-5, reached_tol=1e-4,
+             stall_window=0.25, stall_progress=2e-6, target_id=-1, ij=(0, 0)) -> Positioning:
+    """Position the needle tip on an eye-fixed target with the real controller, then measure.
+
+    Runs the closed loop ``q <- q + T qdot`` (as ``simulation.simulate``) from ``cell.q0`` until
+    the tip is within ``tol`` of the target, or the error improved by less than
+    ``stall_progress`` over ``stall_window`` s (stalled on a constraint), or ``max_time``.
+    ``reached`` = final error <= ``reached_tol`` (0.1 mm). The eye follows the RCMs in orbital
+    mode (R_e = I in fixed mode) and the target follows the eye.
+    """
+    ctl = Controller(cell, params, mode=mode)
+    T = ctl.period
+    eye = ctl.eye
+    target_eye = np.asarray(target_eye, float)
+    q = cell.q0.copy()
+    lg0 = cell.state(q).arms[1].t.copy()
+    worst = {}
+    held = 0
+    window = max(1, int(round(stall_window / T)))
+    history = []
+    steps = int(round(max_time / T))
+    k = 0
+    for k in range(1, steps + 1):
+        tgt = eye.to_world(target_eye)
+        res = ctl.step(q, tgt)
+        if not res.ok:
+            held += 1
+        for name, m in res.margins.items():
+            if m < worst.get(name, math.inf):
+                worst[name] = m
+        st = res.state
+        q = q + T * res.qdot
+        if st is not None:
+            eye.update([st.arms[0].p, st.arms[1].p], orbital=ctl.mode == "orbital")
+            err = float(np.linalg.norm(st.arms[0].t + cell.center - tgt))
+            if err < tol:
+                break
+            if k % 10 == 0:
+                history.append(err)
+                lag = window // 10
+                if len(history) > lag and history[-1 - lag] - history[-1] < stall_progress and k * T > 0.5:
+                    break
+    st = cell.state(q)
+    eye.update([st.arms[0].p, st.arms[1].p], orbital=ctl.mode == "orbital")
+    for name, m in ctl.margins(st).items():
+        worst[name] = min(worst.get(name, math.inf), m)
+    tip_eye = eye.R.T @ st.arms[0].t
+    error = float(np.linalg.norm(tip_eye - target_eye))
+    J_without, J_with = augmented_jacobians(st)
+    J = J_without if mode == "fixed" else J_with
+    s = np.linalg.svd(J, compute_uv=False)
+    name, margin = min(worst.items(), key=lambda kv: kv[1])
+    return Positioning(
+        target_id=int(target_id), mode=mode, i_mm=int(ij[0]), j_mm=int(ij[1]),
+        x_mm=1e3 * target_eye[0], y_mm=1e3 * target_eye[1], z_mm=1e3 * target_eye[2],
+        reached=bool(error <= reached_tol), tip_error_mm=1e3 * error,
+        eye_angle_deg=math.degrees(eye.angle), eye_tilt_deg=math.degrees(eye.tilt),
+        w=float(np.prod(s)), w_nullspace=nullspace_manipulability(st, mode),
+        w_nullspace_lg_still=nullspace_manipulability(st, mode, light_guide_still=True),
+        w_without=yoshikawa(J_without), w_with=yoshikawa(J_with), sigma_min_rel=float(s[-1] / s[0]),
+        sim_time_s=k * T, held_steps=held, worst_constraint=name, worst_margin_mm=1e3 * margin,
+        light_guide_drift_mm=1e3 * float(np.linalg.norm(st.arms[1].t - lg0)),
+        rcm_eye=[list(1e3 * (eye.R.T @ a.p)) for a in st.arms])
+
+
+# ---------------------------------------------------------------- the study (optionally 2 processes)
+_WORKER = {}
+
+
+def _init_worker(config, options):
+    from orbital_manipulation.core.cell import load_cell
+
+    cell, params = load_cell(config)
+    _WORKER.update(cell=cell, params=study_params(params), options=options)
+
+
+def _run_task(task):
+    target_id, mode, ij, point = task
+    w = _WORKER
+    t0 = time.perf_counter()
+    res = position(w["cell"], w["params"], mode, point, target_id=target_id, ij=ij, **w["options"])
+    return res, time.perf_counter() - t0
+
+
+def select_targets(n_total: int, count: int | None) -> list[int]:
+    """``count`` target ids spread over the disc (all when None)."""
+    if count is None or count >= n_total:
+        return list(range(n_total))
+    return sorted({int(round(x)) for x in np.linspace(0, n_total - 1, count)})
+
+
+def run_study(config=None, target_ids=None, modes=("fixed", "orbital"), workers=2, options=None,
+              progress=print):
+    """Every (target, mode) positioning; returns (list of Positioning sorted by mode then id, wall s)."""
+    from orbital_manipulation.core.cell import load_cell
+
+    cell, _ = load_cell(config)
+    ij, points = fundus_targets(cell.radius)
+    ids = list(range(len(points))) if target_ids is None else list(target_ids)
+    tasks = [(t, m, tuple(ij[t]), points[t]) for m in modes for t in ids]
+    options = dict(options or {})
+    t0 = time.perf_counter()
+    results = []
+    if workers > 1 and len(tasks) > 1:
+        import multiprocessing as mp
+
+        ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
+        with ctx.Pool(workers, initializer=_init_worker, initargs=(config, options)) as pool:
+            for res, dt in pool.imap_unordered(_run_task, tasks):
+                results.append(res)
+                _report(progress, res, dt, len(results), len(tasks), t0)
+    else:
+        _init_worker(config, options)
+        for task in tasks:
+            res, dt = _run_task(task)
+            results.append(res)
+            _report(progress, res, dt, len(results), len(tasks), t0)
+    results.sort(key=lambda r: (modes.index(r.mode), r.target_id))
+    return results, time.perf_counter() - t0
+
+
+def _report(progress, r, dt, done, total, t0):
+    if progress:
+        progress(f"[{done:3d}/{total}] {r.mode:7s} target {r.target_id:3d} ({r.i_mm:+d},{r.j_mm:+d}) mm: "
+                 f"error {r.tip_error_mm:.3f} mm{'' if r.reached else ' NOT REACHED'}, eye {r.eye_angle_deg:5.1f} deg, "
+                 f"w {r.w:.3e}, w_ns {r.w_nullspace:.3e}  ({r.sim_time_s:.2f} s sim, {dt:.1f} s wall, "
+                 f"{time.perf_counter() - t0:.0f} s total)", flush=True)
+
+
+# ---------------------------------------------------------------- outputs
+def _stats(v):
+    v = np.asarray(v, float)
+    if v.size == 0:
+        return {}
+    return {"min": float(v.min()), "median": float(np.median(v)), "mean": float(v.mean()), "max": float(v.max())}
+
+
+def summarize(results, wall_time, cell, options) -> dict:
+    out = {"targets": len({r.target_id for r in results}), "wall_time_s": wall_time, "options": options,
+           "units": {"w": "product of the singular values of J (J_t, J_p in m/rad): SI",
+                     "w_nullspace": "m^3/rad^3",
+                     "positions": "mm, eye frame relative to the eye centre"},
+           "modes": {}}
+    for mode in ("fixed", "orbital"):
+        rs = [r for r in results if r.mode == mode]
+        if not rs:
+            continue
+        out["modes"][mode] = {
+            "runs": len(rs), "reached": sum(r.reached for r in rs),
+            "tip_error_mm": _stats([r.tip_error_mm for r in rs]),
+            "w": _stats([r.w for r in rs]),
+            "w_nullspace": _stats([r.w_nullspace for r in rs]),
+            "w_nullspace_lg_still": _stats([r.w_nullspace_lg_still for r in rs]),
+            "sigma_min_rel": _stats([r.sigma_min_rel for r in rs]),
+            "eye_angle_deg": _stats([r.eye_angle_deg for r in rs]),
+            "sim_time_s": _stats([r.sim_time_s for r in rs]),
+            "held_steps": int(sum(r.held_steps for r in rs)),
+            "worst_margin_mm": min((r.worst_margin_mm, r.worst_constraint) for r in rs)[0],
+            "worst_constraint": min((r.worst_margin_mm, r.worst_constraint) for r in rs)[1],
+            "violated_runs": sum(r.worst_margin_mm < 0 for r in rs),
+        }
+    orb = [r for r in results if r.mode == "orbital"]
+    if orb:
+        # "larger far from the RCMs": correlation of w_with with the distance from the RCM side
+        rcm_dirs = np.array([[p[0], p[1]] for p in _initial_rcms_mm(cell)])
+        mid = rcm_dirs.mean(axis=0)
+        mid /= np.linalg.norm(mid)
+        xy = np.array([[r.x_mm, r.y_mm] for r in orb])
+        toward = xy @ mid   # coordinate towards the RCMs' side (mm)
+        w = np.array([r.w for r in orb])
+        out["orbital_w_vs_rcm_side"] = {
+            "rcm_side_direction_xy": mid.tolist(),
+            "pearson_r_w_with_vs_coordinate_towards_rcms": float(np.corrcoef(toward, w)[0, 1]) if len(w) > 2 else None,
+            "median_w_far_half": float(np.median(w[toward < 0])) if np.any(toward < 0) else None,
+            "median_w_near_half": float(np.median(w[toward >= 0])) if np.any(toward >= 0) else None,
+        }
+    return out
+
+
+def _initial_rcms_mm(cell):
+    st = cell.state(cell.q0)
+    return [1e3 * a.p for a in st.arms]
+
+
+def write_csv(results, path):
+    with open(path, "w", newline="") as f:
+        wr = csv.writer(f)
+        wr.writerow(CSV_COLUMNS)
+        for r in results:
+            d = asdict(r)
+            wr.writerow([d[c] if not isinstance(d[c], float) else f"{d[c]:.9g}" for c in CSV_COLUMNS])
+
+
+def plot(results, cell, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fixed = sorted((r for r in results if r.mode == "fixed"), key=lambda r: r.target_id)
+    orb = sorted((r for r in results if r.mode == "orbital"), key=lambda r: r.target_id)
+    fig, axes = plt.subplots(1, 3, figsize=(17, 5.2))
+    ax = axes[0]
+    scale = 1e6
+    if orb:
+        ax.plot([r.target_id for r in orb], [scale * r.w for r in orb], "o-", ms=3, color="tab:blue",
+                label=r"$w$ of $J_{with}$ (orbital)")
+    if fixed:
+        ax.plot([r.target_id for r in fixed], [scale * r.w for r in fixed], "s-", ms=3, color="tab:red",
+                label=r"$w$ of $J_{without}$ (fixed RCMs)")
+    ax.set_xlabel("target index")
+    ax.set_ylabel(r"Yoshikawa $w$  ($\times 10^{-6}$, SI)")
+    ax.set_title("(a) manipulability at the targets")
+    ax.legend(loc="best")
+    ax.grid(alpha=0.3)
+
+    ax = axes[1]
+    R = TARGET_DISC_RADIUS_MM
+    if orb:
+        sc = ax.scatter([r.x_mm for r in orb], [r.y_mm for r in orb], c=[scale * r.w for r in orb], s=110,
+                        marker="s", cmap="viridis")
+        fig.colorbar(sc, ax=ax, label=r"$w$ of $J_{with}$ ($\times 10^{-6}$)", fraction=0.046)
+        for r in orb:
+            if not r.reached:
+                ax.plot(r.x_mm, r.y_mm, "rx", ms=8)
+    ax.add_patch(plt.Circle((0, 0), R, fill=False, ls="--", color="grey"))
+    for name, p in zip(("needle RCM", "light-guide RCM"), _initial_rcms_mm(cell)):
+        u = p[:2] / np.linalg.norm(p[:2])
+        ax.annotate("", xy=(8.8 * u[0], 8.8 * u[1]), xytext=(0, 0), arrowprops=dict(arrowstyle="->", color="k"))
+        ax.text(9.2 * u[0], 9.2 * u[1], name, ha="center", va="center", fontsize=8)
+    ax.set_xlim(-11, 11)
+    ax.set_ylim(-11, 11)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (mm, eye frame)")
+    ax.set_ylabel("y (mm, eye frame)")
+    ax.set_title("(b) $w$ of $J_{with}$ over the disc\n(arrows: RCM directions, x: not reached)", fontsize=10)
+
+    ax = axes[2]
+    if orb:
+        ax.plot([r.target_id for r in orb], [1e3 ** 3 * r.w_nullspace for r in orb], "o-", ms=3, color="tab:blue",
+                label="orbital (null space of $J'_{OM}$)")
+    if fixed:
+        ax.plot([r.target_id for r in fixed], [1e3 ** 3 * r.w_nullspace for r in fixed], "s-", ms=3, color="tab:red",
+                label="fixed RCMs (null space of the $C_R$ rows)")
+    if orb:
+        ax.plot([r.target_id for r in orb], [1e3 ** 3 * r.w_nullspace_lg_still for r in orb], "--", lw=1,
+                color="tab:cyan", label="orbital, light-guide tip also still")
+    ax.set_xlabel("target index")
+    ax.set_ylabel(r"$w_{ns}=\sqrt{\det(J_{t1}NN^TJ_{t1}^T)}$  (mm$^3$/rad$^3$)")
+    ax.set_yscale("log")
+    ax.set_title("(c) needle-tip manipulability in the RCM null space")
+    ax.legend(loc="center right", fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def read_csv(path):
+    """Positioning rows back from manipulability.csv (for re-plotting)."""
+    kinds = {f.name: f.type for f in Positioning.__dataclass_fields__.values()}
+    out = []
+    with open(path) as f:
+        for row in csv.DictReader(f):
+            kw = {}
+            for k in CSV_COLUMNS:
+                t = kinds[k]
+                v = row[k]
+                kw[k] = (v == "True") if t in ("bool", bool) else int(v) if t in ("int", int) else \
+                    v if t in ("str", str) else float(v)
+            out.append(Positioning(**kw))
+    return out
+
+
+def main(args) -> int:
+    os.makedirs(args.out, exist_ok=True)
+    from orbital_manipulation.core.cell import load_cell
+
+    cell, _ = load_cell(args.config)
+    n_total = len(fundus_targets(cell.radius)[1])
+    count = args.targets if args.targets is not None else (7 if args.quick else None)
+    ids = select_targets(n_total, count)
+    options = {"max_time": args.max_time, "reached_tol": args.reached_tol_mm * 1e-3}
+    print(f"manipulability study: {len(ids)} targets x 2 modes, {args.workers} worker process(es), "
+          f"at most {args.max_time:.1f} s simulated per positioning", flush=True)
+    results, wall = run_study(args.config, ids, workers=args.workers, options=options)
+    summary = summarize(results, wall, cell, options)
+    write_csv(results, os.path.join(args.out, "manipulability.csv"))
+    with open(os.path.join(args.out, "manipulability.json"), "w") as f:
+        json.dump(summary, f, indent=2)
+    plot(results, cell, os.path.join(args.out, "manipulability.png"))
+    for mode, s in summary["modes"].items():
+        print(f"{mode:7s}: reached {s['reached']}/{s['runs']}, w median {s['w']['median']:.3e} "
+              f"(min {s['w']['min']:.3e}, max {s['w']['max']:.3e}), w_ns median {s['w_nullspace']['median']:.3e}, "
+              f"max eye angle {s['eye_angle_deg']['max']:.1f} deg, worst margin {s['worst_margin_mm']:.3f} mm "
+              f"({s['worst_constraint']})")
+    print(f"wrote {args.out}/manipulability.csv, .json, .png in {wall:.0f} s")
+    return 0
