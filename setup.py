@@ -6,6 +6,7 @@ instead, so they are not required here, and ``colcon build`` uses package.xml's 
 """
 
 import os
+import runpy
 from glob import glob
 
 from setuptools import find_packages, setup
@@ -28,7 +29,9 @@ if not os.environ.get("ROS_DISTRO"):
         "ros-jazzy-std-srvs",
     ]
 
-NODES = ["arm_interface", "vfi_controller", "haptic_bridge", "eye_model", "touch_device", "recorder"]
+# the node list lives in the contract module (read as a file: setup.py must not import the package)
+_contract = runpy.run_path(os.path.join(os.path.dirname(os.path.abspath(__file__)), PACKAGE, "ros", "interfaces.py"))
+NODES, HOST = list(_contract["NODES"]), _contract["HOST"]
 
 setup(
     name=PACKAGE,
@@ -52,6 +55,7 @@ setup(
     tests_require=["pytest"],
     entry_points={
         "console_scripts": [f"{PACKAGE} = {PACKAGE}.cli:main"]
-        + [f"{n} = {PACKAGE}.ros.nodes.{n}:main" for n in NODES],
+        + [f"{n} = {PACKAGE}.ros.nodes.{n}:main" for n in NODES]
+        + [f"{HOST} = {PACKAGE}.ros.control_host:main"],
     },
 )

@@ -87,7 +87,14 @@
     state_timeout: 0.05              # s: older joint states -> hold still
     step_timeout: 0.05               # s: lockstep, wait at most this for an arm to reach its set-point
     publish_rate_hz: 100.0           # /controller/margins, /controller/status, /controller/rcm
+    step_deadline: 2.0               # x T: a step that took longer (wall clock) is dropped: hold "step overrun"
     publish_description: true        # latched /robot_description
+/**/control_host:                   # the composed layout (docs/control_host.md)
+  ros__parameters:
+    sched_priority: 0                # SCHED_FIFO priority of the loop thread (1-99; root or CAP_SYS_NICE); 0 = normal
+    cpu_affinity: []                 # CPUs for the loop thread, e.g. [1]; [] = any
+    publish_queue: 1000              # cycles the publisher thread may lag behind before records are dropped
+    record_full_rate: true           # /controller/servo_jp and /controller/measured_js every cycle (the replay's record)
 /**/eye_model:
   ros__parameters:
     rate_hz: 30.0

@@ -22,7 +22,8 @@ Holds and their reasons (``Tick.status``; ``Tick.key`` names the kind, for loggi
 change): ``waiting`` (no joint states of an arm yet), ``rejected`` (an arm's joint state was
 refused: NaN, wrong length, outside the joint limits; until the arm's next good one), ``stale``
 (joint states older than ``state_timeout``), ``hold`` (hold requested; ``resume`` releases it),
-``finishing`` (finishing an interrupted step), ``solver`` (the QP or the step check refused the
+``finishing`` (finishing an interrupted step), ``command`` (an arm refused or failed its
+command: ``command_failed``), ``solver`` (the QP or the step check refused the
 step; a held ``StepResult`` with status ``step overrun`` from the controller's own budget is a
 ``overrun``), ``overrun`` (the step took longer than ``step_deadline`` of wall-clock time: its
 result is dropped, the arms hold this cycle, the next cycle plans again from the measured
@@ -176,6 +177,14 @@ class ControlLoop:
         self.pending_mode = mode
         return True, f"mode {mode} from the next control step"
 
+    def command_failed(self, i: int, reason: str, now: float, stamp_ns: int) -> Tick:
+        """Arm ``i`` refused or failed this tick's command: both arms hold in the same cycle (the
+        caller sends the returned hold to both), naming the arm; the step the other arm may have
+        made is finished when the arms are back (as after any hold)."""
+        t = self._hold(f"{self.cell.names[i]} command failed: {reason}", "command", now, int(stamp_ns))
+        self.last_tick = t
+        return t
+
     def hold(self) -> None:
         self.hold_requested = True
 
@@ -212,9 +221,10 @@ class ControlLoop:
         t = self._ticks
         return (len(t) - 1) / (t[-1] - t[0]) if len(t) > 1 and t[-1] > t[0] else 0.0
 
-    def status(self) -> dict:
-        """The controller status (JSON-able): mode, ok, status, held, rate, counters, step times."""
-        t = self.last_tick
+    def status(self, t: Tick | None = None) -> dict:
+        """The controller status (JSON-able): mode, ok, status, held, rate, counters, step times;
+        ``t``: the tick to report (default: the last one that was not a lockstep wait)."""
+        t = t or self.last_tick
         ok = bool(t.ok) if t else False
         text = t.status if t else "waiting for joint states"
         st = {"mode": self.mode, "ok": ok, "status": text, "held": None if ok else text,

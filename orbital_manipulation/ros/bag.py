@@ -21,33 +21,7 @@ from pathlib import Path
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
-ARMS = ("needle_arm", "light_guide_arm")
-
-#: every topic of the interface contract (ROS.md) -> its ROS 2 message type
-CONTRACT_TOPICS: dict[str, str] = {
-    "/touch/measured_cp": "geometry_msgs/msg/PoseStamped",
-    "/touch/buttons": "sensor_msgs/msg/Joy",
-    "/needle_arm/servo_cp": "geometry_msgs/msg/PoseStamped",
-    "/haptic/status": "std_msgs/msg/String",
-    **{f"/{a}/{t}": "sensor_msgs/msg/JointState" for a in ARMS for t in ("measured_js", "servo_jp")},
-    **{f"/{a}/measured_cp": "geometry_msgs/msg/PoseStamped" for a in ARMS},
-    **{f"/{a}/status": "std_msgs/msg/String" for a in ARMS},
-    "/eye/measured_cp": "geometry_msgs/msg/PoseStamped",
-    "/eye/markers": "visualization_msgs/msg/MarkerArray",
-    "/eye/angle": "std_msgs/msg/Float64",
-    "/eye/tilt": "std_msgs/msg/Float64",
-    "/controller/status": "std_msgs/msg/String",
-    "/controller/margins": "std_msgs/msg/Float64MultiArray",
-    "/controller/margin_names": "std_msgs/msg/String",
-    "/controller/mode": "std_msgs/msg/String",
-    "/controller/registration": "sensor_msgs/msg/JointState",
-    "/controller/rcm": "geometry_msgs/msg/PoseArray",
-    "/robot_description": "std_msgs/msg/String",
-}
-
-#: topics published transient local (latched): the recorder subscribes to them the same way
-LATCHED_TOPICS = ("/robot_description", "/controller/margin_names", "/controller/mode", "/controller/registration", "/haptic/status",
-                  *(f"/{a}/status" for a in ARMS))
+from orbital_manipulation.ros.interfaces import ARMS, CONTRACT_TOPICS, LATCHED_TOPICS  # noqa: F401  (re-exported)
 
 PARAMS_NAME = "params.yaml"
 

@@ -26,7 +26,16 @@ NODE_SCHEMAS: dict[str, dict] = {
         "state_timeout": SECONDS,              # joint states older than this -> hold still
         "step_timeout": SECONDS,               # lockstep: wait at most this for both arms to finish a step
         "publish_rate_hz": RATE,               # /controller/margins, status, rcm
+        "step_deadline": Num(gt=0.0, max=1000.0),   # x T: a longer step (wall clock) is dropped -> hold "step overrun"
         "publish_description": Bool(),         # latch /robot_description (the cell URDF)
+    },
+    # the composed layout's control host (ros/control_host.py): vfi_controller + both arm_interface
+    # nodes in one process, one loop thread; these are its own parameters (section /**/control_host)
+    "control_host": {
+        "sched_priority": Num(integer=True, min=0, max=99),   # SCHED_FIFO priority of the loop thread; 0 = normal
+        "cpu_affinity": NumList(min=0.0),      # CPUs the loop thread may run on; [] = any
+        "publish_queue": Num(integer=True, min=8, max=100000),   # cycles the publisher thread may lag behind
+        "record_full_rate": Bool(),            # /controller/servo_jp + /controller/measured_js every cycle
     },
     "eye_model": {
         "rate_hz": RATE,                       # /eye/measured_cp, /eye/angle, /eye/markers

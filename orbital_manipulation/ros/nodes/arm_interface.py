@@ -15,6 +15,12 @@ Subscribes:
                                            must name every joint, any order). The sim backend moves
                                            at the velocity, never past the position (arm_backend).
 
+In the composed layout the control host (``ros/control_host.py``) holds both arm interfaces
+(``hosted=True``, namespace given): the host's loop thread reads and commands the backend
+itself, in the same cycle for both arms, so the node has no ``servo_jp`` subscription and no
+timers; the host's publisher thread publishes ``measured_js`` / ``measured_cp`` (decimated to
+``rate_hz`` / ``cp_rate_hz``) and ``status`` through it.
+
 The arm itself is a ``arm_backend.Backend`` (parameter ``backend``; ``sim`` = kinematic
 integration within the URDF/YAML position and velocity limits). A command with the wrong length,
 NaN, or unknown names is rejected with a logged reason and the arm holds; no command for
@@ -39,8 +45,9 @@ LOG_TIMEOUT_AFTER = 0.1   # s: a command-timeout hold is logged once it lasts th
 
 
 class ArmInterface(OMNode):
-    def __init__(self):
-        super().__init__("arm_interface")
+    def __init__(self, namespace: str | None = None, hosted: bool = False):
+        super().__init__("arm_interface", **({"namespace": namespace} if namespace else {}))
+        self.hosted = hosted
         p = self.params
         self.cell = Cell.from_config(p["cell"])
         self.arm_name = p["arm"]
@@ -57,17 +64,20 @@ class ArmInterface(OMNode):
         self.pub_js = self.create_publisher(JointState, "measured_js", STREAM_PUB)
         self.pub_cp = self.create_publisher(PoseStamped, "measured_cp", STREAM_PUB)
         self.pub_status = self.create_publisher(String, "status", LATCHED)
-        # reliable: a dropped command would let the other arm make its half of a coordinated step alone
-        self.create_subscription(JointState, "servo_jp", self.on_servo_jp, STREAM_PUB)
+        self.cp_period = 1.0 / p["cp_rate_hz"]
         self._rejected = None
         self._state = None
         self._timeout_since, self._timeout_logged = 0.0, False
         self._last = time.monotonic()
-        self.create_timer(self.period, self.tick)
-        self.create_timer(1.0 / p["cp_rate_hz"], self.publish_cp)
+        if not hosted:
+            # reliable: a dropped command would let the other arm make its half of a coordinated step alone
+            self.create_subscription(JointState, "servo_jp", self.on_servo_jp, STREAM_PUB)
+            self.create_timer(self.period, self.tick)
+            self.create_timer(self.cp_period, self.publish_cp)
         self.set_state("holding", "no command yet")
         self.get_logger().info(f"{self.arm_name}: {p['backend']} backend, {len(self.names)} joints, "
-                               f"{p['rate_hz']:.0f} Hz, command timeout {1e3 * p['command_timeout']:.0f} ms")
+                               + ("in the control host, " if hosted else "")
+                               + f"{p['rate_hz']:.0f} Hz, command timeout {1e3 * p['command_timeout']:.0f} ms")
 
     # ------------------------------------------------------------ state reporting
     def set_state(self, state: str, reason: str) -> None:
@@ -130,23 +140,24 @@ class ArmInterface(OMNode):
         dt = min(now - self._last, self.max_dt)
         self._last = now
         self.backend.step(dt)
-        if self.backend.holding:
-            if self._rejected:
-                reason = self._rejected
-            elif self._state and self._state[1] == "no command yet":
-                reason = "no command yet"
-            else:
-                reason = "command timeout"
-            self.set_state("holding", reason)
-        else:
-            self.set_state("following", "")
+        self.set_state(*self.arm_state(self.backend.holding, self._rejected))
         self.log_long_timeout()
         self.pub_js.publish(joint_state_msg(self.names, self.backend.read(), self.backend.qdot,
                                             stamp=self.get_clock().now().to_msg()))
 
-    def publish_cp(self) -> None:
-        p, R = self.arm.tip_pose(self.backend.read())
-        self.pub_cp.publish(pose_msg(p, R, stamp=self.get_clock().now().to_msg()))
+    def arm_state(self, holding: bool, rejected: str | None) -> tuple[str, str]:
+        """("holding", reason) or ("following", "") from the backend's state."""
+        if not holding:
+            return "following", ""
+        if rejected:
+            return "holding", rejected
+        if self._state and self._state[1] == "no command yet":
+            return "holding", "no command yet"
+        return "holding", "command timeout"
+
+    def publish_cp(self, q=None, stamp=None) -> None:
+        p, R = self.arm.tip_pose(self.backend.read() if q is None else q)
+        self.pub_cp.publish(pose_msg(p, R, stamp=stamp or self.get_clock().now().to_msg()))
 
 
 main = main_for(ArmInterface, "arm_interface")

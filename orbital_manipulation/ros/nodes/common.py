@@ -49,9 +49,9 @@ import numpy as np
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from orbital_manipulation.core.config import ConfigError, from_ros_overrides, validate_node
+from orbital_manipulation.ros.interfaces import qos_profile
 
 LOCALHOST_ENV = "ROS_AUTOMATIC_DISCOVERY_RANGE"
 
@@ -231,7 +231,9 @@ def run_node(node_factory, name: str, args=None, multithreaded: bool = False) ->
             executor = MultiThreadedExecutor(num_threads=2)
         else:
             executor = SingleThreadedExecutor()
-        executor.add_node(node)
+        hosted = getattr(node, "ros_nodes", (node,))   # a composed host holds several nodes
+        for n in hosted:
+            executor.add_node(n)
         try:
             while rclpy.ok() and node.exit_code is None and not stopped:
                 executor.spin_once(timeout_sec=0.1)
@@ -261,10 +263,11 @@ def run_node(node_factory, name: str, args=None, multithreaded: bool = False) ->
             except Exception:
                 traceback.print_exc()
                 code = code or EXIT_BUG
-            try:
-                node.destroy_node()
-            except Exception:
-                pass
+            for n in getattr(node, "ros_nodes", (node,)):
+                try:
+                    n.destroy_node()
+                except Exception:
+                    pass
         for sig, handler in previous.items():
             signal.signal(sig, handler)
         rclpy.try_shutdown()
@@ -281,14 +284,10 @@ def main_for(node_factory, name: str):
 
 
 # ------------------------------------------------------------------ QoS profiles
-STREAM_PUB = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
-                        history=HistoryPolicy.KEEP_LAST, durability=DurabilityPolicy.VOLATILE)
-STREAM_SUB = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT,
-                        history=HistoryPolicy.KEEP_LAST, durability=DurabilityPolicy.VOLATILE)
-LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                     history=HistoryPolicy.KEEP_LAST, durability=DurabilityPolicy.TRANSIENT_LOCAL)
-RECORD = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
-                    history=HistoryPolicy.KEEP_LAST, durability=DurabilityPolicy.VOLATILE)
+STREAM_PUB = qos_profile("stream_pub")     # the profiles are defined in ros/interfaces.py (QOS)
+STREAM_SUB = qos_profile("stream_sub")
+LATCHED = qos_profile("latched")
+RECORD = qos_profile("record")
 
 
 # ------------------------------------------------------------------ conversions

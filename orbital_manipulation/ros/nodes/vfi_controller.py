@@ -2,6 +2,13 @@
 
     ros2 run orbital_manipulation vfi_controller --ros-args --params-file config/default.yaml
 
+The node only translates between topics and ``core.control_loop.ControlLoop``, which owns the
+controller and everything between two steps (lockstep, holds and their reasons, resends, mode
+switches at a step boundary, step overrun). Alone (the distributed layout) it drives the loop
+from its timer and the arms' joint states; inside the composed control host
+(``ros/control_host.py``, ``hosted=True``) the host's loop thread ticks the same ControlLoop
+and this node only publishes (from the host's publisher thread) and serves.
+
 Every ``1 / controller.rate_hz`` s (default 1 kHz, T = 1 ms) it takes the newest joint states of
 both arms and the desired needle tip, solves the QP (paper eq. 4) in the active mode and sends
 ``servo_jp`` (position = q + T qdot, velocity = qdot) to both arms. Lockstep: a tick is skipped
@@ -25,7 +32,9 @@ Publishes:
     controller/status        std_msgs/String JSON, at ``publish_rate_hz`` and on every change:
         {"mode", "ok", "status" (solver status or why the arms hold), "held": reason or null,
          "solve_time_us", "iterations", "rows", "rate_hz" (control steps over the last second),
-         "steps", "lockstep_waits", "target": [x, y, z] world, "worst": [constraint, margin]}
+         "steps", "lockstep_waits", "resends", "overruns", "step_time_us", "max_step_us" (wall-clock
+         time of the last / the longest Controller.step), "target": [x, y, z] world,
+         "worst": [constraint, margin]}
     controller/margins       std_msgs/Float64MultiArray, at ``publish_rate_hz``: one margin per
                              constraint (m or rad; >= 0 holds) in the fixed order of
                              controller/margin_names (the union of both modes' stacks); NaN =
@@ -45,8 +54,10 @@ Services:
     controller/resume        std_srvs/Trigger  release a hold
 
 Holding still (zero velocity to both arms, reason in controller/status and the log, once per
-change): joint states missing or older than ``state_timeout``; a rejected joint state or target
-(NaN, wrong length); a failed solve; a hold request. Before the first servo_cp the target is the
+change): joint states missing or older than ``state_timeout``; a rejected joint state (NaN, wrong
+length, outside the joint limits); a failed solve; a step that took longer than ``step_deadline``
+x T of wall-clock time (``step overrun``: its result is dropped, the next cycle plans again); a
+hold request. A rejected target is logged and the previous one kept. Before the first servo_cp the target is the
 needle tip where the controller started. Inputs returning -> motion resumes. The controller is
 built at the first joint states of both arms; if that configuration violates a constraint
 (StartupError) the node logs the constraint and exits with code 3.
@@ -57,7 +68,6 @@ from __future__ import annotations
 import json
 import math
 import time
-import traceback
 
 import numpy as np
 from geometry_msgs.msg import Pose, PoseArray, PoseStamped
@@ -66,61 +76,32 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
 from std_srvs.srv import SetBool, Trigger
 
 from orbital_manipulation.core.cell import Cell
-from orbital_manipulation.core.controller import MODES, Controller, StartupError
+from orbital_manipulation.core.control_loop import MAX_STEP_PERIOD, ControlLoop, margin_names  # noqa: F401
+from orbital_manipulation.core.controller import StartupError
 from orbital_manipulation.ros.nodes.common import (EXIT_STARTUP, LATCHED, STREAM_PUB, STREAM_SUB, OMNode, joint_positions,
                      joint_state_msg, log_at, main_for, pose_from_msg, stamp_ns)
 
-
-MAX_STEP_PERIOD = 0.01   # s: the longest step integrated at once (= the arms' default command_timeout)
-
-
-def margin_names(controller: Controller) -> list[str]:
-    """Union of every mode's constraint names, in stack order (fixed first, then orbital)."""
-    names = []
-    for mode in MODES:
-        for c in controller.stacks[mode]:
-            if c.name not in names:
-                names.append(c.name)
-    return names
+__all__ = ["VFIController", "margin_names", "main"]
 
 
 class VFIController(OMNode):
-    def __init__(self):
+    def __init__(self, hosted: bool = False):
         super().__init__("vfi_controller")
         p = self.params
+        self.hosted = hosted
         self.cell = Cell.from_config(p["cell"])
         self.cparams = p["controller"]
         self.period = 1.0 / self.cparams["rate_hz"]
-        # a step integrates the time since the last planned step (the loop may run slower than
-        # rate_hz on a loaded machine), at most MAX_STEP_PERIOD: what a sim arm makes in one go
-        self.max_step = max(self.period, MAX_STEP_PERIOD)
-        self.last_plan = None
-        self.step_period = self.period
-        self.state_timeout = p["state_timeout"]
         self.publish_period = 1.0 / p["publish_rate_hz"]
-        # the start-up check (Controller.check_start) runs at the first measured joint states
-        self.controller: Controller | None = None
-        self.names = [list(self.cell.joint_names[s]) for s in self.cell.slices]
-        self.q = [None, None]             # newest joint positions per arm
-        self.q_time = [None, None]        # monotonic receipt time
-        self.q_stamp = [0, 0]             # header stamps (ns) of the newest joint states
-        self.sent_ns = None               # stamp of the last command sent (lockstep, see tick)
-        self.sent_q = None                # its set-points per arm (None for a hold)
-        self.sent_time = 0.0
-        self.sent_qdot = None
-        self.unfinished = None            # set-points of a coordinated step a hold interrupted
-        self.resends = 0                  # set-points sent again (an arm did not report its half in time)
-        self._hold_reason = None
-        self.step_timeout = p["step_timeout"]
-        self.lockstep_waits = 0
-        self.target = None                # newest desired needle tip (world)
-        self.hold_target = None
-        self.hold_request = False
-        self.status = {}
+        # composed: holds are commanded every cycle (no queue to flood); distributed: at 10 Hz
+        self.loop = ControlLoop(self.cell, self.cparams, state_timeout=p["state_timeout"],
+                                step_timeout=p["step_timeout"], step_deadline=p["step_deadline"] * self.period,
+                                hold_repeat=0.0 if hosted else 0.1)
+        self.names = self.loop.names
+        self.margin_names = None
         self._last_key = None
+        self._before_overrun = None
         self._last_publish = 0.0
-        self._ticks = []
-        self.steps = 0
 
         self.pub_servo = [self.create_publisher(JointState, f"{a}/servo_jp", STREAM_PUB) for a in self.cell.names]
         self.pub_status = self.create_publisher(String, "controller/status", STREAM_PUB)
@@ -129,41 +110,38 @@ class VFIController(OMNode):
         self.pub_mode = self.create_publisher(String, "controller/mode", LATCHED)
         self.pub_rcm = self.create_publisher(PoseArray, "controller/rcm", STREAM_PUB)
         self.pub_registration = self.create_publisher(JointState, "controller/registration", LATCHED)
-        self.pending_mode = None
         if p["publish_description"]:
             self.pub_description = self.create_publisher(String, "robot_description", LATCHED)
             self.pub_description.publish(String(data=self.cell.urdf()))
-        for i, a in enumerate(self.cell.names):
-            self.create_subscription(JointState, f"{a}/measured_js",
-                                     lambda msg, i=i: self.on_joint_state(i, msg), STREAM_SUB)
+        if not hosted:      # the host reads the arm backends itself
+            for i, a in enumerate(self.cell.names):
+                self.create_subscription(JointState, f"{a}/measured_js",
+                                         lambda msg, i=i: self.on_joint_state(i, msg), STREAM_SUB)
         self.create_subscription(PoseStamped, f"{self.cell.names[0]}/servo_cp", self.on_target, STREAM_SUB)
         self.create_service(SetBool, "controller/set_orbital", self.on_set_orbital)
         self.create_service(Trigger, "controller/hold", self.on_hold)
         self.create_service(Trigger, "controller/resume", self.on_resume)
-        self.create_timer(self.period, self.tick)
-        self.get_logger().info(f"VFI controller: {self.cparams['mode']} mode at {self.cparams['rate_hz']:.0f} Hz; "
-                               f"waiting for joint states")
+        if not hosted:
+            self.create_timer(self.period, self.tick)
+        self.get_logger().info(f"VFI controller: {self.cparams['mode']} mode at {self.cparams['rate_hz']:.0f} Hz"
+                               + (" (in the control host)" if hosted else "") + "; waiting for joint states")
 
     # ------------------------------------------------------------ inputs
     def on_joint_state(self, i: int, msg: JointState) -> None:
+        now = time.monotonic()
         try:
             q = joint_positions(msg, self.names[i])
-            sl = self.cell.slices[i]
-            out = np.flatnonzero((q < self.cell.lower[sl] - 1e-9) | (q > self.cell.upper[sl] + 1e-9))
-            if out.size:   # never act on a configuration outside the joint limits (issue 4)
-                j = int(out[0])
-                raise ValueError(f"{self.names[i][j]} = {q[j]:.4f} rad outside its joint limits "
-                                 f"[{self.cell.lower[sl][j]:.4f}, {self.cell.upper[sl][j]:.4f}]")
         except ValueError as exc:
+            self.loop.reject_state(i, str(exc))
             self.log_state(f"js{i}", f"rejected {self.cell.names[i]}/measured_js: {exc}")
             return
-        self.q[i] = q
-        self.q_time[i] = time.monotonic()
-        self.q_stamp[i] = stamp_ns(msg.header.stamp)
+        reason = self.loop.joint_state(i, q, stamp_ns(msg.header.stamp), now)
+        if reason is not None:
+            self.log_state(f"js{i}", f"rejected {self.cell.names[i]}/measured_js: {reason}")
+            return
         # event-driven: plan the next step as soon as both arms have made the last one (the timer
         # would add up to one period of latency), never more often than rate_hz
-        if self.controller is not None and self.sent_ns is not None and self.arms_done() and \
-                self.last_plan is not None and self.q_time[i] - self.last_plan >= self.period:
+        if self.loop.ready(now):
             self.tick()
 
     def on_target(self, msg: PoseStamped) -> None:
@@ -175,210 +153,102 @@ class VFIController(OMNode):
         if msg.header.frame_id not in ("", "world"):
             self.log_state("target", f"rejected servo_cp in frame {msg.header.frame_id!r} (expected 'world')")
             return
-        self.target = p
+        self.loop.set_target(p)
 
     # ------------------------------------------------------------ services
     def on_set_orbital(self, req, res):
-        mode = "orbital" if req.data else "fixed"
-        q = self.current_q()
-        if self.controller is None or q is None:
-            res.success, res.message = False, "no joint states yet"
-            return res
-        # applied in tick() at the next lockstep boundary, where both arms stand at their set-points:
+        # applied at the next lockstep boundary, where both arms stand at their set-points:
         # registering the RCMs at a half-made step would register a deformed eye
-        self.pending_mode = mode
-        res.success, res.message = True, f"mode {mode} from the next control step"
+        res.success, res.message = self.loop.request_mode("orbital" if req.data else "fixed")
         return res
 
-    def apply_mode(self, mode: str, q) -> None:
-        self.controller.set_mode(mode, q)
-        self.pub_mode.publish(String(data=mode))
-        self.publish_registration(q)
-        self.get_logger().info(f"switched to {mode} mode")
-
-    def publish_registration(self, q) -> None:
-        """controller/registration: the joint states the RCMs were registered at (stamped, mode in
-        frame_id), so a bag replay registers exactly where the controller did."""
-        msg = joint_state_msg(self.cell.joint_names, q, np.zeros(self.cell.n), stamp=self.get_clock().now().to_msg())
-        msg.header.frame_id = self.controller.mode
-        self.pub_registration.publish(msg)
-
     def on_hold(self, req, res):
-        self.hold_request = True
+        self.loop.hold()
         res.success, res.message = True, "holding until controller/resume"
         return res
 
     def on_resume(self, req, res):
-        was = self.hold_request
-        self.hold_request = False
+        was = self.loop.resume()
         res.success, res.message = True, "resumed" if was else "was not held"
         return res
 
-    # ------------------------------------------------------------ the loop
-    def current_q(self):
-        if self.q[0] is None or self.q[1] is None:
-            return None
-        return np.concatenate(self.q)
-
-    def hold(self, reason: str) -> None:
-        """Both arms stop where they are: zero velocity and no position set-point (a position would
-        send an arm back to its last measured joint state, which may be older than where it is)."""
-        mono = time.monotonic()
-        if self.sent_q is None and reason == self._hold_reason and mono - self.sent_time < 0.1:
-            # already holding for this reason: repeat at 10 Hz only, so an arm that lags (the
-            # reason we may hold) does not find its queue of commands flooded with holds and
-            # lose the last step (its other half was made by the other arm)
-            return self.report(False, reason, reason)
-        now = self.get_clock().now()
-        stamp = now.to_msg()
-        for i, pub in enumerate(self.pub_servo):
-            pub.publish(joint_state_msg(self.names[i], [], np.zeros(len(self.names[i])), stamp=stamp))
-        if self.sent_q is not None:       # a coordinated step was under way: finish it before the next
-            self.unfinished = self.sent_q
-        self.sent_ns, self.sent_q, self.sent_time = now.nanoseconds, None, mono
-        self._hold_reason = reason
-        self.report(False, reason, reason)
-
-    def step_done(self, now: float) -> bool:
-        """Lockstep: has each arm finished the last step (joint states stamped after the command,
-        at its set-point)? Planning only then makes both arms execute every coordinated step in
-        full, as in the simulation: planning from one arm's step k and the other's step k - 1
-        (an arm that got its command late) breaks the orbital-manipulation constraints, which
-        need both RCMs to move together. An arm that has not reported its set-point after
-        ``step_timeout`` is sent the same set-points again (absolute positions: repeating them
-        is harmless) until it does, or until its joint states go stale and the arms hold."""
-        if self.arms_done():
-            return True
-        if min(self.q_stamp) >= self.sent_ns and now - self.sent_time > self.step_timeout:
-            off = {a: float(np.max(np.abs(q - qd))) for a, q, qd in zip(self.cell.names, self.q, self.sent_q)}
-            self.log_state("resend", "lockstep: re-sending the step's set-points, distance from them (rad): "
-                           + ", ".join(f"{a} {d:.2e}" for a, d in off.items()))
-            self.send(self.sent_q, self.sent_qdot, resend=True)
-        return False
-
-    def arms_done(self) -> bool:
-        """Both arms reported joint states stamped after the last command, at its set-points."""
-        if min(self.q_stamp) < self.sent_ns:
-            return False
-        return self.sent_q is None or all(np.max(np.abs(q - qd)) < 1e-9 for q, qd in zip(self.q, self.sent_q))
-
-    def send(self, q_des, qdot, resend=False) -> None:
-        """Set-points of one coordinated step (per arm) to both arms, one stamp."""
-        now = self.get_clock().now()
-        stamp = now.to_msg()
-        for i, pub in enumerate(self.pub_servo):
-            pub.publish(joint_state_msg(self.names[i], q_des[i], qdot[i], stamp=stamp))
-        if resend:
-            self.resends += 1
-        else:
-            self.sent_ns = now.nanoseconds
-        self.sent_time = time.monotonic()
-        self.sent_q, self.sent_qdot = [np.asarray(v, float) for v in q_des], [np.asarray(v, float) for v in qdot]
-
-    def finish_interrupted_step(self, q) -> bool:
-        """After a hold: if the arms stand between the set-points a hold interrupted and where they
-        were (each arm at most one step from them), send those set-points again so both halves
-        of that step are made; True if it did (the next plan waits for them)."""
-        pending, self.unfinished = self.unfinished, None
-        if pending is None:
-            return False
-        if all(np.max(np.abs(qa - qd)) < 1e-9 for qa, qd in zip(self.q, pending)):
-            return False
-        reach = [np.all(np.abs(qa - qd) <= self.cell.velocity_limit[sl] * self.max_step + 1e-9)
-                 for qa, qd, sl in zip(self.q, pending, self.cell.slices)]
-        if not all(reach):   # an arm is elsewhere (e.g. restarted): plan from where the arms are
-            return False
-        self.send(pending, [np.zeros(len(n)) for n in self.names])
-        return True
-
+    # ------------------------------------------------------------ the loop (distributed layout)
     def tick(self) -> None:
-        now = time.monotonic()
-        missing = [a for a, t in zip(self.cell.names, self.q_time) if t is None]
-        if missing:
-            return self.report(False, f"waiting for joint states of {missing}", "waiting")
-        q = np.concatenate(self.q)
-        if self.controller is None:
-            try:
-                self.controller = Controller(self.cell, self.cparams, q=q)
-            except StartupError as exc:
-                self.get_logger().error(f"start-up check failed at the measured joint states: {exc}")
-                self.exit_code = EXIT_STARTUP
-                return
-            self.pub_names.publish(String(data=json.dumps(margin_names(self.controller))))
-            self.pub_mode.publish(String(data=self.controller.mode))
-            self.margin_names = margin_names(self.controller)
-            self.hold_target = self.cell.tips(q)[0][0]
-            self.publish_registration(q)
-            self.get_logger().info("controller registered the RCMs at the measured joint states")
-        stale = [a for a, t in zip(self.cell.names, self.q_time) if now - t > self.state_timeout]
-        if not stale and self.sent_ns is not None and not self.step_done(now):
-            self.lockstep_waits += 1
-            return
-        self._ticks.append(now)          # a step (command or hold) is sent: the achieved rate
-        if now - self._ticks[0] > 1.0:
-            cut = 0
-            while now - self._ticks[cut] > 1.0:
-                cut += 1
-            del self._ticks[:cut]
-        if stale:
-            return self.hold(f"stale joint states of {stale} (older than {1e3 * self.state_timeout:.0f} ms)")
-        if self.hold_request:
-            return self.hold("hold requested (controller/resume releases it)")
-        if self.finish_interrupted_step(q):
-            return self.report(False, "finishing the coordinated step a hold interrupted", "finishing")
-        if self.pending_mode is not None:
-            mode, self.pending_mode = self.pending_mode, None
-            if mode != self.controller.mode:
-                self.apply_mode(mode, q)
-        target = self.target if self.target is not None else self.hold_target
-        mono = time.monotonic()
-        elapsed = self.period if self.last_plan is None else mono - self.last_plan
-        self.step_period = min(max(elapsed, self.period), self.max_step)
-        self.controller.period = self.step_period   # the step check verifies q + T qdot at this T
-        self.last_plan = mono
         try:
-            result = self.controller.step(q, target)
-        except Exception as exc:  # a bug in the core must not leave the arms moving: hold, say why
-            if self.throttle("step-exception", type(exc).__name__):
-                self.get_logger().error("controller step raised:\n" + traceback.format_exc())
-            return self.hold(f"controller error: {type(exc).__name__}: {exc}")
-        self.steps += 1
-        self.last_result, self.last_target = result, target
-        if not result.ok:
-            return self.hold(f"solver: {result.status}")
-        qdot = result.qdot
-        q_des = q + self.step_period * qdot
-        self.send([q_des[sl] for sl in self.cell.slices], [qdot[sl] for sl in self.cell.slices])
-        self.report(True, "solved" if self.target is not None else "solved (holding the start tip: no servo_cp yet)",
-                    None if self.target is not None else "no target")
+            t = self.loop.tick(time.monotonic(), self.get_clock().now().nanoseconds)
+        except StartupError as exc:
+            self.get_logger().error(f"start-up check failed at the measured joint states: {exc}")
+            self.exit_code = EXIT_STARTUP
+            return
+        self.handle_tick(t, status=self.loop.status() if not t.waited else None)
 
     # ------------------------------------------------------------ outputs
-    def report(self, ok: bool, status: str, key) -> None:
-        """Log on change; publish status/margins/rcm at publish_rate_hz and on every change."""
+    def handle_tick(self, t, status: dict | None, publish_command: bool = True) -> None:
+        """Everything one tick has to tell: the command (unless the host commands the backends),
+        a registration, the status. ``status`` (``ControlLoop.status()`` taken right after the tick)
+        is None for a lockstep wait."""
+        if t.registered:
+            self.registered(t.registered, t.registration_q)
+        if t.command is not None:
+            if t.command.kind == "resend":
+                dist = self.loop.resend_distance()
+                self.log_state("resend", "lockstep: re-sending the step's set-points, distance from them (rad): "
+                               + ", ".join(f"{a} {d:.2e}" for a, d in dist.items()))
+            if publish_command:
+                self.publish_command(t.command)
+        if t.traceback and self.throttle("step-exception", t.status):
+            self.get_logger().error("controller step raised:\n" + t.traceback)
+        if status is not None:
+            self.report(t, status)
+
+    def publish_command(self, cmd, arms=(0, 1)) -> None:
+        """servo_jp of ``arms``: set-points + velocity, or (a hold) velocity 0 and no position."""
+        stamp = _time_msg(cmd.stamp_ns)
+        for i in arms:
+            self.pub_servo[i].publish(joint_state_msg(self.names[i], [] if cmd.q_des is None else cmd.q_des[i],
+                                                      cmd.qdot[i], stamp=stamp))
+
+    def registered(self, mode: str, q) -> None:
+        """The controller (re-)registered the RCMs at ``q``: latch the mode, the margin names (once)
+        and controller/registration (stamped, mode in frame_id), so a bag replay registers exactly
+        where the controller did."""
+        if self.margin_names is None:
+            self.margin_names = margin_names(self.loop.controller)
+            self.pub_names.publish(String(data=json.dumps(self.margin_names)))
+            self.get_logger().info("controller registered the RCMs at the measured joint states")
+        else:
+            self.get_logger().info(f"switched to {mode} mode")
+        self.pub_mode.publish(String(data=mode))
+        msg = joint_state_msg(self.cell.joint_names, q, np.zeros(self.cell.n), stamp=self.get_clock().now().to_msg())
+        msg.header.frame_id = mode
+        self.pub_registration.publish(msg)
+
+    def report(self, t, st: dict) -> None:
+        """Log on change (a one-cycle ``step overrun`` and the recovery after it at most every 2 s);
+        publish status/margins/rcm at publish_rate_hz and on every change."""
+        key = t.key
         changed = key != self._last_key
         if changed:
-            self._last_key = key
-            if ok and key is None:
-                self.get_logger().info(f"tracking ({self.controller.mode} mode)")
+            was, self._last_key = self._last_key, key
+            if key == "overrun":
+                if was != "overrun":
+                    self._before_overrun = was
+                if self.throttle("overrun", "overrun"):
+                    self.get_logger().warning(f"{t.status} ({st.get('overruns', 0)} overruns so far; "
+                                              f"longest step {st.get('max_step_us', 0):.0f} us)")
+            elif was == "overrun" and key == self._before_overrun:
+                pass        # back to what it did before a one-cycle overrun: nothing new to tell
+            elif t.ok and key is None:
+                self.get_logger().info(f"tracking ({st['mode']} mode)")
             else:
-                log_at(self.get_logger(), "info" if ok or key == "waiting" else "warn", status)
+                log_at(self.get_logger(), "info" if t.ok or key == "waiting" else "warn", t.status)
         now = time.monotonic()
         if not changed and now - self._last_publish < self.publish_period:
             return
         self._last_publish = now
-        res = getattr(self, "last_result", None) if self.controller is not None else None
-        rate = (len(self._ticks) - 1) / (self._ticks[-1] - self._ticks[0]) if len(self._ticks) > 1 and \
-            self._ticks[-1] > self._ticks[0] else 0.0
-        st = {"mode": self.controller.mode if self.controller else self.cparams["mode"], "ok": ok,
-              "status": status, "held": None if ok else status, "rate_hz": round(rate, 1), "steps": self.steps,
-              "lockstep_waits": self.lockstep_waits, "resends": self.resends,
-              "step_period_ms": round(1e3 * self.step_period, 3)}
-        if res is not None:
-            worst = min(res.margins.items(), key=lambda kv: kv[1]) if res.margins else (None, None)
-            st.update(solve_time_us=round(1e6 * res.solve_time, 1), iterations=res.iterations, rows=res.rows,
-                      target=[float(v) for v in self.last_target], worst=[worst[0], worst[1]])
         self.pub_status.publish(String(data=json.dumps(st)))
-        if res is not None and res.margins:
+        res = self.loop.last_result
+        if res is not None and res.margins and self.margin_names:
             msg = Float64MultiArray()
             msg.layout.dim = [MultiArrayDimension(label="constraint", size=len(self.margin_names),
                                                   stride=len(self.margin_names))]
@@ -394,6 +264,12 @@ class VFIController(OMNode):
                 pose.orientation.w = 1.0
                 pa.poses.append(pose)
             self.pub_rcm.publish(pa)
+
+
+def _time_msg(ns: int):
+    from builtin_interfaces.msg import Time
+
+    return Time(sec=int(ns // 1_000_000_000), nanosec=int(ns % 1_000_000_000))
 
 
 main = main_for(VFIController, "vfi_controller")

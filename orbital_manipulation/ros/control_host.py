@@ -1,0 +1,356 @@
+"""control_host: the composed layout's real-time control host, the ros2_control way (issue 10).
+
+    ros2 run orbital_manipulation control_host --ros-args --params-file config/default.yaml
+
+One process holds three rclpy nodes, each with its own name, namespace and parameter section
+(as when they run alone): ``/vfi_controller`` (``nodes/vfi_controller.py``, ``hosted=True``),
+``/needle_arm/arm_interface`` and ``/light_guide_arm/arm_interface`` (``nodes/arm_interface.py``,
+``hosted=True``), plus ``/control_host`` for the host's own parameters. Like a ros2_control
+controller manager calling its hardware interfaces, one **loop thread** runs every period T
+(``controller.rate_hz``) against absolute deadlines (not an executor timer):
+
+    read both arm backends (devices/arm_backend.py) -> ControlLoop.tick -> Controller.step
+    -> command both backends                                      (same thread, same cycle)
+
+so both arms execute every coordinated step in the same cycle, and nothing in that thread waits
+on the network, a log line or a bag write. A cycle that finds itself more than one period late
+(a stall) re-phases its deadlines instead of running a burst of catch-up cycles (counted in the
+status as ``missed_periods``).
+
+Threads:
+    loop        the cycle above; optional SCHED_FIFO priority (``sched_priority`` > 0) and CPU
+                affinity (``cpu_affinity``) applied to this thread only. Where the OS refuses
+                (no root / CAP_SYS_NICE, a CPU not in the process's set) the host logs one
+                warning and runs with normal scheduling.
+    publisher   takes each cycle's record from a bounded queue (``publish_queue`` cycles; when
+                full the newest record is dropped and counted, ``publish_dropped`` in the status:
+                the loop never waits for it) and publishes the topic contract through the nodes.
+    main        rclpy's executor: services (controller/set_orbital, hold, resume) and
+                ``/needle_arm/servo_cp``.
+
+What is published, and at which rate (the contract topics stay; what is decimated is said here):
+    /controller/servo_jp       JointState, both arms (12 joints), every command of the loop (full
+                               rate; position empty for a hold): the record of what was commanded
+    /controller/measured_js    JointState, both arms, as read by the loop every cycle (full rate)
+        (these two are what the safety replay, ``core/safety_check.py`` ``check_bag``, reads:
+        every coordinated step, both halves in one message; ``record_full_rate: false`` turns
+        them off)
+    /<arm>/measured_js         decimated to arm_interface ``rate_hz`` (default 100 Hz)
+    /<arm>/measured_cp         arm_interface ``cp_rate_hz``
+    /<arm>/servo_jp            decimated to arm_interface ``rate_hz``, plus every change between
+                               step and hold (so a hold is never missing from the record)
+    /<arm>/status              on change
+    /controller/status, margins, rcm   vfi_controller ``publish_rate_hz`` and on every change
+    /controller/mode, margin_names, registration, /robot_description   latched, on change
+So the consumers that need 100 Hz (eye model, haptic bridge anchoring, status, the launcher's
+monitor) never subscribe to a 1 kHz stream; at 1 kHz only the two packed streams (and their
+recorder subscriptions) run at the control rate.
+
+Faults: a backend ``read`` that raises, or returns NaN / wrong length / out-of-limit positions,
+holds both arms in the same cycle naming the arm (ControlLoop reason ``rejected``); a backend
+``command`` that raises or refuses holds both arms in the same cycle (``<arm> command failed``);
+a step longer than ``vfi_controller.step_deadline`` x T holds (``step overrun``). The sim
+backends' command timeout is inside this process: if the host dies, they die with it. A real
+arm's driver must run its own watchdog (see docs/control_host.md).
+"""
+
+from __future__ import annotations
+
+import gc
+import os
+import queue
+import sys
+import threading
+import time
+
+import numpy as np
+from sensor_msgs.msg import JointState
+
+from orbital_manipulation.core.config import ConfigError
+from orbital_manipulation.core.controller import StartupError
+from orbital_manipulation.ros.interfaces import ARMS, PACKED_COMMAND_TOPIC, PACKED_JOINT_TOPIC, qos_profile
+from orbital_manipulation.ros.nodes.arm_interface import ArmInterface
+from orbital_manipulation.ros.nodes.common import EXIT_STARTUP, OMNode, joint_state_msg, run_node
+from orbital_manipulation.ros.nodes.vfi_controller import VFIController, _time_msg
+
+#: Python's GIL hand-over interval while the host runs (default 5 ms): a loop thread waking at its
+#: deadline waits at most this long for the publisher or executor thread to let go of the GIL
+GIL_SWITCH_INTERVAL = 2e-4
+
+
+def apply_realtime(priority: int, cpus: list[int]) -> list[str]:
+    """SCHED_FIFO ``priority`` (0: leave the scheduling alone) and CPU affinity ``cpus`` ([]: any)
+    for the calling thread. Returns the warnings (what the OS refused; normal scheduling then)."""
+    warnings = []
+    if cpus:
+        try:
+            os.sched_setaffinity(0, set(cpus))
+        except (OSError, ValueError) as exc:
+            warnings.append(f"CPU affinity {cpus} refused ({exc}); the loop runs on any CPU")
+    if priority > 0:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        except (OSError, AttributeError) as exc:
+            warnings.append(f"SCHED_FIFO priority {priority} refused ({exc}; it needs root or CAP_SYS_NICE); "
+                            "the loop runs with normal scheduling")
+    return warnings
+
+
+class HostNode(OMNode):
+    """/control_host: the host's own parameters (validated; see ros/node_config.py)."""
+
+    def __init__(self):
+        super().__init__("control_host")
+        cpus = self.params["cpu_affinity"]
+        for k, c in enumerate(cpus):
+            if not float(c).is_integer():
+                raise ConfigError(f"cpu_affinity[{k}]", f"expected a CPU number, got {c!r}")
+        self.params["cpu_affinity"] = [int(c) for c in cpus]
+
+
+class ControlHost:
+    """The composed layout in one process (see the module docstring). ``run_node`` spins
+    ``ros_nodes`` and calls ``cleanup()``; ``exit_code`` set by the loop stops it."""
+
+    def __init__(self, start: bool = True):
+        self.exit_code = None
+        self.host = HostNode()
+        hp = self.host.params
+        self.controller = VFIController(hosted=True)
+        self.arms = [ArmInterface(namespace=f"/{a}", hosted=True) for a in ARMS]
+        self.ros_nodes = (self.host, self.controller, *self.arms)
+        for k, (node, a) in enumerate(zip(self.arms, self.controller.cell.names)):
+            if node.arm_name != a:
+                raise ConfigError("arm", f"/{a}/arm_interface has arm: {node.arm_name} (expected {a})")
+        self.loop = self.controller.loop
+        self.cell = self.controller.cell
+        self.period = self.loop.period
+        self.priority = int(hp["sched_priority"])
+        self.cpus = hp["cpu_affinity"]
+        self.record_full_rate = bool(hp["record_full_rate"])
+        self.log = self.host.get_logger()
+        self.queue: queue.Queue = queue.Queue(maxsize=int(hp["publish_queue"]))
+        self.dropped = 0
+        self.missed_periods = 0
+        self.max_late = 0.0                 # s: the latest a cycle started after its deadline
+        self.cycles = 0
+        self.realtime = "normal"
+        self.fault = [None, None]           # why arm i's backend failed this cycle (read / command)
+        self.arm_state = [("holding", "no command yet")] * 2
+        self._stop = threading.Event()
+        self._zero = [np.zeros(len(n)) for n in self.loop.names]
+        if self.record_full_rate:
+            self.pub_packed_cmd = self.controller.create_publisher(JointState, PACKED_COMMAND_TOPIC.lstrip("/"),
+                                                                   qos_profile("packed_pub"))
+            self.pub_packed_js = self.controller.create_publisher(JointState, PACKED_JOINT_TOPIC.lstrip("/"),
+                                                                  qos_profile("packed_pub"))
+        # per-arm decimation state (publisher thread)
+        self._last_js = [0.0, 0.0]
+        self._last_cp = [0.0, 0.0]
+        self._last_servo = 0.0
+        self._last_kind = None
+        self._pub_error = None
+        self.loop_thread = threading.Thread(target=self._run_loop, name="om-control-loop", daemon=True)
+        self.pub_thread = threading.Thread(target=self._run_publisher, name="om-publisher", daemon=True)
+        self.log.info(f"control host: {1.0 / self.period:.0f} Hz loop thread, "
+                      + (f"SCHED_FIFO {self.priority}" if self.priority else "normal scheduling")
+                      + (f", CPUs {self.cpus}" if self.cpus else "")
+                      + f"; publisher queue {self.queue.maxsize} cycles"
+                      + ("" if self.record_full_rate else "; full-rate record OFF"))
+        if start:
+            self.start()
+
+    def start(self) -> None:
+        sys.setswitchinterval(GIL_SWITCH_INTERVAL)
+        gc.collect()
+        gc.freeze()          # what start-up allocated is never scanned again by the collector
+        self.pub_thread.start()
+        self.loop_thread.start()
+
+    # ------------------------------------------------------------ the loop thread
+    def _run_loop(self) -> None:
+        for w in apply_realtime(self.priority, self.cpus):
+            self.log.warning(w)            # once, before the first cycle
+        try:
+            sched = os.sched_getscheduler(0)
+            self.realtime = "SCHED_FIFO" if sched == os.SCHED_FIFO else "normal"
+        except (OSError, AttributeError):
+            pass
+        T = self.period
+        deadline = time.monotonic()
+        last = deadline
+        while not self._stop.is_set():
+            deadline += T
+            delay = deadline - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            now = time.monotonic()
+            late = now - deadline
+            if late > self.max_late:
+                self.max_late = late
+            if late > T:                   # a stall: re-phase, no burst of catch-up cycles
+                self.missed_periods += int(late / T)
+                deadline = now
+            try:
+                self.cycle(now, now - last)
+            except StartupError as exc:
+                self.log.error(f"start-up check failed at the measured joint states: {exc}")
+                self.exit_code = EXIT_STARTUP
+                return
+            except Exception:              # a bug: stop the arms, say where, end the process
+                import traceback
+
+                self._hold_backends()
+                self.log.error("control loop failed:\n" + traceback.format_exc())
+                self.exit_code = 1
+                return
+            last = now
+
+    def cycle(self, now: float, dt: float) -> None:
+        """One cycle: read both backends -> tick -> command both; the record to the publisher."""
+        loop = self.loop
+        q_read, v_read = [None, None], [None, None]
+        for i, arm in enumerate(self.arms):
+            b = arm.backend
+            try:
+                b.step(min(dt, arm.max_dt))
+                q = b.read()
+                v = getattr(b, "qdot", None)
+            except Exception as exc:  # noqa: BLE001 - a failing driver is a hold, named
+                self.fault[i] = f"backend read failed: {type(exc).__name__}: {exc}"
+                loop.reject_state(i, self.fault[i])
+                continue
+            reason = loop.joint_state(i, q, time.time_ns(), now)
+            if reason is None:
+                q_read[i], v_read[i] = q, v
+                if self.fault[i] and self.fault[i].startswith("backend read"):
+                    self.fault[i] = None
+            else:
+                self.fault[i] = f"backend read: {reason}"
+        read_stamp = time.time_ns()
+        t = loop.tick(now, time.time_ns())
+        ticks = [t]
+        if t.command is not None:
+            failed = self._command(t.command)
+            if failed is not None:
+                t2 = loop.command_failed(failed[0], failed[1], now, time.time_ns())
+                self._hold_backends()
+                ticks.append(t2)
+        changes = []
+        for i, arm in enumerate(self.arms):
+            state = ("holding", self.fault[i]) if self.fault[i] else \
+                arm.arm_state(arm.backend.holding, None) if self.arm_state[i][1] != "no command yet" or \
+                not arm.backend.holding else self.arm_state[i]
+            if state != self.arm_state[i]:
+                self.arm_state[i] = state
+                changes.append((i, state))
+        self.cycles += 1
+        try:
+            self.queue.put_nowait((now, read_stamp, q_read, v_read, ticks, changes))
+        except queue.Full:
+            self.dropped += 1
+
+    def _command(self, cmd):
+        """Both backends get their half of ``cmd``; (arm, reason) of the first that fails, or None."""
+        failed = None
+        for i, arm in enumerate(self.arms):
+            try:
+                reason = arm.backend.command([] if cmd.q_des is None else cmd.q_des[i], cmd.qdot[i])
+            except Exception as exc:  # noqa: BLE001
+                reason = f"{type(exc).__name__}: {exc}"
+            if reason is not None:
+                self.fault[i] = f"command failed: {reason}"
+                if failed is None:
+                    failed = (i, reason)
+            elif self.fault[i] and self.fault[i].startswith("command"):
+                self.fault[i] = None
+        return failed if cmd.kind != "hold" else None
+
+    def _hold_backends(self) -> None:
+        for i, arm in enumerate(self.arms):
+            try:
+                arm.backend.command([], self._zero[i])
+            except Exception:  # noqa: BLE001 - the other arm must still get its hold
+                pass
+
+    # ------------------------------------------------------------ the publisher thread
+    def _run_publisher(self) -> None:
+        while not self._stop.is_set() or not self.queue.empty():
+            try:
+                item = self.queue.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            try:
+                self.publish(*item)
+            except Exception as exc:  # noqa: BLE001 - e.g. the context shut down under us
+                if self._stop.is_set():
+                    return
+                if self._pub_error != repr(exc):
+                    self._pub_error = repr(exc)
+                    import traceback
+
+                    self.log.error("publishing failed:\n" + traceback.format_exc())
+
+    def host_status(self) -> dict:
+        return {"layout": "composed", "scheduling": self.realtime, "cycles": self.cycles,
+                "missed_periods": self.missed_periods, "max_late_us": round(1e6 * self.max_late, 1),
+                "publish_dropped": self.dropped}
+
+    def publish(self, now, read_stamp, q_read, v_read, ticks, changes) -> None:
+        ctl = self.controller
+        names = self.cell.joint_names
+        if self.record_full_rate and q_read[0] is not None and q_read[1] is not None:
+            vel = [] if v_read[0] is None or v_read[1] is None else np.concatenate(v_read)
+            self.pub_packed_js.publish(joint_state_msg(names, np.concatenate(q_read), vel,
+                                                       stamp=_time_msg(read_stamp)))
+        for t in ticks:
+            status = None
+            if not t.waited:
+                status = self.loop.status(t)
+                status.update(self.host_status())
+            ctl.handle_tick(t, status, publish_command=False)
+            cmd = t.command
+            if cmd is None:
+                continue
+            stamp = _time_msg(cmd.stamp_ns)
+            if self.record_full_rate:
+                pos = [] if cmd.q_des is None else np.concatenate(cmd.q_des)
+                self.pub_packed_cmd.publish(joint_state_msg(names, pos, np.concatenate(cmd.qdot), stamp=stamp))
+            kind = "hold" if cmd.q_des is None else "step"
+            if kind != self._last_kind or now - self._last_servo >= self.arms[0].period:
+                self._last_kind, self._last_servo = kind, now
+                ctl.publish_command(cmd)
+        for i, arm in enumerate(self.arms):
+            q = q_read[i]
+            if q is None:
+                continue
+            stamp = None
+            if now - self._last_js[i] >= arm.period:
+                self._last_js[i] = now
+                stamp = _time_msg(read_stamp)
+                arm.pub_js.publish(joint_state_msg(arm.names, q, v_read[i], stamp=stamp))
+            if now - self._last_cp[i] >= arm.cp_period:
+                self._last_cp[i] = now
+                arm.publish_cp(q, stamp or _time_msg(read_stamp))
+        for i, state in changes:
+            self.arms[i].set_state(*state)
+
+    # ------------------------------------------------------------ shutdown
+    def cleanup(self) -> None:
+        """Stop the loop (the arms hold), let the publisher take what is queued, then stop it."""
+        self._stop.set()
+        if self.loop_thread.is_alive():
+            self.loop_thread.join(timeout=2.0)
+        self._hold_backends()
+        if self.pub_thread.is_alive():
+            self.pub_thread.join(timeout=2.0)
+        for n in self.ros_nodes:
+            n.cleanup()
+
+
+def main(args=None):
+    sys.exit(run_node(ControlHost, "control_host", args))
+
+
+if __name__ == "__main__":
+    main()

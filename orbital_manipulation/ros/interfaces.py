@@ -1,0 +1,150 @@
+"""The interface contract in one place: node list, topic names, message types, QoS, rates.
+
+Used by the nodes and the control host (topic names), the launcher (node list, layouts), the
+recorder and ``ros/bag.py`` (``CONTRACT_TOPICS``, ``LATCHED_TOPICS``), the bench and the tests.
+This module imports no rclpy at import time (``bag.py`` and the tools read it ROS-free);
+``qos_profile(kind)`` builds the rclpy ``QoSProfile`` of a kind on demand.
+
+Names are CRTK-style (as dVRK): arm ``needle_arm`` (R1), ``light_guide_arm`` (R2), haptic
+device ``touch``. Topic names below are absolute; the nodes use the relative form (a node
+started in a namespace then publishes under it).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+ARMS = ("needle_arm", "light_guide_arm")
+
+#: the rclpy nodes (console scripts ``ros2 run orbital_manipulation <node>``)
+NODES = ("arm_interface", "vfi_controller", "haptic_bridge", "eye_model", "touch_device", "recorder")
+#: the composed control host (one process: vfi_controller + both arm_interface nodes, one loop thread)
+HOST = "control_host"
+#: every executable the package installs for ``ros2 run`` (console scripts in setup.py)
+EXECUTABLES = NODES + (HOST,)
+#: the layouts of the launcher: ``composed`` (default) runs the control host, ``distributed``
+#: the controller and the two arm interfaces as separate processes in lockstep over topics
+LAYOUTS = ("composed", "distributed")
+
+
+@dataclass(frozen=True)
+class Topic:
+    name: str           # absolute name
+    type: str           # ROS 2 message type, pkg/msg/Name
+    qos: str            # kind of QoS (see QOS): "stream" | "latched"
+    source: str         # the node (or external driver) that publishes it
+    rate: str           # how often, in words (the host's decimation is stated here)
+
+
+def _arm_topics():
+    out = []
+    for a in ARMS:
+        out += [
+            Topic(f"/{a}/measured_js", "sensor_msgs/msg/JointState", "stream", f"{a}/arm_interface",
+                  "distributed: at arm_interface.rate_hz and after every set-point (control rate); "
+                  "composed: arm_interface.rate_hz (decimated; the full-rate record is /controller/measured_js)"),
+            Topic(f"/{a}/servo_jp", "sensor_msgs/msg/JointState", "stream", "vfi_controller",
+                  "distributed: every command (control rate); composed: every hold and change of hold, "
+                  "steps decimated to arm_interface.rate_hz (full rate: /controller/servo_jp)"),
+            Topic(f"/{a}/measured_cp", "geometry_msgs/msg/PoseStamped", "stream", f"{a}/arm_interface",
+                  "arm_interface.cp_rate_hz"),
+            Topic(f"/{a}/status", "std_msgs/msg/String", "latched", f"{a}/arm_interface", "on change"),
+        ]
+    return out
+
+
+#: every topic of the contract, in a stable order
+TOPICS: tuple[Topic, ...] = (
+    Topic("/touch/measured_cp", "geometry_msgs/msg/PoseStamped", "stream", "touch_device (or a device driver)",
+          "touch_device.rate_hz"),
+    Topic("/touch/buttons", "sensor_msgs/msg/Joy", "stream", "touch_device (or a device driver)",
+          "touch_device.buttons_rate_hz and on change"),
+    Topic("/needle_arm/servo_cp", "geometry_msgs/msg/PoseStamped", "stream", "haptic_bridge", "per device sample"),
+    Topic("/haptic/status", "std_msgs/msg/String", "latched", "haptic_bridge", "on change"),
+    *_arm_topics(),
+    Topic("/eye/measured_cp", "geometry_msgs/msg/PoseStamped", "stream", "eye_model", "eye_model.rate_hz"),
+    Topic("/eye/markers", "visualization_msgs/msg/MarkerArray", "stream", "eye_model", "eye_model.rate_hz"),
+    Topic("/eye/angle", "std_msgs/msg/Float64", "stream", "eye_model", "eye_model.rate_hz"),
+    Topic("/eye/tilt", "std_msgs/msg/Float64", "stream", "eye_model", "eye_model.rate_hz"),
+    Topic("/controller/status", "std_msgs/msg/String", "stream", "vfi_controller",
+          "vfi_controller.publish_rate_hz and on every change"),
+    Topic("/controller/margins", "std_msgs/msg/Float64MultiArray", "stream", "vfi_controller",
+          "vfi_controller.publish_rate_hz"),
+    Topic("/controller/margin_names", "std_msgs/msg/String", "latched", "vfi_controller", "once"),
+    Topic("/controller/mode", "std_msgs/msg/String", "latched", "vfi_controller", "on change"),
+    Topic("/controller/registration", "sensor_msgs/msg/JointState", "latched", "vfi_controller",
+          "at start and every mode switch"),
+    Topic("/controller/rcm", "geometry_msgs/msg/PoseArray", "stream", "vfi_controller",
+          "vfi_controller.publish_rate_hz"),
+    # the composed host's full-rate record of the loop (both arms in one message, one stamp):
+    Topic("/controller/servo_jp", "sensor_msgs/msg/JointState", "stream", "control_host",
+          "composed only: every command of the loop (control rate), both arms' set-points and velocities"),
+    Topic("/controller/measured_js", "sensor_msgs/msg/JointState", "stream", "control_host",
+          "composed only: both arms' joint states as read by the loop, every cycle (control rate)"),
+    Topic("/robot_description", "std_msgs/msg/String", "latched", "vfi_controller", "once"),
+)
+
+BY_NAME = {t.name: t for t in TOPICS}
+
+#: topic -> message type (what the recorder records by default)
+CONTRACT_TOPICS: dict[str, str] = {t.name: t.type for t in TOPICS}
+#: topics published transient local: subscribers (the recorder) subscribe the same way
+LATCHED_TOPICS: tuple[str, ...] = tuple(t.name for t in TOPICS if t.qos == "latched")
+#: the full-rate streams of the composed host that the safety replay (core/safety_check.py) reads
+PACKED_JOINT_TOPIC = "/controller/measured_js"
+PACKED_COMMAND_TOPIC = "/controller/servo_jp"
+#: topics that run at the control rate in the distributed layout (subscribers beware)
+CONTROL_RATE_TOPICS = tuple(f"/{a}/{t}" for a in ARMS for t in ("measured_js", "servo_jp")) + (
+    PACKED_JOINT_TOPIC, PACKED_COMMAND_TOPIC)
+
+# ------------------------------------------------------------------ QoS
+#: kind -> (depth, reliable, transient_local)
+QOS = {
+    "stream_pub": (10, True, False),     # reliable, keep last 10: every subscriber matches it
+    "stream_sub": (1, False, False),     # best effort, keep last 1: control loops want the newest only
+    "latched": (1, True, True),          # reliable, transient local, keep last 1
+    "record": (1000, True, False),       # the recorder: reliable, keep last 1000
+    "packed_pub": (200, True, False),    # the host's full-rate record: a deeper history for the recorder
+}
+
+
+def qos_profile(kind: str):
+    """The rclpy QoSProfile of a kind of ``QOS``."""
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    depth, reliable, latched = QOS[kind]
+    return QoSProfile(depth=depth, history=HistoryPolicy.KEEP_LAST,
+                      reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE)
+
+
+# ------------------------------------------------------------------ the node list per layout
+@dataclass(frozen=True)
+class NodeEntry:
+    label: str            # what the user reads (needle_arm/arm_interface)
+    executable: str       # console script
+    name: str             # ROS node name (parameter schema key)
+    namespace: str = ""
+
+
+ARM_NODES = tuple(NodeEntry(f"{a}/arm_interface", "arm_interface", "arm_interface", f"/{a}") for a in ARMS)
+CONTROLLER_NODE = NodeEntry("vfi_controller", "vfi_controller", "vfi_controller")
+#: the rclpy nodes the control host holds (in one process)
+HOSTED_NODES = (CONTROLLER_NODE,) + ARM_NODES
+
+
+def layout_nodes(layout: str = "composed", input_mode: str = "scripted") -> list[tuple[NodeEntry, tuple]]:
+    """The processes of a layout in start order (the recorder first, so it records from the
+    start), each with the rclpy nodes it holds: ``[(process, (node, ...)), ...]``."""
+    if layout not in LAYOUTS:
+        raise ValueError(f"unknown layout {layout!r} (expected one of {LAYOUTS})")
+    out = [(NodeEntry("recorder", "recorder", "recorder"), ())]
+    if layout == "composed":
+        out.append((NodeEntry("control_host", HOST, HOST), HOSTED_NODES))
+    else:
+        out += [(n, ()) for n in ARM_NODES + (CONTROLLER_NODE,)]
+    out += [(NodeEntry("eye_model", "eye_model", "eye_model"), ()),
+            (NodeEntry("haptic_bridge", "haptic_bridge", "haptic_bridge"), ())]
+    if input_mode == "scripted":
+        out.append((NodeEntry("touch_device", "touch_device", "touch_device"), ()))
+    return out
