@@ -109,6 +109,9 @@ class ControlLoop:
         self.q_stamp = [0, 0]
         self.rejected = [None, None]    # why the arm's last joint state was refused (until a good one)
         self.target = None
+        self.target_stamp = None
+        self._used_stamp = None
+        self.target_uses = []
         self.hold_target = None
         self.hold_requested = False
         self.pending_mode = None
@@ -160,13 +163,21 @@ class ControlLoop:
         """Arm ``i``'s joint state (or its backend read) failed: hold, naming the arm, until a good one."""
         self.rejected[i] = reason
 
-    def set_target(self, p) -> str | None:
-        """The desired needle tip (world); returns why it was refused (the previous one is kept)."""
+    def set_target(self, p, stamp_ns: int | None = None) -> str | None:
+        """The desired needle tip (world), stamped ``stamp_ns`` (the device sample's stamp, which
+        the haptic bridge copies); returns why it was refused (the previous one is kept)."""
         p = np.asarray(p, float)
         if p.shape != (3,) or not np.all(np.isfinite(p)):
             return "target is not a finite 3-vector"
         self.target = p
+        self.target_stamp = stamp_ns
         return None
+
+    def take_target_uses(self) -> list:
+        """[[target stamp, stamp of the first command planned with it], ...] since the last call:
+        the device-to-arm-command latency, both stamps on the same clock."""
+        uses, self.target_uses = self.target_uses, []
+        return uses
 
     def request_mode(self, mode: str) -> tuple[bool, str]:
         """Switch to ``mode`` at the next step boundary (both arms at their set-points)."""
@@ -326,6 +337,10 @@ class ControlLoop:
         q_des = q + self.step_period * result.qdot
         cmd = self._send([q_des[sl] for sl in self.cell.slices], [result.qdot[sl] for sl in self.cell.slices],
                          stamp_ns, now, "step")
+        if self.target_stamp is not None and self.target_stamp != self._used_stamp and self.target is target:
+            self._used_stamp = self.target_stamp
+            if len(self.target_uses) < 1000:
+                self.target_uses.append([int(self.target_stamp), int(stamp_ns)])
         if self.target is not None:
             return Tick(cmd, True, "solved", None, result, registered, q if registered else None)
         return Tick(cmd, True, "solved (holding the start tip: no servo_cp yet)", "no target", result, registered,

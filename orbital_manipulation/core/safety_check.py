@@ -68,6 +68,11 @@ MODE_TOPICS = ("/controller/mode",)
 JOINT_TOPICS = ("/needle_arm/measured_js", "/light_guide_arm/measured_js")
 COMMAND_TOPICS = ("/needle_arm/servo_jp", "/light_guide_arm/servo_jp")   # one stamp per coordinated step
 REGISTRATION_TOPIC = "/controller/registration"   # where (and when) the controller registered the RCMs
+# the composed control host's full-rate record: both arms in one message per cycle (read by the
+# loop) and per command (ros/interfaces.py); when present, the per-arm topics above (decimated
+# there) are not used
+PACKED_JOINT_TOPIC = "/controller/measured_js"
+PACKED_COMMAND_TOPIC = "/controller/servo_jp"
 
 
 # ------------------------------------------------------------------ report
@@ -450,8 +455,12 @@ def read_bag(path, cell=None):
     with AnyReader([path]) as reader:
         topics = {c.topic for c in reader.connections}
         mode_topic = next((t for t in MODE_TOPICS if t in topics), None)
+        packed = PACKED_JOINT_TOPIC in topics and PACKED_COMMAND_TOPIC in topics and any(
+            c.msgcount for c in reader.connections if c.topic == PACKED_JOINT_TOPIC)
+        joint_topics = (PACKED_JOINT_TOPIC,) if packed else JOINT_TOPICS
+        command_topics = (PACKED_COMMAND_TOPIC,) if packed else COMMAND_TOPICS
         wanted = [c for c in reader.connections
-                  if c.topic in JOINT_TOPICS or c.topic == mode_topic or c.topic in COMMAND_TOPICS]
+                  if c.topic in joint_topics or c.topic == mode_topic or c.topic in command_topics]
         wanted += [c for c in reader.connections if c.topic == REGISTRATION_TOPIC]
         commands = ({}, {})
         registrations = []
@@ -462,26 +471,27 @@ def read_bag(path, cell=None):
                 registrations.append((int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec),
                                       np.array([pos[n] for n in cell.joint_names]), str(msg.header.frame_id)))
                 continue
-            if conn.topic in COMMAND_TOPICS:
-                i = COMMAND_TOPICS.index(conn.topic)
+            if conn.topic in command_topics:
                 pos = dict(zip(msg.name, msg.position))
-                if len(msg.position) == 0 or not all(n in pos for n in joints[i]):
-                    continue                    # a hold (stop where you are), not a planned step
                 vel = dict(zip(msg.name, msg.velocity)) if len(msg.velocity) == len(msg.name) else {}
-                commands[i][int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)] = (
-                    np.array([pos[n] for n in joints[i]]), np.array([vel.get(n, math.nan) for n in joints[i]]))
+                # a packed command holds both arms' halves of the step, a per-arm one its own
+                for i in ((0, 1) if packed else (COMMAND_TOPICS.index(conn.topic),)):
+                    if len(msg.position) == 0 or not all(n in pos for n in joints[i]):
+                        continue                # a hold (stop where you are), not a planned step
+                    commands[i][int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)] = (
+                        np.array([pos[n] for n in joints[i]]), np.array([vel.get(n, math.nan) for n in joints[i]]))
                 continue
             if conn.topic == mode_topic:
                 mode_msgs.append((int(stamp), str(msg.data)))
                 continue
-            i = JOINT_TOPICS.index(conn.topic)
             pos = dict(zip(msg.name, msg.position))
-            if not all(n in pos for n in joints[i]):
-                continue
-            series[i][0].append(int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec))
-            series[i][1].append([pos[n] for n in joints[i]])
             vel = dict(zip(msg.name, msg.velocity)) if len(msg.velocity) == len(msg.name) else {}
-            series[i][2].append([vel.get(n, math.nan) for n in joints[i]])
+            for i in ((0, 1) if packed else (JOINT_TOPICS.index(conn.topic),)):
+                if not all(n in pos for n in joints[i]):
+                    continue
+                series[i][0].append(int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec))
+                series[i][1].append([pos[n] for n in joints[i]])
+                series[i][2].append([vel.get(n, math.nan) for n in joints[i]])
     if not series[0][0] or not series[1][0]:
         raise ValueError(f"{path}: no joint states on {JOINT_TOPICS}")
     arrays = []

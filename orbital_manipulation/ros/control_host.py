@@ -164,6 +164,12 @@ class ControlHost:
         sys.setswitchinterval(GIL_SWITCH_INTERVAL)
         gc.collect()
         gc.freeze()          # what start-up allocated is never scanned again by the collector
+        if self.priority > 1:
+            # the host's Python threads share one GIL: a normal-priority thread preempted by other
+            # load while it holds the GIL would stall the FIFO loop thread (priority inversion), so
+            # the executor (this thread) and the publisher run at FIFO priority - 1
+            for w in apply_realtime(self.priority - 1, []):
+                self.log.warning(w.replace("the loop", "the executor thread"))
         self.pub_thread.start()
         self.loop_thread.start()
 
@@ -275,6 +281,8 @@ class ControlHost:
 
     # ------------------------------------------------------------ the publisher thread
     def _run_publisher(self) -> None:
+        if self.priority > 1:
+            apply_realtime(self.priority - 1, [])     # refused: the loop thread says so once
         while not self._stop.is_set() or not self.queue.empty():
             try:
                 item = self.queue.get(timeout=0.1)

@@ -2,7 +2,13 @@
 
     orbital_manipulation launch [--mode orbital|fixed] [--pattern circle|raster|csv]
         [--csv FILE] [--config FILE] [--bag DIR] [--duration S] [--input scripted|topic]
-        [--rate-hz HZ] [--connect-timeout S] [--quiet]
+        [--rate-hz HZ] [--layout composed|distributed] [--connect-timeout S] [--quiet]
+
+Layouts (``--layout``; the processes are listed in ``ros/interfaces.py``, ``layout_nodes``):
+``composed`` (default) runs the controller and both arm interfaces in one process, the control
+host (``ros/control_host.py``: one loop thread reads both arm backends, steps and commands both
+in the same cycle); ``distributed`` runs them as three processes in lockstep over topics (arms
+driven from another machine, or an external arm speaking the same topics).
 
 What it does, in order:
 
@@ -13,10 +19,10 @@ What it does, in order:
 2. Sets the safe ROS environment for the children: ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``
    unless the user set it, ``ROS_LOG_DIR`` if missing; the rest of the environment is passed
    through (the ROS wheels re-exec the interpreter with it).
-3. Starts each node as its own process (the console scripts next to ``sys.executable``, or
-   ``python -c 'from orbital_manipulation.ros.nodes.<name> import main; main()'``): the recorder
-   first, two ``arm_interface`` (namespaces /needle_arm, /light_guide_arm), ``vfi_controller``,
-   ``eye_model``, ``haptic_bridge`` and ``touch_device`` (not with ``--input topic``: then it
+3. Starts each process (the console scripts next to ``sys.executable``, or
+   ``python -c 'from <module> import main; main()'``): the recorder first, then the control host
+   (composed) or two ``arm_interface`` (namespaces /needle_arm, /light_guide_arm) and
+   ``vfi_controller`` (distributed), ``eye_model``, ``haptic_bridge`` and ``touch_device`` (not with ``--input topic``: then it
    waits for a real device on /touch/measured_cp). Each node's output goes to
    ``<bag>/logs/<node>.log``; warnings and errors are echoed here.
 4. Waits until the graph is connected (a small rclpy node in this process: every node in the
@@ -63,6 +69,7 @@ class NodeSpec:
     executable: str       # console script / node module name
     name: str             # ROS node name (schema key)
     namespace: str = ""
+    hosted: tuple = ()    # the rclpy nodes a composed process holds (interfaces.NodeEntry)
 
     def ros_args(self, params_file: str) -> list[str]:
         args = ["--ros-args", "--params-file", params_file]
@@ -71,19 +78,20 @@ class NodeSpec:
         return args
 
 
-def graph_nodes(input_mode: str = "scripted") -> list[NodeSpec]:
-    """The graph in start order (the recorder first, so it records from the start)."""
-    nodes = [
-        NodeSpec("recorder", "recorder", "recorder"),
-        NodeSpec("needle_arm/arm_interface", "arm_interface", "arm_interface", "/needle_arm"),
-        NodeSpec("light_guide_arm/arm_interface", "arm_interface", "arm_interface", "/light_guide_arm"),
-        NodeSpec("vfi_controller", "vfi_controller", "vfi_controller"),
-        NodeSpec("eye_model", "eye_model", "eye_model"),
-        NodeSpec("haptic_bridge", "haptic_bridge", "haptic_bridge"),
-    ]
-    if input_mode == "scripted":
-        nodes.append(NodeSpec("touch_device", "touch_device", "touch_device"))
-    return nodes
+def graph_nodes(input_mode: str = "scripted", layout: str = "composed") -> list[NodeSpec]:
+    """The processes in start order (the recorder first, so it records from the start)."""
+    from orbital_manipulation.ros.interfaces import layout_nodes
+
+    return [NodeSpec(p.label, p.executable, p.name, p.namespace, hosted) for p, hosted in layout_nodes(layout, input_mode)]
+
+
+def node_specs(specs: list[NodeSpec]) -> list[NodeSpec]:
+    """Every rclpy node of the processes (a composed host's own node and the nodes it holds)."""
+    out = []
+    for s in specs:
+        out.append(s)
+        out += [NodeSpec(n.label, n.executable, n.name, n.namespace) for n in s.hosted]
+    return out
 
 
 def add_arguments(parser) -> None:
@@ -103,6 +111,9 @@ def add_arguments(parser) -> None:
                         help="scripted: the scripted touch_device; topic: wait for a real device on /touch/*")
     parser.add_argument("--rate-hz", type=float, default=None, metavar="HZ",
                         help="control rate (default: controller.rate_hz, 1000)")
+    parser.add_argument("--layout", choices=("composed", "distributed"), default="composed",
+                        help="composed (default): controller and both arm interfaces in one control host "
+                             "process, one loop thread; distributed: three processes in lockstep over topics")
     parser.add_argument("--connect-timeout", type=float, default=30.0, metavar="S",
                         help="seconds to wait for the graph to connect (default 30)")
     parser.add_argument("--quiet", action="store_true", help="no progress line, no echoed node warnings")
@@ -126,7 +137,7 @@ def build_config(args, bag: Path, params_path: Path) -> dict:
         over["/**/touch_device"]["ros__parameters"]["csv"] = {"file": str(Path(args.csv).resolve())}
     over["/**/recorder"] = {"ros__parameters": {"bag_path": str(bag), "config_path": str(params_path)}}
     data = deep_merge(data, over)
-    for spec in graph_nodes(args.input):
+    for spec in node_specs(graph_nodes(args.input, getattr(args, "layout", "composed"))):
         if spec.name not in NODE_SCHEMAS:
             continue
         try:
@@ -152,13 +163,14 @@ def child_environment(log_dir: Path) -> dict:
 
 
 def node_command(spec: NodeSpec, params_file: str) -> list[str]:
+    from orbital_manipulation.ros.interfaces import HOST
+
     script = Path(sys.executable).parent / spec.executable
     if script.is_file() and os.access(script, os.X_OK):
         cmd = [str(script)]
     else:
-        cmd = [sys.executable, "-c",
-               f"import sys; from orbital_manipulation.ros.nodes.{spec.executable} import main; sys.exit(main())",
-               spec.executable]
+        module = "orbital_manipulation.ros." + (HOST if spec.executable == HOST else f"nodes.{spec.executable}")
+        cmd = [sys.executable, "-c", f"import sys; from {module} import main; sys.exit(main())", spec.executable]
     return cmd + spec.ros_args(params_file)
 
 
@@ -330,7 +342,7 @@ class Monitor:
         """What the connected graph still lacks, each naming the node responsible."""
         out = []
         present = {(ns.rstrip("/") or "") + "/" + n for n, ns in self.node.get_node_names_and_namespaces()}
-        for s in specs:
+        for s in node_specs(specs):
             full = (s.namespace or "") + "/" + s.name
             if full not in present:
                 out.append(f"{s.label}: not in the ROS graph")
@@ -421,6 +433,8 @@ class Summary:
     cpu: dict = field(default_factory=dict)        # node -> share of one core over the run
     load: float = math.nan                         # 1-minute load average at the end
     configured_rate: float = 0.0
+    command_topic: str = "/needle_arm/servo_jp"    # where the control rate was measured
+    layout: str = ""
     bag_bytes: int = 0
     topics: dict = field(default_factory=dict)
     errors: list = field(default_factory=list)
@@ -437,7 +451,8 @@ class Summary:
             f"  bag            {self.bag}  ({mb:.1f} MB, {per_min:.1f} MB/min)",
             f"  duration       {self.duration:.2f} s recorded"
             + (f" ({self.run_time:.1f} s after the graph connected)" if self.run_time else ""),
-            f"  control rate   {self.control_rate:.1f} Hz (servo_jp of the needle arm; p99 period {self.period_p99_ms:.2f} ms)",
+            f"  control rate   {self.control_rate:.1f} Hz ({self.command_topic}; p99 period {self.period_p99_ms:.2f} ms)"
+            + (f", {self.layout} layout" if self.layout else ""),
             f"  mode(s)        {', '.join(self.modes) or '?'}",
             f"  eye rotation   angle {self.eye_angle_deg[0]:.2f}..{self.eye_angle_deg[1]:.2f} deg, "
             f"tilt {self.eye_tilt_deg[0]:.2f}..{self.eye_tilt_deg[1]:.2f} deg",
@@ -512,15 +527,21 @@ def summarize_bag(path, safety: bool = True) -> Summary:
     s.bag_bytes = sum(f.stat().st_size for f in path.rglob("*") if f.is_file() and f.parent.name != "logs")
     servo_log, servo_cp, touch, tip, eye, modes = [], [], [], [], [], []
     eye_model = {"/eye/angle": [], "/eye/tilt": []}
-    wanted = {"/needle_arm/servo_jp", "/needle_arm/servo_cp", "/touch/measured_cp",
-              "/needle_arm/measured_cp", "/eye/measured_cp", "/controller/mode", "/eye/angle", "/eye/tilt"}
+    from orbital_manipulation.ros.interfaces import PACKED_COMMAND_TOPIC
+
     with AnyReader([path]) as reader:
         s.topics = {c.topic: c.msgtype for c in reader.connections}
+        # the control host records every command on the packed topic (the per-arm one is decimated)
+        command_topic = PACKED_COMMAND_TOPIC if any(
+            c.msgcount for c in reader.connections if c.topic == PACKED_COMMAND_TOPIC) else "/needle_arm/servo_jp"
+        s.command_topic = command_topic
+        wanted = {command_topic, "/needle_arm/servo_cp", "/touch/measured_cp",
+                  "/needle_arm/measured_cp", "/eye/measured_cp", "/controller/mode", "/eye/angle", "/eye/tilt"}
         s.duration = (reader.end_time - reader.start_time) * 1e-9 if reader.message_count else 0.0
         conns = [c for c in reader.connections if c.topic in wanted]
         for conn, t_log, raw in reader.messages(connections=conns):
             topic = conn.topic
-            if topic == "/needle_arm/servo_jp":
+            if topic == command_topic:
                 servo_log.append(t_log)
                 continue
             msg = reader.deserialize(raw, conn.msgtype)
@@ -543,7 +564,7 @@ def summarize_bag(path, safety: bool = True) -> Summary:
         s.control_rate = (len(servo_log) - 1) / span if span > 0 else 0.0
         s.period_p99_ms = float(np.percentile(np.diff(servo_log), 99) * 1e-6)
     else:
-        s.errors.append("no /needle_arm/servo_jp in the bag: the controller never commanded the arm")
+        s.errors.append(f"no {command_topic} in the bag: the controller never commanded the arm")
     if eye_model["/eye/angle"] and eye_model["/eye/tilt"]:     # the eye model's own numbers
         a, t = np.array(eye_model["/eye/angle"]), np.array(eye_model["/eye/tilt"])
         s.eye_angle_deg = (float(a.min()), float(a.max()))
@@ -624,8 +645,10 @@ def main(args) -> int:
     from rclpy.signals import SignalHandlerOptions
 
     shared = data["/**"]["ros__parameters"]["controller"]
-    specs = graph_nodes(args.input)
-    print(f"orbital_manipulation launch: mode {shared['mode']}, {shared['rate_hz']:.0f} Hz, input {args.input}"
+    layout = getattr(args, "layout", "composed")
+    specs = graph_nodes(args.input, layout)
+    print(f"orbital_manipulation launch: {layout} layout, mode {shared['mode']}, {shared['rate_hz']:.0f} Hz, "
+          f"input {args.input}"
           + (f" (pattern {data['/**/touch_device']['ros__parameters']['pattern']})" if args.input == "scripted" else "")
           + f", bag {bag}", flush=True)
 
@@ -646,6 +669,7 @@ def main(args) -> int:
     interrupted = False
     tty = sys.stdout.isatty() and not args.quiet
     started = None
+    window = [None, None]      # wall clock (ns) from "graph connected" to the end of the run: the bench's window
     t_start = time.monotonic()
     try:
         def start(spec):
@@ -694,6 +718,7 @@ def main(args) -> int:
             print(f"graph connected in {time.monotonic() - t0:.1f} s; running "
                   + (f"{args.duration:.0f} s" if args.duration > 0 else "until Ctrl-C"), flush=True)
             started = time.monotonic()
+            window[0] = time.time_ns()
             monitor.measuring = True
             last_print = 0.0
             while args.duration <= 0 or time.monotonic() - started < args.duration:
@@ -717,6 +742,7 @@ def main(args) -> int:
         interrupted = True
         print("\ninterrupted: stopping the graph", flush=True)
     finally:
+        window[1] = time.time_ns()
         wall = time.monotonic() - started if started else 0.0
         monitor.measuring = False
         cpu = {c.spec.label: c.cpu_seconds() for c in children}
@@ -755,11 +781,13 @@ def main(args) -> int:
     summary.cpu = {k: v / cpu_wall for k, v in cpu.items() if v is not None and cpu_wall > 0}
     summary.load = load
     summary.configured_rate = float(shared["rate_hz"])
+    summary.layout = layout
     if monitor.latency_ns:
         lat = np.asarray(monitor.latency_ns) * 1e-6
         summary.live_latency_ms = {"median": float(np.median(lat)), "p99": float(np.percentile(lat, 99)),
                                    "samples": int(lat.size)}
-    (bag / "summary.json").write_text(json.dumps({**summary.to_dict(), "wall_duration": wall, "exit_code": code}, indent=1,
+    (bag / "summary.json").write_text(json.dumps({**summary.to_dict(), "wall_duration": wall, "exit_code": code,
+                                                 "window_ns": window}, indent=1,
                                                  default=str))
     print(summary.text(), flush=True)
     if code == EXIT_OK and not summary.safe:

@@ -1,7 +1,8 @@
 """`orbital_manipulation bench`: how long one control step takes, and how the node graph keeps time.
 
     orbital_manipulation bench [--quick] [--json FILE] [--steps N] [--graph/--no-graph]
-        [--graph-seconds S] [--no-scaling]
+        [--graph-seconds S] [--no-scaling] [--layout composed|distributed|both] [--rates 250,1000]
+        [--fifo PRIORITY] [--loaded]
 
 Control step (issue 6): one complete ``Controller.step`` (kinematics of both arms, every
 constraint row, QP set-up and the warm-started ProxSuite solve) timed from Python over a
@@ -20,9 +21,19 @@ solve alone. ``overhead_ratio = (median - floor) / floor``.
 Scaling: the full orbital step against the number of constraint rows (more arm collision
 points) and against arm DOF (a 7-DOF needle arm from example-robot-data).
 
-Graph: the full node graph (``orbital_manipulation launch``) at 250 Hz and 1 kHz for a few
-seconds each; from the recorded bag: achieved rate, fraction of cycles on time, device-message
-to arm-command latency, and CPU / RSS of every node (from /proc).
+Graph: the full node graph (``orbital_manipulation launch``) per layout (``--layout``: the
+composed control host and the distributed processes) at 250 Hz and 1 kHz for ``--graph-seconds``
+each; ``--fifo N`` adds a composed 1 kHz run with the host's loop thread at SCHED_FIFO priority N,
+``--loaded`` a composed 1 kHz run while two busy loops of the bench's own load both cores
+(without and, with ``--fifo``, with SCHED_FIFO). From the recorded bag, per run
+(``graph.<variant>.<rate>``; ``graph.<rate>`` = the default layout's, composed, figures):
+``achieved_rate_hz`` and ``period_ms`` (median, p99, p999, max) from the send stamps of the
+commands, ``on_time_fraction`` (periods <= 1.5 T), ``latency_ms_median`` / ``latency_ms_p99``
+(device sample stamp -> stamp of the first arm command planned with it, from the controller's
+``target_uses``), ``chord_spread_um`` (max - min of the RCM chord |p1 - p2|, the RCMs computed
+from both arms' ``measured_cp`` poses: where each shaft crosses the eye sphere), ``max_step_us``
+(the longest Controller.step, from the status), ``cpu_percent`` (all nodes, % of one core) and
+CPU / RSS of every node (from /proc), with the load average before and after.
 
 Timings are wall-clock on whatever else runs on the machine: the load average is recorded.
 """
@@ -58,6 +69,14 @@ def add_arguments(parser) -> None:
     parser.add_argument("--graph-seconds", type=float, default=None, metavar="S",
                         help="seconds of graph run per rate once connected (default 30, --quick 3)")
     parser.add_argument("--no-scaling", action="store_true", help="skip the rows / DOF scaling runs")
+    parser.add_argument("--layout", choices=("composed", "distributed", "both"), default="both",
+                        help="graph layouts to run (default both)")
+    parser.add_argument("--rates", default="250,1000", metavar="HZ,HZ",
+                        help="graph control rates (default 250,1000)")
+    parser.add_argument("--fifo", type=int, default=0, metavar="PRIORITY",
+                        help="also run the composed graph at 1 kHz with the loop thread at SCHED_FIFO PRIORITY (1-99)")
+    parser.add_argument("--loaded", action="store_true",
+                        help="also run the composed graph at 1 kHz with two busy loops of the bench loading both cores")
 
 
 # ---------------------------------------------------------------- statistics
@@ -297,7 +316,9 @@ def _descendants(pid: int) -> list[int]:
 
 
 def _node_label(cmd: str) -> str | None:
-    for name in ("arm_interface", "vfi_controller", "eye_model", "haptic_bridge", "touch_device", "recorder"):
+    from orbital_manipulation.ros.interfaces import EXECUTABLES
+
+    for name in EXECUTABLES:
         if name in cmd:
             if name == "arm_interface":
                 return "light_guide_arm/arm_interface" if "light_guide_arm" in cmd else "needle_arm/arm_interface"
@@ -305,42 +326,145 @@ def _node_label(cmd: str) -> str | None:
     return None
 
 
-def _servo_send_times(bag: Path) -> np.ndarray:
-    """When the controller sent each needle-arm command: the header stamps of /needle_arm/servo_jp
-    (``vfi_controller.send`` stamps a coordinated step when it publishes it). The bag's log times
-    are when the recorder received them, which adds the recorder's own scheduling to every cycle."""
-    from rosbags.highlevel import AnyReader
-
-    with AnyReader([bag]) as reader:
-        conns = [c for c in reader.connections if c.topic == "/needle_arm/servo_jp"]
-        stamps = []
-        for conn, _, raw in reader.messages(connections=conns):
-            st = reader.deserialize(raw, conn.msgtype).header.stamp
-            stamps.append(st.sec * 1_000_000_000 + st.nanosec)
-        return np.sort(np.array(stamps, dtype=np.int64))
+def _stamp_ns(msg) -> int:
+    return int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
 
 
-def graph_bench(rate_hz: float, seconds: float, workdir: Path | None = None) -> dict:
-    """The full node graph (``orbital_manipulation launch``) at ``rate_hz`` for ``seconds``.
+def rcm_chords(cell, needle_poses, light_poses) -> np.ndarray:
+    """|p1 - p2| (m) of pose pairs: each RCM where the shaft (the pose's z axis through the tip)
+    crosses the eye sphere, the root s > 0 of |t - s l - c|^2 = r^2."""
+    from orbital_manipulation.ros.nodes.common import matrix_from_quat
 
-    From the bag: achieved rate, fraction of control cycles on time (interval between
-    consecutive arm commands, by their send stamps, <= 1.5 T), device-message-to-arm-command
-    latency (the launcher's bag summary); from /proc: CPU use (% of one core) and RSS at start
-    and end of every node.
-    """
+    def rcm(pose):
+        p, o = pose
+        t = p - cell.center
+        lz = matrix_from_quat(o)[:, 2]
+        b = float(t @ lz)
+        disc = b * b - (float(t @ t) - cell.radius ** 2)
+        if disc < 0:
+            return None
+        return t - (b + math.sqrt(disc)) * lz
+
+    out = []
+    for a, b in zip(needle_poses, light_poses):
+        p1, p2 = rcm(a), rcm(b)
+        if p1 is not None and p2 is not None:
+            out.append(float(np.linalg.norm(p1 - p2)))
+    return np.asarray(out)
+
+
+def bag_figures(bag: Path, rate_hz: float, window=None) -> dict:
+    """The graph figures of one recorded run (see the module docstring); ``window``: (start, end)
+    wall-clock ns, the stretch measured (the launcher's "graph connected" to the end of the run:
+    start-up, the controller's first solves and the shutdown are left out)."""
+    from orbital_manipulation.core.cell import Cell
+    from orbital_manipulation.core.config import SHARED, node_parameters, read_parameter_file, validate
+    from orbital_manipulation.ros.bag import read_bag
+    from orbital_manipulation.ros.interfaces import PACKED_COMMAND_TOPIC
+
+    topics = [PACKED_COMMAND_TOPIC, "/needle_arm/servo_jp", "/needle_arm/measured_cp", "/light_guide_arm/measured_cp",
+              "/controller/status", "/touch/measured_cp"]
+    data = read_bag(bag, topics)
+    cmd_topic = PACKED_COMMAND_TOPIC if data.get(PACKED_COMMAND_TOPIC) and data[PACKED_COMMAND_TOPIC].messages \
+        else "/needle_arm/servo_jp"
+    out = {"command_topic": cmd_topic}
+    # the period: send stamps of every command (the recorder's receive times add its own scheduling)
+    times = np.sort(np.array([_stamp_ns(m) for m in data[cmd_topic].messages], dtype=np.int64)) \
+        if cmd_topic in data else np.zeros(0, np.int64)
+    lo, hi = window if window and None not in window else (-1, 2 ** 62)
+    times = times[(times >= lo) & (times <= hi)]
+    T = 1.0 / rate_hz
+    if times.size > 2:
+        dt = np.diff(times) * 1e-9
+        out["achieved_rate_hz"] = float((times.size - 1) / ((times[-1] - times[0]) * 1e-9))
+        out["on_time_fraction"] = float(np.mean(dt <= 1.5 * T))
+        out["period_ms"] = {"median": float(np.median(dt) * 1e3), "p99": float(np.percentile(dt, 99) * 1e3),
+                            "p999": float(np.percentile(dt, 99.9) * 1e3), "max": float(dt.max() * 1e3)}
+        out["cycles"] = int(dt.size)
+    # device -> arm command: the controller reports each target's first command (same clock)
+    device = {_stamp_ns(m) for m in data.get("/touch/measured_cp", _Empty()).messages}
+    lat, max_step, status = [], math.nan, {}
+    for m in data.get("/controller/status", _Empty()).messages:
+        status = json.loads(m.data)
+        for st, ct in status.get("target_uses", []):
+            if st in device and lo <= ct <= hi:
+                lat.append((ct - st) * 1e-6)
+    if status:
+        max_step = float(status.get("max_step_us", math.nan))
+        out["final_status"] = status
+    out["latency_ms_median"] = float(np.median(lat)) if lat else math.nan
+    out["latency_ms_p99"] = float(np.percentile(lat, 99)) if lat else math.nan
+    out["latency_samples"] = len(lat)
+    out["max_step_us"] = max_step
+    # RCM chord from both arms' measured_cp, paired by stamp (the host stamps both alike; the
+    # distributed arms publish on their own timers: nearest stamp within 5 ms)
+    shared = validate(node_parameters(read_parameter_file(bag / "params.yaml"), None), SHARED)
+    cell = Cell.from_config(shared["cell"])
+
+    def poses(topic):
+        ms = [m for m in data.get(topic, _Empty()).messages if lo <= _stamp_ns(m) <= hi]
+        st = np.array([_stamp_ns(m) for m in ms], dtype=np.int64)
+        ps = [(np.array([m.pose.position.x, m.pose.position.y, m.pose.position.z]),
+               np.array([m.pose.orientation.x, m.pose.orientation.y, m.pose.orientation.z, m.pose.orientation.w]))
+              for m in ms]
+        order = np.argsort(st, kind="stable")
+        return st[order], [ps[k] for k in order]
+
+    (ta, pa), (tb, pb) = poses("/needle_arm/measured_cp"), poses("/light_guide_arm/measured_cp")
+    if ta.size and tb.size:
+        k = np.clip(np.searchsorted(tb, ta), 0, tb.size - 1)
+        k = np.where((k > 0) & (np.abs(tb[np.maximum(k - 1, 0)] - ta) < np.abs(tb[k] - ta)), k - 1, k)
+        near = np.abs(tb[k] - ta) <= 5_000_000
+        chords = rcm_chords(cell, [pa[j] for j in np.flatnonzero(near)], [pb[j] for j in k[near]])
+        if chords.size:
+            out["chord_spread_um"] = float((chords.max() - chords.min()) * 1e6)
+            out["chord_um"] = {"min": float(chords.min() * 1e6), "max": float(chords.max() * 1e6),
+                               "pairs": int(chords.size), "exact_stamp_pairs": int(np.sum(tb[k[near]] == ta[near]))}
+    out.setdefault("chord_spread_um", math.nan)
+    return out
+
+
+class _Empty:
+    messages = ()
+
+
+def _busy_loops(n: int = 2) -> list:
+    """``n`` busy loops of the bench's own (one per core), the load of the ``--loaded`` runs."""
+    procs = []
+    for k in range(n):
+        code = (f"import os\ntry:\n    os.sched_setaffinity(0, {{{k % (os.cpu_count() or 1)}}})\nexcept OSError:\n"
+                "    pass\nwhile True:\n    pass\n")
+        procs.append(subprocess.Popen([sys.executable, "-c", code]))
+    return procs
+
+
+def graph_bench(rate_hz: float, seconds: float, workdir: Path | None = None, layout: str = "composed",
+                fifo: int = 0, loaded: bool = False) -> dict:
+    """The full node graph (``orbital_manipulation launch --layout LAYOUT``) at ``rate_hz`` for
+    ``seconds``; ``fifo`` > 0: the host's loop thread at that SCHED_FIFO priority; ``loaded``:
+    two busy loops of our own on both cores meanwhile. Figures: ``bag_figures`` plus CPU use
+    (% of one core) and RSS at start and end of every node (from /proc)."""
     import tempfile
 
     workdir = Path(workdir or tempfile.mkdtemp(prefix="om_bench_graph_"))
-    bag = workdir / f"bag_{int(rate_hz)}hz"
+    tag = f"{layout}{'_fifo' if fifo else ''}{'_loaded' if loaded else ''}_{int(rate_hz)}hz"
+    bag = workdir / f"bag_{tag}"
     env = dict(os.environ)
     env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     env.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
     cmd = [sys.executable, "-m", "orbital_manipulation.cli", "launch", "--rate-hz", str(rate_hz),
-           "--duration", str(seconds), "--bag", str(bag), "--quiet"]
-    log = (workdir / f"launch_{int(rate_hz)}hz.log").open("w")
+           "--duration", str(seconds), "--bag", str(bag), "--quiet", "--layout", layout]
+    if fifo:
+        cfg = workdir / f"fifo_{tag}.yaml"
+        cfg.write_text(f"/**/control_host:\n  ros__parameters:\n    sched_priority: {int(fifo)}\n")
+        cmd += ["--config", str(cfg)]
+    log = (workdir / f"launch_{tag}.log").open("w")
+    busy = _busy_loops() if loaded else []
+    load_before = os.getloadavg()[0]
     proc = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT)
     first, last, t_first, t_last = {}, {}, None, None
     t_start = time.monotonic()
+    expected = 6 if layout == "composed" else 7
     try:
         while proc.poll() is None:
             time.sleep(0.25)   # a sampling interval of the /proc monitor, not synchronisation
@@ -350,7 +474,7 @@ def graph_bench(rate_hz: float, seconds: float, workdir: Path | None = None) -> 
                 label = _node_label(smp[2]) if smp else None
                 if label and label not in samples:
                     samples[label] = smp[:2]
-            if len(samples) >= 6 and not (bag / "metadata.yaml").exists():
+            if len(samples) >= expected - 1 and not (bag / "metadata.yaml").exists():
                 now = time.monotonic()
                 if t_first is None and "graph connected" in Path(log.name).read_text():
                     first, t_first = samples, now                # every node up, first commands out
@@ -359,30 +483,26 @@ def graph_bench(rate_hz: float, seconds: float, workdir: Path | None = None) -> 
             if time.monotonic() - t_start > seconds + 120:
                 proc.terminate()
     finally:
+        for b in busy:
+            b.kill()
+            b.wait()
         if proc.poll() is None:
             proc.kill()
         proc.wait()
         log.close()
-    out = {"rate_hz": rate_hz, "seconds": seconds, "exit_code": proc.returncode, "log": str(log.name)}
+    out = {"layout": layout, "rate_hz": rate_hz, "seconds": seconds, "sched_fifo_priority": int(fifo),
+           "loaded": loaded, "exit_code": proc.returncode, "log": str(log.name),
+           "load_average": [load_before, os.getloadavg()[0]]}
     summary_path = bag / "summary.json"
     if not summary_path.is_file():
         out["error"] = f"no bag summary (launcher exit code {proc.returncode}; see {log.name})"
         return out
     summary = json.loads(summary_path.read_text())
-    times = _servo_send_times(bag)
-    T = 1.0 / rate_hz
-    if times.size > 2:
-        dt = np.diff(times) * 1e-9
-        out["achieved_rate_hz"] = float((times.size - 1) / ((times[-1] - times[0]) * 1e-9))
-        out["on_time_fraction"] = float(np.mean(dt <= 1.5 * T))
-        out["period_ms"] = {"median": float(np.median(dt) * 1e3), "p99": float(np.percentile(dt, 99) * 1e3),
-                            "max": float(dt.max() * 1e3)}
-        out["cycles"] = int(dt.size)
+    out.update(bag_figures(bag, rate_hz, summary.get("window_ns")))
     lat = summary.get("latency_ms") or {}
-    out["latency_ms_median"] = lat.get("command_median", float("nan"))
-    out["latency_ms_p99"] = lat.get("command_p99", float("nan"))
     out["latency_bridge_ms"] = {"median": lat.get("bridge_median"), "p99": lat.get("bridge_p99")}
     out["safety_violations"] = len(summary.get("violations", []))
+    out["safety_samples"] = summary.get("safety_samples")
     nodes = {}
     if t_first is not None and t_last is not None and t_last > t_first:
         for label, (cpu1, rss1) in last.items():
@@ -391,7 +511,22 @@ def graph_bench(rate_hz: float, seconds: float, workdir: Path | None = None) -> 
                 nodes[label] = {"cpu_percent": 100.0 * (cpu1 - cpu0) / (t_last - t_first),
                                 "rss_start_mb": rss0 / 1e6, "rss_end_mb": rss1 / 1e6}
     out["nodes"] = nodes
+    out["cpu_percent"] = float(sum(n["cpu_percent"] for n in nodes.values())) if nodes else math.nan
     return out
+
+
+def graph_runs(args) -> list[tuple[str, float, dict]]:
+    """(variant, rate, graph_bench keyword arguments) of the runs the options ask for."""
+    rates = [float(r) for r in str(args.rates).split(",") if r.strip()]
+    layouts = ("composed", "distributed") if args.layout == "both" else (args.layout,)
+    runs = [(layout, rate, {"layout": layout}) for layout in layouts for rate in rates]
+    if args.fifo:
+        runs.append(("composed_fifo", 1000.0, {"layout": "composed", "fifo": args.fifo}))
+    if args.loaded:
+        runs.append(("composed_loaded", 1000.0, {"layout": "composed", "loaded": True}))
+        if args.fifo:
+            runs.append(("composed_loaded_fifo", 1000.0, {"layout": "composed", "fifo": args.fifo, "loaded": True}))
+    return runs
 
 
 # ---------------------------------------------------------------- main
@@ -406,15 +541,20 @@ def print_control(name, r):
           f"{f['qp_solve']:.1f}); overhead above the floor {r['overhead_ratio']:.2f}x the floor")
 
 
-def print_graph(rate, g):
+def print_graph(variant, rate, g):
+    head = f"  {variant:22s} {int(rate):5d} Hz"
     if "error" in g:
-        print(f"  {rate:5d} Hz: not run ({g['error']})")
+        print(f"{head}: not run ({g['error']})")
         return
-    print(f"  {rate:5d} Hz: achieved {g.get('achieved_rate_hz', float('nan')):.1f} Hz, on time "
-          f"{100 * g.get('on_time_fraction', float('nan')):.2f} % of {g.get('cycles', 0)} cycles (period p99 "
-          f"{g.get('period_ms', {}).get('p99', float('nan')):.2f} ms), device -> arm command latency median "
-          f"{g['latency_ms_median']:.2f} ms, p99 {g['latency_ms_p99']:.2f} ms, safety violations "
-          f"{g['safety_violations']}")
+    nan = float("nan")
+    pm = g.get("period_ms", {})
+    print(f"{head}: achieved {g.get('achieved_rate_hz', nan):.1f} Hz, on time "
+          f"{100 * g.get('on_time_fraction', nan):.2f} % of {g.get('cycles', 0)} cycles (period p99 "
+          f"{pm.get('p99', nan):.2f} ms, p99.9 {pm.get('p999', nan):.2f} ms), device -> arm command latency median "
+          f"{g['latency_ms_median']:.2f} ms, p99 {g['latency_ms_p99']:.2f} ms; chord spread "
+          f"{g.get('chord_spread_um', nan):.1f} um; longest step {g.get('max_step_us', nan):.0f} us; CPU "
+          f"{g.get('cpu_percent', nan):.0f} %; safety violations {g['safety_violations']}; load "
+          f"{g['load_average'][0]:.2f} -> {g['load_average'][1]:.2f}")
     for label, n in g.get("nodes", {}).items():
         print(f"         {label:32s} CPU {n['cpu_percent']:5.1f} %  RSS {n['rss_start_mb']:.1f} -> {n['rss_end_mb']:.1f} MB")
 
@@ -468,14 +608,16 @@ def run(args) -> dict:
     result["graph"] = {}
     if args.graph:
         seconds = args.graph_seconds or (3.0 if args.quick else 30.0)
-        print(f"node graph (orbital_manipulation launch, {seconds:g} s per rate):")
-        for rate in (250, 1000):
+        print(f"node graph (orbital_manipulation launch, {seconds:g} s per run; the machine's load is given per run):")
+        for variant, rate, kw in graph_runs(args):
             try:
-                g = graph_bench(rate, seconds)
+                g = graph_bench(rate, seconds, **kw)
             except Exception as exc:  # noqa: BLE001 - report, keep the control-step figures
                 g = {"error": f"{type(exc).__name__}: {exc}"}
-            result["graph"][str(rate)] = g
-            print_graph(rate, g)
+            result["graph"].setdefault(variant, {})[str(int(rate))] = g
+            if variant == "composed":                 # graph.<rate>: the default layout's figures
+                result["graph"][str(int(rate))] = g
+            print_graph(variant, rate, g)
     blas_env = {k: os.environ[k] for k in OPENBLAS_VARS if k in os.environ}
     if blas_env and not args.no_scaling:
         result["control_step_us_openblas_unset"] = openblas_unset_run(steps)

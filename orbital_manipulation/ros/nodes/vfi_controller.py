@@ -33,7 +33,9 @@ Publishes:
         {"mode", "ok", "status" (solver status or why the arms hold), "held": reason or null,
          "solve_time_us", "iterations", "rows", "rate_hz" (control steps over the last second),
          "steps", "lockstep_waits", "resends", "overruns", "step_time_us", "max_step_us" (wall-clock
-         time of the last / the longest Controller.step), "target": [x, y, z] world,
+         time of the last / the longest Controller.step), "target_uses": [[servo_cp stamp, stamp
+         of the first command planned with it], ...] since the last status (ns; the latency from
+         a device sample to the arms' command), "target": [x, y, z] world,
          "worst": [constraint, margin]}
     controller/margins       std_msgs/Float64MultiArray, at ``publish_rate_hz``: one margin per
                              constraint (m or rad; >= 0 holds) in the fixed order of
@@ -153,7 +155,7 @@ class VFIController(OMNode):
         if msg.header.frame_id not in ("", "world"):
             self.log_state("target", f"rejected servo_cp in frame {msg.header.frame_id!r} (expected 'world')")
             return
-        self.loop.set_target(p)
+        self.loop.set_target(p, stamp_ns(msg.header.stamp))
 
     # ------------------------------------------------------------ services
     def on_set_orbital(self, req, res):
@@ -246,6 +248,7 @@ class VFIController(OMNode):
         if not changed and now - self._last_publish < self.publish_period:
             return
         self._last_publish = now
+        st["target_uses"] = self.loop.take_target_uses()
         self.pub_status.publish(String(data=json.dumps(st)))
         res = self.loop.last_result
         if res is not None and res.margins and self.margin_names:
