@@ -44,7 +44,11 @@ class NodeProcess:
                  base=DEFAULT):
         self.label = label or (node if ns is None else f"{ns.strip('/')}_{node}")
         self.log_path = Path(log_dir) / f"{self.label}.log"
-        args = [str(BIN / node), "--ros-args"]
+        exe = [str(BIN / node)]
+        if not (BIN / node).is_file():   # an entry point not installed as a console script (yet)
+            module = f"orbital_manipulation.ros.{node}" if node == "control_host" else f"orbital_manipulation.ros.nodes.{node}"
+            exe = [sys.executable, "-m", module]
+        args = exe + ["--ros-args"]
         for f in ([base] if base else []) + list(params_files):
             args += ["--params-file", str(f)]
         if ns:

@@ -13,7 +13,7 @@ import pytest
 
 REPO = Path(__file__).resolve().parent.parent
 COLCON = Path(sys.executable).parent / "colcon"
-NODES = ["arm_interface", "vfi_controller", "haptic_bridge", "eye_model", "touch_device", "recorder"]
+from orbital_manipulation.ros.interfaces import EXECUTABLES as NODES  # noqa: E402  (the nodes + control_host)
 
 
 @pytest.fixture(scope="module")
@@ -38,7 +38,12 @@ def test_every_node_executable_is_installed_where_ros2_run_looks(install):
     assert (share / "ament_index" / "resource_index" / "packages" / "orbital_manipulation").is_file()
 
 
-def test_installed_node_starts_and_stops_cleanly(install):
+@pytest.mark.parametrize("exe_name, topic, node_name, kind", [
+    ("haptic_bridge", "/touch/measured_cp", "haptic_bridge", "subscription"),
+    # `ros2 run orbital_manipulation control_host`: the composed host brings the controller up
+    ("control_host", "/controller/servo_jp", "vfi_controller", "publisher"),
+])
+def test_installed_node_starts_and_stops_cleanly(install, exe_name, topic, node_name, kind):
     import rclpy
 
     prefix = install / "orbital_manipulation"
@@ -51,7 +56,7 @@ def test_installed_node_starts_and_stops_cleanly(install):
                            env=env, cwd=install, capture_output=True, text=True, timeout=60)
     assert where.stdout.strip().startswith(str(site)), where.stdout + where.stderr
     params = prefix / "share" / "orbital_manipulation" / "config" / "default.yaml"
-    exe = prefix / "lib" / "orbital_manipulation" / "haptic_bridge"
+    exe = prefix / "lib" / "orbital_manipulation" / exe_name
     proc = subprocess.Popen([str(exe), "--ros-args", "--params-file", str(params)], env=env, cwd=install,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     rclpy.init()
@@ -61,11 +66,12 @@ def test_installed_node_starts_and_stops_cleanly(install):
         seen = False
         while time.monotonic() < deadline and proc.poll() is None:
             rclpy.spin_once(node, timeout_sec=0.1)
-            subs = {i.node_name for i in node.get_subscriptions_info_by_topic("/touch/measured_cp")}
-            if "haptic_bridge" in subs:
+            info = (node.get_subscriptions_info_by_topic if kind == "subscription"
+                    else node.get_publishers_info_by_topic)(topic)
+            if node_name in {i.node_name for i in info}:
                 seen = True
                 break
-        assert seen, f"installed haptic_bridge never subscribed to /touch/measured_cp (exit {proc.poll()})"
+        assert seen, f"installed {exe_name}: no {kind} of {node_name} on {topic} (exit {proc.poll()})"
         proc.send_signal(signal.SIGINT)
         out, _ = proc.communicate(timeout=20)
         assert proc.returncode == 0, out

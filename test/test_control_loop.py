@@ -277,3 +277,19 @@ def test_a_start_outside_the_safe_set_raises_startup_error(cell, params):
     rig.arms[0].q[1] -= np.radians(3.0)       # needle shoulder back: the needle tip leaves the eye
     with pytest.raises(StartupError):
         rig.cycle()
+
+
+def test_the_first_command_planned_with_a_target_is_reported_with_its_stamp(rig):
+    rig.cycle()
+    track(rig)
+    rig.loop.take_target_uses()
+    rig.loop.set_target(rig.tip(), stamp_ns=42)
+    t = rig.cycle()
+    assert rig.loop.take_target_uses() == [[42, t.command.stamp_ns]]
+    rig.cycle()
+    assert rig.loop.take_target_uses() == []       # the same target again: not a new use
+    stamped = ControlLoop(rig.cell, rig.loop.params, state_timeout=0.05, step_timeout=0.05,
+                          stamp_clock=lambda: 777)
+    for i, arm in enumerate(rig.arms):
+        stamped.joint_state(i, arm.read(), 1, 0.0)
+    assert stamped.tick(0.001).command.stamp_ns == 777      # stamped when issued, by its clock

@@ -91,7 +91,8 @@ class ControlLoop:
     """Lockstep, holds, stale/rejected inputs, resends, mode switches and overruns (see module)."""
 
     def __init__(self, cell, params: dict, *, state_timeout: float, step_timeout: float,
-                 step_deadline: float | None = None, hold_repeat: float = 0.1, timer=time.perf_counter):
+                 step_deadline: float | None = None, hold_repeat: float = 0.1, timer=time.perf_counter,
+                 stamp_clock=time.time_ns):
         self.cell = cell
         self.params = params
         self.period = 1.0 / params["rate_hz"]
@@ -102,6 +103,7 @@ class ControlLoop:
         self.step_deadline = self.period if step_deadline is None else float(step_deadline)
         self.hold_repeat = float(hold_repeat)   # a hold for the same reason is re-sent at most this often
         self.timer = timer
+        self.stamp_clock = stamp_clock     # stamps a command when it is issued (after the step)
         self.names = [list(cell.joint_names[s]) for s in cell.slices]
         self.controller: Controller | None = None
         self.q = [None, None]
@@ -188,11 +190,11 @@ class ControlLoop:
         self.pending_mode = mode
         return True, f"mode {mode} from the next control step"
 
-    def command_failed(self, i: int, reason: str, now: float, stamp_ns: int) -> Tick:
+    def command_failed(self, i: int, reason: str, now: float, stamp_ns: int | None = None) -> Tick:
         """Arm ``i`` refused or failed this tick's command: both arms hold in the same cycle (the
         caller sends the returned hold to both), naming the arm; the step the other arm may have
         made is finished when the arms are back (as after any hold)."""
-        t = self._hold(f"{self.cell.names[i]} command failed: {reason}", "command", now, int(stamp_ns))
+        t = self._hold(f"{self.cell.names[i]} command failed: {reason}", "command", now, stamp_ns)
         self.last_tick = t
         return t
 
@@ -251,12 +253,13 @@ class ControlLoop:
         return st
 
     # ------------------------------------------------------------ the tick
-    def tick(self, now: float, stamp_ns: int) -> Tick:
-        """One control cycle at monotonic time ``now``; commands are stamped ``stamp_ns``.
+    def tick(self, now: float, stamp_ns: int | None = None) -> Tick:
+        """One control cycle at monotonic time ``now``; its command is stamped ``stamp_ns``, by
+        default ``stamp_clock()`` when it is issued (after the step).
 
         Raises ``StartupError`` when the controller is built at configurations outside the safe set.
         """
-        t = self._tick(now, int(stamp_ns))
+        t = self._tick(now, stamp_ns)
         if not t.waited:
             self.last_tick = t
         return t
@@ -340,7 +343,7 @@ class ControlLoop:
         if self.target_stamp is not None and self.target_stamp != self._used_stamp and self.target is target:
             self._used_stamp = self.target_stamp
             if len(self.target_uses) < 1000:
-                self.target_uses.append([int(self.target_stamp), int(stamp_ns)])
+                self.target_uses.append([int(self.target_stamp), int(cmd.stamp_ns)])
         if self.target is not None:
             return Tick(cmd, True, "solved", None, result, registered, q if registered else None)
         return Tick(cmd, True, "solved (holding the start tip: no servo_cp yet)", "no target", result, registered,
@@ -348,6 +351,7 @@ class ControlLoop:
 
     # ------------------------------------------------------------ helpers
     def _send(self, q_des, qdot, stamp_ns, now, kind) -> Command:
+        stamp_ns = int(self.stamp_clock() if stamp_ns is None else stamp_ns)
         q_des = [np.asarray(v, float) for v in q_des]
         qdot = [np.asarray(v, float) for v in qdot]
         if kind == "resend":
@@ -368,6 +372,7 @@ class ControlLoop:
             return Tick(None, False, reason, key, registered=registered, registration_q=q)
         if self.sent_q is not None:       # a coordinated step was under way: finish it before the next
             self.unfinished = self.sent_q
+        stamp_ns = int(self.stamp_clock() if stamp_ns is None else stamp_ns)
         self.sent_ns, self.sent_q, self.sent_qdot, self.sent_time = stamp_ns, None, None, now
         self.hold_reason = reason
         cmd = Command("hold", None, [np.zeros(len(n)) for n in self.names], stamp_ns)

@@ -234,12 +234,12 @@ class ControlHost:
             else:
                 self.fault[i] = f"backend read: {reason}"
         read_stamp = time.time_ns()
-        t = loop.tick(now, time.time_ns())
+        t = loop.tick(now)                 # the command is stamped when issued (system clock)
         ticks = [t]
         if t.command is not None:
             failed = self._command(t.command)
             if failed is not None:
-                t2 = loop.command_failed(failed[0], failed[1], now, time.time_ns())
+                t2 = loop.command_failed(failed[0], failed[1], now)
                 self._hold_backends()
                 ticks.append(t2)
         changes = []

@@ -98,7 +98,10 @@ class VFIController(OMNode):
         # composed: holds are commanded every cycle (no queue to flood); distributed: at 10 Hz
         self.loop = ControlLoop(self.cell, self.cparams, state_timeout=p["state_timeout"],
                                 step_timeout=p["step_timeout"], step_deadline=p["step_deadline"] * self.period,
-                                hold_repeat=0.0 if hosted else 0.1)
+                                hold_repeat=0.0 if hosted else 0.1,
+                                # the host stamps everything with the system clock (= ROS time
+                                # without use_sim_time) without an rclpy call in its loop thread
+                                stamp_clock=time.time_ns if hosted else lambda: self.get_clock().now().nanoseconds)
         self.names = self.loop.names
         self.margin_names = None
         self._last_key = None
@@ -177,7 +180,7 @@ class VFIController(OMNode):
     # ------------------------------------------------------------ the loop (distributed layout)
     def tick(self) -> None:
         try:
-            t = self.loop.tick(time.monotonic(), self.get_clock().now().nanoseconds)
+            t = self.loop.tick(time.monotonic())
         except StartupError as exc:
             self.get_logger().error(f"start-up check failed at the measured joint states: {exc}")
             self.exit_code = EXIT_STARTUP
