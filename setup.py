@@ -9,7 +9,7 @@ import os
 import runpy
 from glob import glob
 
-from setuptools import find_packages, setup
+from setuptools import find_namespace_packages, setup
 
 PACKAGE = "orbital_manipulation"
 
@@ -36,7 +36,8 @@ NODES, HOST = list(_contract["NODES"]), _contract["HOST"]
 setup(
     name=PACKAGE,
     version="0.1.0",
-    packages=find_packages(exclude=["test", "test.*"]),
+    # core/, devices/, ros/, tools/ have no __init__.py: namespace packages, which find_packages skips
+    packages=find_namespace_packages(include=[PACKAGE, f"{PACKAGE}.*"]),
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),

@@ -16,9 +16,6 @@ No timing is asserted: only the order of events and what is reported.
 from __future__ import annotations
 
 import json
-import math
-import os
-import signal
 import sys
 import threading
 import time
@@ -30,8 +27,9 @@ from geometry_msgs.msg import PoseStamped
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 
-from node_helpers import DEFAULT, NodeProcess, Probe, write_params
-from orbital_manipulation.ros.nodes.common import STREAM_PUB, pose_msg, position_from_msg, stamp_ns
+from node_helpers import DEFAULT, Probe
+from test_faults import Driver  # the slow 2 mm circle on /needle_arm/servo_cp
+from orbital_manipulation.ros.nodes.common import STREAM_PUB, stamp_ns
 
 RATE = 250.0
 T = 1.0 / RATE
@@ -67,28 +65,6 @@ def make_probe(name):
 def status(probe):
     msgs = probe.msgs["/controller/status"]
     return json.loads(msgs[-1].data) if msgs else {}
-
-
-class Driver:
-    """A slow 2 mm circle around the needle's start tip on /needle_arm/servo_cp (100 Hz)."""
-
-    def __init__(self, probe):
-        self.probe, self.center, self.t0, self.last = probe, None, time.monotonic(), 0.0
-
-    def __call__(self):
-        now = time.monotonic()
-        if now - self.last < 0.01:
-            return
-        self.last = now
-        cp = self.probe.msgs["/needle_arm/measured_cp"]
-        if self.center is None:
-            if not cp:
-                return
-            self.center = position_from_msg(cp[-1]) + np.array([-0.002, 0.0, 0.0])
-        a = 2 * math.pi * (now - self.t0) / 4.0
-        msg = pose_msg(self.center + 0.002 * np.array([math.cos(a), math.sin(a), 0.0]))
-        msg.header.stamp = self.probe.node.get_clock().now().to_msg()
-        self.probe.pub.publish(msg)
 
 
 def drive_until(probe, cond, timeout, what):

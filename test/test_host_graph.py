@@ -14,27 +14,10 @@ import json
 import signal
 
 import pytest
-import yaml
 from std_msgs.msg import String
 
-from node_helpers import DEFAULT, NodeProcess, write_params
-from test_host_faults import drive_until, make_probe, status, tracking
-
-RATE = 250.0
-
-
-@pytest.fixture(scope="module")
-def logs(tmp_path_factory):
-    return tmp_path_factory.mktemp("host_graph")
-
-
-@pytest.fixture(scope="module")
-def base(logs):
-    data = yaml.safe_load(DEFAULT.read_text())
-    data["/**"]["ros__parameters"]["controller"]["rate_hz"] = RATE
-    path = logs / "host.yaml"
-    path.write_text(yaml.safe_dump(data, sort_keys=False))
-    return path
+from node_helpers import NodeProcess, write_params
+from test_host_faults import base, drive_until, logs, make_probe, status, tracking  # noqa: F401 (fixtures)
 
 
 def process(name, logs, base, extra=None, label=None):

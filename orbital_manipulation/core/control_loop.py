@@ -41,7 +41,7 @@ from __future__ import annotations
 
 import time
 import traceback
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -264,7 +264,7 @@ class ControlLoop:
             self.last_tick = t
         return t
 
-    def _tick(self, now: float, stamp_ns: int) -> Tick:
+    def _tick(self, now: float, stamp_ns: int | None) -> Tick:
         missing = [a for a, tq in zip(self.cell.names, self.q_time) if tq is None]
         bad = [(a, r) for a, r in zip(self.cell.names, self.rejected) if r is not None]
         if missing and not bad:
@@ -323,18 +323,18 @@ class ControlLoop:
             self.max_step_time = max(self.max_step_time, self.step_time)
         self.steps += 1
         self.last_result, self.last_target = result, target
-        if self.step_time > self.step_deadline:
-            self.overruns += 1
-            t = self._hold(f"{OVERRUN_STATUS}: the step took {1e6 * self.step_time:.0f} us (deadline "
-                           f"{1e6 * self.step_deadline:.0f} us); holding this cycle", "overrun", now, stamp_ns,
-                           registered)
-            t.result = result
-            return t
         if not result.ok:
             overrun = str(result.status).startswith(OVERRUN_STATUS)
             self.overruns += overrun
             t = self._hold(str(result.status) if overrun else f"solver: {result.status}",
                            "overrun" if overrun else "solver", now, stamp_ns, registered)
+            t.result = result
+            return t
+        if self.step_time > self.step_deadline:
+            self.overruns += 1
+            t = self._hold(f"{OVERRUN_STATUS}: the step took {1e6 * self.step_time:.0f} us (deadline "
+                           f"{1e6 * self.step_deadline:.0f} us); holding this cycle", "overrun", now, stamp_ns,
+                           registered)
             t.result = result
             return t
         q_des = q + self.step_period * result.qdot

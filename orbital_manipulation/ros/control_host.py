@@ -244,9 +244,12 @@ class ControlHost:
                 ticks.append(t2)
         changes = []
         for i, arm in enumerate(self.arms):
-            state = ("holding", self.fault[i]) if self.fault[i] else \
-                arm.arm_state(arm.backend.holding, None) if self.arm_state[i][1] != "no command yet" or \
-                not arm.backend.holding else self.arm_state[i]
+            if self.fault[i]:
+                state = ("holding", self.fault[i])
+            elif not arm.backend.holding:
+                state = ("following", "")
+            else:    # no command for command_timeout (e.g. a lockstep wait), or none yet
+                state = ("holding", "no command yet" if self.arm_state[i][1] == "no command yet" else "command timeout")
             if state != self.arm_state[i]:
                 self.arm_state[i] = state
                 changes.append((i, state))

@@ -85,6 +85,8 @@ from orbital_manipulation.ros.nodes.common import (EXIT_STARTUP, LATCHED, STREAM
 
 __all__ = ["VFIController", "margin_names", "main"]
 
+OVERRUN_LOG_PERIOD = 10.0   # s: step overruns are logged as one summary line at most this often
+
 
 class VFIController(OMNode):
     def __init__(self, hosted: bool = False):
@@ -106,6 +108,7 @@ class VFIController(OMNode):
         self.margin_names = None
         self._last_key = None
         self._before_overrun = None
+        self._overrun_logged, self._overruns_logged = -OVERRUN_LOG_PERIOD, 0
         self._last_publish = 0.0
 
         self.pub_servo = [self.create_publisher(JointState, f"{a}/servo_jp", STREAM_PUB) for a in self.cell.names]
@@ -229,7 +232,8 @@ class VFIController(OMNode):
         self.pub_registration.publish(msg)
 
     def report(self, t, st: dict) -> None:
-        """Log on change (a one-cycle ``step overrun`` and the recovery after it at most every 2 s);
+        """Log on change (one-cycle ``step overrun`` holds as a summary line at most every
+        ``OVERRUN_LOG_PERIOD`` s, the recovery after them not at all);
         publish status/margins/rcm at publish_rate_hz and on every change."""
         key = t.key
         changed = key != self._last_key
@@ -238,9 +242,12 @@ class VFIController(OMNode):
             if key == "overrun":
                 if was != "overrun":
                     self._before_overrun = was
-                if self.throttle("overrun", "overrun"):
-                    self.get_logger().warning(f"{t.status} ({st.get('overruns', 0)} overruns so far; "
-                                              f"longest step {st.get('max_step_us', 0):.0f} us)")
+                now = time.monotonic()
+                if now - self._overrun_logged >= OVERRUN_LOG_PERIOD:   # a summary, not a line per cycle
+                    n = st.get("overruns", 0)
+                    self.get_logger().warning(f"{t.status} ({n - self._overruns_logged} overrun(s) since the last "
+                                              f"such line, {n} in all; longest step {st.get('max_step_us', 0):.0f} us)")
+                    self._overrun_logged, self._overruns_logged = now, n
             elif was == "overrun" and key == self._before_overrun:
                 pass        # back to what it did before a one-cycle overrun: nothing new to tell
             elif t.ok and key is None:
