@@ -91,7 +91,8 @@
     publish_description: true        # latched /robot_description
 /**/control_host:                   # the composed layout (docs/control_host.md)
   ros__parameters:
-    sched_priority: 0                # SCHED_FIFO priority of the loop thread (1-99; root or CAP_SYS_NICE); 0 = normal
+    sched_priority: 50               # SCHED_FIFO priority of the loop thread (1-99; needs root or CAP_SYS_NICE, else
+                                     # one warning and normal scheduling, as ros2_control's controller manager); 0 = normal
     cpu_affinity: []                 # CPUs for the loop thread, e.g. [1]; [] = any
     publish_queue: 1000              # cycles the publisher thread may lag behind before records are dropped
     record_full_rate: true           # /controller/servo_jp and /controller/measured_js every cycle (the replay's record)

@@ -82,6 +82,7 @@ def test_waits_for_both_arms_then_registers_and_tracks(rig):
     rig.read_arm[1] = True
     t = rig.cycle()
     assert t.registered == rig.loop.mode and t.registration_q is not None
+    assert t.registration_stamp_ns < t.command.stamp_ns      # registered before the first command
     assert t.key == "no target" and t.command.kind == "step"    # holds the start tip until a target
     tip0 = rig.tip()
     rig.loop.set_target(tip0 + np.array([0.001, 0.0, 0.0]))
@@ -175,6 +176,7 @@ def test_mode_switch_is_applied_at_a_step_boundary_and_re_registers(rig):
             break
         last = t
     assert t.registered == other and rig.loop.mode == other, (t, last)
+    assert t.registration_stamp_ns < t.command.stamp_ns
     np.testing.assert_array_equal(t.registration_q, np.concatenate(rig.loop.q))
     # registered where both arms stood at the last step's set-points
     assert rig.loop.controller.mode == other and t.command.kind == "step"

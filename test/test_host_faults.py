@@ -46,6 +46,8 @@ def base(logs):
     """The default parameters at 250 Hz (a test process shares its GIL with the host)."""
     data = yaml.safe_load(DEFAULT.read_text())
     data["/**"]["ros__parameters"]["controller"]["rate_hz"] = RATE
+    # normal scheduling: part 1 runs the host inside the test process (its threads would be FIFO)
+    data["/**/control_host"]["ros__parameters"]["sched_priority"] = 0
     path = logs / "host.yaml"
     path.write_text(yaml.safe_dump(data, sort_keys=False))
     return path

@@ -73,6 +73,7 @@ class Tick:
     result: object = None           # the StepResult of this tick's Controller.step, if one ran
     registered: str | None = None   # mode the RCMs were (re-)registered in this tick, if any
     registration_q: np.ndarray | None = None
+    registration_stamp_ns: int | None = None   # when it registered: before this tick's command
     waited: bool = False            # a lockstep wait (no status change to report)
     traceback: str | None = None    # the controller raised: where
 
@@ -253,13 +254,21 @@ class ControlLoop:
         return st
 
     # ------------------------------------------------------------ the tick
+    def _reg_stamp(self, stamp_ns) -> int:
+        """The registration's stamp: before any command planned from it (a bag replay registers
+        at the last sample at or before it)."""
+        return int(stamp_ns) - 1 if stamp_ns is not None else int(self.stamp_clock())
+
     def tick(self, now: float, stamp_ns: int | None = None) -> Tick:
         """One control cycle at monotonic time ``now``; its command is stamped ``stamp_ns``, by
         default ``stamp_clock()`` when it is issued (after the step).
 
         Raises ``StartupError`` when the controller is built at configurations outside the safe set.
         """
+        self._registration_stamp = None
         t = self._tick(now, stamp_ns)
+        if t.registered:
+            t.registration_stamp_ns = self._registration_stamp
         if not t.waited:
             self.last_tick = t
         return t
@@ -278,6 +287,7 @@ class ControlLoop:
                 raise StartupError("C_tr" if self.params["mode"] == "fixed" else "C'_tr", str(exc)) from exc
             self.hold_target = self.cell.tips(q)[0][0]
             registered = self.controller.mode
+            self._registration_stamp = self._reg_stamp(stamp_ns)
         stale = [a for a, tq in zip(self.cell.names, self.q_time) if tq is not None and now - tq > self.state_timeout]
         if not (stale or bad or missing or self.hold_requested) and not self.arms_done():
             self.lockstep_waits += 1
@@ -306,6 +316,7 @@ class ControlLoop:
             if mode != self.controller.mode:
                 self.controller.set_mode(mode, q)
                 registered = mode
+                self._registration_stamp = self._reg_stamp(stamp_ns)
         target = self.target if self.target is not None else self.hold_target
         elapsed = self.period if self.last_plan is None else now - self.last_plan
         self.step_period = min(max(elapsed, self.period), self.max_step)

@@ -2,7 +2,7 @@
 
     orbital_manipulation bench [--quick] [--json FILE] [--steps N] [--graph/--no-graph]
         [--graph-seconds S] [--no-scaling] [--layout composed|distributed|both] [--rates 250,1000]
-        [--fifo PRIORITY] [--loaded]
+        [--fifo PRIORITY] [--normal] [--loaded]
 
 Control step (issue 6): one complete ``Controller.step`` (kinematics of both arms, every
 constraint row, QP set-up and the warm-started ProxSuite solve) timed from Python over a
@@ -23,9 +23,11 @@ points) and against arm DOF (a 7-DOF needle arm from example-robot-data).
 
 Graph: the full node graph (``orbital_manipulation launch``) per layout (``--layout``: the
 composed control host and the distributed processes) at 250 Hz and 1 kHz for ``--graph-seconds``
-each; ``--fifo N`` adds a composed 1 kHz run with the host's loop thread at SCHED_FIFO priority N,
-``--loaded`` a composed 1 kHz run while two busy loops of the bench's own load both cores
-(without and, with ``--fifo``, with SCHED_FIFO). From the recorded bag, per run
+each. The composed runs use the configuration's ``control_host.sched_priority`` (default 50:
+SCHED_FIFO; ``--fifo N`` overrides it, 0 = normal scheduling); ``--normal`` adds a composed 1 kHz
+run with normal scheduling (``composed_normal``), ``--loaded`` composed 1 kHz runs while two busy
+loops of the bench's own load both cores, with SCHED_FIFO (``composed_loaded``) and without
+(``composed_loaded_normal``). From the recorded bag, per run
 (``graph.<variant>.<rate>``; ``graph.<rate>`` = the default layout's, composed, figures):
 ``achieved_rate_hz`` and ``period_ms`` (median, p99, p999, max) from the send stamps of the
 commands, ``on_time_fraction`` (periods <= 1.5 T), ``latency_ms_median`` / ``latency_ms_p99``
@@ -73,10 +75,14 @@ def add_arguments(parser) -> None:
                         help="graph layouts to run (default both)")
     parser.add_argument("--rates", default="250,1000", metavar="HZ,HZ",
                         help="graph control rates (default 250,1000)")
-    parser.add_argument("--fifo", type=int, default=0, metavar="PRIORITY",
-                        help="also run the composed graph at 1 kHz with the loop thread at SCHED_FIFO PRIORITY (1-99)")
+    parser.add_argument("--fifo", type=int, default=None, metavar="PRIORITY",
+                        help="SCHED_FIFO priority of the composed host's loop thread (default: the configuration's, "
+                             "50; 0 = normal scheduling)")
+    parser.add_argument("--normal", action="store_true",
+                        help="also run the composed graph at 1 kHz with normal scheduling")
     parser.add_argument("--loaded", action="store_true",
-                        help="also run the composed graph at 1 kHz with two busy loops of the bench loading both cores")
+                        help="also run the composed graph at 1 kHz with two busy loops of the bench loading both cores, "
+                             "with and without SCHED_FIFO")
 
 
 # ---------------------------------------------------------------- statistics
@@ -439,22 +445,22 @@ def _busy_loops(n: int = 2) -> list:
 
 
 def graph_bench(rate_hz: float, seconds: float, workdir: Path | None = None, layout: str = "composed",
-                fifo: int = 0, loaded: bool = False) -> dict:
+                fifo: int | None = None, loaded: bool = False) -> dict:
     """The full node graph (``orbital_manipulation launch --layout LAYOUT``) at ``rate_hz`` for
-    ``seconds``; ``fifo`` > 0: the host's loop thread at that SCHED_FIFO priority; ``loaded``:
+    ``seconds``; ``fifo``: the host's SCHED_FIFO priority (None: as configured; 0: normal); ``loaded``:
     two busy loops of our own on both cores meanwhile. Figures: ``bag_figures`` plus CPU use
     (% of one core) and RSS at start and end of every node (from /proc)."""
     import tempfile
 
     workdir = Path(workdir or tempfile.mkdtemp(prefix="om_bench_graph_"))
-    tag = f"{layout}{'_fifo' if fifo else ''}{'_loaded' if loaded else ''}_{int(rate_hz)}hz"
+    tag = f"{layout}{'' if fifo is None else f'_prio{fifo}'}{'_loaded' if loaded else ''}_{int(rate_hz)}hz"
     bag = workdir / f"bag_{tag}"
     env = dict(os.environ)
     env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     env.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
     cmd = [sys.executable, "-m", "orbital_manipulation.cli", "launch", "--rate-hz", str(rate_hz),
            "--duration", str(seconds), "--bag", str(bag), "--quiet", "--layout", layout]
-    if fifo:
+    if fifo is not None:
         cfg = workdir / f"fifo_{tag}.yaml"
         cfg.write_text(f"/**/control_host:\n  ros__parameters:\n    sched_priority: {int(fifo)}\n")
         cmd += ["--config", str(cfg)]
@@ -490,7 +496,8 @@ def graph_bench(rate_hz: float, seconds: float, workdir: Path | None = None, lay
             proc.kill()
         proc.wait()
         log.close()
-    out = {"layout": layout, "rate_hz": rate_hz, "seconds": seconds, "sched_fifo_priority": int(fifo),
+    out = {"layout": layout, "rate_hz": rate_hz, "seconds": seconds,
+           "sched_fifo_priority": "configured" if fifo is None else int(fifo),
            "loaded": loaded, "exit_code": proc.returncode, "log": str(log.name),
            "load_average": [load_before, os.getloadavg()[0]]}
     summary_path = bag / "summary.json"
@@ -519,13 +526,14 @@ def graph_runs(args) -> list[tuple[str, float, dict]]:
     """(variant, rate, graph_bench keyword arguments) of the runs the options ask for."""
     rates = [float(r) for r in str(args.rates).split(",") if r.strip()]
     layouts = ("composed", "distributed") if args.layout == "both" else (args.layout,)
-    runs = [(layout, rate, {"layout": layout}) for layout in layouts for rate in rates]
-    if args.fifo:
-        runs.append(("composed_fifo", 1000.0, {"layout": "composed", "fifo": args.fifo}))
+    fifo = {"fifo": args.fifo} if args.fifo is not None else {}
+    runs = [(layout, rate, {"layout": layout, **(fifo if layout == "composed" else {})})
+            for layout in layouts for rate in rates]
+    if args.normal:
+        runs.append(("composed_normal", 1000.0, {"layout": "composed", "fifo": 0}))
     if args.loaded:
-        runs.append(("composed_loaded", 1000.0, {"layout": "composed", "loaded": True}))
-        if args.fifo:
-            runs.append(("composed_loaded_fifo", 1000.0, {"layout": "composed", "fifo": args.fifo, "loaded": True}))
+        runs.append(("composed_loaded", 1000.0, {"layout": "composed", "loaded": True, **fifo}))
+        runs.append(("composed_loaded_normal", 1000.0, {"layout": "composed", "fifo": 0, "loaded": True}))
     return runs
 
 

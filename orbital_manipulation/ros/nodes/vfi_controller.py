@@ -196,7 +196,7 @@ class VFIController(OMNode):
         a registration, the status. ``status`` (``ControlLoop.status()`` taken right after the tick)
         is None for a lockstep wait."""
         if t.registered:
-            self.registered(t.registered, t.registration_q)
+            self.registered(t.registered, t.registration_q, t.registration_stamp_ns)
         if t.command is not None:
             if t.command.kind == "resend":
                 dist = self.loop.resend_distance()
@@ -216,7 +216,7 @@ class VFIController(OMNode):
             self.pub_servo[i].publish(joint_state_msg(self.names[i], [] if cmd.q_des is None else cmd.q_des[i],
                                                       cmd.qdot[i], stamp=stamp))
 
-    def registered(self, mode: str, q) -> None:
+    def registered(self, mode: str, q, stamp_ns: int | None = None) -> None:
         """The controller (re-)registered the RCMs at ``q``: latch the mode, the margin names (once)
         and controller/registration (stamped, mode in frame_id), so a bag replay registers exactly
         where the controller did."""
@@ -227,7 +227,8 @@ class VFIController(OMNode):
         else:
             self.get_logger().info(f"switched to {mode} mode")
         self.pub_mode.publish(String(data=mode))
-        msg = joint_state_msg(self.cell.joint_names, q, np.zeros(self.cell.n), stamp=self.get_clock().now().to_msg())
+        stamp = _time_msg(stamp_ns) if stamp_ns is not None else self.get_clock().now().to_msg()
+        msg = joint_state_msg(self.cell.joint_names, q, np.zeros(self.cell.n), stamp=stamp)
         msg.header.frame_id = mode
         self.pub_registration.publish(msg)
 
