@@ -23,6 +23,8 @@ import pytest
 
 from orbital_manipulation.ros.nodes.common import safe_environment
 
+from orbital_manipulation.ros.interfaces import EXECUTABLES, layout_nodes
+
 ENV = "ROS_AUTOMATIC_DISCOVERY_RANGE"
 
 
@@ -88,8 +90,8 @@ def _nodes(proc):
             cmd = " ".join(c.cmdline())
         except psutil.NoSuchProcess:
             continue
-        for name in ("recorder", "arm_interface", "vfi_controller", "eye_model", "haptic_bridge", "touch_device"):
-            if f"/{name} " in cmd + " " or f"nodes.{name} " in cmd + " ":
+        for name in EXECUTABLES:
+            if f"/{name} " in cmd + " " or f".{name} " in cmd + " ":
                 label = name if "__ns:=" not in cmd else cmd.split("__ns:=")[1].split()[0].strip("/") + "/" + name
                 out[label] = c
     return out
@@ -99,8 +101,7 @@ def test_no_node_opens_a_network_port_and_all_run_localhost_only(launch):
     proc, log = launch
     _wait_for(log, "graph connected", proc, 240)
     nodes = _nodes(proc)
-    assert {"recorder", "needle_arm/arm_interface", "light_guide_arm/arm_interface", "vfi_controller",
-            "eye_model", "haptic_bridge", "touch_device"} <= set(nodes), nodes
+    assert {p.label for p, _ in layout_nodes("composed")} <= set(nodes), nodes   # the default layout
     report = {}
     for label, p in list(nodes.items()) + [("launcher", psutil.Process(proc.pid))]:
         if label != "launcher":

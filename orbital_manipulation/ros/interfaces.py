@@ -102,7 +102,10 @@ CONTROL_RATE_TOPICS = tuple(f"/{a}/{t}" for a in ARMS for t in ("measured_js", "
 QOS = {
     "stream_pub": (10, True, False),     # reliable, keep last 10: every subscriber matches it
     "stream_sub": (1, False, False),     # best effort, keep last 1: control loops want the newest only
-    "latched": (1, True, True),          # reliable, transient local, keep last 1
+    # reliable, transient local, keep last 10: a subscriber that matches late (discovery takes up
+    # to 3 s on a loaded machine) still gets the history, e.g. both the start mode and a switch on
+    # /controller/mode and /controller/registration (the replay registers at each)
+    "latched": (10, True, True),
     "record": (1000, True, False),       # the recorder: reliable, keep last 1000
     "packed_pub": (200, True, False),    # the host's full-rate record: a deeper history for the recorder
 }

@@ -31,7 +31,7 @@ QoS
     ``STREAM_PUB``: reliable, keep last 10 (every subscriber matches it, ``ros2 topic echo`` too).
     ``STREAM_SUB``: best effort, keep last 1: control loops want the newest sample only and
     also match a best-effort publisher (e.g. a device driver). ``LATCHED``: reliable,
-    transient local, keep last 1 (``/robot_description``, ``/controller/mode``,
+    transient local, keep last 10 (a late subscriber gets the recent history) (``/robot_description``, ``/controller/mode``,
     ``/controller/margin_names``, ``<arm>/status``). ``RECORD``: reliable, keep last 1000.
 
 Conversions
