@@ -8,14 +8,12 @@ the controller (every vector relative to the eye centre c, Jacobians full width)
 from __future__ import annotations
 
 import xml.etree.ElementTree as ET
-from dataclasses import dataclass
-from functools import cached_property
-
 import numpy as np
 
+from orbital_manipulation.core.compiled import kernel
 from orbital_manipulation.core.config import ConfigError
-from orbital_manipulation.core.eye import InstrumentState, tip_to_rcm_distance_gradient
-from orbital_manipulation.core.kinematics import ArmModel, rpy_placement
+from orbital_manipulation.core.eye import tip_to_rcm_distance_gradient
+from orbital_manipulation.core.kinematics import ArmModel, lwa_linear, rpy_placement
 from orbital_manipulation.core.resources import resolve
 
 ARM_KEYS = ("needle_arm", "light_guide_arm")
@@ -27,143 +25,114 @@ def sphere_point(radius, polar_deg, azimuth_deg) -> np.ndarray:
     return radius * np.array([np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.cos(th)])
 
 
-# rows of one arm's block in the geometry Jacobian stack ``CellState.G``: J_t, J_l, J_p, J_d
+# rows of one arm's block in the geometry Jacobian stack ``CellState.G`` (and entries of the
+# geometry vector ``CellState.x``): t, l, p, d
 GEOMETRY_ROWS = {"t": (0, 3), "l": (3, 3), "p": (6, 3), "d": (9, 1)}
 ARM_BLOCK = 10
 
 
-@dataclass
 class CellState:
-    """Both instruments at one configuration q = [q_1; q_2].
+    """Both instruments at one configuration q = [q_1; q_2], relative to the eye centre c.
 
-    ``cell.state(q)`` keeps every Jacobian of the step in one full-width stack ``G``, the
-    geometry Jacobian: per arm the rows of J_t, J_l, J_p and J_d (``GEOMETRY_ROWS``, 10 rows
-    per arm), then the linear Jacobian of every collision point (3 rows each). A constraint
-    states the gradient of its distance with respect to this geometry (``gradients``: tips t_i,
-    shafts l_i, RCM points p_i, tip-to-RCM distances d_i, collision points) and its Jacobian row
-    is J_D = sum_X (dD/dX)' J_X, a product with G (``jacobian``; the controller forms every
-    row of the stack in one product). ``slots`` maps ``(arm, X)`` to ``(first row in G, size)``;
-    ``points`` holds the collision points' positions (relative to c) in G's point order.
+    ``x``: the step's geometry vector, per arm t_i, l_i, p_i, d_i (``GEOMETRY_ROWS``, 10 entries
+    per arm), then the position of every collision point (3 each). ``G``: the geometry Jacobian,
+    full width (n columns), row r the Jacobian of x[r]: per arm J_t, J_l, J_p, J_d, then the
+    points' linear Jacobians. A constraint's kernel states the gradient of its distance with
+    respect to x (``coef``) and its Jacobian row is J = coef' G (``constraints/stack.py``).
+    ``slots`` maps ``(arm, X)`` to ``(first index in x, size)``; ``tip_squared`` holds |t_i|^2.
+    ``arms`` (made on first access) gives per-arm numpy views for everything outside the step.
     """
 
-    q: np.ndarray
-    arms: tuple[InstrumentState, InstrumentState]
-    G: np.ndarray | None = None
-    slots: dict | None = None
-    points: np.ndarray | None = None
+    __slots__ = ("q", "x", "G", "slots", "tip_squared", "_cell", "_arms")
+
+    def __init__(self, q, x, G, slots, tip_squared, cell):
+        self.q, self.x, self.G, self.slots, self.tip_squared = q, x, G, slots, tip_squared
+        self._cell, self._arms = cell, None
 
     @property
-    def needle(self) -> InstrumentState:
+    def arms(self) -> tuple["ArmState", ...]:
+        if self._arms is None:
+            self._arms = tuple(ArmState(self, i, rows) for i, rows in enumerate(self._cell._point_rows))
+        return self._arms
+
+    @property
+    def needle(self) -> "ArmState":
         return self.arms[0]
 
     @property
-    def light_guide(self) -> InstrumentState:
+    def light_guide(self) -> "ArmState":
         return self.arms[1]
 
-    def coefficients(self, gradients: dict) -> list:
-        """The gradients as one coefficient row on G."""
-        coef = [0.0] * self.G.shape[0]
-        slots = self.slots
-        for key, g in gradients.items():
-            o, size = slots[key]
-            if size == 1:
-                coef[o] += g
-            else:
-                coef[o] += g[0]
-                coef[o + 1] += g[1]
-                coef[o + 2] += g[2]
-        return coef
 
-    def jacobian(self, gradients: dict) -> np.ndarray:
-        """Full-width Jacobian row J_D = sum_X (dD/dX)' J_X of a distance with these gradients."""
-        if self.G is None:   # a state assembled by hand from instrument_state(): explicit sum
-            J = 0.0
-            for (i, key), g in gradients.items():
-                s = self.arms[i]
-                if key == "d":
-                    J = J + g * s.J_d
-                else:
-                    J_X = {"t": s.J_t, "l": s.J_l, "p": s.J_p}.get(key)
-                    J = J + np.asarray(g) @ (J_X if J_X is not None else s.points[key][1])
-            return J
-        return np.asarray(self.coefficients(gradients)) @ self.G
+class ArmState:
+    """One instrument of a ``CellState``: t, l, p (arrays), d, and full-width J_t, J_l, J_p, J_d
+    and the collision points ``points`` (name -> (position, 3 x n Jacobian)), as copies of x and
+    views of G."""
 
-
-class ArmState(InstrumentState):
-    """``InstrumentState`` of ``cell.state``: the geometry in plain floats, Jacobians as views of G.
-
-    ``tv, lv, pv`` (t, l, p as float tuples), ``d`` and the gradient of d (``a_t``, ``a_l``,
-    eye.tip_to_rcm_distance_gradient) are evaluated at once; the numpy fields of
-    ``InstrumentState`` (t, l, p, J_t, J_l, J_d, J_p, points) are made on first access.
-    """
-
-    tv = lv = pv = point_positions = None   # plain instance attributes here (properties in InstrumentState)
-
-    def __init__(self, index, t, l, d, a_t, a_l, G, point_rows, point_positions):
+    def __init__(self, state: CellState, index: int, point_rows: dict):
+        o, x, G = ARM_BLOCK * index, state.x, state.G
         self.index = index
-        self.tv, self.lv, self.d, self.a_t, self.a_l = t, l, d, a_t, a_l
-        self.pv = (t[0] - d * l[0], t[1] - d * l[1], t[2] - d * l[2])   # p = t - d l (paper eq. 10)
-        self.point_rows = point_rows                # name -> first row in G
-        self.point_positions = point_positions      # name -> position (float tuple, rel. c)
-        self._G, self._o = G, ARM_BLOCK * index
+        self.t, self.l, self.p = x[o:o + 3].copy(), x[o + 3:o + 6].copy(), x[o + 6:o + 9].copy()
+        self.d = float(x[o + 9])
+        self.J_t, self.J_l, self.J_p, self.J_d = G[o:o + 3], G[o + 3:o + 6], G[o + 6:o + 9], G[o + 9]
+        self.points = {name: (x[r:r + 3].copy(), G[r:r + 3]) for name, r in point_rows.items()}
 
-    @cached_property
-    def t(self):
-        return np.array(self.tv)
+    @property
+    def tv(self) -> tuple:
+        return tuple(self.t.tolist())
 
-    @cached_property
-    def l(self):
-        return np.array(self.lv)
+    @property
+    def lv(self) -> tuple:
+        return tuple(self.l.tolist())
 
-    @cached_property
-    def p(self):
-        return np.array(self.pv)
-
-    @cached_property
-    def J_t(self):
-        return self._G[self._o:self._o + 3]
-
-    @cached_property
-    def J_l(self):
-        return self._G[self._o + 3:self._o + 6]
-
-    @cached_property
-    def J_p(self):
-        return self._G[self._o + 6:self._o + 9]
-
-    @cached_property
-    def J_d(self):
-        return self._G[self._o + 9]
-
-    @cached_property
-    def points(self):
-        return {name: (np.array(self.point_positions[name]), self._G[r:r + 3])
-                for name, r in self.point_rows.items()}
+    @property
+    def pv(self) -> tuple:
+        return tuple(self.p.tolist())
 
 
-def geometry_map(t, l, d, a_t, a_l) -> list:
-    """The 10 x 6 matrix M with [J_t; J_l; J_p; J_d] = M [J_t; J_w] for one arm, row by row
-    (MATH.md sec. 1, 4):
+@kernel
+def fill_arm_geometry(J, P, R, masks, center, radius, o, col0, point_rows, G, x):
+    """One arm's block of x and G from its Pinocchio pass (MATH.md sec. 1, 4); returns |t|^2,
+    or -1 when the shaft line misses the eye sphere.
 
-    J_l = -[l]x J_w,  J_d = a_t'J_t + a_l'J_l = a_t'J_t + b'J_w with b = l x a_l
-    (eye.tip_to_rcm_distance_gradient), and J_p = J_t - l J_d - d J_l (corrected eq. 19)
-    = (I - l a_t') J_t + (d [l]x - l b') J_w. Plain floats: this runs twice per control step.
+    J: world-frame joint Jacobian (6 x n_i), P: world positions of the tip and the collision
+    points, R: tip orientation (l = R e_z). With J_t, J_w the tip's LOCAL_WORLD_ALIGNED Jacobian
+    (kinematics.lwa_linear): J_l = -[l]x J_w = J_w x l, J_d = a_t'J_t + a_l'J_l
+    (eye.tip_to_rcm_distance_gradient), J_p = J_t - l J_d - d J_l (corrected eq. 19);
+    p = t - d l (eq. 10). The arm's columns start at col0; its block at row o.
     """
-    l0, l1, l2 = l
-    b0, b1, b2 = l1 * a_l[2] - l2 * a_l[1], l2 * a_l[0] - l0 * a_l[2], l0 * a_l[1] - l1 * a_l[0]
-    at0, at1, at2 = a_t
-    return [
-        1.0, 0.0, 0.0, 0.0, 0.0, 0.0,                 # J_t
-        0.0, 1.0, 0.0, 0.0, 0.0, 0.0,
-        0.0, 0.0, 1.0, 0.0, 0.0, 0.0,
-        0.0, 0.0, 0.0, 0.0, l2, -l1,                  # J_l = -[l]x J_w
-        0.0, 0.0, 0.0, -l2, 0.0, l0,
-        0.0, 0.0, 0.0, l1, -l0, 0.0,
-        1.0 - l0 * at0, -l0 * at1, -l0 * at2, -l0 * b0, -d * l2 - l0 * b1, d * l1 - l0 * b2,   # J_p
-        -l1 * at0, 1.0 - l1 * at1, -l1 * at2, d * l2 - l1 * b0, -l1 * b1, -d * l0 - l1 * b2,
-        -l2 * at0, -l2 * at1, 1.0 - l2 * at2, -d * l1 - l2 * b0, d * l0 - l2 * b1, -l2 * b2,
-        at0, at1, at2, b0, b1, b2,                    # J_d
-    ]
+    t0, t1, t2 = P[0, 0] - center[0], P[0, 1] - center[1], P[0, 2] - center[2]
+    l0, l1, l2 = R[0, 2], R[1, 2], R[2, 2]
+    h1_sq, d, at0, at1, at2, k = tip_to_rcm_distance_gradient(t0, t1, t2, l0, l1, l2, radius)
+    if h1_sq <= 0.0:
+        return -1.0
+    al0, al1, al2 = k * t0, k * t1, k * t2
+    px, py, pz = P[0, 0], P[0, 1], P[0, 2]
+    for c in range(J.shape[1]):
+        mask = masks[0, c]
+        vt0, vt1, vt2 = lwa_linear(J, c, px, py, pz, mask)
+        w0, w1, w2 = mask * J[3, c], mask * J[4, c], mask * J[5, c]
+        jl0, jl1, jl2 = w1 * l2 - w2 * l1, w2 * l0 - w0 * l2, w0 * l1 - w1 * l0
+        jd = at0 * vt0 + at1 * vt1 + at2 * vt2 + al0 * jl0 + al1 * jl1 + al2 * jl2
+        col = col0 + c
+        G[o, col], G[o + 1, col], G[o + 2, col] = vt0, vt1, vt2
+        G[o + 3, col], G[o + 4, col], G[o + 5, col] = jl0, jl1, jl2
+        G[o + 6, col] = vt0 - l0 * jd - d * jl0
+        G[o + 7, col] = vt1 - l1 * jd - d * jl1
+        G[o + 8, col] = vt2 - l2 * jd - d * jl2
+        G[o + 9, col] = jd
+        for j in range(point_rows.shape[0]):
+            r = point_rows[j]
+            G[r, col], G[r + 1, col], G[r + 2, col] = lwa_linear(J, c, P[j + 1, 0], P[j + 1, 1], P[j + 1, 2],
+                                                                 masks[j + 1, c])
+    x[o], x[o + 1], x[o + 2] = t0, t1, t2
+    x[o + 3], x[o + 4], x[o + 5] = l0, l1, l2
+    x[o + 6], x[o + 7], x[o + 8] = t0 - d * l0, t1 - d * l1, t2 - d * l2
+    x[o + 9] = d
+    for j in range(point_rows.shape[0]):
+        r = point_rows[j]
+        x[r], x[r + 1], x[r + 2] = P[j + 1, 0] - center[0], P[j + 1, 1] - center[1], P[j + 1, 2] - center[2]
+    return t0 * t0 + t1 * t1 + t2 * t2
 
 
 class Cell:
@@ -198,8 +167,13 @@ class Cell:
                 self._slots[(i, name)] = (row, 3)
             r += 3 * len(a.point_ids)
         self._G_rows = r
-        self._maps = [np.zeros((ARM_BLOCK, 6)) for _ in arms]     # geometry_map, per arm
+        self._point_row_arrays = [np.array(list(rows.values()), dtype=np.int64) for rows in self._point_rows]
         self._n_points = (r - ARM_BLOCK * len(arms)) // 3
+
+    @property
+    def geometry_size(self) -> int:
+        """Entries of the geometry vector x (rows of G)."""
+        return self._G_rows
 
     # ------------------------------------------------------------ construction
     @classmethod
@@ -259,30 +233,21 @@ class Cell:
         return [q[s] for s in self.slices]
 
     def state(self, q: np.ndarray) -> CellState:
-        """Everything the constraints need at q, relative to c: one Pinocchio pass per arm.
-
-        The geometry goes into plain floats (``ArmState``), the Jacobians straight into the
-        state's geometry Jacobian stack ``G`` (``CellState``).
-        """
+        """Everything the constraints need at q, relative to c: per arm one Pinocchio pass
+        (``ArmModel.geometry_pass``) and one compiled kernel (``fill_arm_geometry``) that writes
+        the arm's geometry into x and its Jacobians into G (``CellState``)."""
         q = np.asarray(q, float)
         G = np.zeros((self._G_rows, self.n))
-        c0, c1, c2 = self._center
-        arms, points = [], []
+        x = np.zeros(self._G_rows)
+        tip_squared = np.empty(len(self.arms))
         for i, (arm, sl) in enumerate(zip(self.arms, self.slices)):
-            tip, l, J, pts = arm.jacobians(q[sl])
-            t = (tip[0] - c0, tip[1] - c1, tip[2] - c2)
-            d, a_t, a_l = tip_to_rcm_distance_gradient(t, l, self.radius)
-            o = ARM_BLOCK * i
-            M = self._maps[i]
-            M.flat[:] = geometry_map(t, l, d, a_t, a_l)
-            G[o:o + ARM_BLOCK, sl] = M.dot(J)
-            rows, positions = self._point_rows[i], {}
-            for (name, r), (x, J_x) in zip(rows.items(), pts):
-                G[r:r + 3, sl] = J_x[:3]
-                positions[name] = x = (x[0] - c0, x[1] - c1, x[2] - c2)
-                points += x
-            arms.append(ArmState(i, t, tuple(l), d, a_t, a_l, G, rows, positions))
-        return CellState(q=q, arms=tuple(arms), G=G, slots=self._slots, points=np.array(points))
+            J, P, R = arm.geometry_pass(q[sl])
+            r2 = fill_arm_geometry(J, P, R, arm.support_masks, self.center, self.radius, ARM_BLOCK * i,
+                                   sl.start, self._point_row_arrays[i], G, x)
+            if r2 < 0.0:
+                raise ValueError(f"{self.names[i]}: shaft line misses the eye sphere (tip outside the eye)")
+            tip_squared[i] = r2
+        return CellState(q, x, G, self._slots, tip_squared, self)
 
     def tips(self, q):
         """World tip positions and shaft directions of both arms."""

@@ -18,11 +18,13 @@ from dataclasses import dataclass, field
 import numpy as np
 import proxsuite
 
-from orbital_manipulation.core.constraints import (SAFE, VFI, ForwardConeConstraint, IlluminationConstraint, OrbitalDistance,
-                          OrbitalTrocarConstraint, RCMConstraint, Registration, RetinaConstraint,
-                          RotationLimit, ShaftConstraint, TipDistanceConstraint, TrocarConstraint,
-                          microscope_constraint, robots_constraint)
 from orbital_manipulation.core.cell import ARM_BLOCK
+from orbital_manipulation.core.compiled import kernel, refresh_stale_caches
+from orbital_manipulation.core.constraints import (CompiledStack, ForwardConeConstraint, IlluminationConstraint,
+                                                   OrbitalDistance, OrbitalTrocarConstraint, RCMConstraint, Registration,
+                                                   RetinaConstraint, RotationLimit, ShaftConstraint,
+                                                   TipDistanceConstraint, TrocarConstraint, microscope_constraint,
+                                                   robots_constraint)
 from orbital_manipulation.core.eye import EyeModel, orbital_distance
 from orbital_manipulation.core.step_check import check_step
 
@@ -79,11 +81,50 @@ class StepResult:
     rows: int = 0
 
 
+@kernel
+def joint_limit_box_into(q, lower, upper, velocity_limit, scale, gain, lb, ub, neg_lb):
+    """C_j in the QP box (MATH.md sec. 2), joint velocity limits times ``scale``:
+    lb = max(-qdot_max, eta_j (q_min - q)), ub = min(qdot_max, eta_j (q_max - q)), lb <= ub;
+    also writes -lb (the box rows of the solution check)."""
+    for i in range(q.shape[0]):
+        vmax = scale * velocity_limit[i]
+        u = min(gain * (upper[i] - q[i]), vmax)
+        lo = min(max(gain * (lower[i] - q[i]), -vmax), u)
+        lb[i], ub[i], neg_lb[i] = lo, u, -lo
+
+
 def joint_limit_box(q, lower, upper, velocity_limit, gain):
     """C_j in the QP box: lb = max(-qdot_max, eta_j (q_min - q)), ub = min(qdot_max, eta_j (q_max - q))."""
-    lb = np.maximum(-velocity_limit, gain * (lower - q))
-    ub = np.minimum(velocity_limit, gain * (upper - q))
-    return np.minimum(lb, ub), ub
+    q = np.asarray(q, float)
+    lb, ub, neg = np.empty_like(q), np.empty_like(q), np.empty_like(q)
+    joint_limit_box_into(q, np.asarray(lower, float), np.asarray(upper, float), np.asarray(velocity_limit, float),
+                         1.0, float(gain), lb, ub, neg)
+    return lb, ub
+
+
+@kernel
+def objective_into(G, rows, e, sqrt_weight, g_scale, damping, rcm_rows, rcm_cost, H, g):
+    """H, g of 1/2 x'Hx + g'x for paper eq. 4 from the tip rows of G (MATH.md sec. 2):
+    with A = diag(sqrt w) [J_t1; J_t2] (w = beta x3, 1 - beta x3; full-width, zero-padded):
+    H = 2 (A'A + blkdiag(beta lambda I, (1 - beta) lambda I)) [+ 2 c_rcm (J_p1'J_p1 + J_p2'J_p2)],
+    g = A' (2 eta sqrt(w) e), e = [t_1 - t_1d; t_2 - t_2d]."""
+    n = G.shape[1]
+    for i in range(n):
+        for j in range(i, n):
+            acc = 0.0
+            for r in range(rows.shape[0]):
+                acc += (G[rows[r], i] * sqrt_weight[r]) * (G[rows[r], j] * sqrt_weight[r])
+            if rcm_cost > 0.0:
+                for r in range(rcm_rows.shape[0]):
+                    acc += rcm_cost * G[rcm_rows[r], i] * G[rcm_rows[r], j]
+            if i == j:
+                acc += damping[i]
+            H[i, j] = 2.0 * acc
+            H[j, i] = 2.0 * acc
+        acc = 0.0
+        for r in range(rows.shape[0]):
+            acc += (G[rows[r], i] * sqrt_weight[r]) * (e[r] * g_scale[r])
+        g[i] = acc
 
 
 def build_stack(cell, mode: str, params: dict, registration: Registration):
@@ -167,9 +208,13 @@ class Controller:
         self._mode = mode or params["mode"]
         if self._mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {self._mode!r}")
+        refresh_stale_caches()      # compiled kernels: loaded from the disk cache, or compiled, here
         q = cell.q0 if q is None else np.asarray(q, float)
         self.register(q, initial=True)
         self.check_start(q)
+        qp = _StackQP(self, self.stack, self.cell.state(q))     # the step's kernels, before the first step
+        qp.box(q)
+        self._objective(qp, self.cell.state(q), self.cell.center, None)
 
     # ---------------------------------------------------------------- registration
     @property
@@ -216,50 +261,19 @@ class Controller:
             state = self.cell.state(q)
         except ValueError as exc:  # a shaft misses the eye sphere: a tip is outside the eye
             raise StartupError("C_tr" if self._mode == "fixed" else "C'_tr", str(exc)) from exc
-        for c in self.stack:
-            _, w, d = c.row(state)
-            if w < 0:
-                raise StartupError(c.name, f"violated at start (margin {c.margin(d):.3g} {c.unit})")
+        rows = self.evaluate(state)
+        for k, c in enumerate(self.stack):
+            if rows.w[k] < 0:
+                raise StartupError(c.name, f"violated at start (margin {rows.margins[k]:.3g} {c.unit})")
 
     # ---------------------------------------------------------------- evaluation
+    def evaluate(self, state):
+        """The active stack at a state (``constraints.StackRows``: W, w, errors, margins), new arrays."""
+        return CompiledStack(self.stack, state.slots, self.cell.n, state.x.size).evaluate(state)
+
     def margins(self, state) -> dict:
         """Margins of the active stack at a state (no solve)."""
-        out = {}
-        for c in self.stack:
-            d, _ = c.evaluate(state)
-            out[c.name] = c.margin(d)
-        return out
-
-    def constraint_rows(self, state):
-        """(W, w, margins) of the active stack in stack order; each row normalised by |W_k|.
-
-        The reference form, one ``row`` per constraint; ``step`` computes the same rows with
-        one matrix product (``_StackQP.rows``).
-        """
-        stack = self.stack
-        W = np.empty((len(stack), self.cell.n))
-        w = np.empty(len(stack))
-        margins = {}
-        for k, c in enumerate(stack):
-            Wk, wk, d = c.row(state)
-            norm = float(np.linalg.norm(Wk))
-            if norm > 1e-12:
-                Wk, wk = Wk / norm, wk / norm
-            W[k], w[k] = Wk, wk
-            margins[c.name] = c.margin(d)
-        return W, w, margins
-
-    def objective(self, state, t1_desired, t2_desired):
-        """H, g of 1/2 x'Hx + g'x for eq. 4 (targets relative to c)."""
-        a, b = state.arms
-        n1 = self.cell.sizes[0]
-        beta = self.beta
-        reg = np.concatenate([np.full(n1, beta), np.full(self.cell.n - n1, 1.0 - beta)]) * self.damping
-        H = 2.0 * (beta * a.J_t.T @ a.J_t + (1.0 - beta) * b.J_t.T @ b.J_t + np.diag(reg))
-        g = 2.0 * self.eta * (beta * a.J_t.T @ (a.t - t1_desired) + (1.0 - beta) * b.J_t.T @ (b.t - t2_desired))
-        if self.rcm_cost > 0.0 and self._mode == "orbital":
-            H += 2.0 * self.rcm_cost * (a.J_p.T @ a.J_p + b.J_p.T @ b.J_p)
-        return H, g
+        return self.evaluate(state).margin_dict()
 
     # ---------------------------------------------------------------- the step
     def _hold(self, status, mode, **kw) -> StepResult:
@@ -353,7 +367,7 @@ class Controller:
         finally:
             self._spent["kinematics"] += time.perf_counter() - t0
 
-    def stack_margins(self, state) -> list:
+    def stack_margins(self, state) -> np.ndarray:
         """Margins of the active stack at ``state`` in stack order (what the discrete-time step
         check compares); the rows evaluated on the way are kept for the next step."""
         t0 = time.perf_counter()
@@ -363,85 +377,36 @@ class Controller:
             self._spent["constraints"] += time.perf_counter() - t0
 
     def _objective(self, qp, state, target_world, t2d):
-        """H, g of eq. 4 from the tip rows of G (block diagonal: one arm per block)."""
-        a, b = state.arms
-        c = self.cell._center
-        t1d = target_world.tolist()
-        e = [a.tv[0] - t1d[0] + c[0], a.tv[1] - t1d[1] + c[1], a.tv[2] - t1d[2] + c[2]]
+        """H, g of eq. 4 (``objective_into``) into the QP's preallocated arrays."""
+        e, x, o = qp.task_error, state.x, ARM_BLOCK
+        e[0:3] = x[0:3]
+        e[0:3] -= target_world
+        e[0:3] += self.cell.center
         if t2d is None:
-            e += [0.0, 0.0, 0.0]
+            e[3:6] = 0.0
         else:
-            e += [b.tv[0] - t2d[0], b.tv[1] - t2d[1], b.tv[2] - t2d[2]]
-        A = state.G[qp.tip_rows]                  # [J_t1; J_t2], zero-padded
-        A *= qp.sqrt_weight                       # sqrt(beta), sqrt(1 - beta) per row
-        H = A.T.dot(A)
-        H += qp.H_damping                         # blkdiag(beta lambda I, (1 - beta) lambda I)
-        H *= 2.0
-        g = A.T.dot(np.array(e) * qp.g_scale)     # 2 eta [beta J_t1'(t1 - t1d); (1-beta) J_t2'(t2 - t2d)]
-        if self.rcm_cost > 0.0 and self._mode == "orbital":
-            H += 2.0 * self.rcm_cost * (a.J_p.T @ a.J_p + b.J_p.T @ b.J_p)
-        return H, g
-
-
-class _Rows:
-    """The stack evaluated at one state, in row order: W qdot <= w (each row normalised by
-    |W_k|), the signed errors (>= 0 inside), the norms and the margins."""
-
-    __slots__ = ("qp", "state", "W", "w", "err", "norms", "margins")
-
-    def __init__(self, qp, state, W, w, err, norms, margins):
-        self.qp, self.state, self.W, self.w = qp, state, W, w
-        self.err, self.norms, self.margins = err, norms, margins
-
-    def stack_margins(self) -> list:
-        return self.margins[self.qp.stack_order].tolist()
-
-    def margin_dict(self) -> dict:
-        return dict(zip(self.qp.names, self.stack_margins()))
+            e[3:6] = x[o:o + 3]
+            e[3:6] -= t2d
+        rcm = self.rcm_cost if self._mode == "orbital" else 0.0
+        objective_into(state.G, qp.tip_rows, e, qp.sqrt_weight, qp.g_scale, qp.damping, qp.rcm_rows, rcm, qp.H, qp.g)
+        return qp.H, qp.g
 
 
 class _StackQP:
     """A constraint stack bound to its ProxSuite dense QP, updated in place and warm-started.
 
-    Rows with state-dependent gradients come first, rows with constant gradients (arm points to
-    fixed planes) last: their coefficients on G are written once, and their distances, affine in
-    the points (d = n'x - o), are one product. ``rows(state)`` evaluates the whole stack with
-    one product W = C G (C: every row's gradient on the geometry, ``CellState``) and keeps the
-    last evaluation: the step check's evaluation at q + T qdot is the next step's.
+    ``rows(state)`` evaluates the whole stack in one compiled call (``constraints.CompiledStack``)
+    into one of two preallocated ``StackRows``: the one loaded into the QP this step
+    (``current``) and a scratch one for the step check's evaluations at q + T qdot, the last of
+    which is the next step's (kept as ``memo``).
     """
 
     def __init__(self, ctl: Controller, stack, state):
         cell = ctl.cell
         self.stack, self.m, n = stack, len(stack), cell.n
-        self.variable = [c for c in stack if not c.constant_gradient]
-        self.constant = [c for c in stack if c.constant_gradient]
-        self.ordered = self.variable + self.constant
-        position = {id(c): k for k, c in enumerate(self.ordered)}
-        self.names = [c.name for c in stack]
-        self.stack_order = np.array([position[id(c)] for c in stack], dtype=int)
-        self.custom_margin = [(k, c) for k, c in enumerate(self.ordered) if type(c).margin is not VFI.margin]
-        self.sign = np.array([-1.0 if c.zone == SAFE else 1.0 for c in self.ordered])
-        self.zone_sign = -self.sign            # W_k = +J for the safe zone, -J for the restricted zone
-        self.gain = np.array([c.gain for c in self.ordered])
-        self.width = width = state.G.shape[0]
-        self.C = np.zeros((self.m, width))    # every row's coefficients on G
-        mv, first_point = len(self.variable), width - state.points.size
-        self.C_points = self.C[mv:, first_point:]     # constant rows act on collision points only
-        self.offsets = np.zeros(len(self.constant))   # ... and are affine in them: d = C_points x - o
-        for k, c in enumerate(self.constant):
-            d, gradients = c.gradient(state)
-            self.C[mv + k] = state.coefficients(gradients)
-            self.offsets[k] = self.C_points[k] @ state.points - d
-            if any(self.C[mv + k, :first_point]) or c.squared or type(c).margin is not VFI.margin:
-                raise ValueError(f"{c.name}: a constant-gradient constraint must be a plain signed distance "
-                                 "affine in collision points")
-        # constant rows' signed errors in one product: e = sign (C_points x - o - d_safe)
-        sign_c = self.sign[mv:]
-        self.C_points_err = sign_c[:, None] * self.C_points
-        self.shift_err = sign_c * (self.offsets + np.array([c.safe_value for c in self.constant]))
-        custom = {k for k, _ in self.custom_margin}
-        self.variable_info = [(c, self.sign[k], c.squared, k in custom) for k, c in enumerate(self.variable)]
-        self.layout, self.places = None, None
+        self.compiled = CompiledStack(stack, state.slots, n, state.x.size)
+        self.names = self.compiled.names
+        self.buffers = [self.compiled.new_rows(), self.compiled.new_rows()]
         self.memo = self.current = None
         # W, then the box rows (I, -I) below it, so that one product checks the solution
         self.A = np.zeros((self.m + 2 * n, n))
@@ -454,88 +419,40 @@ class _StackQP:
         self.lower = np.full(self.m, -1e20)
         # objective constants (eq. 4)
         beta = ctl.beta
-        self.tip_rows = np.array([0, 1, 2, ARM_BLOCK, ARM_BLOCK + 1, ARM_BLOCK + 2])   # J_t1, J_t2 in G
+        self.tip_rows = np.array([0, 1, 2, ARM_BLOCK, ARM_BLOCK + 1, ARM_BLOCK + 2], dtype=np.int64)  # J_t1, J_t2
+        self.rcm_rows = np.array([6, 7, 8, ARM_BLOCK + 6, ARM_BLOCK + 7, ARM_BLOCK + 8], dtype=np.int64)  # J_p
         weight = np.array([beta] * 3 + [1.0 - beta] * 3)
-        self.sqrt_weight = np.sqrt(weight)[:, None]
+        self.sqrt_weight = np.sqrt(weight)
         self.g_scale = 2.0 * ctl.eta * np.sqrt(weight)
         n1 = cell.sizes[0]
-        self.H_damping = np.diag(np.r_[np.full(n1, beta), np.full(n - n1, 1.0 - beta)] * ctl.damping)
+        self.damping = np.r_[np.full(n1, beta), np.full(n - n1, 1.0 - beta)] * ctl.damping
+        self.task_error = np.zeros(6)
+        self.H, self.g = np.zeros((n, n)), np.zeros(n)
         self.cell, self.joint_gain = cell, ctl.joint_gain
         self.solver, self.tol = None, 1e-6
         self.settings = ctl.params["qp"]
 
-    def _place(self, layout, state):
-        """Where the variable rows' gradients go in C (flat indices, in the order ``rows`` lists
-        them): made on the first evaluation, and again if a constraint changes its gradient keys."""
-        self.C[:len(self.variable)] = 0.0
-        places = []
-        for k, keys in enumerate(layout):
-            for key in keys:
-                o, size = state.slots[key]
-                places.extend(range(k * self.width + o, k * self.width + o + size))
-        self.layout, self.places = layout, np.array(places, dtype=np.intp)
-
-    def rows(self, state) -> _Rows:
+    def rows(self, state):
         """Every VFI row at ``state`` (MATH.md section 2): W_k = +-J_d_k / |J_d_k|, w_k = eta_k
         error_k / |J_d_k|; safe-zone rows keep +J_d, restricted ones -J_d."""
         memo = self.memo
         if memo is not None and memo.state is state:
             return memo
-        values, layout, err_v, margin_v = [], [], [], []
-        for c, sign, squared, custom in self.variable_info:
-            d, gradients = c.gradient(state)
-            layout.append(tuple(gradients))
-            for g in gradients.values():
-                if isinstance(g, float):
-                    values.append(g)
-                else:
-                    values += g
-            safe = c.safe_value                 # after gradient: the D_OM band's follows the registration
-            e = sign * (d - safe)               # the signed error, >= 0 inside
-            err_v.append(e)
-            if custom:                          # the margin (VFI.margin): C_i in rad,
-                margin_v.append(c.margin(d))
-            elif squared:                       # squared distances back to plain ones
-                margin_v.append(sign * (math.sqrt(max(d, 0.0)) - math.sqrt(max(safe, 0.0))))
-            else:
-                margin_v.append(e)
-        C, mv = self.C, len(err_v)
-        if layout != self.layout:
-            self._place(layout, state)
-        C.flat[self.places] = values            # each gradient into its row's slots on G
-        W = C.dot(state.G)
-        err, margins = np.empty(self.m), np.empty(self.m)
-        err[:mv], margins[:mv] = err_v, margin_v
-        if self.constant:                       # plane rows: signed distances, margin = error
-            np.dot(self.C_points_err, state.points, out=err[mv:])
-            err[mv:] -= self.shift_err
-            margins[mv:] = err[mv:]
-        norms = np.sqrt(np.einsum("ij,ij->i", W, W))
-        norms[norms <= 1e-12] = 1.0
-        W *= (self.zone_sign / norms)[:, None]
-        self.memo = _Rows(self, state, W, self.gain * err / norms, err, norms, margins)
+        buffer = self.buffers[1] if self.buffers[0] is self.current else self.buffers[0]
+        self.memo = self.compiled.evaluate(state, buffer)
         return self.memo
 
-    def box(self, q):
-        """C_j in the box (joint_limit_box), written into the preallocated bounds."""
-        cell, ub, lb = self.cell, self.ub, self.lb
-        np.multiply(self.joint_gain, np.subtract(cell.lower, q, out=lb), out=lb)
-        np.maximum(lb, -cell.velocity_limit, out=lb)
-        np.multiply(self.joint_gain, np.subtract(cell.upper, q, out=ub), out=ub)
-        np.minimum(ub, cell.velocity_limit, out=ub)
-        np.minimum(lb, ub, out=lb)
-        np.negative(lb, out=self.neg_lb)
-        return lb, ub
+    def box(self, q, scale=1.0):
+        """C_j in the box (``joint_limit_box_into``), written into the preallocated bounds."""
+        cell = self.cell
+        joint_limit_box_into(q, cell.lower, cell.upper, cell.velocity_limit, scale, self.joint_gain, self.lb,
+                             self.ub, self.neg_lb)
+        return self.lb, self.ub
 
     def resolve(self, q, scale):
         """Solve again with the joint-velocity limits times ``scale`` (step_check); qdot or None.
         The rows are this step's VFIs again (a second-order correction tried before is undone)."""
-        cell, ub, lb = self.cell, self.ub, self.lb
-        vmax = scale * cell.velocity_limit
-        lb[:] = np.maximum(self.joint_gain * (cell.lower - q), -vmax)
-        ub[:] = np.minimum(self.joint_gain * (cell.upper - q), vmax)
-        np.minimum(lb, ub, out=lb)
-        np.negative(lb, out=self.neg_lb)
+        lb, ub = self.box(q, scale)
         self.solver.update(u=self.w, l_box=lb, u_box=ub)
         self.solver.solve()
         return self.result()[0]
@@ -568,7 +485,7 @@ class _StackQP:
         self.solver.solve()
         return self.result()[0]
 
-    def update(self, H, g, rows: _Rows, lb, ub):
+    def update(self, H, g, rows, lb, ub):
         """Load this step's objective, rows and box into the QP (created on first use)."""
         self.current = rows
         self.W[:], self.w[:] = rows.W, rows.w

@@ -1,7 +1,7 @@
 """Orbital manipulation geometry: RCM on the eye sphere, D_OM, and the kinematic eye model.
 
-All positions are relative to the eye centre c (MATH.md sections 4 and 7). Jacobians are
-full width (3 x n or 1 x n), so two-arm quantities add without index bookkeeping.
+All positions are relative to the eye centre c (MATH.md sections 4 and 7). The RCM geometry
+(d_i, its gradient, p_i and J_p) is a compiled kernel used by ``Cell.state`` for every step.
 The paper's d(h1)/dt, its eq. 17 and the sign in its eq. 19 are misprinted; the forms here
 are the corrected ones, proven against finite differences in test/test_eye.py.
 """
@@ -9,107 +9,46 @@ are the corrected ones, proven against finite differences in test/test_eye.py.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 
-
-def tip_to_rcm_distance(t: np.ndarray, l: np.ndarray, radius: float):
-    """d_i = g + h1 with g = t.l, h1 = sqrt(g^2 - |t|^2 + r^2) (paper eq. 11).
-
-    Returns ``(d, g, h1)``. h1 > 0 while the tip is inside the eye.
-    """
-    g = float(t @ l)
-    h1_sq = g * g - float(t @ t) + radius * radius
-    if h1_sq <= 0.0:
-        raise ValueError("shaft line misses the eye sphere (tip outside the eye)")
-    h1 = np.sqrt(h1_sq)
-    return g + h1, g, h1
+from orbital_manipulation.core.compiled import kernel
 
 
-def tip_to_rcm_distance_jacobian(t, l, J_t, J_l, g, h1):
-    """J_d = J_g + J_h1 with J_g = l'J_t + t'J_l (eq. 16) and J_h1 = (g J_g - t'J_t)/h1 (corrected)."""
-    J_g = l @ J_t + t @ J_l
-    J_h1 = (g * J_g - t @ J_t) / h1
-    return J_g + J_h1
-
-
-def tip_to_rcm_distance_gradient(t, l, radius: float):
-    """d_i (paper eq. 11) and its gradient on plain 3-vectors: J_d = a_t' J_t + a_l' J_l.
+@kernel
+def tip_to_rcm_distance_gradient(t0, t1, t2, l0, l1, l2, radius):
+    """d_i = g + h1 with g = t.l, h1 = sqrt(g^2 - |t|^2 + r^2) (paper eq. 11), and its gradient
+    J_d = a_t' J_t + a_l' J_l.
 
     From J_g = l'J_t + t'J_l (eq. 16) and J_h1 = (g J_g - t'J_t)/h1 (corrected eq. 17):
-    a_t = (1 + g/h1) l - t/h1,  a_l = (1 + g/h1) t.  Returns ``(d, a_t, a_l)``.
+    a_t = (1 + g/h1) l - t/h1,  a_l = (1 + g/h1) t.
+    Returns ``(h1_sq, d, a_t0, a_t1, a_t2, k)`` with a_l = k t; ``h1_sq <= 0`` means the shaft
+    line misses the sphere (the tip is outside the eye) and the rest is undefined.
+    The RCM point is p = t - d l (eq. 10) and J_p = J_t - l J_d - d J_l (eq. 19 with its sign
+    corrected); ``cell.fill_arm_geometry`` writes both.
     """
-    g = t[0] * l[0] + t[1] * l[1] + t[2] * l[2]
-    h1_sq = g * g - (t[0] * t[0] + t[1] * t[1] + t[2] * t[2]) + radius * radius
+    g = t0 * l0 + t1 * l1 + t2 * l2
+    h1_sq = g * g - (t0 * t0 + t1 * t1 + t2 * t2) + radius * radius
     if h1_sq <= 0.0:
-        raise ValueError("shaft line misses the eye sphere (tip outside the eye)")
+        return h1_sq, 0.0, 0.0, 0.0, 0.0, 0.0
     h1 = math.sqrt(h1_sq)
     k = 1.0 + g / h1
-    a_t = (k * l[0] - t[0] / h1, k * l[1] - t[1] / h1, k * l[2] - t[2] / h1)
-    return g + h1, a_t, (k * t[0], k * t[1], k * t[2])
+    return h1_sq, g + h1, k * l0 - t0 / h1, k * l1 - t1 / h1, k * l2 - t2 / h1, k
 
 
-def rcm_point(t, l, d):
-    """p_i = t_i - d_i l_i: where the shaft crosses the eye sphere (paper eq. 10), |p_i| = r."""
-    return t - d * l
-
-
-def rcm_point_jacobian(l, d, J_t, J_l, J_d):
-    """J_p = J_t - l J_d - d J_l (paper eq. 19 with its sign corrected); p' J_p = 0."""
-    return J_t - np.outer(l, J_d) - d * J_l
+def tip_to_rcm_distance(t, l, radius: float) -> float:
+    """d_i (paper eq. 11) of a tip t (relative to c) on the shaft l; ValueError outside the eye."""
+    h1_sq, d, _, _, _, _ = tip_to_rcm_distance_gradient(*map(float, t), *map(float, l), float(radius))
+    if h1_sq <= 0.0:
+        raise ValueError("shaft line misses the eye sphere (tip outside the eye)")
+    return d
 
 
 def orbital_distance(p1, p2) -> float:
-    """D_OM = |p_1 - p_2|^2, the squared chord between the RCMs (paper eq. 6)."""
-    u = p1 - p2
+    """D_OM = |p_1 - p_2|^2, the squared chord between the RCMs (paper eq. 6; at registration,
+    D_OM,init; the constraint is ``constraints.OrbitalDistance``)."""
+    u = np.asarray(p1, float) - np.asarray(p2, float)
     return float(u @ u)
-
-
-def orbital_distance_jacobian(p1, p2, J_p1, J_p2):
-    """J_OM = 2 (p_1 - p_2)' [J_p1, -J_p2] (paper eq. 20; full-width J_p)."""
-    return 2.0 * (p1 - p2) @ (J_p1 - J_p2)
-
-
-@dataclass
-class InstrumentState:
-    """One instrument at one step: tip, shaft, RCM and their Jacobians, relative to c."""
-
-    t: np.ndarray
-    l: np.ndarray
-    J_t: np.ndarray
-    J_l: np.ndarray
-    d: float
-    p: np.ndarray
-    J_d: np.ndarray
-    J_p: np.ndarray
-    points: dict  # name -> (x relative to c, full-width J_x)
-
-    # plain-float views of the geometry (what the constraints' gradients work on)
-    @property
-    def tv(self) -> tuple:
-        return tuple(np.asarray(self.t, float).tolist())
-
-    @property
-    def lv(self) -> tuple:
-        return tuple(np.asarray(self.l, float).tolist())
-
-    @property
-    def pv(self) -> tuple:
-        return tuple(np.asarray(self.p, float).tolist())
-
-    @property
-    def point_positions(self) -> dict:
-        return {name: tuple(np.asarray(x, float).tolist()) for name, (x, _) in self.points.items()}
-
-
-def instrument_state(t, l, J_t, J_l, radius, points=None) -> InstrumentState:
-    """Evaluate the RCM geometry of one instrument (everything of MATH.md section 4)."""
-    d, g, h1 = tip_to_rcm_distance(t, l, radius)
-    J_d = tip_to_rcm_distance_jacobian(t, l, J_t, J_l, g, h1)
-    p = rcm_point(t, l, d)
-    J_p = rcm_point_jacobian(l, d, J_t, J_l, J_d)
-    return InstrumentState(t=t, l=l, J_t=J_t, J_l=J_l, d=d, p=p, J_d=J_d, J_p=J_p, points=points or {})
 
 
 # ---------------------------------------------------------------- eye model (section 7)

@@ -1,14 +1,11 @@
-"""Distance primitives of the vector-field inequalities and their Jacobians (MATH.md section 3).
+"""Distance primitives of the vector-field inequalities and their gradients (MATH.md section 3).
 
-Each primitive comes in two forms with one implementation:
-
-* ``*_gradient(...)`` works on plain 3-vectors (tuples of floats) and returns the distance with
-  its gradient with respect to each moving quantity (point x, direction l). This is what the
-  controller evaluates every step: 3-vector arithmetic in plain floats is several times faster
-  from Python than numpy calls on 3-vectors.
-* the Jacobian form (``point_to_line_squared`` ...) returns ``(distance, jacobian_row)``: by the
-  chain rule ``J = sum_X (dD/dX)' J_X`` over the moving quantities X. For two-arm primitives
-  the caller passes full-width (zero-padded) Jacobians, so blocks land in each arm's columns.
+Compiled kernels (``core/compiled.py``) over the step's geometry vector ``x`` (``CellState.x``:
+per arm t, l, p, d, then the collision points, in the row order of the geometry Jacobian ``G``).
+Each primitive returns its distance and *adds* ``scale`` times its gradient with respect to
+every moving quantity into ``coef`` at that quantity's index in ``x``; the chain rule through
+the arms' Jacobians, J = coef' G, is the stack's (``constraints/stack.py``). Fixed points and
+planes are passed as 3-vectors.
 
 Point-point and point-line distances are squared (differentiable at zero); point-plane
 distances are signed and plain.
@@ -18,27 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-
-# ---------------------------------------------------------------- plain-float 3-vectors
-def dot(a, b) -> float:
-    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-
-
-def cross(a, b) -> tuple:
-    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
-
-
-def sub(a, b) -> tuple:
-    return (a[0] - b[0], a[1] - b[1], a[2] - b[2])
-
-
-def scale(s, a) -> tuple:
-    return (s * a[0], s * a[1], s * a[2])
-
-
-def vec(a) -> tuple:
-    """A 3-vector (array, list or tuple) as a tuple of floats."""
-    return tuple(a.tolist()) if isinstance(a, np.ndarray) else tuple(float(v) for v in a)
+from orbital_manipulation.core.compiled import kernel
 
 
 def skew(a: np.ndarray) -> np.ndarray:
@@ -46,77 +23,72 @@ def skew(a: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
 
 
-# ---------------------------------------------------------------- gradients (plain floats)
-def point_to_point_squared_gradient(x, p):
-    """D = |x - p|^2 to a fixed point p; dD/dx = 2 (x - p)."""
-    u = sub(x, p)
-    return dot(u, u), scale(2.0, u)
+@kernel
+def point_to_point_squared(x, i, p, coef, scale):
+    """D = |x - p|^2 from the point at x[i:i+3] to a fixed point p; dD/dx = 2 (x - p)."""
+    u0, u1, u2 = x[i] - p[0], x[i + 1] - p[1], x[i + 2] - p[2]
+    coef[i] += scale * 2.0 * u0
+    coef[i + 1] += scale * 2.0 * u1
+    coef[i + 2] += scale * 2.0 * u2
+    return u0 * u0 + u1 * u1 + u2 * u2
 
 
-def points_squared_gradient(x_a, x_b):
-    """D = |x_a - x_b|^2 between two moving points; dD/dx_a = 2 (x_a - x_b) = -dD/dx_b."""
-    u = sub(x_a, x_b)
-    g = scale(2.0, u)
-    return dot(u, u), g, scale(-1.0, g)
+@kernel
+def points_squared(x, i_a, i_b, coef, scale):
+    """D = |x_a - x_b|^2 between two moving points; dD/dx_a = 2 (x_a - x_b) = -dD/dx_b
+    (J = 2 (x_a - x_b)' [J_xa, -J_xb] on full-width Jacobians)."""
+    u0, u1, u2 = x[i_a] - x[i_b], x[i_a + 1] - x[i_b + 1], x[i_a + 2] - x[i_b + 2]
+    g0, g1, g2 = scale * 2.0 * u0, scale * 2.0 * u1, scale * 2.0 * u2
+    coef[i_a] += g0
+    coef[i_a + 1] += g1
+    coef[i_a + 2] += g2
+    coef[i_b] -= g0
+    coef[i_b + 1] -= g1
+    coef[i_b + 2] -= g2
+    return u0 * u0 + u1 * u1 + u2 * u2
 
 
-def point_to_line_squared_gradient(p, x, l):
+@kernel
+def _line_squared(u0, u1, u2, x, i_x, i_l, coef, scale):
+    """|u x l|^2 with u = (point) - x and l = x[i_l:i_l+3]: m = u x l; adds dD/dx = 2 m x l
+    at i_x and dD/dl = 2 m x u at i_l; returns (D, 2 m x l) for a moving point's -dD/dx."""
+    l0, l1, l2 = x[i_l], x[i_l + 1], x[i_l + 2]
+    m0, m1, m2 = u1 * l2 - u2 * l1, u2 * l0 - u0 * l2, u0 * l1 - u1 * l0
+    gx0, gx1, gx2 = 2.0 * (m1 * l2 - m2 * l1), 2.0 * (m2 * l0 - m0 * l2), 2.0 * (m0 * l1 - m1 * l0)
+    coef[i_x] += scale * gx0
+    coef[i_x + 1] += scale * gx1
+    coef[i_x + 2] += scale * gx2
+    coef[i_l] += scale * 2.0 * (m1 * u2 - m2 * u1)
+    coef[i_l + 1] += scale * 2.0 * (m2 * u0 - m0 * u2)
+    coef[i_l + 2] += scale * 2.0 * (m0 * u1 - m1 * u0)
+    return m0 * m0 + m1 * m1 + m2 * m2, gx0, gx1, gx2
+
+
+@kernel
+def point_to_line_squared(p, x, i_x, i_l, coef, scale):
     """Fixed point p to the moving line (x, l): u = p - x, m = u x l, D = |m|^2;
-    dD/dx = 2 m x l, dD/dl = 2 m x u  (i.e. J = 2 m' (skew(l) J_x + skew(u) J_l))."""
-    u = sub(p, x)
-    m = cross(u, l)
-    return dot(m, m), scale(2.0, cross(m, l)), scale(2.0, cross(m, u))
+    dD/dx = 2 m x l, dD/dl = 2 m x u  (J = 2 m' (skew(l) J_x + skew(u) J_l))."""
+    D, _, _, _ = _line_squared(p[0] - x[i_x], p[1] - x[i_x + 1], p[2] - x[i_x + 2], x, i_x, i_l, coef, scale)
+    return D
 
 
-def moving_point_to_line_squared_gradient(x_b, x_a, l_a):
+@kernel
+def moving_point_to_line_squared(x, i_b, i_a, i_l, coef, scale):
     """Moving point x_b (other arm) to the moving line (x_a, l_a) (C_s): u = x_b - x_a,
-    m = u x l_a, D = |m|^2; dD/dx_a = 2 m x l_a = -dD/dx_b, dD/dl_a = 2 m x u."""
-    u = sub(x_b, x_a)
-    m = cross(u, l_a)
-    g_a = scale(2.0, cross(m, l_a))
-    return dot(m, m), scale(-1.0, g_a), g_a, scale(2.0, cross(m, u))
+    m = u x l_a, D = |m|^2; dD/dx_a = 2 m x l_a = -dD/dx_b, dD/dl_a = 2 m x u
+    (J = 2 m' [skew(l_a) J_xa + skew(u) J_la, -skew(l_a) J_xb]: both arms' blocks)."""
+    D, g0, g1, g2 = _line_squared(x[i_b] - x[i_a], x[i_b + 1] - x[i_a + 1], x[i_b + 2] - x[i_a + 2],
+                                  x, i_a, i_l, coef, scale)
+    coef[i_b] -= scale * g0
+    coef[i_b + 1] -= scale * g1
+    coef[i_b + 2] -= scale * g2
+    return D
 
 
-def point_to_plane_gradient(x, normal, offset):
+@kernel
+def point_to_plane(x, i, n, offset, coef, scale):
     """Signed distance d = n' x - o to the plane {y : n' y = o}; dd/dx = n."""
-    return dot(normal, x) - offset, normal
-
-
-# ---------------------------------------------------------------- Jacobian forms
-def point_to_point_squared(x: np.ndarray, J_x: np.ndarray, p: np.ndarray):
-    """D = |x - p|^2 to a fixed point p; J = 2 (x - p)' J_x."""
-    D, g = point_to_point_squared_gradient(vec(x), vec(p))
-    return D, np.asarray(g) @ J_x
-
-
-def points_squared(x_a, J_a, x_b, J_b):
-    """D = |x_a - x_b|^2 between two moving points; J = 2 (x_a - x_b)' (J_a - J_b).
-
-    With zero-padded full-width Jacobians this is ``2 (x_a - x_b)' [J_xa, -J_xb]``.
-    """
-    D, g_a, _ = points_squared_gradient(vec(x_a), vec(x_b))
-    return D, np.asarray(g_a) @ (J_a - J_b)
-
-
-def point_to_line_squared(p, x, J_x, l, J_l):
-    """Squared distance from a fixed point p to the moving line (x, l), MATH.md section 3.
-
-    u = p - x, m = u x l, D = |m|^2, J = 2 m' (skew(l) J_x + skew(u) J_l).
-    """
-    D, g_x, g_l = point_to_line_squared_gradient(vec(p), vec(x), vec(l))
-    return D, np.asarray(g_x) @ J_x + np.asarray(g_l) @ J_l
-
-
-def moving_point_to_line_squared(x_b, J_b, x_a, J_a, l_a, J_la):
-    """Squared distance from moving point x_b (other arm) to moving line (x_a, l_a) (C_s).
-
-    u = x_b - x_a, m = u x l_a, D = |m|^2,
-    J = 2 m' [skew(l_a) J_xa + skew(u) J_la, -skew(l_a) J_xb]  (full-width Jacobians).
-    """
-    D, g_b, g_a, g_l = moving_point_to_line_squared_gradient(vec(x_b), vec(x_a), vec(l_a))
-    return D, np.asarray(g_a) @ (J_a - J_b) + np.asarray(g_l) @ J_la
-
-
-def point_to_plane(x, J_x, normal, offset):
-    """Signed distance d = n' x - o from point x to the plane {y : n' y = o}; J = n' J_x."""
-    return float(normal @ x - offset), normal @ J_x
+    coef[i] += scale * n[0]
+    coef[i + 1] += scale * n[1]
+    coef[i + 2] += scale * n[2]
+    return n[0] * x[i] + n[1] * x[i + 1] + n[2] * x[i + 2] - offset

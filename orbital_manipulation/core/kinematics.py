@@ -1,8 +1,12 @@
 """Per-arm kinematics with Pinocchio: tip t, shaft direction l and their Jacobians (MATH.md sec. 1).
 
 An ``ArmModel`` is any serial-arm URDF plus a tip frame whose z axis is the instrument shaft,
-placed in the world by a base transform. ``ArmModel.kinematics(q)`` does one forward pass and
-one Jacobian pass and returns everything the constraints need for one control step.
+placed in the world by a base transform. ``ArmModel.geometry_pass(q)`` is the control step's
+kinematics: two Pinocchio calls (computeJointJacobians, updateFramePlacements), after which the
+world-frame joint Jacobian and the frame placements are read from live views and turned into
+LOCAL_WORLD_ALIGNED frame Jacobians by a compiled kernel (``lwa_linear``, used by
+``cell.fill_arm_geometry``). ``ArmModel.kinematics(q)`` is Pinocchio's own per-frame
+evaluation (getFrameJacobian), used at start-up and as the tests' reference.
 """
 
 from __future__ import annotations
@@ -13,10 +17,21 @@ import numpy as np
 import pinocchio as pin
 from scipy.optimize import least_squares
 
+from orbital_manipulation.core.compiled import kernel
 from orbital_manipulation.core.geometry import skew
 
 LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 E_Z = np.array([0.0, 0.0, 1.0])
+
+
+@kernel
+def lwa_linear(J, k, p0, p1, p2, mask):
+    """Column k of the linear LOCAL_WORLD_ALIGNED Jacobian of the point p: v + w x p, from the
+    world-frame joint Jacobian J (6 x n_i, Pinocchio's data.J: v of the point at the world
+    origin, then w); ``mask`` is 1 if joint k moves the point's frame, else 0."""
+    w0, w1, w2 = J[3, k], J[4, k], J[5, k]
+    return (mask * (J[0, k] + w1 * p2 - w2 * p1), mask * (J[1, k] + w2 * p0 - w0 * p2),
+            mask * (J[2, k] + w0 * p1 - w1 * p0))
 
 
 def rpy_placement(xyz, rpy) -> pin.SE3:
@@ -74,35 +89,44 @@ class ArmModel:
             if not model.existFrame(p):
                 raise ValueError(f"{name}: URDF has no frame '{p}' (collision point)")
             self.point_ids[p] = model.getFrameId(p)
-        # Live numpy views of the frame placements in ``data`` (indexing data.oMf costs ~3 us
-        # per call from Python; these views follow every Pinocchio pass at no cost).
+        # Live numpy views of the frame placements and of the joint Jacobian in ``data`` (indexing
+        # data.oMf costs ~1 us per call from Python; these views follow every Pinocchio pass)
         tip = self.data.oMf[self.tip_id]
-        self._tip_position, self._tip_rotation = tip.translation, tip.rotation
-        self._point_positions = [self.data.oMf[f].translation for f in self.point_ids.values()]
+        self._tip_rotation = tip.rotation
+        self._frame_positions = [self.data.oMf[f].translation for f in [self.tip_id, *self.point_ids.values()]]
+        self._J = self.data.J
+        # support_masks[f, k] = 1 if joint column k moves frame f (tip, then the collision points)
+        self.support_masks = np.zeros((1 + len(self.point_ids), self.n))
+        for row, fid in enumerate([self.tip_id, *self.point_ids.values()]):
+            for j in model.supports[model.frames[fid].parentJoint][1:]:
+                jm = model.joints[j]
+                self.support_masks[row, jm.idx_v:jm.idx_v + jm.nv] = 1.0
 
-    def jacobians(self, q: np.ndarray):
+    def geometry_pass(self, q: np.ndarray):
         """One Pinocchio pass at q (computeJointJacobians + updateFramePlacements).
 
-        Returns ``(tip, l, J_tip, points)``: tip position and shaft direction l (tip z axis) as
-        float tuples (world), the tip frame's 6 x n_i Jacobian in LOCAL_WORLD_ALIGNED (rows 0-2:
-        J_t, rows 3-5: the angular J_w, so that J_l = -skew(l) J_w) and, for every collision
-        point in ``point_ids`` order, ``(position tuple, 6 x n_i Jacobian)``.
+        Returns ``(J, positions, rotation)``: the world-frame joint Jacobian (6 x n_i, a live view
+        of data.J: read it before the next pass), the world positions of the tip and of every
+        collision point (``point_ids`` order) as one (1 + points) x 3 array, and the tip
+        orientation (a live view; its z column is the shaft direction l).
         """
         m, d = self.model, self.data
         pin.computeJointJacobians(m, d, q)
         pin.updateFramePlacements(m, d)
-        J = pin.getFrameJacobian(m, d, self.tip_id, LWA)
-        points = [(x.tolist(), pin.getFrameJacobian(m, d, fid, LWA))
-                  for x, fid in zip(self._point_positions, self.point_ids.values())]
-        return self._tip_position.tolist(), self._tip_rotation[:, 2].tolist(), J, points
+        return self._J, np.array(self._frame_positions), self._tip_rotation
 
     def kinematics(self, q: np.ndarray) -> ArmKinematics:
         """Tip t, shaft l, J_t, J_l and every collision point with its linear Jacobian."""
-        tip, l, J, pts = self.jacobians(q)
-        l = np.array(l)
-        points = {name: (np.array(x), Jx[:3]) for name, (x, Jx) in zip(self.point_ids, pts)}
-        return ArmKinematics(q=np.array(q, dtype=float), tip=np.array(tip), shaft=l,
-                             J_tip=J[:3].copy(), J_shaft=-skew(l) @ J[3:], rotation=self._tip_rotation.copy(),
+        m, d = self.model, self.data
+        pin.computeJointJacobians(m, d, q)
+        pin.updateFramePlacements(m, d)
+        J = pin.getFrameJacobian(m, d, self.tip_id, LWA)
+        tip = d.oMf[self.tip_id]
+        l = tip.rotation[:, 2].copy()
+        points = {name: (d.oMf[fid].translation.copy(), pin.getFrameJacobian(m, d, fid, LWA)[:3])
+                  for name, fid in self.point_ids.items()}
+        return ArmKinematics(q=np.array(q, dtype=float), tip=tip.translation.copy(), shaft=l,
+                             J_tip=J[:3].copy(), J_shaft=-skew(l) @ J[3:], rotation=tip.rotation.copy(),
                              points=points)
 
     def tip_pose(self, q):

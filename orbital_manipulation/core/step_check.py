@@ -56,13 +56,12 @@ def step_violation(controller, q_next, margins_now):
     except ValueError as exc:       # a shaft line that misses the eye sphere
         return f"kinematics ({exc})", None
     r2 = cell.radius * cell.radius
-    for name, arm in zip(cell.names, state.arms):
-        t = arm.tv                      # the tip as plain floats (cheaper than arm.t @ arm.t)
-        if t[0] * t[0] + t[1] * t[1] + t[2] * t[2] >= r2:
+    for name, t2 in zip(cell.names, state.tip_squared.tolist()):     # |t_i|^2 from the kinematics kernel
+        if t2 >= r2:
             return f"the {name} tip would leave the eye", state
-    # every margin at once (Controller.stack_margins: the rows at q_next, kept for the next step)
+    # every margin at once (Controller.stack_margins: the compiled rows at q_next, kept for the next step)
     now = np.asarray(margins_now, float)
-    crossed = np.flatnonzero(np.asarray(controller.stack_margins(state)) < np.minimum(now, 0.0) - ROUND_OFF)
+    crossed = np.flatnonzero(controller.stack_margins(state) < np.minimum(now, 0.0) - ROUND_OFF)
     if crossed.size:
         return controller.stack[int(crossed[0])].name, state
     return None, state

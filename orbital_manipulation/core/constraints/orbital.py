@@ -2,8 +2,16 @@
 
 from __future__ import annotations
 
-from orbital_manipulation.core.geometry import dot, scale, sub
-from orbital_manipulation.core.constraints.base import RESTRICTED, SAFE, VFI, Registered
+from orbital_manipulation.core.compiled import kernel
+from orbital_manipulation.core.constraints.base import FIRST_CONSTANT, RESTRICTED, SAFE, VFI, plain_margin, squared_margin
+from orbital_manipulation.core.geometry import point_to_plane, points_squared
+
+
+@kernel
+def orbital_distance(x, ip, fp, coef):
+    """D_OM = |p_1 - p_2|^2, J_OM = 2 (p_1 - p_2)' [J_p1, -J_p2] (paper eq. 6, 20); ip = (p_1, p_2)."""
+    D = points_squared(x, ip[0], ip[1], coef, 1.0)
+    return D, squared_margin(D, fp)
 
 
 class OrbitalDistance(VFI):
@@ -11,11 +19,12 @@ class OrbitalDistance(VFI):
 
     ``side='lower'``: -J_OM qdot <= eta_OM (D_OM - (D_OM,init - D_safe))   (restricted zone)
     ``side='upper'``:  J_OM qdot <= eta_OM ((D_OM,init + D_safe) - D_OM)   (safe zone)
-    with D_OM = |p_1 - p_2|^2 and J_OM = 2 (p_1 - p_2)' [J_p1, -J_p2] (eq. 20): the gradient
-    is 2 (p_1 - p_2) on p_1 and its negative on p_2.
+    with D_OM = |p_1 - p_2|^2 and J_OM = 2 (p_1 - p_2)' [J_p1, -J_p2] (eq. 20, kernel
+    ``orbital_distance``). The safe value follows the registration (D_OM,init).
     """
 
     squared = True
+    kernel = staticmethod(orbital_distance)
 
     def __init__(self, side: str, registration, safe_squared_distance, gain):
         super().__init__(gain, 0.0)
@@ -23,60 +32,64 @@ class OrbitalDistance(VFI):
         self.zone = RESTRICTED if side == "lower" else SAFE
         self.name = f"D_OM.{side}"
 
-    def gradient(self, state):
+    @property
+    def safe_value(self) -> float:
         init = self.registration.orbital_distance_init
-        self.safe_value = init - self.band if self.side == "lower" else init + self.band
-        a, b = state.arms
-        u = sub(a.pv, b.pv)
-        return dot(u, u), {(0, "p"): scale(2.0, u), (1, "p"): scale(-2.0, u)}
+        return init - self.band if self.side == "lower" else init + self.band
 
-    def distance(self, state) -> float:
-        init = self.registration.orbital_distance_init
-        self.safe_value = init - self.band if self.side == "lower" else init + self.band
-        u = sub(state.arms[0].pv, state.arms[1].pv)
-        return dot(u, u)
+    def slots(self, slots):
+        return slots[(0, "p")][0], slots[(1, "p")][0]
+
+
+@kernel
+def rotation_limit(x, ip, fp, coef):
+    """C_rot: d = n' p_i - o, J = n' J_p_i (paper eq. 21); ip = (p_i,), fp: n, o."""
+    d = point_to_plane(x, ip[0], fp[FIRST_CONSTANT:FIRST_CONSTANT + 3], fp[FIRST_CONSTANT + 3], coef, 1.0)
+    return d, plain_margin(d, fp)
 
 
 class RotationLimit(VFI):
     """C_rot1 / C_rot2 (paper eq. 21): an RCM stays on the positive side of a registered plane.
 
-    d = n' p_i - o, J = n' J_p_i.
+    d = n' p_i - o, J = n' J_p_i (kernel ``rotation_limit``).
     """
 
     zone, squared = RESTRICTED, False
+    kernel = staticmethod(rotation_limit)
 
     def __init__(self, plane: str, arm: int, arm_name: str, registration, gain):
         super().__init__(gain, 0.0)
         self.plane, self.arm, self.registration = plane, arm, registration
         self.name = f"{plane}.{arm_name}"
-        self._normal = Registered()
 
-    def gradient(self, state):
-        normal, offset = self.registration.planes[self.plane]
-        n = self._normal(normal)
-        return dot(n, state.arms[self.arm].pv) - offset, {(self.arm, "p"): n}
+    def slots(self, slots):
+        return (slots[(self.arm, "p")][0],)
 
-    def distance(self, state) -> float:
+    def constants(self):
         normal, offset = self.registration.planes[self.plane]
-        return dot(self._normal(normal), state.arms[self.arm].pv) - offset
+        return (*map(float, normal), float(offset))
+
+
+@kernel
+def tip_depth(x, ip, fp, coef):
+    """C'_tr: D = d_i^2, J = 2 d_i J_d_i; ip = (d_i,)."""
+    d = x[ip[0]]
+    coef[ip[0]] += 2.0 * d
+    return d * d, squared_margin(d * d, fp)
 
 
 class OrbitalTrocarConstraint(VFI):
     """C'_tr: in orbital mode the tip stays deep enough behind its moving RCM, d_i^2 >= d_tr^2.
 
-    J = 2 d_i J_d_i (restricted zone).
+    J = 2 d_i J_d_i (restricted zone, kernel ``tip_depth``).
     """
 
     zone, squared = RESTRICTED, True
+    kernel = staticmethod(tip_depth)
 
     def __init__(self, arm: int, arm_name: str, safe_distance, gain):
         super().__init__(gain, safe_distance ** 2)
         self.arm, self.name = arm, f"C'_tr.{arm_name}"
 
-    def gradient(self, state):
-        d = state.arms[self.arm].d
-        return d * d, {(self.arm, "d"): 2.0 * d}
-
-    def distance(self, state) -> float:
-        d = state.arms[self.arm].d
-        return d * d
+    def slots(self, slots):
+        return (slots[(self.arm, "d")][0],)
