@@ -42,9 +42,9 @@ def test_bench_quick_json_has_the_documented_keys(tmp_path):
     assert data["machine"]["cores"] >= 1
 
 
-def test_the_timed_fast_rows_equal_the_reference_rows(cell, params, rng):
-    """What the benchmark times is the same QP: the one-product rows of ``Controller.step`` equal
-    the per-constraint reference ``constraint_rows`` (every VFI's own ``row``), margins included."""
+def test_the_timed_fast_rows_equal_each_constraints_own_evaluation(cell, params, rng):
+    """What the benchmark times is the same QP: the step's compiled stack rows (``_StackQP.rows``,
+    into its preallocated buffers) equal every VFI's own kernel evaluation, normalised, margins included."""
     import numpy as np
 
     from orbital_manipulation.core.controller import Controller
@@ -53,12 +53,14 @@ def test_the_timed_fast_rows_equal_the_reference_rows(cell, params, rng):
         ctl = Controller(cell, params, mode=mode)
         for _ in range(5):
             state = cell.state(cell.q0 + rng.normal(scale=0.003, size=cell.n))
-            W_ref, w_ref, m_ref = ctl.constraint_rows(state)
             qp = ctl._bind(mode, state)
             rows = qp.rows(state)
             m = rows.margin_dict()
-            assert np.allclose(rows.W[qp.stack_order], W_ref, rtol=0, atol=1e-12)
-            assert np.allclose(rows.w[qp.stack_order], w_ref, rtol=1e-10, atol=1e-15)
-            assert list(m) == list(m_ref)
-            assert np.allclose(list(m.values()), list(m_ref.values()), rtol=0, atol=1e-14)
-            assert np.allclose(ctl.stack_margins(state), list(m_ref.values()), rtol=0, atol=1e-14)
+            assert list(m) == [c.name for c in ctl.stack]
+            for k, c in enumerate(ctl.stack):
+                ev = c.evaluate(state)
+                norm = np.linalg.norm(ev.W)
+                assert np.allclose(rows.W[k], ev.W / norm, rtol=0, atol=1e-12)
+                assert np.isclose(rows.w[k], ev.w / norm, rtol=1e-10, atol=1e-15)
+                assert abs(m[c.name] - ev.margin) <= 1e-14
+            assert np.array_equal(ctl.stack_margins(state), list(m.values()))

@@ -55,8 +55,7 @@ def test_startup_check_passes_at_the_default_cell(cell, params, mode):
     ctl = Controller(cell, params, mode=mode)
     st = cell.state(cell.q0)
     for c in ctl.stack:
-        _, w, _ = c.row(st)
-        assert w >= 0.0, c.name
+        assert c.evaluate(st).w >= 0.0, c.name
     ctl.check_start(cell.q0)
     n1, o1 = ctl.registration.planes["C_rot1"]
     for p in (a.p for a in st.arms):   # MATH.md: RCMs 2.9 mm / 2.5 mm on the positive side of the planes

@@ -34,8 +34,8 @@ def test_every_row_jacobian_matches_finite_differences(cell, params, rng, mode):
         st = cell.state(q)
         states = [(cell.state(q + H * e), cell.state(q - H * e)) for e in np.eye(cell.n)]
         for c in ctl.stack:
-            _, J = c.evaluate(st)
-            J_fd = np.array([(c.evaluate(sp)[0] - c.evaluate(sm)[0]) / (2 * H) for sp, sm in states])
+            J = c.evaluate(st).J
+            J_fd = np.array([(c.evaluate(sp).d - c.evaluate(sm).d) / (2 * H) for sp, sm in states])
             assert J.shape == (cell.n,)
             err = float(np.max(np.abs(J - J_fd)) / max(np.max(np.abs(J_fd)), 1e-300))
             worst[c.name] = max(worst.get(c.name, 0.0), err)
@@ -50,19 +50,21 @@ def test_row_and_margin_conventions(cell, params, mode):
     ctl = Controller(cell, params, mode=mode)
     st = cell.state(cell.q0)
     for c in ctl.stack:
-        d, J = c.evaluate(st)
-        W, w, d_row = c.row(st)
-        assert d_row == d
+        d, J, W, w, margin = c.evaluate(st)
         if c.zone == SAFE:
             assert np.array_equal(W, J) and np.isclose(w, c.gain * (c.safe_value - d))
         else:
             assert c.zone == RESTRICTED
             assert np.array_equal(W, -J) and np.isclose(w, c.gain * (d - c.safe_value))
-        assert (c.margin(d) >= 0) == (w >= 0)
-        if c.squared and c.name not in ("D_OM.lower", "D_OM.upper"):
+        assert (margin >= 0) == (w >= 0)
+        if c.squared:
             root = np.sqrt(max(d, 0.0))
-            safe = np.sqrt(c.safe_value)
-            assert np.isclose(c.margin(d), safe - root if c.zone == SAFE else root - safe)
+            safe = np.sqrt(max(c.safe_value, 0.0))
+            assert np.isclose(margin, safe - root if c.zone == SAFE else root - safe)
+        elif c.name != "C_i":                       # plain distances: the margin is the error
+            assert np.isclose(c.gain * margin, w, rtol=1e-12, atol=0)
+        again = c.evaluate(st)                      # a read changes nothing
+        assert again.d == d and again.margin == margin and np.array_equal(again.J, J)
 
 
 def test_margins_in_metres_at_the_default_start(cell, params):

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from orbital_manipulation.core import eye as E
+from orbital_manipulation.core.constraints import OrbitalDistance, Registration
 from fd_helpers import random_inside_configs
 
 H = 1e-7          # central differences: truncation error ~1e-8 relative, rounding ~1e-10
@@ -39,14 +40,14 @@ def test_rcm_point_lies_on_the_sphere_and_slides_on_it(cell, configs):
 
 
 def test_J_d_J_p_J_OM_match_finite_differences(cell, configs):
+    om = OrbitalDistance("upper", Registration(), 0.0, 1.0)
     worst = {"J_d": 0.0, "J_p": 0.0, "J_OM": 0.0}
     for q in configs:
         st = cell.state(q)
         for i, a in enumerate(st.arms):
             worst["J_d"] = max(worst["J_d"], rel_err(a.J_d, fd(lambda x: cell.state(x).arms[i].d, q)))
             worst["J_p"] = max(worst["J_p"], rel_err(a.J_p, fd(lambda x: cell.state(x).arms[i].p, q)))
-        a, b = st.arms
-        J_OM = E.orbital_distance_jacobian(a.p, b.p, a.J_p, b.J_p)
+        J_OM = om.evaluate(st).J                     # eq. 20, the D_OM constraint's kernel
         D_fd = fd(lambda x: E.orbital_distance(*(s.p for s in cell.state(x).arms)), q)
         worst["J_OM"] = max(worst["J_OM"], rel_err(J_OM, D_fd))
     assert max(worst.values()) < FD_RTOL, worst
@@ -57,20 +58,19 @@ def test_paper_misprints_fail_finite_differences(cell, configs):
     for q in configs[:4]:
         st = cell.state(q)
         for i, a in enumerate(st.arms):
-            g = float(a.t @ a.l)
             J_g = a.l @ a.J_t + a.t @ a.J_l                  # J_h2 of the paper, eq. 16 (correct)
             J_d_paper = J_g + (2.0 * J_g - 2.0 * a.t @ a.J_t)   # eq. 17 as printed
             J_d_fd = fd(lambda x: cell.state(x).arms[i].d, q)
             assert rel_err(J_d_paper, J_d_fd) > 0.1                   # measured 91 % to 410 %
-            h1 = a.d - g
-            assert rel_err(E.tip_to_rcm_distance_jacobian(a.t, a.l, a.J_t, a.J_l, g, h1), J_d_fd) < FD_RTOL
+            assert rel_err(a.J_d, J_d_fd) < FD_RTOL               # the corrected form (cell.state)
             J_p_paper = a.J_t - np.outer(a.l, a.J_d) + a.d * a.J_l    # eq. 19 as printed
             J_p_fd = fd(lambda x: cell.state(x).arms[i].p, q)
             # off by 2 d J_l: measured 0.07 % to 7 % of |J_p| over random configurations, >= 1e4 x the
             # finite-difference error of the corrected form (~1e-8)
             assert rel_err(J_p_paper, J_p_fd) > 100 * FD_RTOL
             assert np.max(np.abs(a.p @ J_p_paper)) > 1e6 * np.max(np.abs(a.p @ a.J_p))   # not tangent to the sphere
-            assert rel_err(E.rcm_point_jacobian(a.l, a.d, a.J_t, a.J_l, a.J_d), J_p_fd) < FD_RTOL
+            assert rel_err(a.J_t - np.outer(a.l, a.J_d) - a.d * a.J_l, J_p_fd) < FD_RTOL   # eq. 19 corrected
+            assert np.allclose(a.J_t - np.outer(a.l, a.J_d) - a.d * a.J_l, a.J_p, rtol=0, atol=1e-15)
 
 
 def test_compact_form_of_J_p(cell, configs):

@@ -1,9 +1,11 @@
-"""Distance primitives of MATH.md section 3: values against plain geometry, Jacobians against
-central finite differences of the real arm kinematics at random configurations inside the eye."""
+"""Distance primitives of MATH.md section 3 (compiled kernels on the geometry vector x): values
+against plain geometry, gradients against central finite differences of the primitive's own
+distance, and C_s's two-arm Jacobian against finite differences of the real arm kinematics."""
 
 import numpy as np
 
 from orbital_manipulation.core import geometry as G
+from orbital_manipulation.core.constraints import ShaftConstraint
 from fd_helpers import random_inside_configs
 
 H = 1e-7          # central differences: truncation error ~1e-8 relative, rounding ~1e-10
@@ -24,6 +26,25 @@ def line_distance(p, x, l):
     return float(np.linalg.norm(u - (u @ l) * l))
 
 
+def layout(rng):
+    """x = [x_a, l, x_b] (9 entries) at random, l a unit vector; a fixed point p and a plane."""
+    x = rng.normal(size=9)
+    x[3:6] /= np.linalg.norm(x[3:6])
+    n = rng.normal(size=3)
+    return x, rng.normal(size=3), n / np.linalg.norm(n)
+
+
+def primitives(p, n):
+    """name -> f(x, coef) for each primitive on the layout above (a at 0, l at 3, b at 6)."""
+    return {
+        "point_to_point_squared": lambda x, c: G.point_to_point_squared(x, 0, p, c, 1.0),
+        "points_squared": lambda x, c: G.points_squared(x, 0, 6, c, 1.0),
+        "point_to_line_squared": lambda x, c: G.point_to_line_squared(p, x, 0, 3, c, 1.0),
+        "moving_point_to_line_squared": lambda x, c: G.moving_point_to_line_squared(x, 6, 0, 3, c, 1.0),
+        "point_to_plane": lambda x, c: G.point_to_plane(x, 0, n, 0.3, c, 1.0),
+    }
+
+
 def test_skew_is_the_cross_product(rng):
     for _ in range(10):
         a, b = rng.normal(size=3), rng.normal(size=3)
@@ -33,57 +54,46 @@ def test_skew_is_the_cross_product(rng):
 
 def test_primitive_values_match_plain_geometry(rng):
     for _ in range(20):
-        x, p, xb = rng.normal(size=(3, 3))
-        l = rng.normal(size=3)
-        l /= np.linalg.norm(l)
-        J = rng.normal(size=(3, 4))
-        assert np.isclose(G.point_to_point_squared(x, J, p)[0], np.sum((x - p) ** 2))
-        assert np.isclose(G.points_squared(x, J, xb, J)[0], np.sum((x - xb) ** 2))
-        assert np.isclose(G.point_to_line_squared(p, x, J, l, J)[0], line_distance(p, x, l) ** 2)
-        assert np.isclose(G.moving_point_to_line_squared(xb, J, x, J, l, J)[0], line_distance(xb, x, l) ** 2)
-        n = rng.normal(size=3)
-        n /= np.linalg.norm(n)
-        d, _ = G.point_to_plane(x, J, n, 0.3)
-        assert np.isclose(d, n @ x - 0.3)
-        assert np.isclose(G.point_to_plane(x + 2 * abs(d) * n * -np.sign(d), J, n, 0.3)[0], -d)  # mirrored: sign flips
+        x, p, n = layout(rng)
+        xa, l, xb = x[0:3], x[3:6], x[6:9]
+        f = primitives(p, n)
+        c = np.zeros(9)
+        assert np.isclose(f["point_to_point_squared"](x, c), np.sum((xa - p) ** 2))
+        assert np.isclose(f["points_squared"](x, c), np.sum((xa - xb) ** 2))
+        assert np.isclose(f["point_to_line_squared"](x, c), line_distance(p, xa, l) ** 2)
+        assert np.isclose(f["moving_point_to_line_squared"](x, c), line_distance(xb, xa, l) ** 2)
+        d = f["point_to_plane"](x, c)
+        assert np.isclose(d, n @ xa - 0.3)
+        mirrored = x.copy()
+        mirrored[0:3] = xa + 2 * abs(d) * n * -np.sign(d)
+        assert np.isclose(f["point_to_plane"](mirrored, c), -d)   # mirrored: sign flips
 
 
-def test_primitive_jacobians_match_finite_differences(cell, rng):
-    """Each primitive with the real J_t/J_l of both arms (full width, so two-arm blocks are checked)."""
-    P = cell.insertion_points[0]
-    n = np.array([0.3, -0.2, 0.9]) / np.linalg.norm([0.3, -0.2, 0.9])
-
-    def arms(q):
-        return cell.state(q).arms
-
-    prims = {
-        "point_to_point_squared": lambda a, b: G.point_to_point_squared(a.t, a.J_t, P),
-        "points_squared": lambda a, b: G.points_squared(a.t, a.J_t, b.t, b.J_t),
-        "point_to_line_squared": lambda a, b: G.point_to_line_squared(P, a.t, a.J_t, a.l, a.J_l),
-        "moving_point_to_line_squared": lambda a, b: G.moving_point_to_line_squared(b.t, b.J_t, a.t, a.J_t,
-                                                                                    a.l, a.J_l),
-        "point_to_plane": lambda a, b: G.point_to_plane(a.t, a.J_t, n, 0.001),
-    }
+def test_primitive_gradients_match_finite_differences_and_accumulate(rng):
+    """coef += scale * dD/dx: every primitive against central differences of its own distance,
+    and the accumulation (a second call adds, scale multiplies)."""
     worst = {}
-    for q in random_inside_configs(cell, rng, 8):
-        a, b = arms(q)
-        for name, f in prims.items():
-            _, J = f(a, b)
-            J_fd = fd_row(lambda x, f=f: f(*arms(x))[0], q)
-            worst[name] = max(worst.get(name, 0.0), rel_err(J, J_fd))
-            if name in ("points_squared", "moving_point_to_line_squared"):
-                assert np.any(J[cell.slices[0]] != 0) and np.any(J[cell.slices[1]] != 0)  # both arms' blocks
+    for _ in range(10):
+        x, p, n = layout(rng)
+        for name, f in primitives(p, n).items():
+            coef = np.zeros(9)
+            f(x, coef)
+            fd = fd_row(lambda y, f=f: f(y, np.zeros(9)), x)
+            worst[name] = max(worst.get(name, 0.0), rel_err(coef, fd))
+            twice = coef.copy()
+            f(x, twice)
+            assert np.allclose(twice, 2 * coef, rtol=1e-15, atol=0)
     assert max(worst.values()) < FD_RTOL, worst
 
 
 def test_dropping_an_arm_block_of_c_s_fails_finite_differences(cell, rng):
     """MATH.md sec. 3: the C_s Jacobian needs both arms; either block alone is wrong."""
+    c = ShaftConstraint(0.001, 1.0)
     q = random_inside_configs(cell, rng, 1)[0]
-    a, b = cell.state(q).arms
-    _, J = G.moving_point_to_line_squared(b.t, b.J_t, a.t, a.J_t, a.l, a.J_l)
-    J_fd = fd_row(lambda x: G.moving_point_to_line_squared(
-        *(lambda s: (s[1].t, s[1].J_t, s[0].t, s[0].J_t, s[0].l, s[0].J_l))(cell.state(x).arms))[0], q)
+    J = c.evaluate(cell.state(q)).J
+    J_fd = fd_row(lambda x: c.evaluate(cell.state(x)).d, q)
     for keep in cell.slices:
+        assert np.any(J[keep] != 0)
         partial = np.zeros_like(J)
         partial[keep] = J[keep]
         assert rel_err(partial, J_fd) > 0.05
