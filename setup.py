@@ -20,6 +20,7 @@ requires = [
     "proxsuite>=0.6",
     "rosbags>=0.10",
     "matplotlib>=3.7",
+    "numba>=0.59",         # the compiled constraint stack (docs/compiled_stack.md)
 ]
 if not os.environ.get("ROS_DISTRO"):
     requires += [

@@ -4,8 +4,9 @@ The ROS-free core (import without rclpy):
 
 * ``cell.load_cell(path)`` -> ``(Cell, controller_params)``: arms, eye, insertion points.
 * ``controller.Controller(cell, params, mode)`` with ``step(q, needle_target)`` -> ``StepResult``.
-* ``eye``: ``tip_to_rcm_distance``, ``rcm_point``, ``orbital_distance(_jacobian)``, ``EyeModel``.
-* ``constraints``: one VFI object per constraint of the paper.
+* ``eye``: ``tip_to_rcm_distance``, ``orbital_distance``, ``EyeModel``.
+* ``constraints``: one VFI object per constraint of the paper, each with its compiled kernel
+  (numba, compiled on first use and cached on disk: docs/compiled_stack.md).
 * ``simulation.simulate(controller, target, duration)`` -> ``Trajectory``.
 """
 

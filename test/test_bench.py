@@ -9,7 +9,7 @@ import math
 
 from orbital_manipulation import cli
 
-STACKS = ("fixed_full", "orbital_full", "orbital_minimal")
+STACKS = ("fixed_full", "orbital_full", "orbital_minimal", "orbital_full_measured")
 
 
 def test_bench_quick_json_has_the_documented_keys(tmp_path):
@@ -38,6 +38,9 @@ def test_bench_quick_json_has_the_documented_keys(tmp_path):
     assert rows["orbital_minimal"] == 4
     assert rows["orbital_full"] > rows["orbital_minimal"]
     assert rows["fixed_full"] > 4
+    assert rows["orbital_full_measured"] == rows["orbital_full"]
+    # first use of the compiled kernels: compiling (empty cache) takes longer than loading the cache
+    assert 0 < data["compile_cached_s"] < data["compile_s"]
     assert data["graph"] == {}
     assert data["machine"]["cores"] >= 1
 

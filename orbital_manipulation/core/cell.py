@@ -77,18 +77,6 @@ class ArmState:
         self.J_t, self.J_l, self.J_p, self.J_d = G[o:o + 3], G[o + 3:o + 6], G[o + 6:o + 9], G[o + 9]
         self.points = {name: (x[r:r + 3].copy(), G[r:r + 3]) for name, r in point_rows.items()}
 
-    @property
-    def tv(self) -> tuple:
-        return tuple(self.t.tolist())
-
-    @property
-    def lv(self) -> tuple:
-        return tuple(self.l.tolist())
-
-    @property
-    def pv(self) -> tuple:
-        return tuple(self.p.tolist())
-
 
 @kernel
 def fill_arm_geometry(J, P, R, masks, center, radius, o, col0, point_rows, G, x):

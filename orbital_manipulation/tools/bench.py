@@ -10,7 +10,12 @@ closed-loop run along a scripted needle-target circle, after a warm-up, for thre
 * ``fixed_full``      the conventional fixed-RCM stack (MATH.md section 5),
 * ``orbital_full``    the orbital-manipulation stack,
 * ``orbital_minimal`` the D_OM band and the two tips-inside-the-eye rows (C'_tr) only: the
-  constraints the authors' public example code solves.
+  constraints the authors' public example code solves,
+* ``orbital_full_measured`` the orbital stack with q perturbed each step (MEASUREMENT_NOISE), as a
+  real arm's measurement would be: the step cannot reuse the step check's evaluation.
+
+``compile_s``: first use of the compiled kernels (numba) with an empty cache, in a fresh
+process; ``compile_cached_s``: the same with the on-disk cache (every later start).
 
 For each: median / p90 / p99 / max of the step, the QP size, the breakdown (kinematics,
 constraints, QP set-up, QP solve, other = the rest of ``step``) and the **floor**: the same run's
@@ -43,6 +48,7 @@ from pathlib import Path
 import numpy as np
 
 STACKS = ("fixed_full", "orbital_full", "orbital_minimal")
+MEASURED = "orbital_full_measured"     # orbital_full with a measured q each step (no reuse of the check's state)
 MINIMAL = ("D_OM.", "C'_tr.")     # name prefixes of the minimal orbital stack
 OPENBLAS_VARS = ("OPENBLAS_CORETYPE", "OPENBLAS_L2_SIZE")
 
@@ -145,12 +151,20 @@ def target_circle(cell, radius=0.002, period=2.0):
     return f
 
 
-def time_control(cell, params, stack: str, steps: int, warmup: int = 500) -> dict:
-    """Closed loop q <- q + T qdot along the target circle; every step timed."""
+MEASUREMENT_NOISE = 1e-7   # rad: the measured q of ``orbital_full_measured`` (an encoder count is ~1e-6)
+
+
+def time_control(cell, params, stack: str, steps: int, warmup: int = 500, measured: bool = False) -> dict:
+    """Closed loop q <- q + T qdot along the target circle; every step timed.
+
+    ``measured``: the next q is q + T qdot plus a perturbation (Gaussian, MEASUREMENT_NOISE per
+    joint), as a real arm's measured joints differ from the commanded set-point, so the step
+    cannot reuse the step check's evaluation at q + T qdot."""
     ctl = make_controller(cell, params, stack)
     target = target_circle(cell)
     T = ctl.period
     q = cell.q0.copy()
+    noise = np.random.default_rng(6).normal(scale=MEASUREMENT_NOISE, size=(warmup + steps, cell.n))
     total, cpu, kin_floor, solve = [], [], [], []
     parts = {"kinematics": [], "constraints": [], "setup": [], "solve": []}
     failures, rows, statuses = 0, 0, {}
@@ -174,6 +188,8 @@ def time_control(cell, params, stack: str, steps: int, warmup: int = 500) -> dic
                 statuses[res.status] = statuses.get(res.status, 0) + 1
         rows = res.rows
         q = q + T * res.qdot
+        if measured:
+            q = q + noise[k]
     out = summary_us(total)
     out["cpu"] = summary_us(cpu)      # CPU time of the step's thread: what preemption by other load leaves out
     out.update(rows=int(rows), variables=int(cell.n), steps=steps, failures=failures, failure_status=statuses)
@@ -434,9 +450,13 @@ def run(args) -> dict:
           f"{result['machine']['load_average'][0]:.2f} on {result['machine']['cores']} cores; speed index: "
           f"100-step Python loop {si['python_loop_100_us']:.1f} us, small numpy product "
           f"{si['numpy_small_matmul_us']:.2f} us):")
+    result["compile_s"], result["compile_cached_s"] = compile_seconds()
+    print(f"compiled kernels (numba): first use {result['compile_s']:.2f} s with an empty cache, "
+          f"{result['compile_cached_s']:.2f} s loading the on-disk cache")
     gc_was = gc.isenabled()
-    for stack in STACKS:
-        r = time_control(cell, copy.deepcopy(shared["controller"]), stack, steps)
+    for stack in (*STACKS, MEASURED):
+        r = time_control(cell, copy.deepcopy(shared["controller"]), "orbital_full" if stack == MEASURED else stack,
+                         steps, measured=stack == MEASURED)
         result["control_step_us"][stack] = r["step"]
         result["floor_us"][stack] = r["floor"]
         result["breakdown"][stack] = r["breakdown"]
@@ -486,6 +506,41 @@ def run(args) -> dict:
     result["machine"]["load_average_end"] = list(os.getloadavg())
     result["machine"]["speed_index_end"] = speed_index()
     return result
+
+
+_COMPILE_PROBE = """
+import json, time
+t0 = time.perf_counter()
+from orbital_manipulation.core.cell import load_cell
+from orbital_manipulation.core.controller import Controller
+cell, params = load_cell()
+t1 = time.perf_counter()
+for mode in ("fixed", "orbital"):
+    Controller(cell, params, mode=mode)
+t2 = time.perf_counter()
+for mode in ("fixed", "orbital"):
+    Controller(cell, params, mode=mode)
+t3 = time.perf_counter()
+print(json.dumps((t2 - t1) - (t3 - t2)))
+"""
+
+
+def compile_seconds() -> tuple[float, float]:
+    """First-use time of the compiled kernels, each in a fresh process: (with an empty numba
+    cache, i.e. compiling; with the on-disk cache): the first construction of both modes'
+    controllers minus a second one."""
+    import tempfile
+
+    out = []
+    with tempfile.TemporaryDirectory(prefix="om_numba_cache_") as empty:
+        for env_extra in ({"NUMBA_CACHE_DIR": empty}, {}):
+            env = {**os.environ, **env_extra}
+            proc = subprocess.run([sys.executable, "-c", _COMPILE_PROBE], env=env, capture_output=True, text=True)
+            try:
+                out.append(float(json.loads(proc.stdout.strip().splitlines()[-1])))
+            except (ValueError, IndexError):
+                out.append(float("nan"))
+    return out[0], out[1]
 
 
 def openblas_unset_run(steps: int) -> dict:
