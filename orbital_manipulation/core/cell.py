@@ -10,7 +10,7 @@ from __future__ import annotations
 import xml.etree.ElementTree as ET
 import numpy as np
 
-from orbital_manipulation.core.compiled import kernel
+from orbital_manipulation.core.compiled import kernel, refresh_stale_caches
 from orbital_manipulation.core.config import ConfigError
 from orbital_manipulation.core.eye import tip_to_rcm_distance_gradient
 from orbital_manipulation.core.kinematics import ArmModel, lwa_linear, rpy_placement
@@ -126,6 +126,7 @@ def fill_arm_geometry(J, P, R, masks, center, radius, o, col0, point_rows, G, x)
 class Cell:
     def __init__(self, arms: list[ArmModel], center, radius, insertion_points, q0, objective_height,
                  pupil_radius=0.004, view_half_angle_deg=8.0, names=ARM_KEYS, configs=None):
+        refresh_stale_caches()      # before the first kernel call of the process (compiled.py)
         self.arms = arms
         self.names = tuple(names)
         self.center = np.asarray(center, float)
