@@ -103,11 +103,41 @@ def joint_limit_box(q, lower, upper, velocity_limit, gain):
 
 
 @kernel
-def objective_into(G, rows, e, sqrt_weight, g_scale, damping, rcm_rows, rcm_cost, H, g):
+def same_vector(a, b):
+    """a == b entry by entry (the step check's q + T qdot against the next q)."""
+    if a.shape[0] != b.shape[0]:
+        return False
+    for i in range(a.shape[0]):
+        if a[i] != b[i]:
+            return False
+    return True
+
+
+@kernel
+def max_violation(A, x, b):
+    """max_k (A x - b)_k: how far a QP solution is outside W x <= w and the box (NaN propagates)."""
+    worst = -math.inf
+    for k in range(A.shape[0]):
+        acc = 0.0
+        for j in range(A.shape[1]):
+            acc += A[k, j] * x[j]
+        v = acc - b[k]
+        if v > worst or v != v:
+            worst = v
+    return worst
+
+
+@kernel
+def objective_into(G, rows, x, target, center, t2d, hold, sqrt_weight, g_scale, damping, rcm_rows, rcm_cost,
+                   e, H, g):
     """H, g of 1/2 x'Hx + g'x for paper eq. 4 from the tip rows of G (MATH.md sec. 2):
     with A = diag(sqrt w) [J_t1; J_t2] (w = beta x3, 1 - beta x3; full-width, zero-padded):
     H = 2 (A'A + blkdiag(beta lambda I, (1 - beta) lambda I)) [+ 2 c_rcm (J_p1'J_p1 + J_p2'J_p2)],
-    g = A' (2 eta sqrt(w) e), e = [t_1 - t_1d; t_2 - t_2d]."""
+    g = A' (2 eta sqrt(w) e), e = [t_1 - t_1d; t_2 - t_2d] (t_1 = x[rows[0:3]], the target in the
+    world; the light-guide error is 0 unless ``hold``: then t_2d = ``t2d``, relative to c)."""
+    for r in range(3):
+        e[r] = x[rows[r]] - target[r] + center[r]
+        e[3 + r] = x[rows[3 + r]] - t2d[r] if hold else 0.0
     n = G.shape[1]
     for i in range(n):
         for j in range(i, n):
@@ -302,7 +332,7 @@ class Controller:
         cached, self._next_state = self._next_state, None
         try:
             # the step check evaluated q + T qdot last step: reuse that state when q is exactly it
-            state = cached[1] if cached is not None and np.array_equal(cached[0], q) else self.cell.state(q)
+            state = cached[1] if cached is not None and same_vector(cached[0], q) else self.cell.state(q)
         except ValueError as exc:
             return self._hold(f"kinematics: {exc}", mode)
         t1 = clock()
@@ -378,17 +408,10 @@ class Controller:
 
     def _objective(self, qp, state, target_world, t2d):
         """H, g of eq. 4 (``objective_into``) into the QP's preallocated arrays."""
-        e, x, o = qp.task_error, state.x, ARM_BLOCK
-        e[0:3] = x[0:3]
-        e[0:3] -= target_world
-        e[0:3] += self.cell.center
-        if t2d is None:
-            e[3:6] = 0.0
-        else:
-            e[3:6] = x[o:o + 3]
-            e[3:6] -= t2d
         rcm = self.rcm_cost if self._mode == "orbital" else 0.0
-        objective_into(state.G, qp.tip_rows, e, qp.sqrt_weight, qp.g_scale, qp.damping, qp.rcm_rows, rcm, qp.H, qp.g)
+        hold = t2d is not None
+        objective_into(state.G, qp.tip_rows, state.x, target_world, self.cell.center, t2d if hold else qp.no_target,
+                       hold, qp.sqrt_weight, qp.g_scale, qp.damping, qp.rcm_rows, rcm, qp.task_error, qp.H, qp.g)
         return qp.H, qp.g
 
 
@@ -426,7 +449,7 @@ class _StackQP:
         self.g_scale = 2.0 * ctl.eta * np.sqrt(weight)
         n1 = cell.sizes[0]
         self.damping = np.r_[np.full(n1, beta), np.full(n - n1, 1.0 - beta)] * ctl.damping
-        self.task_error = np.zeros(6)
+        self.task_error, self.no_target = np.zeros(6), np.zeros(3)
         self.H, self.g = np.zeros((n, n)), np.zeros(n)
         self.cell, self.joint_gain = cell, ctl.joint_gain
         self.solver, self.tol = None, 1e-6
@@ -522,10 +545,11 @@ class _StackQP:
         res = self.solver.results
         info = res.info
         iters = int(info.iter)
-        if info.status not in _SOLVED:
-            return None, f"QP not solved ({info.status.name})", iters
+        status = info.status
+        if status != _SOLVED[0] and status != _SOLVED[1]:
+            return None, f"QP not solved ({status.name})", iters
         x = res.x
-        viol = float((self.A.dot(x) - self.b).max())    # rows W, I, -I against w, ub, -lb
+        viol = max_violation(self.A, x, self.b)         # rows W, I, -I against w, ub, -lb
         if not viol <= self.tol:                         # also catches NaN
             if not np.all(np.isfinite(x)):
                 return None, "QP returned non-finite velocities", iters

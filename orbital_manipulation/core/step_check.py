@@ -37,10 +37,22 @@ from __future__ import annotations
 
 import numpy as np
 
+from orbital_manipulation.core.compiled import kernel
+
 SHRINK = 0.25        # joint-velocity box factor per re-solve
 CORRECTIONS = 3      # second-order corrected re-solves before shrinking the box
 ATTEMPTS = 5         # re-solves before holding (smallest box: 0.25^5 ~ 1e-3 of the limits)
 ROUND_OFF = 1e-15    # errors are compared with this slack (m or m^2): float noise, not motion
+
+
+@kernel
+def first_crossing(margins_next, margins_now, round_off):
+    """The first row whose margin crossed its boundary (fell below min(margin now, 0) by more than
+    ``round_off``: a held one may not get worse either), or -1."""
+    for k in range(margins_next.shape[0]):
+        if not margins_next[k] >= min(margins_now[k], 0.0) - round_off:
+            return k
+    return -1
 
 
 def step_violation(controller, q_next, margins_now):
@@ -60,10 +72,9 @@ def step_violation(controller, q_next, margins_now):
         if t2 >= r2:
             return f"the {name} tip would leave the eye", state
     # every margin at once (Controller.stack_margins: the compiled rows at q_next, kept for the next step)
-    now = np.asarray(margins_now, float)
-    crossed = np.flatnonzero(controller.stack_margins(state) < np.minimum(now, 0.0) - ROUND_OFF)
-    if crossed.size:
-        return controller.stack[int(crossed[0])].name, state
+    crossed = first_crossing(controller.stack_margins(state), np.asarray(margins_now, float), ROUND_OFF)
+    if crossed >= 0:
+        return controller.stack[crossed].name, state
     return None, state
 
 
