@@ -28,8 +28,8 @@ def test_bench_quick_json_has_the_documented_keys(tmp_path):
         assert s["failures"] == 0, s["failure_status"]
         rows[stack] = s["rows"]
         f = data["floor_us"][stack]
-        assert 0 < f["kinematics"] and 0 < f["qp_solve"]
-        assert math.isclose(f["total"], f["kinematics"] + f["qp_solve"])
+        assert 0 < f["kinematics"] and 0 < f["qp_update"] and 0 < f["qp_solve"]
+        assert math.isclose(f["total"], f["kinematics"] + f["qp_update"] + f["qp_solve"])
         b = data["breakdown"][stack]
         assert set(b) == {"kinematics", "constraints", "qp_setup", "qp_solve", "other"}
         assert all(v >= 0 for v in b.values())

@@ -76,7 +76,7 @@ class StepResult:
     margins: dict = field(default_factory=dict)     # constraint name -> margin (m or rad, >= 0 holds)
     solve_time: float = 0.0          # ProxSuite solve (s)
     iterations: int = 0
-    timing: dict = field(default_factory=dict)      # kinematics / constraints / setup / solve / check (s)
+    timing: dict = field(default_factory=dict)      # kinematics / constraints / setup (incl. update) / solve / check (s)
     state: object = None             # CellState at q (None when the input was rejected)
     rows: int = 0
 
@@ -348,6 +348,7 @@ class Controller:
             t2d = None
         H, g = self._objective(qp, state, target, t2d)
         lb, ub = qp.box(q)
+        tu = clock()
         qp.update(H, g, rows, lb, ub)
         t3 = clock()
         qp.solver.solve()
@@ -371,7 +372,7 @@ class Controller:
         # exactly that): counted here as this step's kinematics and constraints
         spent = self._spent
         timing = {"kinematics": t1 - t0 + spent["kinematics"], "constraints": t2 - t1 + spent["constraints"],
-                  "setup": t3 - t2, "solve": t4 - t3,
+                  "setup": t3 - t2, "update": t3 - tu, "solve": t4 - t3,
                   "check": t5 - t4 - spent["kinematics"] - spent["constraints"]}
         common = dict(mode=mode, margins=margins, solve_time=t4 - t3, iterations=iters, timing=timing,
                       state=state, rows=qp.m)
@@ -431,7 +432,7 @@ class _StackQP:
         self.names = self.compiled.names
         self.buffers = [self.compiled.new_rows(), self.compiled.new_rows()]
         self.memo = self.current = None
-        # W, then the box rows (I, -I) below it, so that one product checks the solution
+        # W, then the box rows (I, -I) below it, so that one kernel call checks the solution
         self.A = np.zeros((self.m + 2 * n, n))
         self.A[self.m:self.m + n] = np.eye(n)
         self.A[self.m + n:] = -np.eye(n)

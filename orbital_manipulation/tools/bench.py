@@ -19,8 +19,9 @@ process; ``compile_cached_s``: the same with the on-disk cache (every later star
 
 For each: median / p90 / p99 / max of the step, the QP size, the breakdown (kinematics,
 constraints, QP set-up, QP solve, other = the rest of ``step``) and the **floor**: the same run's
-Pinocchio calls alone (one Jacobian pass per arm plus the frame Jacobians) plus the ProxSuite
-solve alone. ``overhead_ratio = (median - floor) / floor``.
+Pinocchio calls alone (those ``Cell.state`` makes: computeJointJacobians and updateFramePlacements
+per arm) plus ProxSuite's update and solve alone (as timed inside the step).
+``overhead_ratio = (median - floor) / floor``; the printout also gives median / floor.
 
 Scaling: the full orbital step against the number of constraint rows (more arm collision
 points) and against arm DOF (a 7-DOF needle arm from example-robot-data).
@@ -125,18 +126,15 @@ def make_controller(cell, params, stack: str):
 
 
 def kinematics_floor(cell, q) -> float:
-    """Time of the Pinocchio calls alone at q: one Jacobian pass per arm, the tip and point Jacobians."""
+    """Time of the Pinocchio calls alone at q: the ones ``Cell.state`` makes, one Jacobian pass
+    (computeJointJacobians) and the frame placements (updateFramePlacements) per arm."""
     import pinocchio as pin
 
-    lwa = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
     t0 = time.perf_counter()
     for arm, sl in zip(cell.arms, cell.slices):
         m, d = arm.model, arm.data
         pin.computeJointJacobians(m, d, q[sl])
         pin.updateFramePlacements(m, d)
-        pin.getFrameJacobian(m, d, arm.tip_id, lwa)
-        for fid in arm.point_ids.values():
-            pin.getFrameJacobian(m, d, fid, lwa)
     return time.perf_counter() - t0
 
 
@@ -165,7 +163,7 @@ def time_control(cell, params, stack: str, steps: int, warmup: int = 500, measur
     T = ctl.period
     q = cell.q0.copy()
     noise = np.random.default_rng(6).normal(scale=MEASUREMENT_NOISE, size=(warmup + steps, cell.n))
-    total, cpu, kin_floor, solve = [], [], [], []
+    total, cpu, kin_floor, solve, update = [], [], [], [], []
     parts = {"kinematics": [], "constraints": [], "setup": [], "solve": []}
     failures, rows, statuses = 0, 0, {}
     clock, cpu_clock = time.perf_counter, time.thread_time
@@ -182,6 +180,7 @@ def time_control(cell, params, stack: str, steps: int, warmup: int = 500, measur
             for key in parts:
                 parts[key].append(res.timing.get(key, 0.0))
             solve.append(res.solve_time)
+            update.append(res.timing.get("update", 0.0))
             kin_floor.append(kinematics_floor(cell, q))
             if not res.ok:
                 failures += 1
@@ -197,8 +196,9 @@ def time_control(cell, params, stack: str, steps: int, warmup: int = 500, measur
     breakdown = {"kinematics": med["kinematics"], "constraints": med["constraints"], "qp_setup": med["setup"],
                  "qp_solve": med["solve"]}
     breakdown["other"] = max(0.0, out["median"] - sum(breakdown.values()))
-    floor = {"kinematics": float(np.median(kin_floor) * 1e6), "qp_solve": float(np.median(solve) * 1e6)}
-    floor["total"] = floor["kinematics"] + floor["qp_solve"]
+    floor = {"kinematics": float(np.median(kin_floor) * 1e6), "qp_update": float(np.median(update) * 1e6),
+             "qp_solve": float(np.median(solve) * 1e6)}
+    floor["total"] = floor["kinematics"] + floor["qp_update"] + floor["qp_solve"]
     return {"step": out, "breakdown": breakdown, "floor": floor,
             "overhead_ratio": (out["median"] - floor["total"]) / floor["total"]}
 
@@ -418,8 +418,9 @@ def print_control(name, r):
     print(f"  {'':16s} CPU time of the step: median {s['cpu']['median']:.1f}, p99 {s['cpu']['p99']:.1f} us")
     print(f"  {'':16s} breakdown: kinematics {b['kinematics']:.1f}, constraints {b['constraints']:.1f}, "
           f"QP set-up {b['qp_setup']:.1f}, QP solve {b['qp_solve']:.1f}, other {b['other']:.1f} us")
-    print(f"  {'':16s} floor {f['total']:.1f} us (kinematics alone {f['kinematics']:.1f} + QP solve alone "
-          f"{f['qp_solve']:.1f}); overhead above the floor {r['overhead_ratio']:.2f}x the floor")
+    print(f"  {'':16s} floor {f['total']:.1f} us (Pinocchio calls alone {f['kinematics']:.1f} + ProxSuite update "
+          f"{f['qp_update']:.1f} + solve {f['qp_solve']:.1f}); step / floor {s['median'] / f['total']:.2f}, "
+          f"overhead above the floor {r['overhead_ratio']:.2f}x the floor")
 
 
 def print_graph(rate, g):
