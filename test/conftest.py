@@ -11,6 +11,21 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 
+@pytest.fixture(scope="session", autouse=True)
+def compiled_kernels():
+    """The compiled kernels (numba, cached on disk) once per session, before any test starts a node:
+    after a change of a kernel module they compile here, not inside a node under a start-up timeout."""
+    from orbital_manipulation.core.cell import load_cell
+    from orbital_manipulation.core.controller import MODES, Controller
+
+    cell, params = load_cell()
+    for mode in MODES:
+        ctl = Controller(cell, params, mode=mode)
+        state = cell.state(cell.q0)
+        for c in ctl.stack:
+            c.evaluate(state)
+
+
 @pytest.fixture(scope="session")
 def cell_and_params():
     from orbital_manipulation.core.cell import load_cell

@@ -26,7 +26,7 @@ from orbital_manipulation.core.constraints import (CompiledStack, ForwardConeCon
                                                    TipDistanceConstraint, TrocarConstraint, microscope_constraint,
                                                    robots_constraint)
 from orbital_manipulation.core.eye import EyeModel, orbital_distance
-from orbital_manipulation.core.step_check import check_step
+from orbital_manipulation.core.step_check import check_step, first_crossing
 
 MODES = ("fixed", "orbital")
 # ProxSuite numerics besides MATH.md section 2 (measured on closed-loop runs, both modes):
@@ -242,9 +242,19 @@ class Controller:
         q = cell.q0 if q is None else np.asarray(q, float)
         self.register(q, initial=True)
         self.check_start(q)
-        qp = _StackQP(self, self.stack, self.cell.state(q))     # the step's kernels, before the first step
+        self._warm_up(q)
+
+    def _warm_up(self, q) -> None:
+        """Call every kernel of the step once (compiled, or loaded from the disk cache, here and not
+        in the first control step)."""
+        state = self.cell.state(q)
+        qp = _StackQP(self, self.stack, state)
+        rows = qp.rows(state)
         qp.box(q)
-        self._objective(qp, self.cell.state(q), self.cell.center, None)
+        self._objective(qp, state, self.cell.center, None)
+        same_vector(q, q)
+        max_violation(qp.A, np.zeros(self.cell.n), qp.b)
+        first_crossing(rows.margins, rows.margins, 0.0)
 
     # ---------------------------------------------------------------- registration
     @property
