@@ -123,6 +123,22 @@ def fill_arm_geometry(J, P, R, masks, center, radius, o, col0, point_rows, G, x)
     return t0 * t0 + t1 * t1 + t2 * t2
 
 
+@kernel
+def fill_geometry(J0, P0, R0, J1, P1, R1, masks, layout, sphere, G, x, tip_squared):
+    """Both arms' blocks (``fill_arm_geometry``) in one call; returns the index of an arm whose shaft
+    misses the eye sphere, or -1. ``layout[i]`` = (row block o, first column, number of points,
+    point rows...), ``sphere`` = (c, r), ``masks[i]`` the arm's support masks (zero-padded)."""
+    for i in range(2):
+        J, P, R = (J0, P0, R0) if i == 0 else (J1, P1, R1)
+        k = layout[i, 2]
+        r2 = fill_arm_geometry(J, P, R, masks[i, :k + 1, :J.shape[1]], sphere[:3], sphere[3], layout[i, 0],
+                               layout[i, 1], layout[i, 3:3 + k], G, x)
+        if r2 < 0.0:
+            return i
+        tip_squared[i] = r2
+    return -1
+
+
 class Cell:
     def __init__(self, arms: list[ArmModel], center, radius, insertion_points, q0, objective_height,
                  pupil_radius=0.004, view_half_angle_deg=8.0, names=ARM_KEYS, configs=None):
@@ -156,7 +172,16 @@ class Cell:
                 self._slots[(i, name)] = (row, 3)
             r += 3 * len(a.point_ids)
         self._G_rows = r
-        self._point_row_arrays = [np.array(list(rows.values()), dtype=np.int64) for rows in self._point_rows]
+        # fill_geometry's constants: per arm (row block, first column, points, point rows), the sphere
+        if len(arms) != 2:
+            raise ValueError(f"the cell has two arms (needle, light guide), got {len(arms)}")
+        most = max(len(rows) for rows in self._point_rows)
+        self._layout = np.zeros((2, 3 + most), dtype=np.int64)
+        self._masks = np.zeros((2, 1 + most, max(self.sizes)))
+        for i, (a, rows) in enumerate(zip(arms, self._point_rows)):
+            self._layout[i, :3 + len(rows)] = [ARM_BLOCK * i, self.slices[i].start, len(rows), *rows.values()]
+            self._masks[i, :1 + len(rows), :a.n] = a.support_masks
+        self._sphere = np.r_[self.center, self.radius]
         self._n_points = (r - ARM_BLOCK * len(arms)) // 3
 
     @property
@@ -223,19 +248,20 @@ class Cell:
 
     def state(self, q: np.ndarray) -> CellState:
         """Everything the constraints need at q, relative to c: per arm one Pinocchio pass
-        (``ArmModel.geometry_pass``) and one compiled kernel (``fill_arm_geometry``) that writes
-        the arm's geometry into x and its Jacobians into G (``CellState``)."""
+        (``ArmModel.geometry_pass``), then one compiled kernel for both arms (``fill_geometry``)
+        that writes their geometry into x and their Jacobians into G (``CellState``)."""
         q = np.asarray(q, float)
         G = np.zeros((self._G_rows, self.n))
         x = np.zeros(self._G_rows)
-        tip_squared = np.empty(len(self.arms))
-        for i, (arm, sl) in enumerate(zip(self.arms, self.slices)):
-            J, P, R = arm.geometry_pass(q[sl])
-            r2 = fill_arm_geometry(J, P, R, arm.support_masks, self.center, self.radius, ARM_BLOCK * i,
-                                   sl.start, self._point_row_arrays[i], G, x)
-            if r2 < 0.0:
-                raise ValueError(f"{self.names[i]}: shaft line misses the eye sphere (tip outside the eye)")
-            tip_squared[i] = r2
+        tip_squared = np.empty(2)
+        a, b = self.arms
+        J0, P0, R0 = a.geometry_pass(q[self.slices[0]])
+        if b is a:      # the same arm model twice: its live views are overwritten by the second pass
+            J0, R0 = J0.copy(order="F"), R0.copy(order="F")
+        J1, P1, R1 = b.geometry_pass(q[self.slices[1]])
+        bad = fill_geometry(J0, P0, R0, J1, P1, R1, self._masks, self._layout, self._sphere, G, x, tip_squared)
+        if bad >= 0:
+            raise ValueError(f"{self.names[bad]}: shaft line misses the eye sphere (tip outside the eye)")
         return CellState(q, x, G, self._slots, tip_squared, self)
 
     def tips(self, q):

@@ -82,24 +82,24 @@ class StepResult:
 
 
 @kernel
-def joint_limit_box_into(q, lower, upper, velocity_limit, scale, gain, lb, ub, neg_lb):
+def joint_limit_box_into(q, limits, scale, gain, lb, ub_neg_lb):
     """C_j in the QP box (MATH.md sec. 2), joint velocity limits times ``scale``:
-    lb = max(-qdot_max, eta_j (q_min - q)), ub = min(qdot_max, eta_j (q_max - q)), lb <= ub;
-    also writes -lb (the box rows of the solution check)."""
-    for i in range(q.shape[0]):
-        vmax = scale * velocity_limit[i]
-        u = min(gain * (upper[i] - q[i]), vmax)
-        lo = min(max(gain * (lower[i] - q[i]), -vmax), u)
-        lb[i], ub[i], neg_lb[i] = lo, u, -lo
+    lb = max(-qdot_max, eta_j (q_min - q)), ub = min(qdot_max, eta_j (q_max - q)), lb <= ub, with
+    ``limits`` = (q_min, q_max, qdot_max); writes lb and [ub, -lb] (the box rows of the solution check)."""
+    n = q.shape[0]
+    for i in range(n):
+        vmax = scale * limits[2, i]
+        u = min(gain * (limits[1, i] - q[i]), vmax)
+        lo = min(max(gain * (limits[0, i] - q[i]), -vmax), u)
+        lb[i], ub_neg_lb[i], ub_neg_lb[n + i] = lo, u, -lo
 
 
 def joint_limit_box(q, lower, upper, velocity_limit, gain):
     """C_j in the QP box: lb = max(-qdot_max, eta_j (q_min - q)), ub = min(qdot_max, eta_j (q_max - q))."""
     q = np.asarray(q, float)
-    lb, ub, neg = np.empty_like(q), np.empty_like(q), np.empty_like(q)
-    joint_limit_box_into(q, np.asarray(lower, float), np.asarray(upper, float), np.asarray(velocity_limit, float),
-                         1.0, float(gain), lb, ub, neg)
-    return lb, ub
+    lb, out = np.empty_like(q), np.empty(2 * q.size)
+    joint_limit_box_into(q, np.array([lower, upper, velocity_limit], float), 1.0, float(gain), lb, out)
+    return lb, out[:q.size]
 
 
 @kernel
@@ -128,31 +128,35 @@ def max_violation(A, x, b):
 
 
 @kernel
-def objective_into(G, rows, x, target, center, t2d, hold, sqrt_weight, g_scale, damping, rcm_rows, rcm_cost,
-                   e, H, g):
+def objective_into(G, x, target, t2d, hold, rcm_cost, consts, index, out):
     """H, g of 1/2 x'Hx + g'x for paper eq. 4 from the tip rows of G (MATH.md sec. 2):
     with A = diag(sqrt w) [J_t1; J_t2] (w = beta x3, 1 - beta x3; full-width, zero-padded):
     H = 2 (A'A + blkdiag(beta lambda I, (1 - beta) lambda I)) [+ 2 c_rcm (J_p1'J_p1 + J_p2'J_p2)],
-    g = A' (2 eta sqrt(w) e), e = [t_1 - t_1d; t_2 - t_2d] (t_1 = x[rows[0:3]], the target in the
-    world; the light-guide error is 0 unless ``hold``: then t_2d = ``t2d``, relative to c)."""
+    g = A' (2 eta sqrt(w) e), e = [t_1 - t_1d; t_2 - t_2d] (t_1d ``target`` in the world; the
+    light-guide error is 0 unless ``hold``: then t_2d = ``t2d``, relative to c).
+    consts = (c, sqrt w, 2 eta sqrt w, damping); index = (rows of J_t1, J_t2 in G, rows of J_p1,
+    J_p2); out = (H row by row, g, e)."""
+    n = G.shape[1]
+    H, g, e = out[:n * n].reshape((n, n)), out[n * n:n * n + n], out[n * n + n:]
+    center, sqrt_weight, g_scale, damping = consts[0:3], consts[3:9], consts[9:15], consts[15:]
+    rows, rcm_rows = index[0:6], index[6:12]
     for r in range(3):
         e[r] = x[rows[r]] - target[r] + center[r]
         e[3 + r] = x[rows[3 + r]] - t2d[r] if hold else 0.0
-    n = G.shape[1]
     for i in range(n):
         for j in range(i, n):
             acc = 0.0
-            for r in range(rows.shape[0]):
+            for r in range(6):
                 acc += (G[rows[r], i] * sqrt_weight[r]) * (G[rows[r], j] * sqrt_weight[r])
             if rcm_cost > 0.0:
-                for r in range(rcm_rows.shape[0]):
+                for r in range(6):
                     acc += rcm_cost * G[rcm_rows[r], i] * G[rcm_rows[r], j]
             if i == j:
                 acc += damping[i]
             H[i, j] = 2.0 * acc
             H[j, i] = 2.0 * acc
         acc = 0.0
-        for r in range(rows.shape[0]):
+        for r in range(6):
             acc += (G[rows[r], i] * sqrt_weight[r]) * (e[r] * g_scale[r])
         g[i] = acc
 
@@ -421,8 +425,8 @@ class Controller:
         """H, g of eq. 4 (``objective_into``) into the QP's preallocated arrays."""
         rcm = self.rcm_cost if self._mode == "orbital" else 0.0
         hold = t2d is not None
-        objective_into(state.G, qp.tip_rows, state.x, target_world, self.cell.center, t2d if hold else qp.no_target,
-                       hold, qp.sqrt_weight, qp.g_scale, qp.damping, qp.rcm_rows, rcm, qp.task_error, qp.H, qp.g)
+        objective_into(state.G, state.x, target_world, t2d if hold else qp.no_target, hold, rcm, qp.objective_consts,
+                       qp.objective_index, qp.objective_out)
         return qp.H, qp.g
 
 
@@ -449,19 +453,22 @@ class _StackQP:
         self.b = np.zeros(self.m + 2 * n)
         self.W, self.w = self.A[:self.m], self.b[:self.m]
         self.ub, self.neg_lb = self.b[self.m:self.m + n], self.b[self.m + n:]
+        self.box_rows = self.b[self.m:]                 # [ub, -lb]
         self.lb = np.zeros(n)
         self.lower = np.full(self.m, -1e20)
-        # objective constants (eq. 4)
+        # objective constants (eq. 4), packed for objective_into; H, g are views of its output
         beta = ctl.beta
-        self.tip_rows = np.array([0, 1, 2, ARM_BLOCK, ARM_BLOCK + 1, ARM_BLOCK + 2], dtype=np.int64)  # J_t1, J_t2
-        self.rcm_rows = np.array([6, 7, 8, ARM_BLOCK + 6, ARM_BLOCK + 7, ARM_BLOCK + 8], dtype=np.int64)  # J_p
-        weight = np.array([beta] * 3 + [1.0 - beta] * 3)
-        self.sqrt_weight = np.sqrt(weight)
-        self.g_scale = 2.0 * ctl.eta * np.sqrt(weight)
+        tip_rows = [0, 1, 2, ARM_BLOCK, ARM_BLOCK + 1, ARM_BLOCK + 2]                          # J_t1, J_t2 in G
+        rcm_rows = [6, 7, 8, ARM_BLOCK + 6, ARM_BLOCK + 7, ARM_BLOCK + 8]                      # J_p1, J_p2
+        self.objective_index = np.array(tip_rows + rcm_rows, dtype=np.int64)
+        sqrt_weight = np.sqrt([beta] * 3 + [1.0 - beta] * 3)
         n1 = cell.sizes[0]
-        self.damping = np.r_[np.full(n1, beta), np.full(n - n1, 1.0 - beta)] * ctl.damping
-        self.task_error, self.no_target = np.zeros(6), np.zeros(3)
-        self.H, self.g = np.zeros((n, n)), np.zeros(n)
+        damping = np.r_[np.full(n1, beta), np.full(n - n1, 1.0 - beta)] * ctl.damping
+        self.objective_consts = np.r_[cell.center, sqrt_weight, 2.0 * ctl.eta * sqrt_weight, damping]
+        self.objective_out = np.zeros(n * n + n + 6)
+        self.H, self.g = self.objective_out[:n * n].reshape(n, n), self.objective_out[n * n:n * n + n]
+        self.no_target = np.zeros(3)
+        self.limits = np.array([cell.lower, cell.upper, cell.velocity_limit])
         self.cell, self.joint_gain = cell, ctl.joint_gain
         self.solver, self.tol = None, 1e-6
         self.settings = ctl.params["qp"]
@@ -478,9 +485,7 @@ class _StackQP:
 
     def box(self, q, scale=1.0):
         """C_j in the box (``joint_limit_box_into``), written into the preallocated bounds."""
-        cell = self.cell
-        joint_limit_box_into(q, cell.lower, cell.upper, cell.velocity_limit, scale, self.joint_gain, self.lb,
-                             self.ub, self.neg_lb)
+        joint_limit_box_into(q, self.limits, scale, self.joint_gain, self.lb, self.box_rows)
         return self.lb, self.ub
 
     def resolve(self, q, scale):

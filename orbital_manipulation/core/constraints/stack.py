@@ -56,8 +56,10 @@ def _row(kind, x, ip, fp, coef):
 
 
 @kernel
-def evaluate_stack(kinds, ip, fp, x, G, C, W, w, err, norms, margins):
-    """Every row of the stack at the state (x, G), into the preallocated C, W, w, err, norms, margins."""
+def evaluate_stack(kinds, ip, fp, x, G, C, W, vectors):
+    """Every row of the stack at the state (x, G), into the preallocated C, W and ``vectors``
+    (rows: w, err, norms, margins; one array, so that the call unboxes fewer arguments)."""
+    w, err, norms, margins = vectors[0], vectors[1], vectors[2], vectors[3]
     n = G.shape[1]
     width = G.shape[0]
     for k in range(kinds.shape[0]):
@@ -92,12 +94,13 @@ class StackRows:
     """A stack evaluated at one state, in stack order: W qdot <= w (each row normalised by
     |J_k|), the signed errors (>= 0 inside), the norms, the margins and the gradients C."""
 
-    __slots__ = ("state", "W", "w", "err", "norms", "margins", "C", "names")
+    __slots__ = ("state", "W", "w", "err", "norms", "margins", "C", "vectors", "names")
 
     def __init__(self, m, n, width, names):
         self.state = None
         self.W, self.C = np.zeros((m, n)), np.zeros((m, width))
-        self.w, self.err, self.norms, self.margins = np.zeros(m), np.zeros(m), np.zeros(m), np.zeros(m)
+        self.vectors = np.zeros((4, m))
+        self.w, self.err, self.norms, self.margins = self.vectors
         self.names = names
 
     def stack_margins(self) -> np.ndarray:
@@ -140,7 +143,6 @@ class CompiledStack:
         if self.epoch != parameter_epoch():
             self.pack()
         rows = self.new_rows() if rows is None else rows
-        evaluate_stack(self.kinds, self.ip, self.fp, state.x, state.G, rows.C, rows.W, rows.w, rows.err,
-                       rows.norms, rows.margins)
+        evaluate_stack(self.kinds, self.ip, self.fp, state.x, state.G, rows.C, rows.W, rows.vectors)
         rows.state = state
         return rows
