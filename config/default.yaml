@@ -55,6 +55,8 @@
       constraints:
         rcm: {safe_distance: 0.0005, gain: 0.01}          # C_R (fixed mode)
         retina: {margin: 0.001, gain: 1.0}                # C_r: |t2| <= r - margin
+        eye_wall: {margin: 0.0, gain: 1.0}                # C_w (extension, docs/reach.md): needle |t1| <= r - margin;
+                                                          # 0: fundus targets lie on the retina, the needle may touch it
         shaft: {safe_distance: 0.001, gain: 1.0}          # C_s
         trocar: {safe_distance: 0.005, gain: 1.0}         # C_tr (fixed mode)
         microscope: {safe_distance: 0.020, gain: 1.0}     # C_m
@@ -65,6 +67,11 @@
         rotation: {gain: 1.0, height_fraction: 0.5, min_start_margin: 0.001}  # C_rot1, C_rot2
         orbital_trocar: {safe_distance: 0.005, gain: 1.0} # C'_tr (orbital mode)
       qp: {eps_abs: 1.0e-9, max_iter: 1000, rho: 1.0e-7}   # ProxSuite: tolerance, iterations, proximal rho
+      step_budget:                   # bounded step time (docs/reach.md): the retry and the step check's re-solves
+        max_iter: 400                # ProxSuite iterations of all of a step's extra solves together (per solve at most 100)
+        time_fraction: 0.5           # ... and the wall time of the step before an extra solve may start, times T;
+                                     # beyond either the arms hold ("step overrun"). Time only where the caller
+                                     # gives the controller a clock (the nodes); offline runs count iterations only
 
 # ---------------------------------------------------------------- robot-side nodes
 /needle_arm/arm_interface:

@@ -231,11 +231,14 @@ REACH_SUBSET = [(-7, 0), (7, 0), (0, -7), (0, 7), (5, 5), (-5, -5), (3, -4), (0,
 
 
 def test_orbital_mode_reaches_fundus_targets(cell, params):
-    """A deterministic subset of the 149 targets (the full count: /work/notes/reach_count.py)."""
+    """A deterministic subset of the 149 targets (the full count: ``study manipulability``).
+
+    The targets lie on the retina, so the last part of each approach runs along the needle's eye
+    wall C_w (eta_w = 1/s): the radial gap closes at most exponentially, e^-t, hence 4 s."""
     for i, j in REACH_SUBSET:
         ctl = Controller(cell, params, mode="orbital")
         p = fundus(float(i), float(j), cell.radius)
-        tr = simulate(ctl, eye_fixed(p), 2.0)
+        tr = simulate(ctl, eye_fixed(p), 4.0)
         assert_all_hold(tr.worst_margins())
         err = np.linalg.norm(tr.needle_tip[-1] - ctl.eye.to_world(p))
         assert err < 1e-4, ((i, j), err)

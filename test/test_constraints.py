@@ -14,7 +14,7 @@ FD_RTOL = 1e-6
 FIXED = {"C_R.needle_arm", "C_R.light_guide_arm", "C_tr.needle_arm", "C_tr.light_guide_arm"}
 ORBITAL = {"D_OM.lower", "D_OM.upper", "C'_tr.needle_arm", "C'_tr.light_guide_arm", "C_rot1.needle_arm",
            "C_rot1.light_guide_arm", "C_rot2.needle_arm", "C_rot2.light_guide_arm"}
-COMMON = {"C_r", "C_s", "C_t", "C_i", "C_i.forward"}
+COMMON = {"C_r", "C_w", "C_s", "C_t", "C_i", "C_i.forward"}   # C_w: the needle eye wall (extension)
 
 
 @pytest.mark.parametrize("mode", ["fixed", "orbital"])

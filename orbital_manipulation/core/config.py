@@ -151,6 +151,7 @@ SHARED = {
         "constraints": {
             "rcm": CONSTRAINT_GAIN_DISTANCE,
             "retina": {"margin": DISTANCE, "gain": GAIN},
+            "eye_wall": {"margin": Num(min=0.0, max=1.0), "gain": GAIN},
             "shaft": CONSTRAINT_GAIN_DISTANCE,
             "trocar": CONSTRAINT_GAIN_DISTANCE,
             "microscope": CONSTRAINT_GAIN_DISTANCE,
@@ -163,6 +164,7 @@ SHARED = {
             "orbital_trocar": CONSTRAINT_GAIN_DISTANCE,
         },
         "qp": {"eps_abs": POS, "max_iter": Num(integer=True, gt=0), "rho": POS},
+        "step_budget": {"max_iter": Num(integer=True, min=0), "time_fraction": Num(min=0.0, max=100.0)},
     },
 }
 

@@ -23,8 +23,9 @@ from orbital_manipulation.core.constraints import (SAFE, VFI, ForwardConeConstra
                           RotationLimit, ShaftConstraint, TipDistanceConstraint, TrocarConstraint,
                           microscope_constraint, robots_constraint)
 from orbital_manipulation.core.cell import ARM_BLOCK
+from orbital_manipulation.core.config import ConfigError
 from orbital_manipulation.core.eye import EyeModel, orbital_distance
-from orbital_manipulation.core.step_check import check_step
+from orbital_manipulation.core.step_check import OVERRUN, StepBudget, check_step
 
 MODES = ("fixed", "orbital")
 # ProxSuite numerics besides MATH.md section 2 (measured on closed-loop runs, both modes):
@@ -52,7 +53,15 @@ MODES = ("fixed", "orbital")
 _SOLVED = (proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED,
            proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED_CLOSEST_PRIMAL_FEASIBLE)
 _INFEASIBLE = proxsuite.proxqp.QPSolverOutput.PROXQP_PRIMAL_INFEASIBLE
+_MAX_ITER = proxsuite.proxqp.QPSolverOutput.PROXQP_MAX_ITER_REACHED
 RETRY_MAX_ITER = 100     # the spurious cases converge in ~30 iterations
+# - ProxSuite 0.8 also ends some feasible problems of this cell at MAX_ITER_REACHED (issue 12:
+#   orbital targets (-1, -5) and (-2, -5) mm, primal residual 1.4e-9 against eps_abs 1e-9 although
+#   qdot = 0 is strictly feasible). After the hold the next step met the same problem in a fresh
+#   QP with the same settings and failed again, for good. Such a solve is retried once cold in a
+#   fresh QP with ProxSuite's own defaults (rho 1e-6, its preconditioner; ``retry_cold``), which
+#   solves it in ~36 iterations; the retry is accepted only if ``result``'s independent check
+#   passes, and it counts into the step budget (``StepBudget``) like the step check's re-solves.
 
 
 class StartupError(RuntimeError):
@@ -77,6 +86,37 @@ class StepResult:
     timing: dict = field(default_factory=dict)      # kinematics / constraints / setup / solve / check (s)
     state: object = None             # CellState at q (None when the input was rejected)
     rows: int = 0
+    retries: int = 0                 # retried solves (MAX_ITER_REACHED / spurious PRIMAL_INFEASIBLE)
+    resolves: int = 0                # the step check's extra solves (corrections, shrunk boxes)
+    extra_iterations: int = 0        # ProxSuite iterations of the retries and re-solves (the step budget)
+    step_time: float = 0.0           # wall time of the whole step (s)
+
+
+@dataclass
+class StepStats:
+    """Counters over a controller's steps for the status and the bench (issue 10.4, 12.2)."""
+
+    steps: int = 0
+    retries: int = 0                 # failed solves retried (MAX_ITER_REACHED, spurious PRIMAL_INFEASIBLE)
+    retries_solved: int = 0          # ... whose retry was accepted (the step went on)
+    overruns: int = 0                # steps held because the step budget ran out ("step overrun")
+    max_step_s: float = 0.0          # the longest step (wall time)
+    max_extra_iterations: int = 0    # the most solver iterations one step spent on retries and re-solves
+
+    def record(self, step_time, retries, solved, budget, overrun) -> None:
+        self.steps += 1
+        self.retries += retries
+        self.retries_solved += int(bool(solved))
+        self.overruns += int(overrun)
+        if step_time > self.max_step_s:
+            self.max_step_s = step_time
+        if budget.spent > self.max_extra_iterations:
+            self.max_extra_iterations = budget.spent
+
+    def to_dict(self) -> dict:
+        return {"steps": self.steps, "retries": self.retries, "retries_solved": self.retries_solved,
+                "overruns": self.overruns, "max_step_us": round(1e6 * self.max_step_s, 1),
+                "max_extra_iterations": self.max_extra_iterations}
 
 
 def joint_limit_box(q, lower, upper, velocity_limit, gain):
@@ -105,6 +145,7 @@ def build_stack(cell, mode: str, params: dict, registration: Registration):
             for i in range(2):
                 stack.append(RotationLimit(plane, i, names[i], registration, c["rotation"]["gain"]))
     stack.append(RetinaConstraint(cell.radius, c["retina"]["margin"], c["retina"]["gain"]))
+    stack.append(eye_wall_constraint(cell.radius, **c["eye_wall"]))
     stack.append(ShaftConstraint(**c["shaft"]))
     for i, arm in enumerate(cell.arms):
         for p in cell.configs[names[i]]["microscope_points"] if cell.configs else ():
@@ -118,6 +159,18 @@ def build_stack(cell, mode: str, params: dict, registration: Registration):
                                         c["illumination"]["gain"]))
     stack.append(ForwardConeConstraint(c["illumination"]["gain"]))
     return stack
+
+
+def eye_wall_constraint(radius, margin, gain) -> RetinaConstraint:
+    """C_w (extension of the paper's stacks, MATH.md sec. 5, docs/reach.md): the needle tip stays in
+    the eye, |t_1|^2 <= (r - m_w)^2 (safe zone): the form of C_r on the needle arm. m_w = 0 by
+    default (fundus targets lie on the retina: the needle must be able to touch it)."""
+    if not margin < radius:
+        raise ConfigError("controller.constraints.eye_wall.margin",
+                          f"must be smaller than the eye radius {radius}, got {margin}")
+    wall = RetinaConstraint(radius, margin, gain, arm=0)
+    wall.name = "C_w"
+    return wall
 
 
 def robots_plane_normal(cell, arm: int) -> np.ndarray:
@@ -150,7 +203,10 @@ class Controller:
     run time and re-registers the insertion points (and D_OM,init) at the current configuration.
     """
 
-    def __init__(self, cell, params: dict, mode: str | None = None, q=None):
+    def __init__(self, cell, params: dict, mode: str | None = None, q=None, clock=None):
+        """``clock`` (a callable returning seconds, e.g. ``time.perf_counter``) enables the step
+        budget's time limit, ``step_budget.time_fraction`` T; without one (simulations, studies,
+        tests) only its iteration cap applies, so offline runs do not depend on the machine's load."""
         self.cell = cell
         self.params = params
         self.beta = params["beta"]
@@ -159,6 +215,10 @@ class Controller:
         self.joint_gain = params["joint_limit_gain"]
         self.period = 1.0 / params["rate_hz"]
         self.rcm_cost = params["rcm_velocity_cost"]
+        self.clock = clock
+        self.budget = params["step_budget"]
+        self.budget_time = self.budget["time_fraction"] / params["rate_hz"]   # a fraction of the nominal T
+        self.stats = StepStats()
         self.registration = Registration()
         self.stacks = {m: build_stack(cell, m, params, self.registration) for m in MODES}
         self._qps = {}
@@ -285,6 +345,8 @@ class Controller:
                 return self._hold("rejected light-guide target (expected 3 finite values)", mode)
         clock = time.perf_counter
         t0 = clock()
+        budget = StepBudget(self.budget["max_iter"], RETRY_MAX_ITER, self.clock,
+                            None if self.clock is None else self.clock() + self.budget_time)
         cached, self._next_state = self._next_state, None
         try:
             # the step check evaluated q + T qdot last step: reuse that state when q is exactly it
@@ -309,20 +371,33 @@ class Controller:
         qp.solver.solve()
         t4 = clock()
         qdot, status, iters = qp.result()
-        if qp.solver.results.info.status == _INFEASIBLE:
-            qdot, status, iters = qp.retry_infeasible()
+        # ---- the retry of a failed solve (issue 12), within the step budget
+        retries, failure = 0, qp.solver.results.info.status
+        if failure in (_INFEASIBLE, _MAX_ITER):
+            if not budget.available():
+                status = f"{OVERRUN}: {budget.overrun}"
+            else:
+                retries = 1
+                qdot, status, _ = qp.retry_infeasible(budget) if failure == _INFEASIBLE else qp.retry_cold(budget)
+                if status == "solved":
+                    qp.fresh = True    # the main QP's warm start is its failed solve: start the next one cold
         self._spent = {"kinematics": 0.0, "constraints": 0.0}     # in the step check (next_state, stack_margins)
+        resolves = 0
         if status == "solved":   # discrete-time step check (step_check.py): no boundary crossed
-            qdot, crossed, next_state, _ = check_step(
-                self, q, qdot, rows.stack_margins(), lambda scale: qp.resolve(q, scale),
-                lambda qdot_tried, state_next: qp.correct(qdot_tried, state_next, self.period))
-            if crossed is not None:
+            qdot, crossed, next_state, resolves = check_step(
+                self, q, qdot, rows.stack_margins(), lambda scale: qp.resolve(q, scale, budget),
+                lambda qdot_tried, state_next: qp.correct(qdot_tried, state_next, self.period, budget), budget)
+            if crossed == OVERRUN:
+                status = f"{OVERRUN}: {budget.overrun}"
+            elif crossed is not None:
                 status = f"held: the step would cross {crossed}"
             elif next_state is not None:
                 self._next_state = (q + self.period * qdot, next_state)
         if status != "solved":
             self._qps.pop(mode, None)  # cold start next time
         t5 = clock()
+        self.stats.record(t5 - t0, retries, retries and status == "solved", budget,
+                          status.startswith(OVERRUN))
         # the step check's kinematics and rows at q + T qdot are the next step's (reused when q is
         # exactly that): counted here as this step's kinematics and constraints
         spent = self._spent
@@ -330,7 +405,8 @@ class Controller:
                   "setup": t3 - t2, "solve": t4 - t3,
                   "check": t5 - t4 - spent["kinematics"] - spent["constraints"]}
         common = dict(mode=mode, margins=margins, solve_time=t4 - t3, iterations=iters, timing=timing,
-                      state=state, rows=qp.m)
+                      state=state, rows=qp.m, retries=retries, resolves=resolves,
+                      extra_iterations=budget.spent, step_time=t5 - t0)
         if status != "solved":
             return self._hold(status, **common)
         return StepResult(qdot=qdot, ok=True, status=status, **common)
@@ -462,6 +538,7 @@ class _StackQP:
         self.H_damping = np.diag(np.r_[np.full(n1, beta), np.full(n - n1, 1.0 - beta)] * ctl.damping)
         self.cell, self.joint_gain = cell, ctl.joint_gain
         self.solver, self.tol = None, 1e-6
+        self.fresh = False                    # True: the next update starts a fresh (cold) QP
         self.settings = ctl.params["qp"]
 
     def _place(self, layout, state):
@@ -527,9 +604,10 @@ class _StackQP:
         np.negative(lb, out=self.neg_lb)
         return lb, ub
 
-    def resolve(self, q, scale):
+    def resolve(self, q, scale, budget):
         """Solve again with the joint-velocity limits times ``scale`` (step_check); qdot or None.
-        The rows are this step's VFIs again (a second-order correction tried before is undone)."""
+        The rows are this step's VFIs again (a second-order correction tried before is undone).
+        At most ``budget.cap()`` iterations, spent from the step budget."""
         cell, ub, lb = self.cell, self.ub, self.lb
         vmax = scale * cell.velocity_limit
         lb[:] = np.maximum(self.joint_gain * (cell.lower - q), -vmax)
@@ -537,10 +615,21 @@ class _StackQP:
         np.minimum(lb, ub, out=lb)
         np.negative(lb, out=self.neg_lb)
         self.solver.update(u=self.w, l_box=lb, u_box=ub)
-        self.solver.solve()
+        self._solve_within(budget)
         return self.result()[0]
 
-    def correct(self, qdot, state_next, period):
+    def _solve_within(self, budget, solver=None):
+        """One extra solve of this step (retry, re-solve) capped at ``budget.cap()`` iterations."""
+        solver = solver or self.solver
+        s = solver.settings
+        s.max_iter = max(budget.cap(), 1)
+        try:
+            solver.solve()
+        finally:
+            s.max_iter = int(self.settings["max_iter"])
+        budget.spend(int(solver.results.info.iter))
+
+    def correct(self, qdot, state_next, period, budget):
         """Second-order correction (step_check): solve again with every row k that crossed its
         boundary at ``q + T qdot`` bounded by
         W_k qdot <= (max(e_k, 0) + 2 min(leak_k, 0)) / T - 2 eps_abs      (normalised units),
@@ -565,15 +654,17 @@ class _StackQP:
         if not tightened:
             return None
         self.solver.update(u=bounds)
-        self.solver.solve()
+        self._solve_within(budget)
         return self.result()[0]
 
     def update(self, H, g, rows: _Rows, lb, ub):
         """Load this step's objective, rows and box into the QP (created on first use)."""
         self.current = rows
         self.W[:], self.w[:] = rows.W, rows.w
+        self.H, self.g = H, g
         W, w = self.W, self.w
-        if self.solver is None:
+        if self.solver is None or self.fresh:
+            self.fresh = False
             qp = proxsuite.proxqp.dense.QP(self.cell.n, 0, self.m, True)
             s = qp.settings
             s.eps_abs = self.settings["eps_abs"]
@@ -589,20 +680,36 @@ class _StackQP:
         else:
             self.solver.update(H=H, g=g, C=W, u=w, l_box=lb, u_box=ub)
 
-    def retry_infeasible(self, max_iter: int = RETRY_MAX_ITER):
+    def retry_infeasible(self, budget):
         """Solve again, once, with ProxSuite's primal_infeasibility_solving (see the note at
         ``_SOLVED``): (qdot, status, iterations) as ``result``; the settings are restored."""
         s = self.solver.settings
-        s.primal_infeasibility_solving, s.max_iter = True, max_iter
+        s.primal_infeasibility_solving = True
         try:
-            self.solver.solve()
+            self._solve_within(budget)
         finally:
-            s.primal_infeasibility_solving, s.max_iter = False, int(self.settings["max_iter"])
+            s.primal_infeasibility_solving = False
         return self.result()
 
-    def result(self):
+    def retry_cold(self, budget):
+        """Solve this step's QP again, once, in a fresh ProxSuite QP with ProxSuite's defaults:
+        proximal rho 1e-6, its preconditioner, no warm start (see the note at ``_MAX_ITER``).
+        (qdot, status, iterations) as ``result``: the solution is checked against this step's
+        rows and box like every other."""
+        qp = proxsuite.proxqp.dense.QP(self.cell.n, 0, self.m, True)
+        s = qp.settings
+        s.eps_abs, s.eps_rel = self.settings["eps_abs"], 0.0
+        s.eps_primal_inf = s.eps_dual_inf = 1e-15
+        s.initial_guess = proxsuite.proxqp.InitialGuess.NO_INITIAL_GUESS
+        s.verbose = False
+        qp.init(self.H, self.g, None, None, self.W, self.lower, self.w, self.lb, self.ub,
+                compute_preconditioner=True)
+        self._solve_within(budget, qp)
+        return self.result(qp)
+
+    def result(self, solver=None):
         """(qdot, status, iterations); checks the solution against W qdot <= w and the box."""
-        res = self.solver.results
+        res = (solver or self.solver).results
         info = res.info
         iters = int(info.iter)
         if info.status not in _SOLVED:

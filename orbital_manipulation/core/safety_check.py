@@ -280,6 +280,7 @@ def check_trajectory(cell, params: dict, q, modes, times=None, tolerance: float 
 
     # --- constraints common to both modes
     put("C_r", (r - con["retina"]["margin"]) - _norm(t2))
+    put("C_w", (r - con["eye_wall"]["margin"]) - _norm(t1))     # the needle's eye wall (extension)
     put("C_s", _line_distance(t2, t1, l1) - con["shaft"]["safe_distance"])
     put("C_t", con["tip"]["safe_distance"] - _norm(t1 - t2))
     v = t1 - t2

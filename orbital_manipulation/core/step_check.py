@@ -31,6 +31,13 @@ with the square of the step, the first-order progress only linearly, so a smalle
 each smaller step corrected once more if it still crosses, and, if no step passes, the arms hold still (zero velocity) with the reason. In ordinary motion the first step passes and the only cost is
 the one kinematics evaluation, which ``Controller`` reuses at the next step when the next
 configuration is exactly ``q + T qdot`` (simulation).
+
+Bounded step time (issue 10.4, ``StepBudget``): every extra solve of a step (the controller's
+retry of a failed solve, each correction and shrunk-box re-solve here) is capped in ProxSuite
+iterations; together they may spend at most ``step_budget.max_iter`` iterations and, when the
+controller has a clock, an extra solve may start only while the step is younger than
+``step_budget.time_fraction`` T. A step that needs another solve beyond that holds with the
+reason ``OVERRUN`` ("step overrun"): never a 15 ms chain of re-solves inside a 1 ms loop.
 """
 
 from __future__ import annotations
@@ -41,6 +48,40 @@ SHRINK = 0.25        # joint-velocity box factor per re-solve
 CORRECTIONS = 3      # second-order corrected re-solves before shrinking the box
 ATTEMPTS = 5         # re-solves before holding (smallest box: 0.25^5 ~ 1e-3 of the limits)
 ROUND_OFF = 1e-15    # errors are compared with this slack (m or m^2): float noise, not motion
+OVERRUN = "step overrun"
+
+
+class StepBudget:
+    """What one step may still spend on extra solves: ProxSuite iterations and wall time.
+
+    ``max_iter``: iterations of all extra solves together; ``per_solve``: cap of one solve;
+    ``deadline``: ``clock()`` value after which no extra solve may start (None: no time limit).
+    Ask ``available()`` before each extra solve; the solver caps itself at ``cap()`` and reports
+    what it used with ``spend``. ``overrun`` says why the budget ran out (None while it lasts).
+    """
+
+    __slots__ = ("left", "per_solve", "clock", "deadline", "spent", "overrun", "max_iter")
+
+    def __init__(self, max_iter: int, per_solve: int, clock=None, deadline=None):
+        self.max_iter = self.left = int(max_iter)
+        self.per_solve, self.clock, self.deadline = int(per_solve), clock, deadline
+        self.spent, self.overrun = 0, None
+
+    def available(self) -> bool:
+        if self.left <= 0:
+            self.overrun = f"{self.spent} of {self.max_iter} extra solver iterations spent"
+        elif self.deadline is not None and self.clock() > self.deadline:
+            self.overrun = "the step's time budget is spent"
+        else:
+            return True
+        return False
+
+    def cap(self) -> int:
+        return min(self.left, self.per_solve)
+
+    def spend(self, iterations: int) -> None:
+        self.spent += iterations
+        self.left -= iterations
 
 
 def step_violation(controller, q_next, margins_now):
@@ -68,7 +109,7 @@ def step_violation(controller, q_next, margins_now):
     return None, state
 
 
-def check_step(controller, q, qdot, margins_now, resolve, correct=None):
+def check_step(controller, q, qdot, margins_now, resolve, correct=None, budget=None):
     """Accept ``qdot`` or find a smaller step that passes.
 
     Returns ``(qdot, reason, state_next, resolves)``.
@@ -77,7 +118,8 @@ def check_step(controller, q, qdot, margins_now, resolve, correct=None):
     that crossed at ``q + T qdot`` tightened (None: nothing to tighten or no solution).
     ``reason`` is None when the returned step passed (the first
     one or a re-solved one: then ``qdot`` is the re-solved step), otherwise the constraint the
-    step would cross, and ``qdot`` is zero (hold). ``state_next`` is the state at the accepted
+    step would cross, or ``OVERRUN`` when ``budget`` (a ``StepBudget``; None: unlimited) ran out
+    before a step passed, and ``qdot`` is zero (hold). ``state_next`` is the state at the accepted
     ``q + T qdot`` (None when holding or when the kinematics failed); ``resolves`` counts the
     extra QP solves.
     """
@@ -86,6 +128,7 @@ def check_step(controller, q, qdot, margins_now, resolve, correct=None):
     if reason is None:
         return qdot, None, state, 0
     resolves = 0
+    hold = np.zeros_like(qdot)
 
     def passes(candidate):
         """(candidate, state) if the step passes, else (None, state at it)."""
@@ -94,8 +137,13 @@ def check_step(controller, q, qdot, margins_now, resolve, correct=None):
         why, st = step_violation(controller, q + T * candidate, margins_now)
         return (candidate if why is None else None), st
 
+    def spent():
+        return budget is not None and not budget.available()
+
     candidate, candidate_state = qdot, state
     while correct is not None and candidate_state is not None and resolves < CORRECTIONS:
+        if spent():
+            return hold, OVERRUN, None, resolves
         candidate = correct(candidate, candidate_state)
         resolves += 1
         if candidate is None:
@@ -105,6 +153,8 @@ def check_step(controller, q, qdot, margins_now, resolve, correct=None):
             return accepted, None, candidate_state, resolves
     scale = 1.0
     for _ in range(ATTEMPTS):
+        if spent():
+            return hold, OVERRUN, None, resolves
         scale *= SHRINK
         candidate = resolve(scale)
         resolves += 1
@@ -112,9 +162,11 @@ def check_step(controller, q, qdot, margins_now, resolve, correct=None):
         if accepted is not None:
             return accepted, None, candidate_state, resolves
         if candidate is not None and correct is not None and candidate_state is not None:
+            if spent():
+                return hold, OVERRUN, None, resolves
             candidate = correct(candidate, candidate_state)   # the smaller step, corrected
             resolves += 1
             accepted, candidate_state = passes(candidate)
             if accepted is not None:
                 return accepted, None, candidate_state, resolves
-    return np.zeros_like(qdot), reason, None, resolves
+    return hold, reason, None, resolves
