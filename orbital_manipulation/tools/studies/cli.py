@@ -3,6 +3,19 @@
 from __future__ import annotations
 
 
+def _positive(text: str) -> float:
+    import argparse
+    import math
+
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text!r}")
+    return v
+
+
 def add_arguments(p):
     sub = p.add_subparsers(dest="study", metavar="STUDY")
     sub.required = True
@@ -13,7 +26,15 @@ def add_arguments(p):
     g.add_argument("--targets", type=int, help="run only N targets spread over the disc (default: all 149)")
     g.add_argument("--quick", action="store_true", help="7 targets spread over the disc")
     m.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
-    m.add_argument("--max-time", type=float, default=4.0, help="simulated seconds per positioning at most (default 4)")
+    m.add_argument("--max-time", type=_positive, default=10.0,
+                   help="simulated seconds per positioning at most (default 10)")
+    m.add_argument("--approach", choices=("path", "step"), default="path",
+                   help="path: the commanded tip moves along the straight line to the target at --speed-mm-s "
+                        "(default); step: the target is commanded at once")
+    m.add_argument("--speed-mm-s", type=_positive, default=5.0, help="approach speed along the path (default 5 mm/s)")
+    m.add_argument("--stall-window", type=_positive, default=1.0,
+                   help="s: a run whose error improved by less than 2 um over this window after the path "
+                        "ended stops as stalled (default 1 s)")
     m.add_argument("--reached-tol-mm", type=float, default=0.1, help="tip error counted as reached (default 0.1 mm)")
     f = sub.add_parser("fov", help="paper Fig. 8: fundus area seen through the pupil, fixed vs orbital")
     f.add_argument("--out", required=True, help="output folder (fov.json, fov.png)")

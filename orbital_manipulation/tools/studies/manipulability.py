@@ -38,7 +38,10 @@ from orbital_manipulation.core.controller import Controller
 CSV_COLUMNS = ("target_id", "mode", "i_mm", "j_mm", "x_mm", "y_mm", "z_mm", "reached", "tip_error_mm",
                "eye_angle_deg", "eye_tilt_deg", "w", "w_nullspace", "w_nullspace_lg_still", "w_without", "w_with",
                "sigma_min_rel", "sim_time_s", "held_steps", "worst_constraint", "worst_margin_mm",
-               "light_guide_drift_mm")
+               "light_guide_drift_mm", "stop", "binding", "binding_margin_mm", "active", "retries", "overruns")
+STOPS = ("reached", "time limit", "stalled", "held")
+ACTIVE_MARGIN = 1e-5       # m (rad for C_i): a constraint this close to its boundary at the end is "active"
+ROUND_OFF_MARGIN = 1e-12   # m: the step check's 1e-15 slack on errors (m or m^2) seen as a plain margin
 TARGET_DISC_RADIUS_MM = 7
 
 
@@ -161,6 +164,12 @@ class Positioning:
     worst_constraint: str
     worst_margin_mm: float
     light_guide_drift_mm: float
+    stop: str = ""                    # why the run stopped: STOPS
+    binding: str = ""                 # the constraint with the smallest margin at the end
+    binding_margin_mm: float = 0.0
+    active: str = ""                  # every constraint within ACTIVE_MARGIN at the end, ";"-separated
+    retries: int = 0                  # solves the controller retried (issue 12)
+    overruns: int = 0                 # steps held because the step budget ran out
     rcm_eye: list | None = None       # final RCM points in the eye frame (mm), for the plot
 
 
@@ -171,47 +180,68 @@ def study_params(params: dict) -> dict:
     return p
 
 
-def position(cell, params, mode: str, target_eye, *, max_time=4.0, tol=1e-5, reached_tol=1e-4,
-             stall_window=0.25, stall_progress=2e-6, target_id=-1, ij=(0, 0)) -> Positioning:
+def position(cell, params, mode: str, target_eye, *, approach="path", speed=0.005, max_time=10.0, tol=1e-5,
+             reached_tol=1e-4, stall_window=1.0, stall_progress=2e-6, target_id=-1, ij=(0, 0)) -> Positioning:
     """Position the needle tip on an eye-fixed target with the real controller, then measure.
 
-    Runs the closed loop ``q <- q + T qdot`` (as ``simulation.simulate``) from ``cell.q0`` until
-    the tip is within ``tol`` of the target, or the error improved by less than
-    ``stall_progress`` over ``stall_window`` s (stalled on a constraint), or ``max_time``.
-    ``reached`` = final error <= ``reached_tol`` (0.1 mm). The eye follows the RCMs in orbital
-    mode (R_e = I in fixed mode) and the target follows the eye.
+    Runs the closed loop ``q <- q + T qdot`` (as ``simulation.simulate``) from ``cell.q0``. The
+    commanded tip (``approach``): ``"path"`` moves from the initial tip along the straight line
+    to the target at ``speed`` (m/s, a surgeon's few mm/s; the line is eye-fixed, a chord of the
+    eye), ``"step"`` commands the target at once. The run stops (``stop``) when the tip is within
+    ``tol`` of the target, when the error improved by less than ``stall_progress`` over
+    ``stall_window`` s after the path ended (stalled on a constraint), when every step of the
+    last ``stall_window`` s was held, or at ``max_time`` (time limit). ``reached`` = final error
+    <= ``reached_tol`` (0.1 mm; such a run's ``stop`` is "reached" however its loop ended). The
+    eye follows the RCMs in orbital mode (R_e = I in fixed mode) and the target follows the eye.
+    ``binding`` is the constraint with the smallest margin at the final pose.
     """
+    if approach not in ("path", "step"):
+        raise ValueError(f"approach must be 'path' or 'step', got {approach!r}")
     ctl = Controller(cell, params, mode=mode)
     T = ctl.period
     eye = ctl.eye
     target_eye = np.asarray(target_eye, float)
     q = cell.q0.copy()
-    lg0 = cell.state(q).arms[1].t.copy()
+    st0 = cell.state(q)
+    lg0 = st0.arms[1].t.copy()
+    start_eye = eye.R.T @ st0.arms[0].t
+    length = float(np.linalg.norm(target_eye - start_eye))
+    path_time = length / speed if approach == "path" else 0.0
     worst = {}
-    held = 0
+    held = run_held = 0
     window = max(1, int(round(stall_window / T)))
     history = []
     steps = int(round(max_time / T))
+    stop = "time limit"
     k = 0
     for k in range(1, steps + 1):
-        tgt = eye.to_world(target_eye)
+        s = min(1.0, k * T / path_time) if path_time > 0.0 else 1.0
+        tgt = eye.to_world(start_eye + s * (target_eye - start_eye))
         res = ctl.step(q, tgt)
-        if not res.ok:
+        if res.ok:
+            run_held = 0
+        else:
             held += 1
+            run_held += 1
         for name, m in res.margins.items():
             if m < worst.get(name, math.inf):
                 worst[name] = m
         st = res.state
         q = q + T * res.qdot
+        if run_held >= window:
+            stop = "held"
+            break
         if st is not None:
             eye.update([st.arms[0].p, st.arms[1].p], orbital=ctl.mode == "orbital")
-            err = float(np.linalg.norm(st.arms[0].t + cell.center - tgt))
+            err = float(np.linalg.norm(st.arms[0].t + cell.center - eye.to_world(target_eye)))
             if err < tol:
+                stop = "reached"
                 break
-            if k % 10 == 0:
+            if k % 10 == 0 and k * T >= path_time:
                 history.append(err)
                 lag = window // 10
-                if len(history) > lag and history[-1 - lag] - history[-1] < stall_progress and k * T > 0.5:
+                if len(history) > lag and history[-1 - lag] - history[-1] < stall_progress:
+                    stop = "stalled"
                     break
     st = cell.state(q)
     eye.update([st.arms[0].p, st.arms[1].p], orbital=ctl.mode == "orbital")
@@ -223,16 +253,22 @@ def position(cell, params, mode: str, target_eye, *, max_time=4.0, tol=1e-5, rea
     J = J_without if mode == "fixed" else J_with
     s = np.linalg.svd(J, compute_uv=False)
     name, margin = min(worst.items(), key=lambda kv: kv[1])
+    final = ctl.margins(st)
+    binding = min(final, key=final.get)
+    reached = bool(error <= reached_tol)
     return Positioning(
         target_id=int(target_id), mode=mode, i_mm=int(ij[0]), j_mm=int(ij[1]),
         x_mm=1e3 * target_eye[0], y_mm=1e3 * target_eye[1], z_mm=1e3 * target_eye[2],
-        reached=bool(error <= reached_tol), tip_error_mm=1e3 * error,
+        reached=reached, tip_error_mm=1e3 * error,
         eye_angle_deg=math.degrees(eye.angle), eye_tilt_deg=math.degrees(eye.tilt),
         w=float(np.prod(s)), w_nullspace=nullspace_manipulability(st, mode),
         w_nullspace_lg_still=nullspace_manipulability(st, mode, light_guide_still=True),
         w_without=yoshikawa(J_without), w_with=yoshikawa(J_with), sigma_min_rel=float(s[-1] / s[0]),
         sim_time_s=k * T, held_steps=held, worst_constraint=name, worst_margin_mm=1e3 * margin,
         light_guide_drift_mm=1e3 * float(np.linalg.norm(st.arms[1].t - lg0)),
+        stop="reached" if reached else stop, binding=binding, binding_margin_mm=1e3 * final[binding],
+        active=";".join(sorted((n for n, m in final.items() if m < ACTIVE_MARGIN), key=final.get)),
+        retries=ctl.stats.retries, overruns=ctl.stats.overruns,
         rcm_eye=[list(1e3 * (eye.R.T @ a.p)) for a in st.arms])
 
 
@@ -318,19 +354,33 @@ def summarize(results, wall_time, cell, options) -> dict:
         rs = [r for r in results if r.mode == mode]
         if not rs:
             continue
+        hit = [r for r in rs if r.reached]
+        worst = min((r.worst_margin_mm, r.worst_constraint) for r in rs)
         out["modes"][mode] = {
-            "runs": len(rs), "reached": sum(r.reached for r in rs),
+            "runs": len(rs), "reached": len(hit),
+            "stops": {k: sum(r.stop == k for r in rs) for k in STOPS},
+            "misses": [{"target_id": r.target_id, "i_mm": r.i_mm, "j_mm": r.j_mm, "tip_error_mm": r.tip_error_mm,
+                        "stop": r.stop, "binding": r.binding, "binding_margin_mm": r.binding_margin_mm,
+                        "active": r.active} for r in rs if not r.reached],
             "tip_error_mm": _stats([r.tip_error_mm for r in rs]),
-            "w": _stats([r.w for r in rs]),
+            "w": _stats([r.w for r in hit]),                       # over the reached targets only
+            "w_misses": _stats([r.w for r in rs if not r.reached]),
+            "w_with_reached": _stats([r.w_with for r in hit]),
+            "w_without_max": max(r.w_without for r in rs),
             "w_nullspace": _stats([r.w_nullspace for r in rs]),
             "w_nullspace_lg_still": _stats([r.w_nullspace_lg_still for r in rs]),
             "sigma_min_rel": _stats([r.sigma_min_rel for r in rs]),
             "eye_angle_deg": _stats([r.eye_angle_deg for r in rs]),
             "sim_time_s": _stats([r.sim_time_s for r in rs]),
             "held_steps": int(sum(r.held_steps for r in rs)),
-            "worst_margin_mm": min((r.worst_margin_mm, r.worst_constraint) for r in rs)[0],
-            "worst_constraint": min((r.worst_margin_mm, r.worst_constraint) for r in rs)[1],
-            "violated_runs": sum(r.worst_margin_mm < 0 for r in rs),
+            "worst_margin_mm": worst[0],
+            "worst_constraint": worst[1],
+            # below zero by more than the step check's round-off slack / within it
+            "violated_runs": sum(r.worst_margin_mm < -1e3 * ROUND_OFF_MARGIN for r in rs),
+            "round_off_runs": sum(-1e3 * ROUND_OFF_MARGIN <= r.worst_margin_mm < 0 for r in rs),
+            "held_stops": sum(r.stop == "held" for r in rs),
+            "retries": int(sum(r.retries for r in rs)),
+            "overruns": int(sum(r.overruns for r in rs)),
         }
     orb = [r for r in results if r.mode == "orbital"]
     if orb:
@@ -364,68 +414,93 @@ def write_csv(results, path):
             wr.writerow([d[c] if not isinstance(d[c], float) else f"{d[c]:.9g}" for c in CSV_COLUMNS])
 
 
+def _short(name: str) -> str:
+    """A constraint name for a plot label: C_R.needle_arm -> C_R.n, C_ro.needle_arm.flange -> C_ro.n.flange."""
+    return name.replace("needle_arm", "n").replace("light_guide_arm", "lg")
+
+
 def plot(results, cell, path):
+    """Four panels: (a) orbital w over the disc, (b) fixed-mode tip error over the disc, both in
+    mm with every miss marked and labelled with its binding constraint, (c) Yoshikawa's w and
+    (d) the null-space manipulability per target."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.colors import LogNorm
 
     fixed = sorted((r for r in results if r.mode == "fixed"), key=lambda r: r.target_id)
     orb = sorted((r for r in results if r.mode == "orbital"), key=lambda r: r.target_id)
-    fig, axes = plt.subplots(1, 3, figsize=(17, 5.2))
-    ax = axes[0]
+    fig, axes = plt.subplots(2, 2, figsize=(14, 12))
     scale = 1e6
+    R = TARGET_DISC_RADIUS_MM
+
+    def disc(ax, rs, values, label, title, **kw):
+        if rs:
+            sc = ax.scatter([r.x_mm for r in rs], [r.y_mm for r in rs], c=values, s=110, marker="s", **kw)
+            fig.colorbar(sc, ax=ax, label=label, fraction=0.046)
+            misses = [r for r in rs if not r.reached]
+            ax.plot([r.x_mm for r in misses], [r.y_mm for r in misses], "rx", ms=9, mew=2,
+                    label=f"missed ({len(misses)} of {len(rs)})")
+            for r in misses:
+                ax.annotate(_short(r.binding), (r.x_mm, r.y_mm), xytext=(3, 3), textcoords="offset points",
+                            fontsize=6, color="darkred")
+            ax.legend(loc="lower left", fontsize=8)
+        ax.add_patch(plt.Circle((0, 0), R, fill=False, ls="--", color="grey"))
+        for name, p in zip(("needle RCM", "light-guide RCM"), _initial_rcms_mm(cell)):
+            u = p[:2] / np.linalg.norm(p[:2])
+            ax.annotate("", xy=(8.8 * u[0], 8.8 * u[1]), xytext=(0, 0), arrowprops=dict(arrowstyle="->", color="k"))
+            ax.text(9.2 * u[0], 9.2 * u[1], name, ha="center", va="center", fontsize=8)
+        ax.set_xlim(-11, 11)
+        ax.set_ylim(-11, 11)
+        ax.set_aspect("equal")
+        ax.set_xlabel("x (mm, eye frame)")
+        ax.set_ylabel("y (mm, eye frame)")
+        ax.set_title(title, fontsize=10)
+
+    disc(axes[0, 0], orb, [scale * r.w for r in orb], r"$w$ of $J_{with}$ ($\times 10^{-6}$, (m/rad)$^7$)",
+         "(a) orbital manipulation: $w$ of $J_{with}$ over the disc\n"
+         "(arrows: RCM directions; x: missed, labelled with the binding constraint)", cmap="viridis")
+    disc(axes[0, 1], fixed, [max(r.tip_error_mm, 1e-3) for r in fixed], "final tip error (mm)",
+         "(b) fixed RCMs: final tip error over the disc\n(x: missed, labelled with the binding constraint)",
+         cmap="magma_r", norm=LogNorm(vmin=1e-3, vmax=max([r.tip_error_mm for r in fixed] + [1.0])))
+
+    ax = axes[1, 0]
     if orb:
         ax.plot([r.target_id for r in orb], [scale * r.w for r in orb], "o-", ms=3, color="tab:blue",
-                label=r"$w$ of $J_{with}$ (orbital)")
+                label=r"$w$ of $J_{with}$ (orbital), (m/rad)$^7$")
+        miss = [r for r in orb if not r.reached]
+        ax.plot([r.target_id for r in miss], [scale * r.w for r in miss], "rx", ms=8, label="orbital: missed")
     if fixed:
         ax.plot([r.target_id for r in fixed], [scale * r.w for r in fixed], "s-", ms=3, color="tab:red",
-                label=r"$w$ of $J_{without}$ (fixed RCMs)")
-    ax.set_xlabel("target index")
-    ax.set_ylabel(r"Yoshikawa $w$  ($\times 10^{-6}$, SI)")
-    ax.set_title("(a) manipulability at the targets")
-    ax.legend(loc="best")
+                label=r"$w$ of $J_{without}$ (fixed RCMs) = 0, (m/rad)$^{12}$")
+    ax.set_xlabel("target index (row by row over the disc, dimensionless)")
+    ax.set_ylabel(r"Yoshikawa $w$  ($\times 10^{-6}$, SI units of the legend)")
+    ax.set_title("(c) manipulability at the targets")
+    ax.legend(loc="best", fontsize=8)
     ax.grid(alpha=0.3)
 
-    ax = axes[1]
-    R = TARGET_DISC_RADIUS_MM
-    if orb:
-        sc = ax.scatter([r.x_mm for r in orb], [r.y_mm for r in orb], c=[scale * r.w for r in orb], s=110,
-                        marker="s", cmap="viridis")
-        fig.colorbar(sc, ax=ax, label=r"$w$ of $J_{with}$ ($\times 10^{-6}$)", fraction=0.046)
-        for r in orb:
-            if not r.reached:
-                ax.plot(r.x_mm, r.y_mm, "rx", ms=8)
-    ax.add_patch(plt.Circle((0, 0), R, fill=False, ls="--", color="grey"))
-    for name, p in zip(("needle RCM", "light-guide RCM"), _initial_rcms_mm(cell)):
-        u = p[:2] / np.linalg.norm(p[:2])
-        ax.annotate("", xy=(8.8 * u[0], 8.8 * u[1]), xytext=(0, 0), arrowprops=dict(arrowstyle="->", color="k"))
-        ax.text(9.2 * u[0], 9.2 * u[1], name, ha="center", va="center", fontsize=8)
-    ax.set_xlim(-11, 11)
-    ax.set_ylim(-11, 11)
-    ax.set_aspect("equal")
-    ax.set_xlabel("x (mm, eye frame)")
-    ax.set_ylabel("y (mm, eye frame)")
-    ax.set_title("(b) $w$ of $J_{with}$ over the disc\n(arrows: RCM directions, x: not reached)", fontsize=10)
-
-    ax = axes[2]
+    ax = axes[1, 1]
     if orb:
         ax.plot([r.target_id for r in orb], [1e3 ** 3 * r.w_nullspace for r in orb], "o-", ms=3, color="tab:blue",
                 label="orbital (null space of $J'_{OM}$)")
     if fixed:
         ax.plot([r.target_id for r in fixed], [1e3 ** 3 * r.w_nullspace for r in fixed], "s-", ms=3, color="tab:red",
                 label="fixed RCMs (null space of the $C_R$ rows)")
+        miss = [r for r in fixed if not r.reached]
+        ax.plot([r.target_id for r in miss], [1e3 ** 3 * r.w_nullspace for r in miss], "kx", ms=7,
+                label="fixed: missed")
     if orb:
         ax.plot([r.target_id for r in orb], [1e3 ** 3 * r.w_nullspace_lg_still for r in orb], "--", lw=1,
                 color="tab:cyan", label="orbital, light-guide tip also still")
-    ax.set_xlabel("target index")
+    ax.set_xlabel("target index (row by row over the disc, dimensionless)")
     ax.set_ylabel(r"$w_{ns}=\sqrt{\det(J_{t1}NN^TJ_{t1}^T)}$  (mm$^3$/rad$^3$)")
     ax.set_yscale("log")
-    ax.set_title("(c) needle-tip manipulability in the RCM null space")
+    ax.set_title("(d) needle-tip manipulability in the RCM null space")
     ax.legend(loc="center right", fontsize=8)
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=100)
     plt.close(fig)
 
 
@@ -453,9 +528,12 @@ def main(args) -> int:
     n_total = len(fundus_targets(cell.radius)[1])
     count = args.targets if args.targets is not None else (7 if args.quick else None)
     ids = select_targets(n_total, count)
-    options = {"max_time": args.max_time, "reached_tol": args.reached_tol_mm * 1e-3}
+    options = {"max_time": args.max_time, "reached_tol": args.reached_tol_mm * 1e-3, "approach": args.approach,
+               "speed": args.speed_mm_s * 1e-3, "stall_window": args.stall_window}
     print(f"manipulability study: {len(ids)} targets x 2 modes, {args.workers} worker process(es), "
-          f"at most {args.max_time:.1f} s simulated per positioning", flush=True)
+          f"approach {args.approach}" + (f" at {args.speed_mm_s:g} mm/s" if args.approach == "path" else "") +
+          f", at most {args.max_time:.1f} s simulated per positioning, stall window {args.stall_window:g} s",
+          flush=True)
     results, wall = run_study(args.config, ids, workers=args.workers, options=options)
     summary = summarize(results, wall, cell, options)
     write_csv(results, os.path.join(args.out, "manipulability.csv"))
@@ -463,9 +541,14 @@ def main(args) -> int:
         json.dump(summary, f, indent=2)
     plot(results, cell, os.path.join(args.out, "manipulability.png"))
     for mode, s in summary["modes"].items():
-        print(f"{mode:7s}: reached {s['reached']}/{s['runs']}, w median {s['w']['median']:.3e} "
-              f"(min {s['w']['min']:.3e}, max {s['w']['max']:.3e}), w_ns median {s['w_nullspace']['median']:.3e}, "
-              f"max eye angle {s['eye_angle_deg']['max']:.1f} deg, worst margin {s['worst_margin_mm']:.3f} mm "
-              f"({s['worst_constraint']})")
+        w = {k: s["w"].get(k, math.nan) for k in ("median", "min", "max")}     # over the reached targets
+        print(f"{mode:7s}: reached {s['reached']}/{s['runs']}, w (reached) median {w['median']:.3e} "
+              f"(min {w['min']:.3e}, max {w['max']:.3e}), w_ns median {s['w_nullspace']['median']:.3e}, "
+              f"max eye angle {s['eye_angle_deg']['max']:.1f} deg, worst margin {s['worst_margin_mm']:.3g} mm "
+              f"({s['worst_constraint']}; {s['violated_runs']} runs below zero, {s['round_off_runs']} within the "
+              f"round-off slack), stops {s['stops']}, retries {s['retries']}, overruns {s['overruns']}")
+        for m in s["misses"]:
+            print(f"    missed ({m['i_mm']:+d},{m['j_mm']:+d}) mm: {m['tip_error_mm']:.3f} mm short, {m['stop']}, "
+                  f"binding {m['binding']} ({m['binding_margin_mm']:.2g} mm), active {m['active'] or '-'}")
     print(f"wrote {args.out}/manipulability.csv, .json, .png in {wall:.0f} s")
     return 0
