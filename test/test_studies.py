@@ -9,6 +9,8 @@ import numpy as np
 import pytest
 
 from orbital_manipulation.cli import main as cli_main
+from orbital_manipulation.core.cell import load_cell
+from orbital_manipulation.core.controller import Controller
 from orbital_manipulation.tools.studies import field_of_view as fov
 from orbital_manipulation.tools.studies import manipulability as man
 
@@ -54,12 +56,20 @@ def test_measures_at_the_start_pose(cell):
 
 def test_reduced_manipulability_run_through_the_cli(tmp_path):
     out = tmp_path / "m"
-    assert cli_main(["study", "manipulability", "--out", str(out), "--targets", "3", "--max-time", "1.5"]) == 0
+    assert cli_main(["study", "manipulability", "--out", str(out), "--targets", "3", "--max-time", "2.5",
+                     "--approach", "step"]) == 0
     with open(out / "manipulability.csv") as f:
         rows = list(csv.DictReader(f))
     for col in ("target_id", "mode", "x_mm", "y_mm", "z_mm", "reached", "tip_error_mm", "eye_angle_deg", "w",
-                "w_nullspace"):
+                "w_nullspace", "stop", "binding", "active", "retries"):
         assert col in rows[0], col
+    names = set()
+    for mode in ("fixed", "orbital"):
+        cell, params = load_cell()
+        names |= {c.name for c in Controller(cell, params, mode=mode).stack}
+    for r in rows:                                  # why every run stopped, and what binds it at the end
+        assert r["stop"] in man.STOPS and r["binding"] in names
+        assert (r["stop"] == "reached") == (r["reached"] == "True")
     assert len(rows) == 6
     assert sorted(r["mode"] for r in rows) == ["fixed"] * 3 + ["orbital"] * 3
     ids = sorted({int(r["target_id"]) for r in rows})
@@ -77,7 +87,7 @@ def test_reduced_manipulability_run_through_the_cli(tmp_path):
             assert float(r["sigma_min_rel"]) > 1e-4
             assert float(r["w"]) > 1e-7
             assert float(r["eye_angle_deg"]) > 1.0             # orbital manipulation turned the eye
-    # 1.5 s of simulated time brings every orbital positioning close (from 6-10 mm away);
+    # 2.5 s of simulated time brings every orbital positioning close (from 6-10 mm away);
     # the centre target is reached (<= 0.1 mm) in both modes
     orbital = [r for r in rows if r["mode"] == "orbital"]
     assert all(float(r["tip_error_mm"]) < 0.5 for r in orbital), orbital

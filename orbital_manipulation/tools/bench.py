@@ -177,6 +177,7 @@ def time_control(cell, params, stack: str, steps: int, warmup: int = 500) -> dic
     out = summary_us(total)
     out["cpu"] = summary_us(cpu)      # CPU time of the step's thread: what preemption by other load leaves out
     out.update(rows=int(rows), variables=int(cell.n), steps=steps, failures=failures, failure_status=statuses)
+    out["controller_stats"] = ctl.stats.to_dict()    # retries, step overruns, the longest step (warm-up included)
     med = {k: float(np.median(v) * 1e6) for k, v in parts.items()}
     breakdown = {"kinematics": med["kinematics"], "constraints": med["constraints"], "qp_setup": med["setup"],
                  "qp_solve": med["solve"]}
@@ -400,6 +401,9 @@ def print_control(name, r):
     print(f"  {name:16s} {s['variables']:2d} vars {s['rows']:2d} rows | median {s['median']:7.1f}  p90 {s['p90']:7.1f}  "
           f"p99 {s['p99']:7.1f}  max {s['max']:8.1f} us | failures {s['failures']}")
     print(f"  {'':16s} CPU time of the step: median {s['cpu']['median']:.1f}, p99 {s['cpu']['p99']:.1f} us")
+    c = s.get("controller_stats", {})
+    print(f"  {'':16s} retried solves {c.get('retries')}, step overruns {c.get('overruns')}, longest step "
+          f"{c.get('max_step_us')} us, most extra solver iterations in a step {c.get('max_extra_iterations')}")
     print(f"  {'':16s} breakdown: kinematics {b['kinematics']:.1f}, constraints {b['constraints']:.1f}, "
           f"QP set-up {b['qp_setup']:.1f}, QP solve {b['qp_solve']:.1f}, other {b['other']:.1f} us")
     print(f"  {'':16s} floor {f['total']:.1f} us (kinematics alone {f['kinematics']:.1f} + QP solve alone "

@@ -25,7 +25,9 @@ Publishes:
     controller/status        std_msgs/String JSON, at ``publish_rate_hz`` and on every change:
         {"mode", "ok", "status" (solver status or why the arms hold), "held": reason or null,
          "solve_time_us", "iterations", "rows", "rate_hz" (control steps over the last second),
-         "steps", "lockstep_waits", "target": [x, y, z] world, "worst": [constraint, margin]}
+         "steps", "lockstep_waits", "target": [x, y, z] world, "worst": [constraint, margin],
+         and the controller's StepStats: "retries", "retries_solved", "overruns" (steps held with
+         "step overrun"), "max_step_us" (the longest step), "max_extra_iterations"}
     controller/margins       std_msgs/Float64MultiArray, at ``publish_rate_hz``: one margin per
                              constraint (m or rad; >= 0 holds) in the fixed order of
                              controller/margin_names (the union of both modes' stacks); NaN =
@@ -299,7 +301,8 @@ class VFIController(OMNode):
         q = np.concatenate(self.q)
         if self.controller is None:
             try:
-                self.controller = Controller(self.cell, self.cparams, q=q)
+                # the monotonic clock arms the step budget's time limit (step_budget.time_fraction T)
+                self.controller = Controller(self.cell, self.cparams, q=q, clock=time.perf_counter)
             except StartupError as exc:
                 self.get_logger().error(f"start-up check failed at the measured joint states: {exc}")
                 self.exit_code = EXIT_STARTUP
@@ -375,6 +378,7 @@ class VFIController(OMNode):
               "step_period_ms": round(1e3 * self.step_period, 3)}
         if res is not None:
             worst = min(res.margins.items(), key=lambda kv: kv[1]) if res.margins else (None, None)
+            st.update(self.controller.stats.to_dict())     # retries, overruns, max_step_us, ...
             st.update(solve_time_us=round(1e6 * res.solve_time, 1), iterations=res.iterations, rows=res.rows,
                       target=[float(v) for v in self.last_target], worst=[worst[0], worst[1]])
         self.pub_status.publish(String(data=json.dumps(st)))

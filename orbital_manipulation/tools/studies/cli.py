@@ -35,7 +35,10 @@ def add_arguments(p):
     m.add_argument("--stall-window", type=_positive, default=1.0,
                    help="s: a run whose error improved by less than 2 um over this window after the path "
                         "ended stops as stalled (default 1 s)")
-    m.add_argument("--reached-tol-mm", type=float, default=0.1, help="tip error counted as reached (default 0.1 mm)")
+    m.add_argument("--reached-tol-mm", type=_positive, default=0.1, help="tip error counted as reached (default 0.1 mm)")
+    m.add_argument("--stop-tol-mm", type=_positive, default=0.05,
+                   help="a run ends when the tip is this close to its target (default 0.05 mm, half the reached "
+                        "tolerance: the last part of an approach to the retina closes at most exponentially)")
     f = sub.add_parser("fov", help="paper Fig. 8: fundus area seen through the pupil, fixed vs orbital")
     f.add_argument("--out", required=True, help="output folder (fov.json, fov.png)")
     f.add_argument("--config", help="complete parameter file (default: the embedded config/default.yaml)")

@@ -180,7 +180,7 @@ def study_params(params: dict) -> dict:
     return p
 
 
-def position(cell, params, mode: str, target_eye, *, approach="path", speed=0.005, max_time=10.0, tol=1e-5,
+def position(cell, params, mode: str, target_eye, *, approach="path", speed=0.005, max_time=10.0, tol=5e-5,
              reached_tol=1e-4, stall_window=1.0, stall_progress=2e-6, target_id=-1, ij=(0, 0)) -> Positioning:
     """Position the needle tip on an eye-fixed target with the real controller, then measure.
 
@@ -529,6 +529,7 @@ def main(args) -> int:
     count = args.targets if args.targets is not None else (7 if args.quick else None)
     ids = select_targets(n_total, count)
     options = {"max_time": args.max_time, "reached_tol": args.reached_tol_mm * 1e-3, "approach": args.approach,
+               "tol": args.stop_tol_mm * 1e-3,
                "speed": args.speed_mm_s * 1e-3, "stall_window": args.stall_window}
     print(f"manipulability study: {len(ids)} targets x 2 modes, {args.workers} worker process(es), "
           f"approach {args.approach}" + (f" at {args.speed_mm_s:g} mm/s" if args.approach == "path" else "") +

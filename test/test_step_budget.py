@@ -1,0 +1,211 @@
+"""The retry of a failed solve (issue 12.0/12.2) and the bounded step time (issue 10.4).
+
+* A solve that ends at MAX_ITER_REACHED is retried once, cold, in a fresh ProxSuite QP with
+  ProxSuite's defaults; the retry is accepted only if the controller's own check of the solution
+  passes; no state holds the controller forever while a feasible step exists.
+* The retry and the step check's re-solves spend a budget of solver iterations and (with a clock)
+  wall time; beyond it the step holds with "step overrun". The tests use a budget of zero
+  iterations or an injected clock, never the machine's timing.
+"""
+
+import copy
+from pathlib import Path
+
+import numpy as np
+import proxsuite
+import pytest
+
+from orbital_manipulation.core import safety_check as sc
+from orbital_manipulation.core.config import ConfigError, SHARED, validate
+from orbital_manipulation.core.controller import RETRY_MAX_ITER, Controller
+from orbital_manipulation.core.simulation import constant, simulate
+from orbital_manipulation.core.step_check import OVERRUN, StepBudget
+
+DATA = Path(__file__).parent / "data"
+MAX_ITER = proxsuite.proxqp.QPSolverOutput.PROXQP_MAX_ITER_REACHED
+SOLVED = proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
+
+
+def with_params(params, **changes):
+    """A copy of the controller parameters with dotted keys changed: with_params(p, **{"qp.max_iter": 1})."""
+    p = copy.deepcopy(params)
+    for key, value in changes.items():
+        node = p
+        *path, last = key.split(".")
+        for part in path:
+            node = node[part]
+        node[last] = value
+    return p
+
+
+def needle_tip(cell, q):
+    return cell.state(q).arms[0].t + cell.center
+
+
+# ------------------------------------------------------------------ the frozen QP (test/data)
+def frozen_qp(data, rho, preconditioner, max_iter):
+    """A fresh ProxSuite QP of the saved problem, cold (the controller's state after a hold)."""
+    n, m = data["H"].shape[0], data["C"].shape[0]
+    qp = proxsuite.proxqp.dense.QP(n, 0, m, True)
+    s = qp.settings
+    s.eps_abs, s.eps_rel = float(data["eps_abs"]), 0.0
+    s.eps_primal_inf = s.eps_dual_inf = 1e-15
+    s.max_iter = max_iter
+    s.default_rho = rho
+    s.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+    s.verbose = False
+    qp.init(data["H"], data["g"], None, None, data["C"], np.full(m, -1e20), data["u"], data["l_box"], data["u_box"],
+            compute_preconditioner=preconditioner)
+    qp.solve()
+    return qp
+
+
+def test_the_saved_failing_qp_fails_with_the_controllers_settings_and_the_retry_settings_solve_it():
+    """test/data/max_iter_qp.npz: the matrices of a cold solve of the controller's QP, at a real
+    state of the study, that ends at MAX_ITER_REACHED with the controller's settings although
+    qdot = 0 is strictly feasible (every w > 0, 0 inside the box). Its ``note`` says how it was
+    made: the chaotic real failure was not reproduced in a fresh QP, so this one is the same
+    state with a tiny max_iter (3)."""
+    data = np.load(DATA / "max_iter_qp.npz")
+    assert np.all(data["u"] > 0) and np.all(data["l_box"] < 0) and np.all(data["u_box"] > 0)
+    failing = frozen_qp(data, rho=float(data["rho"]), preconditioner=False, max_iter=int(data["max_iter"]))
+    assert failing.results.info.status == MAX_ITER
+    retry = frozen_qp(data, rho=1e-6, preconditioner=True, max_iter=RETRY_MAX_ITER)
+    assert retry.results.info.status == SOLVED
+    x = retry.results.x
+    assert np.all(data["C"] @ x <= data["u"] + 1e-6)
+    assert np.all(x >= data["l_box"] - 1e-6) and np.all(x <= data["u_box"] + 1e-6)
+
+
+def test_the_controller_moves_on_from_the_saved_state(cell, params):
+    """The state of the saved solve (q, target, registration): the controller's step there is
+    solved (retried if the main solve fails) and moves the needle tip towards the target."""
+    data = np.load(DATA / "max_iter_qp.npz")
+    p = with_params(params, **{"qp.max_iter": int(data["max_iter"]), "light_guide_task": "hold"})
+    ctl = Controller(cell, p, mode=str(data["mode"]))
+    reg = ctl.registration
+    reg.insertion_points = [pt.copy() for pt in data["insertion_points"]]
+    reg.orbital_distance_init = float(data["D_init"])
+    reg.planes = {name: (data["planes_n"][k].copy(), float(data["planes_o"][k]))
+                  for k, name in enumerate(("C_rot1", "C_rot2"))}
+    reg.light_guide_hold = data["lg_hold"].copy()
+    q, target = data["q"], data["target"]
+    for _ in range(3):       # the same state again and again (as during a hold): never held
+        res = ctl.step(q, target)
+        assert res.ok, res.status
+    tip_velocity = res.state.arms[0].J_t @ res.qdot
+    assert tip_velocity @ (target - needle_tip(cell, q)) > 0
+
+
+# ------------------------------------------------------------------ the retry
+@pytest.mark.parametrize("mode", ["fixed", "orbital"])
+def test_every_solve_at_its_iteration_cap_is_retried_and_the_controller_moves_on(cell, params, mode):
+    """qp.max_iter = 1: every main solve ends at MAX_ITER_REACHED (the failure frozen in place);
+    each is retried once, accepted, counted, and the needle still gets to its target."""
+    ctl = Controller(cell, with_params(params, **{"qp.max_iter": 1}), mode=mode)
+    start = needle_tip(cell, cell.q0)
+    goal = start + np.array([0.001, 0.0005, -0.0005])
+    tr = simulate(ctl, constant(goal), 0.5)
+    assert tr.failures == 0 and all(s == "solved" for s in tr.status)
+    # every step whose answer is not ~0 (a cold start from 0 solves those in one iteration) fails and is retried
+    assert ctl.stats.retries == ctl.stats.retries_solved >= 100
+    assert np.linalg.norm(tr.needle_tip[-1] - goal) < 0.2 * np.linalg.norm(goal - start)
+    assert sc.check_simulation(ctl, params, tr).ok
+
+
+def test_a_retry_is_accepted_only_if_the_solution_passes_the_controllers_check(cell, params):
+    ctl = Controller(cell, with_params(params, **{"qp.max_iter": 1}), mode="orbital")
+    target = needle_tip(cell, cell.q0) + np.array([0.001, 0.0, 0.0])
+    assert ctl.step(cell.q0, target).ok
+    ctl._qps["orbital"].tol = -1.0          # no solution can pass the check now
+    res = ctl.step(cell.q0, target)
+    assert not res.ok and res.retries == 1 and "violates its constraints" in res.status
+    assert np.array_equal(res.qdot, np.zeros(cell.n))
+    assert ctl.stats.retries == 2 and ctl.stats.retries_solved == 1
+
+
+def test_a_needed_retry_beyond_the_budget_is_a_step_overrun(cell, params):
+    p = with_params(params, **{"qp.max_iter": 1, "step_budget.max_iter": 0})
+    ctl = Controller(cell, p, mode="orbital")
+    res = ctl.step(cell.q0, needle_tip(cell, cell.q0) + np.array([0.001, 0.0, 0.0]))
+    assert not res.ok and res.status.startswith(OVERRUN) and res.retries == 0
+    assert ctl.stats.overruns == 1
+
+
+# ------------------------------------------------------------------ the step budget
+PUSH = ("fixed", (-0.0062, 0.0067, 0.0042))     # test_step_check: the light guide pushed out of its C_R tube
+
+
+def run_push(cell, params, **kw):
+    mode, target = PUSH
+    ctl = Controller(cell, params, mode=mode, **kw)
+    tr = simulate(ctl, constant(cell.center + np.asarray(target)), 0.3)
+    return ctl, tr
+
+
+def test_the_step_checks_re_solves_spend_the_budget(cell, params):
+    """As configured the push needs re-solves (counted, within the budget, no overrun); with a
+    budget of zero iterations each step that needs one holds with "step overrun" instead,
+    and holding keeps every constraint."""
+    ctl, tr = run_push(cell, params)
+    assert ctl.stats.max_extra_iterations > 0 and ctl.stats.overruns == 0
+    assert ctl.stats.max_extra_iterations <= params["step_budget"]["max_iter"]
+    zero = with_params(params, **{"step_budget.max_iter": 0})
+    ctl0, tr0 = run_push(cell, zero)
+    over = [s for s in tr0.status if s.startswith(OVERRUN)]
+    assert over and ctl0.stats.overruns == len(over) and ctl0.stats.max_extra_iterations == 0
+    assert "extra solver iterations spent" in over[0]
+    assert "solved" in tr0.status                    # steps that need no re-solve still go
+    assert sc.check_simulation(ctl0, zero, tr0).ok
+
+
+def test_the_time_budget_with_an_injected_clock(cell, params):
+    """A clock that jumps 1 s at every reading: every extra solve would start after the step's
+    deadline, so a step needing one holds with "step overrun"; no clock, no time limit."""
+    readings = iter(range(10 ** 9))
+    ctl, tr = run_push(cell, params, clock=lambda: float(next(readings)))
+    over = [s for s in tr.status if s.startswith(OVERRUN)]
+    assert over and "time budget" in over[0] and ctl.stats.overruns == len(over)
+    assert "solved" in tr.status
+    still = iter([0.0] * 10 ** 6)                     # a clock that stands still: never overruns
+    ctl, tr = run_push(cell, params, clock=lambda: next(still))
+    assert ctl.stats.overruns == 0 and ctl.stats.max_extra_iterations > 0
+
+
+def test_step_budget_caps_each_solve_and_the_total():
+    b = StepBudget(max_iter=150, per_solve=100)
+    assert b.available() and b.cap() == 100
+    b.spend(100)
+    assert b.available() and b.cap() == 50
+    b.spend(50)
+    assert not b.available() and b.overrun == "150 of 150 extra solver iterations spent"
+    t = iter([0.0, 2.0])
+    b = StepBudget(max_iter=10, per_solve=10, clock=lambda: next(t), deadline=1.0)
+    assert b.available() and not b.available() and "time budget" in b.overrun
+
+
+def test_step_results_and_stats_report_the_step(cell, params):
+    ctl = Controller(cell, params, mode="orbital")
+    res = ctl.step(cell.q0, needle_tip(cell, cell.q0))
+    assert res.ok and res.retries == 0 and res.resolves == 0 and res.extra_iterations == 0
+    assert res.step_time > 0.0 and ctl.stats.max_step_s >= res.step_time
+    d = ctl.stats.to_dict()
+    assert set(d) == {"steps", "retries", "retries_solved", "overruns", "max_step_us", "max_extra_iterations"}
+    assert d["steps"] == 1
+
+
+@pytest.mark.parametrize("key, value", [("step_budget.max_iter", -1), ("step_budget.max_iter", 2.5),
+                                        ("step_budget.time_fraction", -0.1), ("step_budget.time_fraction", "x"),
+                                        ("constraints.eye_wall.margin", -0.001),
+                                        ("constraints.eye_wall.gain", 0.0)])
+def test_budget_and_eye_wall_keys_are_validated(params, key, value):
+    shared = {"controller": with_params(params, **{key: value})}
+    with pytest.raises(ConfigError) as exc:
+        validate(shared, {"controller": SHARED["controller"]})
+    assert exc.value.key == "controller." + key
+
+
+def test_an_eye_wall_margin_beyond_the_radius_is_refused(cell, params):
+    with pytest.raises(ConfigError) as exc:
+        Controller(cell, with_params(params, **{"constraints.eye_wall.margin": cell.radius}))
+    assert exc.value.key == "controller.constraints.eye_wall.margin"
