@@ -77,6 +77,21 @@ def test_the_saved_failing_qp_fails_with_the_controllers_settings_and_the_retry_
     assert np.all(x >= data["l_box"] - 1e-6) and np.all(x <= data["u_box"] + 1e-6)
 
 
+def test_the_real_failing_qp_of_issue_12_is_solved_by_the_retry():
+    """test/data/max_iter_real_warm.npz: the matrices of the real failure (orbital (-1, -5) mm,
+    MAX_ITER_REACHED after 1000 warm-started iterations, primal residual 1.35e-9 > eps_abs; see
+    its ``note``): qdot = 0 is strictly feasible, and the retry's fresh QP solves it well within
+    its cap with a solution that passes the controller's check."""
+    data = np.load(DATA / "max_iter_real_warm.npz")
+    assert int(data["iters"]) == 1000 and float(data["pri_res"]) > float(data["eps_abs"])
+    assert np.all(data["u"] > 1e-6) and np.all(data["l_box"] < 0) and np.all(data["u_box"] > 0)
+    retry = frozen_qp(data, rho=1e-6, preconditioner=True, max_iter=RETRY_MAX_ITER)
+    assert retry.results.info.status == SOLVED and retry.results.info.iter < RETRY_MAX_ITER
+    x = retry.results.x
+    assert np.all(data["C"] @ x <= data["u"] + 1e-6)
+    assert np.all(x >= data["l_box"] - 1e-6) and np.all(x <= data["u_box"] + 1e-6)
+
+
 def test_the_controller_moves_on_from_the_saved_state(cell, params):
     """The state of the saved solve (q, target, registration): the controller's step there is
     solved (retried if the main solve fails) and moves the needle tip towards the target."""
