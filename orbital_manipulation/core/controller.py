@@ -379,8 +379,8 @@ class Controller:
             else:
                 retries = 1
                 qdot, status, _ = qp.retry_infeasible(budget) if failure == _INFEASIBLE else qp.retry_cold(budget)
-                if status == "solved":
-                    qp.fresh = True    # the main QP's warm start is its failed solve: start the next one cold
+                if status == "solved" and failure == _MAX_ITER:
+                    qp.fresh = True    # the main QP's warm start is its failed iterate: start the next one cold
         self._spent = {"kinematics": 0.0, "constraints": 0.0}     # in the step check (next_state, stack_margins)
         resolves = 0
         if status == "solved":   # discrete-time step check (step_check.py): no boundary crossed
