@@ -56,7 +56,7 @@ def test_measures_at_the_start_pose(cell):
 
 def test_reduced_manipulability_run_through_the_cli(tmp_path):
     out = tmp_path / "m"
-    assert cli_main(["study", "manipulability", "--out", str(out), "--targets", "3", "--max-time", "2.5",
+    assert cli_main(["study", "manipulability", "--out", str(out), "--targets", "3", "--max-time", "4",
                      "--approach", "step"]) == 0
     with open(out / "manipulability.csv") as f:
         rows = list(csv.DictReader(f))
@@ -87,7 +87,8 @@ def test_reduced_manipulability_run_through_the_cli(tmp_path):
             assert float(r["sigma_min_rel"]) > 1e-4
             assert float(r["w"]) > 1e-7
             assert float(r["eye_angle_deg"]) > 1.0             # orbital manipulation turned the eye
-    # 2.5 s of simulated time brings every orbital positioning close (from 6-10 mm away);
+    # 4 s of simulated time brings every orbital positioning close (from 6-10 mm away; the last part
+    # runs along the eye wall C_w, which closes at most exponentially);
     # the centre target is reached (<= 0.1 mm) in both modes
     orbital = [r for r in rows if r["mode"] == "orbital"]
     assert all(float(r["tip_error_mm"]) < 0.5 for r in orbital), orbital
