@@ -26,17 +26,25 @@ FD_RTOL = 1e-6
 
 @pytest.mark.parametrize("mode", ["fixed", "orbital"])
 def test_rows_and_margins_equal_the_previous_implementation(cell, params, mode):
+    """Every row the previous implementation had, compared by name: the stack has since gained
+    the needle eye wall C_w (docs/math.md sec. 5), which that implementation did not have."""
     ctl = Controller(cell, params, mode=mode)
-    assert [c.name for c in ctl.stack] == REFERENCE[f"{mode}_names"].tolist()
+    names = [c.name for c in ctl.stack]
+    previous = REFERENCE[f"{mode}_names"].tolist()
+    assert [n for n in names if n != "C_w"] == previous
+    same = [names.index(n) for n in previous]
     for q, W, w, m in zip(*(REFERENCE[f"{mode}_{k}"] for k in ("q", "W", "w", "margins"))):
         rows = ctl.evaluate(cell.state(q))
-        np.testing.assert_allclose(rows.W, W, rtol=0, atol=1e-14)
-        np.testing.assert_allclose(rows.w, w, rtol=1e-12, atol=1e-18)
-        np.testing.assert_allclose(rows.margins, m, rtol=0, atol=1e-15)
+        np.testing.assert_allclose(rows.W[same], W, rtol=0, atol=1e-14)
+        np.testing.assert_allclose(rows.w[same], w, rtol=1e-12, atol=1e-18)
+        np.testing.assert_allclose(rows.margins[same], m, rtol=0, atol=1e-15)
 
 
 @pytest.mark.parametrize("mode, duration", [("fixed", 1.5), ("orbital", 0.6)])
 def test_closed_loop_reproduces_the_previous_trajectory(cell, params, mode, duration):
+    """On the paper's stacks (the needle eye wall C_w off, as in the recorded implementation:
+    with it the needle's approach to the wall is rate-limited and the trajectory differs)."""
+    params["constraints"]["eye_wall"]["enabled"] = False
     ctl = Controller(cell, params, mode=mode)
     tip = cell.state(cell.q0).arms[0].t + cell.center
     run = simulate(ctl, circle(tip + [0.0, 0.0, -0.001], 0.002, 1.0), duration)
