@@ -246,6 +246,10 @@ class ControlLoop:
               "resends": self.resends, "overruns": self.overruns,
               "step_period_ms": round(1e3 * self.step_period, 3),
               "step_time_us": round(1e6 * self.step_time, 1), "max_step_us": round(1e6 * self.max_step_time, 1)}
+        if self.controller is not None:   # the step budget's counters (docs/reach.md)
+            stats = self.controller.stats
+            st.update(retries=stats.retries, retries_solved=stats.retries_solved,
+                      budget_overruns=stats.overruns, max_extra_iterations=stats.max_extra_iterations)
         res = self.last_result
         if res is not None:
             worst = min(res.margins.items(), key=lambda kv: kv[1]) if res.margins else (None, None)
@@ -282,7 +286,8 @@ class ControlLoop:
         if self.controller is None and not missing:
             q = np.concatenate(self.q)
             try:
-                self.controller = Controller(self.cell, self.params, q=q)    # StartupError propagates
+                # the loop's timer arms the step budget's time limit (step_budget.time_fraction T)
+                self.controller = Controller(self.cell, self.params, q=q, clock=self.timer)  # StartupError propagates
             except ValueError as exc:    # a shaft misses the eye sphere: a tip is outside the eye
                 raise StartupError("C_tr" if self.params["mode"] == "fixed" else "C'_tr", str(exc)) from exc
             self.hold_target = self.cell.tips(q)[0][0]

@@ -18,13 +18,16 @@ from dataclasses import dataclass, field
 import numpy as np
 import proxsuite
 
-from orbital_manipulation.core.constraints import (SAFE, VFI, ForwardConeConstraint, IlluminationConstraint, OrbitalDistance,
-                          OrbitalTrocarConstraint, RCMConstraint, Registration, RetinaConstraint,
-                          RotationLimit, ShaftConstraint, TipDistanceConstraint, TrocarConstraint,
-                          microscope_constraint, robots_constraint)
 from orbital_manipulation.core.cell import ARM_BLOCK
+from orbital_manipulation.core.compiled import kernel, refresh_stale_caches
+from orbital_manipulation.core.config import ConfigError
+from orbital_manipulation.core.constraints import (CompiledStack, ForwardConeConstraint, IlluminationConstraint,
+                                                   OrbitalDistance, OrbitalTrocarConstraint, RCMConstraint, Registration,
+                                                   RetinaConstraint, RotationLimit, ShaftConstraint,
+                                                   TipDistanceConstraint, TrocarConstraint, microscope_constraint,
+                                                   robots_constraint)
 from orbital_manipulation.core.eye import EyeModel, orbital_distance
-from orbital_manipulation.core.step_check import check_step
+from orbital_manipulation.core.step_check import OVERRUN, StepBudget, check_step, first_crossing
 
 MODES = ("fixed", "orbital")
 # ProxSuite numerics besides MATH.md section 2 (measured on closed-loop runs, both modes):
@@ -52,7 +55,15 @@ MODES = ("fixed", "orbital")
 _SOLVED = (proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED,
            proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED_CLOSEST_PRIMAL_FEASIBLE)
 _INFEASIBLE = proxsuite.proxqp.QPSolverOutput.PROXQP_PRIMAL_INFEASIBLE
+_MAX_ITER = proxsuite.proxqp.QPSolverOutput.PROXQP_MAX_ITER_REACHED
 RETRY_MAX_ITER = 100     # the spurious cases converge in ~30 iterations
+# - ProxSuite 0.8 also ends some feasible problems of this cell at MAX_ITER_REACHED (issue 12:
+#   orbital targets (-1, -5) and (-2, -5) mm, primal residual 1.4e-9 against eps_abs 1e-9 although
+#   qdot = 0 is strictly feasible). After the hold the next step met the same problem in a fresh
+#   QP with the same settings and failed again, for good. Such a solve is retried once cold in a
+#   fresh QP with ProxSuite's own defaults (rho 1e-6, its preconditioner; ``retry_cold``), which
+#   solves it in ~36 iterations; the retry is accepted only if ``result``'s independent check
+#   passes, and it counts into the step budget (``StepBudget``) like the step check's re-solves.
 
 
 class StartupError(RuntimeError):
@@ -74,16 +85,120 @@ class StepResult:
     margins: dict = field(default_factory=dict)     # constraint name -> margin (m or rad, >= 0 holds)
     solve_time: float = 0.0          # ProxSuite solve (s)
     iterations: int = 0
-    timing: dict = field(default_factory=dict)      # kinematics / constraints / setup / solve / check (s)
+    timing: dict = field(default_factory=dict)      # kinematics / constraints / setup (incl. update) / solve / check (s)
     state: object = None             # CellState at q (None when the input was rejected)
     rows: int = 0
+    retries: int = 0                 # retried solves (MAX_ITER_REACHED / spurious PRIMAL_INFEASIBLE)
+    resolves: int = 0                # the step check's extra solves (corrections, shrunk boxes)
+    extra_iterations: int = 0        # ProxSuite iterations of the retries and re-solves (the step budget)
+    step_time: float = 0.0           # wall time of the whole step (s)
+
+
+@dataclass
+class StepStats:
+    """Counters over a controller's steps for the status and the bench (issue 10.4, 12.2)."""
+
+    steps: int = 0
+    retries: int = 0                 # failed solves retried (MAX_ITER_REACHED, spurious PRIMAL_INFEASIBLE)
+    retries_solved: int = 0          # ... whose retry was accepted (the step went on)
+    overruns: int = 0                # steps held because the step budget ran out ("step overrun")
+    max_step_s: float = 0.0          # the longest step (wall time)
+    max_extra_iterations: int = 0    # the most solver iterations one step spent on retries and re-solves
+
+    def record(self, step_time, retries, solved, budget, overrun) -> None:
+        self.steps += 1
+        self.retries += retries
+        self.retries_solved += int(bool(solved))
+        self.overruns += int(overrun)
+        if step_time > self.max_step_s:
+            self.max_step_s = step_time
+        if budget.spent > self.max_extra_iterations:
+            self.max_extra_iterations = budget.spent
+
+    def to_dict(self) -> dict:
+        return {"steps": self.steps, "retries": self.retries, "retries_solved": self.retries_solved,
+                "overruns": self.overruns, "max_step_us": round(1e6 * self.max_step_s, 1),
+                "max_extra_iterations": self.max_extra_iterations}
+
+
+@kernel
+def joint_limit_box_into(q, limits, scale, gain, lb, ub_neg_lb):
+    """C_j in the QP box (MATH.md sec. 2), joint velocity limits times ``scale``:
+    lb = max(-qdot_max, eta_j (q_min - q)), ub = min(qdot_max, eta_j (q_max - q)), lb <= ub, with
+    ``limits`` = (q_min, q_max, qdot_max); writes lb and [ub, -lb] (the box rows of the solution check)."""
+    n = q.shape[0]
+    for i in range(n):
+        vmax = scale * limits[2, i]
+        u = min(gain * (limits[1, i] - q[i]), vmax)
+        lo = min(max(gain * (limits[0, i] - q[i]), -vmax), u)
+        lb[i], ub_neg_lb[i], ub_neg_lb[n + i] = lo, u, -lo
 
 
 def joint_limit_box(q, lower, upper, velocity_limit, gain):
     """C_j in the QP box: lb = max(-qdot_max, eta_j (q_min - q)), ub = min(qdot_max, eta_j (q_max - q))."""
-    lb = np.maximum(-velocity_limit, gain * (lower - q))
-    ub = np.minimum(velocity_limit, gain * (upper - q))
-    return np.minimum(lb, ub), ub
+    q = np.asarray(q, float)
+    lb, out = np.empty_like(q), np.empty(2 * q.size)
+    joint_limit_box_into(q, np.array([lower, upper, velocity_limit], float), 1.0, float(gain), lb, out)
+    return lb, out[:q.size]
+
+
+@kernel
+def same_vector(a, b):
+    """a == b entry by entry (the step check's q + T qdot against the next q)."""
+    if a.shape[0] != b.shape[0]:
+        return False
+    for i in range(a.shape[0]):
+        if a[i] != b[i]:
+            return False
+    return True
+
+
+@kernel
+def max_violation(A, x, b):
+    """max_k (A x - b)_k: how far a QP solution is outside W x <= w and the box (NaN propagates)."""
+    worst = -math.inf
+    for k in range(A.shape[0]):
+        acc = 0.0
+        for j in range(A.shape[1]):
+            acc += A[k, j] * x[j]
+        v = acc - b[k]
+        if v > worst or v != v:
+            worst = v
+    return worst
+
+
+@kernel
+def objective_into(G, x, target, t2d, hold, rcm_cost, consts, index, out):
+    """H, g of 1/2 x'Hx + g'x for paper eq. 4 from the tip rows of G (MATH.md sec. 2):
+    with A = diag(sqrt w) [J_t1; J_t2] (w = beta x3, 1 - beta x3; full-width, zero-padded):
+    H = 2 (A'A + blkdiag(beta lambda I, (1 - beta) lambda I)) [+ 2 c_rcm (J_p1'J_p1 + J_p2'J_p2)],
+    g = A' (2 eta sqrt(w) e), e = [t_1 - t_1d; t_2 - t_2d] (t_1d ``target`` in the world; the
+    light-guide error is 0 unless ``hold``: then t_2d = ``t2d``, relative to c).
+    consts = (c, sqrt w, 2 eta sqrt w, damping); index = (rows of J_t1, J_t2 in G, rows of J_p1,
+    J_p2); out = (H row by row, g, e)."""
+    n = G.shape[1]
+    H, g, e = out[:n * n].reshape((n, n)), out[n * n:n * n + n], out[n * n + n:]
+    center, sqrt_weight, g_scale, damping = consts[0:3], consts[3:9], consts[9:15], consts[15:]
+    rows, rcm_rows = index[0:6], index[6:12]
+    for r in range(3):
+        e[r] = x[rows[r]] - target[r] + center[r]
+        e[3 + r] = x[rows[3 + r]] - t2d[r] if hold else 0.0
+    for i in range(n):
+        for j in range(i, n):
+            acc = 0.0
+            for r in range(6):
+                acc += (G[rows[r], i] * sqrt_weight[r]) * (G[rows[r], j] * sqrt_weight[r])
+            if rcm_cost > 0.0:
+                for r in range(6):
+                    acc += rcm_cost * G[rcm_rows[r], i] * G[rcm_rows[r], j]
+            if i == j:
+                acc += damping[i]
+            H[i, j] = 2.0 * acc
+            H[j, i] = 2.0 * acc
+        acc = 0.0
+        for r in range(6):
+            acc += (G[rows[r], i] * sqrt_weight[r]) * (e[r] * g_scale[r])
+        g[i] = acc
 
 
 def build_stack(cell, mode: str, params: dict, registration: Registration):
@@ -105,6 +220,8 @@ def build_stack(cell, mode: str, params: dict, registration: Registration):
             for i in range(2):
                 stack.append(RotationLimit(plane, i, names[i], registration, c["rotation"]["gain"]))
     stack.append(RetinaConstraint(cell.radius, c["retina"]["margin"], c["retina"]["gain"]))
+    if c["eye_wall"]["enabled"]:      # false: exactly the paper's stacks
+        stack.append(eye_wall_constraint(cell.radius, c["eye_wall"]["margin"], c["eye_wall"]["gain"]))
     stack.append(ShaftConstraint(**c["shaft"]))
     for i, arm in enumerate(cell.arms):
         for p in cell.configs[names[i]]["microscope_points"] if cell.configs else ():
@@ -118,6 +235,18 @@ def build_stack(cell, mode: str, params: dict, registration: Registration):
                                         c["illumination"]["gain"]))
     stack.append(ForwardConeConstraint(c["illumination"]["gain"]))
     return stack
+
+
+def eye_wall_constraint(radius, margin, gain) -> RetinaConstraint:
+    """C_w (extension of the paper's stacks, MATH.md sec. 5, docs/reach.md): the needle tip stays in
+    the eye, |t_1|^2 <= (r - m_w)^2 (safe zone): the form of C_r on the needle arm. m_w = 0 by
+    default (fundus targets lie on the retina: the needle must be able to touch it)."""
+    if not margin < radius:
+        raise ConfigError("controller.constraints.eye_wall.margin",
+                          f"must be smaller than the eye radius {radius}, got {margin}")
+    wall = RetinaConstraint(radius, margin, gain, arm=0)
+    wall.name = "C_w"
+    return wall
 
 
 def robots_plane_normal(cell, arm: int) -> np.ndarray:
@@ -150,7 +279,10 @@ class Controller:
     run time and re-registers the insertion points (and D_OM,init) at the current configuration.
     """
 
-    def __init__(self, cell, params: dict, mode: str | None = None, q=None):
+    def __init__(self, cell, params: dict, mode: str | None = None, q=None, clock=None):
+        """``clock`` (a callable returning seconds, e.g. ``time.perf_counter``) enables the step
+        budget's time limit, ``step_budget.time_fraction`` T; without one (simulations, studies,
+        tests) only its iteration cap applies, so offline runs do not depend on the machine's load."""
         self.cell = cell
         self.params = params
         self.beta = params["beta"]
@@ -159,6 +291,10 @@ class Controller:
         self.joint_gain = params["joint_limit_gain"]
         self.period = 1.0 / params["rate_hz"]
         self.rcm_cost = params["rcm_velocity_cost"]
+        self.clock = clock
+        self.budget = params["step_budget"]
+        self.budget_time = self.budget["time_fraction"] / params["rate_hz"]   # a fraction of the nominal T
+        self.stats = StepStats()
         self.registration = Registration()
         self.stacks = {m: build_stack(cell, m, params, self.registration) for m in MODES}
         self._qps = {}
@@ -167,9 +303,23 @@ class Controller:
         self._mode = mode or params["mode"]
         if self._mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {self._mode!r}")
+        refresh_stale_caches()      # compiled kernels: loaded from the disk cache, or compiled, here
         q = cell.q0 if q is None else np.asarray(q, float)
         self.register(q, initial=True)
         self.check_start(q)
+        self._warm_up(q)
+
+    def _warm_up(self, q) -> None:
+        """Call every kernel of the step once (compiled, or loaded from the disk cache, here and not
+        in the first control step)."""
+        state = self.cell.state(q)
+        qp = _StackQP(self, self.stack, state)
+        rows = qp.rows(state)
+        qp.box(q)
+        self._objective(qp, state, self.cell.center, None)
+        same_vector(q, q)
+        max_violation(qp.A, np.zeros(self.cell.n), qp.b)
+        first_crossing(rows.margins, rows.margins, 0.0)
 
     # ---------------------------------------------------------------- registration
     @property
@@ -216,50 +366,19 @@ class Controller:
             state = self.cell.state(q)
         except ValueError as exc:  # a shaft misses the eye sphere: a tip is outside the eye
             raise StartupError("C_tr" if self._mode == "fixed" else "C'_tr", str(exc)) from exc
-        for c in self.stack:
-            _, w, d = c.row(state)
-            if w < 0:
-                raise StartupError(c.name, f"violated at start (margin {c.margin(d):.3g} {c.unit})")
+        rows = self.evaluate(state)
+        for k, c in enumerate(self.stack):
+            if rows.w[k] < 0:
+                raise StartupError(c.name, f"violated at start (margin {rows.margins[k]:.3g} {c.unit})")
 
     # ---------------------------------------------------------------- evaluation
+    def evaluate(self, state):
+        """The active stack at a state (``constraints.StackRows``: W, w, errors, margins), new arrays."""
+        return CompiledStack(self.stack, state.slots, self.cell.n, state.x.size).evaluate(state)
+
     def margins(self, state) -> dict:
         """Margins of the active stack at a state (no solve)."""
-        out = {}
-        for c in self.stack:
-            d, _ = c.evaluate(state)
-            out[c.name] = c.margin(d)
-        return out
-
-    def constraint_rows(self, state):
-        """(W, w, margins) of the active stack in stack order; each row normalised by |W_k|.
-
-        The reference form, one ``row`` per constraint; ``step`` computes the same rows with
-        one matrix product (``_StackQP.rows``).
-        """
-        stack = self.stack
-        W = np.empty((len(stack), self.cell.n))
-        w = np.empty(len(stack))
-        margins = {}
-        for k, c in enumerate(stack):
-            Wk, wk, d = c.row(state)
-            norm = float(np.linalg.norm(Wk))
-            if norm > 1e-12:
-                Wk, wk = Wk / norm, wk / norm
-            W[k], w[k] = Wk, wk
-            margins[c.name] = c.margin(d)
-        return W, w, margins
-
-    def objective(self, state, t1_desired, t2_desired):
-        """H, g of 1/2 x'Hx + g'x for eq. 4 (targets relative to c)."""
-        a, b = state.arms
-        n1 = self.cell.sizes[0]
-        beta = self.beta
-        reg = np.concatenate([np.full(n1, beta), np.full(self.cell.n - n1, 1.0 - beta)]) * self.damping
-        H = 2.0 * (beta * a.J_t.T @ a.J_t + (1.0 - beta) * b.J_t.T @ b.J_t + np.diag(reg))
-        g = 2.0 * self.eta * (beta * a.J_t.T @ (a.t - t1_desired) + (1.0 - beta) * b.J_t.T @ (b.t - t2_desired))
-        if self.rcm_cost > 0.0 and self._mode == "orbital":
-            H += 2.0 * self.rcm_cost * (a.J_p.T @ a.J_p + b.J_p.T @ b.J_p)
-        return H, g
+        return self.evaluate(state).margin_dict()
 
     # ---------------------------------------------------------------- the step
     def _hold(self, status, mode, **kw) -> StepResult:
@@ -285,10 +404,12 @@ class Controller:
                 return self._hold("rejected light-guide target (expected 3 finite values)", mode)
         clock = time.perf_counter
         t0 = clock()
+        budget = StepBudget(self.budget["max_iter"], RETRY_MAX_ITER, self.clock,
+                            None if self.clock is None else self.clock() + self.budget_time)
         cached, self._next_state = self._next_state, None
         try:
             # the step check evaluated q + T qdot last step: reuse that state when q is exactly it
-            state = cached[1] if cached is not None and np.array_equal(cached[0], q) else self.cell.state(q)
+            state = cached[1] if cached is not None and same_vector(cached[0], q) else self.cell.state(q)
         except ValueError as exc:
             return self._hold(f"kinematics: {exc}", mode)
         t1 = clock()
@@ -304,33 +425,48 @@ class Controller:
             t2d = None
         H, g = self._objective(qp, state, target, t2d)
         lb, ub = qp.box(q)
+        tu = clock()
         qp.update(H, g, rows, lb, ub)
         t3 = clock()
         qp.solver.solve()
         t4 = clock()
         qdot, status, iters = qp.result()
-        if qp.solver.results.info.status == _INFEASIBLE:
-            qdot, status, iters = qp.retry_infeasible()
+        # ---- the retry of a failed solve (issue 12), within the step budget
+        retries, failure = 0, qp.solver.results.info.status
+        if failure in (_INFEASIBLE, _MAX_ITER):
+            if not budget.available():
+                status = f"{OVERRUN}: {budget.overrun}"
+            else:
+                retries = 1
+                qdot, status, _ = qp.retry_infeasible(budget) if failure == _INFEASIBLE else qp.retry_cold(budget)
+                if status == "solved" and failure == _MAX_ITER:
+                    qp.fresh = True    # the main QP's warm start is its failed iterate: start the next one cold
         self._spent = {"kinematics": 0.0, "constraints": 0.0}     # in the step check (next_state, stack_margins)
+        resolves = 0
         if status == "solved":   # discrete-time step check (step_check.py): no boundary crossed
-            qdot, crossed, next_state, _ = check_step(
-                self, q, qdot, rows.stack_margins(), lambda scale: qp.resolve(q, scale),
-                lambda qdot_tried, state_next: qp.correct(qdot_tried, state_next, self.period))
-            if crossed is not None:
+            qdot, crossed, next_state, resolves = check_step(
+                self, q, qdot, rows.stack_margins(), lambda scale: qp.resolve(q, scale, budget),
+                lambda qdot_tried, state_next: qp.correct(qdot_tried, state_next, self.period, budget), budget)
+            if crossed == OVERRUN:
+                status = f"{OVERRUN}: {budget.overrun}"
+            elif crossed is not None:
                 status = f"held: the step would cross {crossed}"
             elif next_state is not None:
                 self._next_state = (q + self.period * qdot, next_state)
         if status != "solved":
             self._qps.pop(mode, None)  # cold start next time
         t5 = clock()
+        self.stats.record(t5 - t0, retries, retries and status == "solved", budget,
+                          status.startswith(OVERRUN))
         # the step check's kinematics and rows at q + T qdot are the next step's (reused when q is
         # exactly that): counted here as this step's kinematics and constraints
         spent = self._spent
         timing = {"kinematics": t1 - t0 + spent["kinematics"], "constraints": t2 - t1 + spent["constraints"],
-                  "setup": t3 - t2, "solve": t4 - t3,
+                  "setup": t3 - t2, "update": t3 - tu, "solve": t4 - t3,
                   "check": t5 - t4 - spent["kinematics"] - spent["constraints"]}
         common = dict(mode=mode, margins=margins, solve_time=t4 - t3, iterations=iters, timing=timing,
-                      state=state, rows=qp.m)
+                      state=state, rows=qp.m, retries=retries, resolves=resolves,
+                      extra_iterations=budget.spent, step_time=t5 - t0)
         if status != "solved":
             return self._hold(status, **common)
         return StepResult(qdot=qdot, ok=True, status=status, **common)
@@ -353,7 +489,7 @@ class Controller:
         finally:
             self._spent["kinematics"] += time.perf_counter() - t0
 
-    def stack_margins(self, state) -> list:
+    def stack_margins(self, state) -> np.ndarray:
         """Margins of the active stack at ``state`` in stack order (what the discrete-time step
         check compares); the rows evaluated on the way are kept for the next step."""
         t0 = time.perf_counter()
@@ -363,184 +499,94 @@ class Controller:
             self._spent["constraints"] += time.perf_counter() - t0
 
     def _objective(self, qp, state, target_world, t2d):
-        """H, g of eq. 4 from the tip rows of G (block diagonal: one arm per block)."""
-        a, b = state.arms
-        c = self.cell._center
-        t1d = target_world.tolist()
-        e = [a.tv[0] - t1d[0] + c[0], a.tv[1] - t1d[1] + c[1], a.tv[2] - t1d[2] + c[2]]
-        if t2d is None:
-            e += [0.0, 0.0, 0.0]
-        else:
-            e += [b.tv[0] - t2d[0], b.tv[1] - t2d[1], b.tv[2] - t2d[2]]
-        A = state.G[qp.tip_rows]                  # [J_t1; J_t2], zero-padded
-        A *= qp.sqrt_weight                       # sqrt(beta), sqrt(1 - beta) per row
-        H = A.T.dot(A)
-        H += qp.H_damping                         # blkdiag(beta lambda I, (1 - beta) lambda I)
-        H *= 2.0
-        g = A.T.dot(np.array(e) * qp.g_scale)     # 2 eta [beta J_t1'(t1 - t1d); (1-beta) J_t2'(t2 - t2d)]
-        if self.rcm_cost > 0.0 and self._mode == "orbital":
-            H += 2.0 * self.rcm_cost * (a.J_p.T @ a.J_p + b.J_p.T @ b.J_p)
-        return H, g
-
-
-class _Rows:
-    """The stack evaluated at one state, in row order: W qdot <= w (each row normalised by
-    |W_k|), the signed errors (>= 0 inside), the norms and the margins."""
-
-    __slots__ = ("qp", "state", "W", "w", "err", "norms", "margins")
-
-    def __init__(self, qp, state, W, w, err, norms, margins):
-        self.qp, self.state, self.W, self.w = qp, state, W, w
-        self.err, self.norms, self.margins = err, norms, margins
-
-    def stack_margins(self) -> list:
-        return self.margins[self.qp.stack_order].tolist()
-
-    def margin_dict(self) -> dict:
-        return dict(zip(self.qp.names, self.stack_margins()))
+        """H, g of eq. 4 (``objective_into``) into the QP's preallocated arrays."""
+        rcm = self.rcm_cost if self._mode == "orbital" else 0.0
+        hold = t2d is not None
+        objective_into(state.G, state.x, target_world, t2d if hold else qp.no_target, hold, rcm, qp.objective_consts,
+                       qp.objective_index, qp.objective_out)
+        return qp.H, qp.g
 
 
 class _StackQP:
     """A constraint stack bound to its ProxSuite dense QP, updated in place and warm-started.
 
-    Rows with state-dependent gradients come first, rows with constant gradients (arm points to
-    fixed planes) last: their coefficients on G are written once, and their distances, affine in
-    the points (d = n'x - o), are one product. ``rows(state)`` evaluates the whole stack with
-    one product W = C G (C: every row's gradient on the geometry, ``CellState``) and keeps the
-    last evaluation: the step check's evaluation at q + T qdot is the next step's.
+    ``rows(state)`` evaluates the whole stack in one compiled call (``constraints.CompiledStack``)
+    into one of two preallocated ``StackRows``: the one loaded into the QP this step
+    (``current``) and a scratch one for the step check's evaluations at q + T qdot, the last of
+    which is the next step's (kept as ``memo``).
     """
 
     def __init__(self, ctl: Controller, stack, state):
         cell = ctl.cell
         self.stack, self.m, n = stack, len(stack), cell.n
-        self.variable = [c for c in stack if not c.constant_gradient]
-        self.constant = [c for c in stack if c.constant_gradient]
-        self.ordered = self.variable + self.constant
-        position = {id(c): k for k, c in enumerate(self.ordered)}
-        self.names = [c.name for c in stack]
-        self.stack_order = np.array([position[id(c)] for c in stack], dtype=int)
-        self.custom_margin = [(k, c) for k, c in enumerate(self.ordered) if type(c).margin is not VFI.margin]
-        self.sign = np.array([-1.0 if c.zone == SAFE else 1.0 for c in self.ordered])
-        self.zone_sign = -self.sign            # W_k = +J for the safe zone, -J for the restricted zone
-        self.gain = np.array([c.gain for c in self.ordered])
-        self.width = width = state.G.shape[0]
-        self.C = np.zeros((self.m, width))    # every row's coefficients on G
-        mv, first_point = len(self.variable), width - state.points.size
-        self.C_points = self.C[mv:, first_point:]     # constant rows act on collision points only
-        self.offsets = np.zeros(len(self.constant))   # ... and are affine in them: d = C_points x - o
-        for k, c in enumerate(self.constant):
-            d, gradients = c.gradient(state)
-            self.C[mv + k] = state.coefficients(gradients)
-            self.offsets[k] = self.C_points[k] @ state.points - d
-            if any(self.C[mv + k, :first_point]) or c.squared or type(c).margin is not VFI.margin:
-                raise ValueError(f"{c.name}: a constant-gradient constraint must be a plain signed distance "
-                                 "affine in collision points")
-        # constant rows' signed errors in one product: e = sign (C_points x - o - d_safe)
-        sign_c = self.sign[mv:]
-        self.C_points_err = sign_c[:, None] * self.C_points
-        self.shift_err = sign_c * (self.offsets + np.array([c.safe_value for c in self.constant]))
-        custom = {k for k, _ in self.custom_margin}
-        self.variable_info = [(c, self.sign[k], c.squared, k in custom) for k, c in enumerate(self.variable)]
-        self.layout, self.places = None, None
+        self.compiled = CompiledStack(stack, state.slots, n, state.x.size)
+        self.names = self.compiled.names
+        self.buffers = [self.compiled.new_rows(), self.compiled.new_rows()]
         self.memo = self.current = None
-        # W, then the box rows (I, -I) below it, so that one product checks the solution
+        # W, then the box rows (I, -I) below it, so that one kernel call checks the solution
         self.A = np.zeros((self.m + 2 * n, n))
         self.A[self.m:self.m + n] = np.eye(n)
         self.A[self.m + n:] = -np.eye(n)
         self.b = np.zeros(self.m + 2 * n)
         self.W, self.w = self.A[:self.m], self.b[:self.m]
         self.ub, self.neg_lb = self.b[self.m:self.m + n], self.b[self.m + n:]
+        self.box_rows = self.b[self.m:]                 # [ub, -lb]
         self.lb = np.zeros(n)
         self.lower = np.full(self.m, -1e20)
-        # objective constants (eq. 4)
+        # objective constants (eq. 4), packed for objective_into; H, g are views of its output
         beta = ctl.beta
-        self.tip_rows = np.array([0, 1, 2, ARM_BLOCK, ARM_BLOCK + 1, ARM_BLOCK + 2])   # J_t1, J_t2 in G
-        weight = np.array([beta] * 3 + [1.0 - beta] * 3)
-        self.sqrt_weight = np.sqrt(weight)[:, None]
-        self.g_scale = 2.0 * ctl.eta * np.sqrt(weight)
+        tip_rows = [0, 1, 2, ARM_BLOCK, ARM_BLOCK + 1, ARM_BLOCK + 2]                          # J_t1, J_t2 in G
+        rcm_rows = [6, 7, 8, ARM_BLOCK + 6, ARM_BLOCK + 7, ARM_BLOCK + 8]                      # J_p1, J_p2
+        self.objective_index = np.array(tip_rows + rcm_rows, dtype=np.int64)
+        sqrt_weight = np.sqrt([beta] * 3 + [1.0 - beta] * 3)
         n1 = cell.sizes[0]
-        self.H_damping = np.diag(np.r_[np.full(n1, beta), np.full(n - n1, 1.0 - beta)] * ctl.damping)
+        damping = np.r_[np.full(n1, beta), np.full(n - n1, 1.0 - beta)] * ctl.damping
+        self.objective_consts = np.r_[cell.center, sqrt_weight, 2.0 * ctl.eta * sqrt_weight, damping]
+        self.objective_out = np.zeros(n * n + n + 6)
+        self.H, self.g = self.objective_out[:n * n].reshape(n, n), self.objective_out[n * n:n * n + n]
+        self.no_target = np.zeros(3)
+        self.limits = np.array([cell.lower, cell.upper, cell.velocity_limit])
         self.cell, self.joint_gain = cell, ctl.joint_gain
         self.solver, self.tol = None, 1e-6
+        self.fresh = False                    # True: the next update starts a fresh (cold) QP
         self.settings = ctl.params["qp"]
 
-    def _place(self, layout, state):
-        """Where the variable rows' gradients go in C (flat indices, in the order ``rows`` lists
-        them): made on the first evaluation, and again if a constraint changes its gradient keys."""
-        self.C[:len(self.variable)] = 0.0
-        places = []
-        for k, keys in enumerate(layout):
-            for key in keys:
-                o, size = state.slots[key]
-                places.extend(range(k * self.width + o, k * self.width + o + size))
-        self.layout, self.places = layout, np.array(places, dtype=np.intp)
-
-    def rows(self, state) -> _Rows:
+    def rows(self, state):
         """Every VFI row at ``state`` (MATH.md section 2): W_k = +-J_d_k / |J_d_k|, w_k = eta_k
         error_k / |J_d_k|; safe-zone rows keep +J_d, restricted ones -J_d."""
         memo = self.memo
         if memo is not None and memo.state is state:
             return memo
-        values, layout, err_v, margin_v = [], [], [], []
-        for c, sign, squared, custom in self.variable_info:
-            d, gradients = c.gradient(state)
-            layout.append(tuple(gradients))
-            for g in gradients.values():
-                if isinstance(g, float):
-                    values.append(g)
-                else:
-                    values += g
-            safe = c.safe_value                 # after gradient: the D_OM band's follows the registration
-            e = sign * (d - safe)               # the signed error, >= 0 inside
-            err_v.append(e)
-            if custom:                          # the margin (VFI.margin): C_i in rad,
-                margin_v.append(c.margin(d))
-            elif squared:                       # squared distances back to plain ones
-                margin_v.append(sign * (math.sqrt(max(d, 0.0)) - math.sqrt(max(safe, 0.0))))
-            else:
-                margin_v.append(e)
-        C, mv = self.C, len(err_v)
-        if layout != self.layout:
-            self._place(layout, state)
-        C.flat[self.places] = values            # each gradient into its row's slots on G
-        W = C.dot(state.G)
-        err, margins = np.empty(self.m), np.empty(self.m)
-        err[:mv], margins[:mv] = err_v, margin_v
-        if self.constant:                       # plane rows: signed distances, margin = error
-            np.dot(self.C_points_err, state.points, out=err[mv:])
-            err[mv:] -= self.shift_err
-            margins[mv:] = err[mv:]
-        norms = np.sqrt(np.einsum("ij,ij->i", W, W))
-        norms[norms <= 1e-12] = 1.0
-        W *= (self.zone_sign / norms)[:, None]
-        self.memo = _Rows(self, state, W, self.gain * err / norms, err, norms, margins)
+        buffer = self.buffers[1] if self.buffers[0] is self.current else self.buffers[0]
+        self.memo = self.compiled.evaluate(state, buffer)
         return self.memo
 
-    def box(self, q):
-        """C_j in the box (joint_limit_box), written into the preallocated bounds."""
-        cell, ub, lb = self.cell, self.ub, self.lb
-        np.multiply(self.joint_gain, np.subtract(cell.lower, q, out=lb), out=lb)
-        np.maximum(lb, -cell.velocity_limit, out=lb)
-        np.multiply(self.joint_gain, np.subtract(cell.upper, q, out=ub), out=ub)
-        np.minimum(ub, cell.velocity_limit, out=ub)
-        np.minimum(lb, ub, out=lb)
-        np.negative(lb, out=self.neg_lb)
-        return lb, ub
+    def box(self, q, scale=1.0):
+        """C_j in the box (``joint_limit_box_into``), written into the preallocated bounds."""
+        joint_limit_box_into(q, self.limits, scale, self.joint_gain, self.lb, self.box_rows)
+        return self.lb, self.ub
 
-    def resolve(self, q, scale):
+    def resolve(self, q, scale, budget):
         """Solve again with the joint-velocity limits times ``scale`` (step_check); qdot or None.
-        The rows are this step's VFIs again (a second-order correction tried before is undone)."""
-        cell, ub, lb = self.cell, self.ub, self.lb
-        vmax = scale * cell.velocity_limit
-        lb[:] = np.maximum(self.joint_gain * (cell.lower - q), -vmax)
-        ub[:] = np.minimum(self.joint_gain * (cell.upper - q), vmax)
-        np.minimum(lb, ub, out=lb)
-        np.negative(lb, out=self.neg_lb)
+        The rows are this step's VFIs again (a second-order correction tried before is undone).
+        At most ``budget.cap()`` iterations, spent from the step budget."""
+        lb, ub = self.box(q, scale)
         self.solver.update(u=self.w, l_box=lb, u_box=ub)
-        self.solver.solve()
+        self._solve_within(budget)
         return self.result()[0]
 
-    def correct(self, qdot, state_next, period):
+    def _solve_within(self, budget, solver=None):
+        """One extra solve of this step (retry, re-solve) capped at ``budget.cap()`` iterations."""
+        solver = solver or self.solver
+        s = solver.settings
+        s.max_iter = max(budget.cap(), 1)
+        try:
+            solver.solve()
+        finally:
+            s.max_iter = int(self.settings["max_iter"])
+        budget.spend(int(solver.results.info.iter))
+
+    def correct(self, qdot, state_next, period, budget):
         """Second-order correction (step_check): solve again with every row k that crossed its
         boundary at ``q + T qdot`` bounded by
         W_k qdot <= (max(e_k, 0) + 2 min(leak_k, 0)) / T - 2 eps_abs      (normalised units),
@@ -565,15 +611,17 @@ class _StackQP:
         if not tightened:
             return None
         self.solver.update(u=bounds)
-        self.solver.solve()
+        self._solve_within(budget)
         return self.result()[0]
 
-    def update(self, H, g, rows: _Rows, lb, ub):
+    def update(self, H, g, rows, lb, ub):
         """Load this step's objective, rows and box into the QP (created on first use)."""
         self.current = rows
         self.W[:], self.w[:] = rows.W, rows.w
+        self.H, self.g = H, g
         W, w = self.W, self.w
-        if self.solver is None:
+        if self.solver is None or self.fresh:
+            self.fresh = False
             qp = proxsuite.proxqp.dense.QP(self.cell.n, 0, self.m, True)
             s = qp.settings
             s.eps_abs = self.settings["eps_abs"]
@@ -589,26 +637,43 @@ class _StackQP:
         else:
             self.solver.update(H=H, g=g, C=W, u=w, l_box=lb, u_box=ub)
 
-    def retry_infeasible(self, max_iter: int = RETRY_MAX_ITER):
+    def retry_infeasible(self, budget):
         """Solve again, once, with ProxSuite's primal_infeasibility_solving (see the note at
         ``_SOLVED``): (qdot, status, iterations) as ``result``; the settings are restored."""
         s = self.solver.settings
-        s.primal_infeasibility_solving, s.max_iter = True, max_iter
+        s.primal_infeasibility_solving = True
         try:
-            self.solver.solve()
+            self._solve_within(budget)
         finally:
-            s.primal_infeasibility_solving, s.max_iter = False, int(self.settings["max_iter"])
+            s.primal_infeasibility_solving = False
         return self.result()
 
-    def result(self):
+    def retry_cold(self, budget):
+        """Solve this step's QP again, once, in a fresh ProxSuite QP with ProxSuite's defaults:
+        proximal rho 1e-6, its preconditioner, no warm start (see the note at ``_MAX_ITER``).
+        (qdot, status, iterations) as ``result``: the solution is checked against this step's
+        rows and box like every other."""
+        qp = proxsuite.proxqp.dense.QP(self.cell.n, 0, self.m, True)
+        s = qp.settings
+        s.eps_abs, s.eps_rel = self.settings["eps_abs"], 0.0
+        s.eps_primal_inf = s.eps_dual_inf = 1e-15
+        s.initial_guess = proxsuite.proxqp.InitialGuess.NO_INITIAL_GUESS
+        s.verbose = False
+        qp.init(self.H, self.g, None, None, self.W, self.lower, self.w, self.lb, self.ub,
+                compute_preconditioner=True)
+        self._solve_within(budget, qp)
+        return self.result(qp)
+
+    def result(self, solver=None):
         """(qdot, status, iterations); checks the solution against W qdot <= w and the box."""
-        res = self.solver.results
+        res = (solver or self.solver).results
         info = res.info
         iters = int(info.iter)
-        if info.status not in _SOLVED:
-            return None, f"QP not solved ({info.status.name})", iters
+        status = info.status
+        if status != _SOLVED[0] and status != _SOLVED[1]:
+            return None, f"QP not solved ({status.name})", iters
         x = res.x
-        viol = float((self.A.dot(x) - self.b).max())    # rows W, I, -I against w, ub, -lb
+        viol = max_violation(self.A, x, self.b)         # rows W, I, -I against w, ub, -lb
         if not viol <= self.tol:                         # also catches NaN
             if not np.all(np.isfinite(x)):
                 return None, "QP returned non-finite velocities", iters

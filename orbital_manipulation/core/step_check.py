@@ -31,16 +31,69 @@ with the square of the step, the first-order progress only linearly, so a smalle
 each smaller step corrected once more if it still crosses, and, if no step passes, the arms hold still (zero velocity) with the reason. In ordinary motion the first step passes and the only cost is
 the one kinematics evaluation, which ``Controller`` reuses at the next step when the next
 configuration is exactly ``q + T qdot`` (simulation).
+
+Bounded step time (issue 10.4, ``StepBudget``): every extra solve of a step (the controller's
+retry of a failed solve, each correction and shrunk-box re-solve here) is capped in ProxSuite
+iterations; together they may spend at most ``step_budget.max_iter`` iterations and, when the
+controller has a clock, an extra solve may start only while the step is younger than
+``step_budget.time_fraction`` T. A step that needs another solve beyond that holds with the
+reason ``OVERRUN`` ("step overrun"): never a 15 ms chain of re-solves inside a 1 ms loop.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from orbital_manipulation.core.compiled import kernel
+
 SHRINK = 0.25        # joint-velocity box factor per re-solve
 CORRECTIONS = 3      # second-order corrected re-solves before shrinking the box
 ATTEMPTS = 5         # re-solves before holding (smallest box: 0.25^5 ~ 1e-3 of the limits)
 ROUND_OFF = 1e-15    # errors are compared with this slack (m or m^2): float noise, not motion
+OVERRUN = "step overrun"
+
+
+class StepBudget:
+    """What one step may still spend on extra solves: ProxSuite iterations and wall time.
+
+    ``max_iter``: iterations of all extra solves together; ``per_solve``: cap of one solve;
+    ``deadline``: ``clock()`` value after which no extra solve may start (None: no time limit).
+    Ask ``available()`` before each extra solve; the solver caps itself at ``cap()`` and reports
+    what it used with ``spend``. ``overrun`` says why the budget ran out (None while it lasts).
+    """
+
+    __slots__ = ("left", "per_solve", "clock", "deadline", "spent", "overrun", "max_iter")
+
+    def __init__(self, max_iter: int, per_solve: int, clock=None, deadline=None):
+        self.max_iter = self.left = int(max_iter)
+        self.per_solve, self.clock, self.deadline = int(per_solve), clock, deadline
+        self.spent, self.overrun = 0, None
+
+    def available(self) -> bool:
+        if self.left <= 0:
+            self.overrun = f"{self.spent} of {self.max_iter} extra solver iterations spent"
+        elif self.deadline is not None and self.clock() > self.deadline:
+            self.overrun = "the step's time budget is spent"
+        else:
+            return True
+        return False
+
+    def cap(self) -> int:
+        return min(self.left, self.per_solve)
+
+    def spend(self, iterations: int) -> None:
+        self.spent += iterations
+        self.left -= iterations
+
+
+@kernel
+def first_crossing(margins_next, margins_now, round_off):
+    """The first row whose margin crossed its boundary (fell below min(margin now, 0) by more than
+    ``round_off``: a held one may not get worse either), or -1."""
+    for k in range(margins_next.shape[0]):
+        if not margins_next[k] >= min(margins_now[k], 0.0) - round_off:
+            return k
+    return -1
 
 
 def step_violation(controller, q_next, margins_now):
@@ -56,19 +109,17 @@ def step_violation(controller, q_next, margins_now):
     except ValueError as exc:       # a shaft line that misses the eye sphere
         return f"kinematics ({exc})", None
     r2 = cell.radius * cell.radius
-    for name, arm in zip(cell.names, state.arms):
-        t = arm.tv                      # the tip as plain floats (cheaper than arm.t @ arm.t)
-        if t[0] * t[0] + t[1] * t[1] + t[2] * t[2] >= r2:
+    for name, t2 in zip(cell.names, state.tip_squared.tolist()):     # |t_i|^2 from the kinematics kernel
+        if t2 >= r2:
             return f"the {name} tip would leave the eye", state
-    # every margin at once (Controller.stack_margins: the rows at q_next, kept for the next step)
-    now = np.asarray(margins_now, float)
-    crossed = np.flatnonzero(np.asarray(controller.stack_margins(state)) < np.minimum(now, 0.0) - ROUND_OFF)
-    if crossed.size:
-        return controller.stack[int(crossed[0])].name, state
+    # every margin at once (Controller.stack_margins: the compiled rows at q_next, kept for the next step)
+    crossed = first_crossing(controller.stack_margins(state), np.asarray(margins_now, float), ROUND_OFF)
+    if crossed >= 0:
+        return controller.stack[crossed].name, state
     return None, state
 
 
-def check_step(controller, q, qdot, margins_now, resolve, correct=None):
+def check_step(controller, q, qdot, margins_now, resolve, correct=None, budget=None):
     """Accept ``qdot`` or find a smaller step that passes.
 
     Returns ``(qdot, reason, state_next, resolves)``.
@@ -77,7 +128,8 @@ def check_step(controller, q, qdot, margins_now, resolve, correct=None):
     that crossed at ``q + T qdot`` tightened (None: nothing to tighten or no solution).
     ``reason`` is None when the returned step passed (the first
     one or a re-solved one: then ``qdot`` is the re-solved step), otherwise the constraint the
-    step would cross, and ``qdot`` is zero (hold). ``state_next`` is the state at the accepted
+    step would cross, or ``OVERRUN`` when ``budget`` (a ``StepBudget``; None: unlimited) ran out
+    before a step passed, and ``qdot`` is zero (hold). ``state_next`` is the state at the accepted
     ``q + T qdot`` (None when holding or when the kinematics failed); ``resolves`` counts the
     extra QP solves.
     """
@@ -86,6 +138,7 @@ def check_step(controller, q, qdot, margins_now, resolve, correct=None):
     if reason is None:
         return qdot, None, state, 0
     resolves = 0
+    hold = np.zeros_like(qdot)
 
     def passes(candidate):
         """(candidate, state) if the step passes, else (None, state at it)."""
@@ -94,8 +147,13 @@ def check_step(controller, q, qdot, margins_now, resolve, correct=None):
         why, st = step_violation(controller, q + T * candidate, margins_now)
         return (candidate if why is None else None), st
 
+    def spent():
+        return budget is not None and not budget.available()
+
     candidate, candidate_state = qdot, state
     while correct is not None and candidate_state is not None and resolves < CORRECTIONS:
+        if spent():
+            return hold, OVERRUN, None, resolves
         candidate = correct(candidate, candidate_state)
         resolves += 1
         if candidate is None:
@@ -105,6 +163,8 @@ def check_step(controller, q, qdot, margins_now, resolve, correct=None):
             return accepted, None, candidate_state, resolves
     scale = 1.0
     for _ in range(ATTEMPTS):
+        if spent():
+            return hold, OVERRUN, None, resolves
         scale *= SHRINK
         candidate = resolve(scale)
         resolves += 1
@@ -112,9 +172,11 @@ def check_step(controller, q, qdot, margins_now, resolve, correct=None):
         if accepted is not None:
             return accepted, None, candidate_state, resolves
         if candidate is not None and correct is not None and candidate_state is not None:
+            if spent():
+                return hold, OVERRUN, None, resolves
             candidate = correct(candidate, candidate_state)   # the smaller step, corrected
             resolves += 1
             accepted, candidate_state = passes(candidate)
             if accepted is not None:
                 return accepted, None, candidate_state, resolves
-    return np.zeros_like(qdot), reason, None, resolves
+    return hold, reason, None, resolves
