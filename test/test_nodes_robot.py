@@ -73,7 +73,9 @@ def test_arm_interface_publishes_named_joint_states_and_follows_servo_jp(probe, 
         return js and np.max(np.abs(positions(js[-1]) - target)) < 1e-9
 
     probe.spin_until(reached, 20, "the arm at the commanded set-point")
-    assert status(st)["state"] == "following"
+    # it reported following while it followed (a probe starved for longer than the 20 ms command
+    # timeout after that may already see the hold that timeout causes: not this test's subject)
+    assert "following" in [json.loads(m.data)["state"] for m in st], [m.data for m in st]
     # joint velocities reported stay within the limits
     assert np.all(np.abs(np.asarray(js[-1].velocity)) <= cell.velocity_limit[cell.slices[0]] + 1e-9)
 
