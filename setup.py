@@ -20,6 +20,7 @@ requires = [
     "proxsuite>=0.6",
     "rosbags>=0.10",
     "matplotlib>=3.7",
+    "viser>=1.0",          # the browser view (viewer node, report --view)
 ]
 if not os.environ.get("ROS_DISTRO"):
     requires += [
@@ -28,7 +29,7 @@ if not os.environ.get("ROS_DISTRO"):
         "ros-jazzy-std-srvs",
     ]
 
-NODES = ["arm_interface", "vfi_controller", "haptic_bridge", "eye_model", "touch_device", "recorder"]
+NODES = ["arm_interface", "vfi_controller", "haptic_bridge", "eye_model", "touch_device", "recorder", "viewer"]
 
 setup(
     name=PACKAGE,
@@ -42,7 +43,7 @@ setup(
     ],
     install_requires=requires,
     extras_require={"test": ["pytest>=7", "hypothesis>=6", "example-robot-data>=4", "colcon-common-extensions",
-                             "psutil>=5"]},
+                             "psutil>=5", "selenium>=4"]},
     python_requires=">=3.11",
     zip_safe=False,
     maintainer="orbital_manipulation developers",

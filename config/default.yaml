@@ -124,3 +124,15 @@
     circle: {radius: 0.03, period: 8.0}            # 30 mm device circle -> 3 mm needle circle
     raster: {width: 0.06, height: 0.06, spacing: 0.01, speed: 0.02, center_offset: [-0.03, 0.0, 0.0]}
     csv: {file: "", loop: true}      # t,x,y,z[,qx,qy,qz,qw][,clutch] in s and m
+/**/viewer:
+  ros__parameters:
+    port: 8080                       # http://127.0.0.1:8080 (served on this machine only; next free port if taken)
+    rate_hz: 30.0                    # redraw (3D scene, numbers): 1..60 Hz
+    image_rate_hz: 5.0               # microscope panel
+    panel_pixels: 120
+    needle_js_topic: needle_arm/measured_js          # raw, depth 1, read at the redraw only
+    light_guide_js_topic: light_guide_arm/measured_js
+    eye_topic: eye/measured_cp
+    eye_angle_topic: eye/angle
+    status_topic: controller/status
+    description_topic: robot_description

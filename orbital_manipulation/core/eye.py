@@ -169,3 +169,18 @@ class EyeModel:
     @property
     def tilt(self) -> float:
         return tilt_angle(self.R)
+
+
+def view_region(center, radius, R, half_angle, n=48) -> list[np.ndarray]:
+    """Where the microscope's view cone (apex at the pupil centre, axis -z world, ``half_angle``)
+    meets the eye sphere: the far intersection of each cone ray."""
+    apex = center + R @ np.array([0.0, 0.0, radius])
+    out = []
+    for phi in np.linspace(0.0, 2.0 * math.pi, n + 1):
+        d = np.array([math.sin(half_angle) * math.cos(phi), math.sin(half_angle) * math.sin(phi), -math.cos(half_angle)])
+        m = apex - center
+        b = m @ d
+        disc = b * b - (m @ m - radius * radius)
+        s = -b + math.sqrt(max(disc, 0.0))
+        out.append(apex + s * d)
+    return out

@@ -71,8 +71,9 @@ class NodeSpec:
         return args
 
 
-def graph_nodes(input_mode: str = "scripted") -> list[NodeSpec]:
-    """The graph in start order (the recorder first, so it records from the start)."""
+def graph_nodes(input_mode: str = "scripted", view: bool = False) -> list[NodeSpec]:
+    """The graph in start order (the recorder first, so it records from the start); ``view``
+    adds the browser view (the viewer node, last)."""
     nodes = [
         NodeSpec("recorder", "recorder", "recorder"),
         NodeSpec("needle_arm/arm_interface", "arm_interface", "arm_interface", "/needle_arm"),
@@ -83,6 +84,8 @@ def graph_nodes(input_mode: str = "scripted") -> list[NodeSpec]:
     ]
     if input_mode == "scripted":
         nodes.append(NodeSpec("touch_device", "touch_device", "touch_device"))
+    if view:
+        nodes.append(NodeSpec("viewer", "viewer", "viewer"))
     return nodes
 
 
@@ -106,6 +109,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--connect-timeout", type=float, default=30.0, metavar="S",
                         help="seconds to wait for the graph to connect (default 30)")
     parser.add_argument("--quiet", action="store_true", help="no progress line, no echoed node warnings")
+    parser.add_argument("--view", action="store_true",
+                        help="also start the browser view (viewer node; prints http://127.0.0.1:<viewer.port>)")
 
 
 # ------------------------------------------------------------------ configuration
@@ -126,7 +131,7 @@ def build_config(args, bag: Path, params_path: Path) -> dict:
         over["/**/touch_device"]["ros__parameters"]["csv"] = {"file": str(Path(args.csv).resolve())}
     over["/**/recorder"] = {"ros__parameters": {"bag_path": str(bag), "config_path": str(params_path)}}
     data = deep_merge(data, over)
-    for spec in graph_nodes(args.input):
+    for spec in graph_nodes(args.input, getattr(args, "view", False)):
         if spec.name not in NODE_SCHEMAS:
             continue
         try:
@@ -183,7 +188,10 @@ class Child:
         for line in self.proc.stdout:
             self.log.write(line)
             self.tail = (self.tail + [line.rstrip()])[-20:]
-            if self.echo and not self.stopping and ("[ERROR]" in line or "[WARN]" in line or "Traceback" in line):
+            if line.startswith("viewer: open "):       # the browser view's URL (launch --view)
+                sys.stdout.write(f"\r\033[K{line.strip()}\n")
+                sys.stdout.flush()
+            elif self.echo and not self.stopping and ("[ERROR]" in line or "[WARN]" in line or "Traceback" in line):
                 sys.stderr.write(f"\r\033[K[{self.spec.label}] {line.strip()}\n")
         self.log.flush()
 
@@ -624,7 +632,7 @@ def main(args) -> int:
     from rclpy.signals import SignalHandlerOptions
 
     shared = data["/**"]["ros__parameters"]["controller"]
-    specs = graph_nodes(args.input)
+    specs = graph_nodes(args.input, getattr(args, "view", False))
     print(f"orbital_manipulation launch: mode {shared['mode']}, {shared['rate_hz']:.0f} Hz, input {args.input}"
           + (f" (pattern {data['/**/touch_device']['ros__parameters']['pattern']})" if args.input == "scripted" else "")
           + f", bag {bag}", flush=True)

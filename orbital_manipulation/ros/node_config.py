@@ -66,4 +66,17 @@ NODE_SCHEMAS: dict[str, dict] = {
                    "center_offset": NumList(length=3)},
         "csv": {"file": Str(), "loop": Bool()},   # t,x,y,z[,qx,qy,qz,qw][,clutch] (s, m)
     },
+    # the browser view (orbital_manipulation.tools.view_scene, node viewer), served on 127.0.0.1 only
+    "viewer": {
+        "port": Num(integer=True, min=1024, max=65535),   # http://127.0.0.1:<port> (the next free one if taken)
+        "rate_hz": Num(min=1.0, max=60.0),              # redraw rate (the 3D scene and the numbers)
+        "image_rate_hz": Num(min=0.5, max=30.0),        # microscope panel redraw rate
+        "panel_pixels": Num(integer=True, min=32, max=512),   # microscope panel size (pixels a side)
+        "needle_js_topic": Str(allow_empty=False),      # joint states of the needle arm
+        "light_guide_js_topic": Str(allow_empty=False),  # ... and of the light-guide arm
+        "eye_topic": Str(allow_empty=False),            # eye pose (rotation R_e)
+        "eye_angle_topic": Str(allow_empty=False),      # eye rotation angle
+        "status_topic": Str(allow_empty=False),         # controller/status JSON
+        "description_topic": Str(allow_empty=False),    # the cell URDF (latched)
+    },
 }

@@ -30,23 +30,8 @@ from std_msgs.msg import ColorRGBA, Float64, String
 from visualization_msgs.msg import Marker, MarkerArray
 
 from orbital_manipulation.core.cell import Cell
-from orbital_manipulation.core.eye import EyeModel
+from orbital_manipulation.core.eye import EyeModel, view_region
 from orbital_manipulation.ros.nodes.common import LATCHED, STREAM_PUB, STREAM_SUB, OMNode, joint_positions, main_for, pose_msg, quat_from_matrix
-
-
-def view_region(center, radius, R, half_angle, n=48) -> list[np.ndarray]:
-    """Where the microscope's view cone (apex at the pupil centre, axis -z world, ``half_angle``)
-    meets the eye sphere: the far intersection of each cone ray."""
-    apex = center + R @ np.array([0.0, 0.0, radius])
-    out = []
-    for phi in np.linspace(0.0, 2.0 * math.pi, n + 1):
-        d = np.array([math.sin(half_angle) * math.cos(phi), math.sin(half_angle) * math.sin(phi), -math.cos(half_angle)])
-        m = apex - center
-        b = m @ d
-        disc = b * b - (m @ m - radius * radius)
-        s = -b + math.sqrt(max(disc, 0.0))
-        out.append(apex + s * d)
-    return out
 
 
 def _point(v) -> Point:
