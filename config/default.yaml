@@ -112,6 +112,17 @@
     clutch_button: 0                 # Joy button held = engaged
     watchdog_rate_hz: 20.0           # silence check; holds re-sent while not following
     frame_id: world
+    force:                           # /touch/servo_cf: pushes the hand back when a constraint holds the needle
+      enabled: true
+      max_force: 3.3                 # N: saturation (a Geomagic Touch's peak force)
+      rate_limit: 50.0               # N/s: the force changes at most 0.5 N per 10 ms
+      onset: 0.002                   # m: binding margin where the force begins (full at 0)
+      onset_rad: 0.05                # rad: the same for C_i (an angle)
+      deadband: 0.0005               # m: hand-to-needle error of free motion (filter and tracking lag)
+      full: 0.003                    # m: hand-to-needle error of full force
+      cutoff_hz: 4.0                 # low-pass of the force: the QP's active-set chatter must not buzz
+      timeout: 0.2                   # s: older controller status/margins or needle tip -> zero force
+      ignore: [D_OM]                 # margins that never bind the needle (the D_OM band sits at its edge)
 /**/touch_device:
   ros__parameters:
     pattern: circle                  # circle | raster | csv

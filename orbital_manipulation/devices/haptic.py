@@ -16,6 +16,9 @@ position then, so engaging the clutch never makes the needle jump. Released clut
 device (no good sample for ``timeout`` s) or rejected input (NaN/Inf, a jump larger than
 ``max_jump`` from a sample less than ``timeout`` s old, a stamp older than ``max_age``) hold the needle where it is (the measured tip at that instant);
 when good input returns the motion restarts from a fresh anchor, again without a jump.
+
+``ForceFeedback`` computes the force command of ``/touch/servo_cf``: the hand is pushed back when
+a constraint or the eye wall holds the needle (see its docstring for the law).
 """
 
 from __future__ import annotations
@@ -208,6 +211,14 @@ class HapticBridge:
         self.status = "engaged"
         return Output(self._copy_target(), True, self.status, msgs)
 
+    @property
+    def hand(self) -> np.ndarray | None:
+        """Where the operator's hand asks the needle to be (world): the filtered device target
+        before the speed limit and the eye-wall clamp; None while not following the device."""
+        if not self.engaged or self._filtered is None:
+            return None
+        return self._filtered.copy()
+
     def clamp(self, x: np.ndarray) -> np.ndarray:
         """Project onto the ball of radius rho about c (the reachable region inside the eye)."""
         v = x - self.c
@@ -215,3 +226,165 @@ class HapticBridge:
         if n > self.p.radius:
             return self.c + v * (self.p.radius / n)
         return x
+
+
+# ---------------------------------------------------------------- force feedback (/touch/servo_cf)
+#: constraints whose margin is an angle (rad); every other margin is in metres (constraints.base)
+ANGULAR_CONSTRAINTS = ("C_i",)
+#: s: the longest time one force update integrates (rate limit and low-pass): inputs come at 100 Hz
+MAX_FORCE_DT = 0.02
+
+
+@dataclass
+class ForceParams:
+    """Force feedback parameters (SI). See :class:`ForceFeedback`."""
+
+    max_force: float = 3.3             # N: saturation (a Geomagic Touch's peak force)
+    rate_limit: float = 50.0           # N/s: largest change of the force vector per second
+    onset: float = 0.002               # m: margin of the binding constraint where the force begins
+    onset_rad: float = 0.05            # rad: the same for angular margins (C_i)
+    deadband: float = 0.0005           # m: hand-to-needle error ignored (free-motion lag)
+    full: float = 0.003                # m: hand-to-needle error of full force
+    cutoff_hz: float = 4.0             # first-order low-pass of the force (the QP's active-set chatter
+                                       # near a boundary would buzz in the hand)
+    timeout: float = 0.2               # s: controller status / margins / needle tip older -> zero force
+    ignore: tuple = ("D_OM",)          # margin name prefixes that never bind the needle (the D_OM band
+                                       # sits at its boundary by design: it binds the RCMs together)
+    enabled: bool = True
+
+    @classmethod
+    def from_config(cls, f: dict) -> "ForceParams":
+        """From the validated ``force`` section of the haptic_bridge parameters."""
+        return cls(max_force=f["max_force"], rate_limit=f["rate_limit"], onset=f["onset"], onset_rad=f["onset_rad"],
+                   deadband=f["deadband"], full=f["full"], cutoff_hz=f["cutoff_hz"], timeout=f["timeout"],
+                   ignore=tuple(f["ignore"]),
+                   enabled=f["enabled"])
+
+
+class ForceFeedback:
+    """The force that pushes the operator's hand back when a constraint or the eye wall holds the needle.
+
+    Inputs (all at 100 Hz or less): the bridge's hand position ``h`` (the filtered device target
+    in the world before the speed limit and the eye-wall clamp, ``HapticBridge.hand``), the
+    measured needle tip ``t``, the smallest margin ``m_c`` of the controller's constraints
+    (``controller/margins``, except the ``ignore`` prefixes: D_OM) and the bridge's clamp ball
+    (c, rho). With the error e = h - t:
+
+        m   = min(m_c / onset_c, (rho - |h - c|) / onset)      normalised margin of the binding
+                                                               constraint (onset_c: onset, or
+                                                               onset_rad for an angular margin)
+        g   = clip(1 - m, 0, 1)                                0 far from every boundary, 1 at it
+        s   = clip((|e| - deadband) / (full - deadband), 0, 1) 0 while the needle follows the hand
+        F*  = -max_force g s e / |e|                           world frame, pushes the hand back
+        F_f <- F_f + a (F* - F_f),  a = 1 - exp(-2 pi f_c dt)  low-pass (cutoff_hz): no buzz from
+                                                               the QP's active-set chatter
+        F  <- F + clip(F_f - F, rate_limit dt)                 rate limit (vector norm), dt <= 20 ms
+                                                               (MAX_FORCE_DT: no jump after a stall)
+
+    so |F| <= max_force, F = 0 in free motion (margin above onset, or the needle following
+    within ``deadband``), and |F| grows as the margin goes to zero and the hand pushes on.
+    Zero at once (no rate limit): feedback disabled, the bridge not engaged (clutch released,
+    device silent or rejected), controller status, margins or needle tip older than ``timeout`` or never
+    received, the controller holding (any reason: a fault or a hold request), or non-finite
+    input. ``device_force(R)`` rotates the force into the device frame (R: device -> world).
+    """
+
+    def __init__(self, params: ForceParams, center, radius):
+        self.p = params
+        self.c = np.asarray(center, float)
+        self.rho = float(radius)
+        self.force = np.zeros(3)           # world frame, the last output
+        self._filtered = np.zeros(3)       # the low-passed force target
+        self.reason = "no input yet"       # why the force is zero ("" while it may act)
+        self.margin = math.inf             # the normalised margin m of the last update
+        self.binding = None                # which constraint gave it ("eye wall" for the clamp)
+        self._tip = None
+        self._tip_t = None
+        self._status = None
+        self._status_t = None
+        self._margins = None
+        self._margins_t = None
+        self._last_t = None
+
+    def set_tip(self, position, t: float) -> None:
+        p = np.asarray(position, float).reshape(-1)
+        if p.shape == (3,) and np.all(np.isfinite(p)):
+            self._tip, self._tip_t = p, t
+
+    def set_status(self, status: dict, t: float) -> None:
+        """A ``controller/status`` dict; its ``held`` (reason or None) is what is used."""
+        self._status, self._status_t = status, t
+
+    def set_margins(self, margins: dict, t: float) -> None:
+        """``controller/margins`` by name (m, rad for C_i; NaN = not in the active stack)."""
+        self._margins, self._margins_t = dict(margins), t
+
+    def zero(self, reason: str) -> np.ndarray:
+        """Drop the force to zero at once (clutch released, fault)."""
+        self.force = np.zeros(3)
+        self._filtered = np.zeros(3)
+        self.reason = reason
+        self._last_t = None
+        return self.force.copy()
+
+    def binding_margin(self):
+        """(normalised margin, constraint) of the constraint closest to its boundary, over the
+        controller's margins except the ``ignore`` prefixes (inf, None when there is none)."""
+        best, name = math.inf, None
+        for k, m in (self._margins or {}).items():
+            if m is None or (isinstance(m, float) and math.isnan(m)) or k.startswith(self.p.ignore):
+                continue
+            m = float(m)
+            if not math.isfinite(m):
+                return math.nan, k
+            v = m / (self.p.onset_rad if k in ANGULAR_CONSTRAINTS else self.p.onset)
+            if v < best:
+                best, name = v, k
+        return best, name
+
+    def update(self, hand, engaged: bool, t: float) -> np.ndarray:
+        """The force (world frame, N) at time t for the hand position ``hand`` (None when unknown)."""
+        p = self.p
+        if not p.enabled:
+            return self.zero("disabled")
+        if not engaged or hand is None:
+            return self.zero("not engaged")
+        if self._tip is None or t - self._tip_t > p.timeout:
+            return self.zero("needle tip stale" if self._tip is not None else "no needle tip")
+        if self._status is None or t - self._status_t > p.timeout:
+            return self.zero("controller status stale" if self._status is not None else "no controller status")
+        if self._status.get("held"):
+            return self.zero(f"controller holding: {self._status['held']}")
+        if self._margins is None or t - self._margins_t > p.timeout:
+            return self.zero("controller margins stale" if self._margins is not None else "no controller margins")
+        h = np.asarray(hand, float)
+        m_c, name = self.binding_margin()
+        if not (np.all(np.isfinite(h)) and not math.isnan(m_c)):
+            return self.zero("non-finite input")
+        m_w = (self.rho - float(np.linalg.norm(h - self.c))) / p.onset
+        self.margin, self.binding = (m_w, "eye wall") if m_w < m_c else (m_c, name)
+        e = h - self._tip
+        n = float(np.linalg.norm(e))
+        g = min(1.0, max(0.0, 1.0 - self.margin))
+        s = min(1.0, max(0.0, (n - p.deadband) / max(p.full - p.deadband, 1e-12)))
+        target = -p.max_force * g * s * e / n if n > 0.0 else np.zeros(3)
+        # the first update after a zero starts from zero (dt 0): the force only ramps up; a gap in
+        # the inputs counts as at most MAX_FORCE_DT (no jump after a stall)
+        dt = 0.0 if self._last_t is None else min(max(t - self._last_t, 0.0), MAX_FORCE_DT)
+        self._last_t = t
+        self._filtered = self._filtered + (1.0 - math.exp(-2.0 * math.pi * p.cutoff_hz * dt)) * (target - self._filtered)
+        step = self._filtered - self.force
+        k = float(np.linalg.norm(step))
+        if k > p.rate_limit * dt:
+            step *= p.rate_limit * dt / k
+        self.force = self.force + step
+        mag = float(np.linalg.norm(self.force))
+        if mag > p.max_force:              # (cannot happen: both ends are within the ball)
+            self.force *= p.max_force / mag
+        self.reason = ""
+        return self.force.copy()
+
+    @staticmethod
+    def device_force(force_world, R_device_to_world) -> np.ndarray:
+        """The force in the device frame: R' F."""
+        return np.asarray(R_device_to_world, float).T @ np.asarray(force_world, float)

@@ -29,6 +29,7 @@ CONTRACT_TOPICS: dict[str, str] = {
     "/touch/buttons": "sensor_msgs/msg/Joy",
     "/needle_arm/servo_cp": "geometry_msgs/msg/PoseStamped",
     "/haptic/status": "std_msgs/msg/String",
+    "/touch/servo_cf": "geometry_msgs/msg/WrenchStamped",
     **{f"/{a}/{t}": "sensor_msgs/msg/JointState" for a in ARMS for t in ("measured_js", "servo_jp")},
     **{f"/{a}/measured_cp": "geometry_msgs/msg/PoseStamped" for a in ARMS},
     **{f"/{a}/status": "std_msgs/msg/String" for a in ARMS},

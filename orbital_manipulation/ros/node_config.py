@@ -50,6 +50,19 @@ NODE_SCHEMAS: dict[str, dict] = {
         "clutch_button": Num(integer=True, min=0, max=63),   # Joy button index of the clutch
         "watchdog_rate_hz": RATE,               # silence check + hold output rate
         "frame_id": Str(allow_empty=False),     # frame of /needle_arm/servo_cp (world)
+        # force feedback on /touch/servo_cf (devices.haptic.ForceFeedback)
+        "force": {
+            "enabled": Bool(),
+            "max_force": Num(min=0.0, max=20.0),        # N, saturation (Geomagic Touch: 3.3)
+            "rate_limit": Num(gt=0.0, max=10000.0),     # N/s, largest change of the force
+            "onset": Num(gt=0.0, max=0.1),              # m: margin where the force begins
+            "onset_rad": Num(gt=0.0, max=3.2),          # rad: the same for angular margins (C_i)
+            "deadband": Num(min=0.0, max=0.1),          # m: hand-to-needle error ignored
+            "full": Num(gt=0.0, max=0.1),               # m: hand-to-needle error of full force (> deadband)
+            "cutoff_hz": Num(gt=0.0, max=1000.0),       # low-pass of the force (no buzz from QP chatter)
+            "timeout": SECONDS,                         # s: older controller status/margins/tip -> zero
+            "ignore": StrList(),                        # margin name prefixes that never bind the needle
+        },
     },
     # the scripted haptic device (orbital_manipulation.devices.patterns, node touch_device)
     "touch_device": {

@@ -13,6 +13,13 @@ Publishes:
                            and at ``watchdog_rate_hz`` while holding with no device samples
     /haptic/status         std_msgs/String (latched)  JSON {"state": engaged|released|silent|
                            rejected|waiting, "rejected": count}, on every change
+    /touch/servo_cf        geometry_msgs/WrenchStamped  force command to the device (CRTK servo_cf; device
+                           frame = the frame_id of the device samples; N; torque 0): pushes the hand
+                           back when a constraint or the eye wall holds the needle
+                           (devices.haptic.ForceFeedback), one per device sample, at once zero on
+                           clutch release / fault, and at ``watchdog_rate_hz`` while zero
+Force feedback inputs (100 Hz): /controller/status (String JSON: "held"), /controller/margins
+(Float64MultiArray) with /controller/margin_names (latched), and the measured tip above.
 
 The maths is orbital_manipulation.devices.haptic.HapticBridge (clutch without a jump, scaling, rotation,
 tremor low-pass, speed limit, clamp to the ball |x - c| <= r - clamp_margin, silent/bad input
@@ -25,11 +32,11 @@ from __future__ import annotations
 import json
 import time
 
-from geometry_msgs.msg import PoseStamped
+from geometry_msgs.msg import PoseStamped, WrenchStamped
 from sensor_msgs.msg import Joy
-from std_msgs.msg import String
+from std_msgs.msg import Float64MultiArray, String
 
-from orbital_manipulation.devices.haptic import HapticBridge, HapticParams
+from orbital_manipulation.devices.haptic import ForceFeedback, ForceParams, HapticBridge, HapticParams
 from orbital_manipulation.ros.nodes.common import LATCHED, STREAM_PUB, STREAM_SUB, OMNode, main_for, pose_from_msg, pose_msg, stamp_ns
 
 
@@ -49,6 +56,7 @@ class HapticBridgeNode(OMNode):
         self.create_subscription(Joy, "/touch/buttons", self.on_buttons, STREAM_SUB)
         self.create_subscription(PoseStamped, "/needle_arm/measured_cp", self.on_tip, STREAM_SUB)
         self._last_pub = -1e9
+        self._init_force(p, eye)
         self._watchdog_period = 1.0 / p["watchdog_rate_hz"]
         self.create_timer(self._watchdog_period, self.watchdog)
         self.set_status("waiting")
@@ -89,10 +97,13 @@ class HapticBridgeNode(OMNode):
         if reason:
             return self.log([reason])
         self._rot = R
+        self.force.set_tip(p, self.now())
 
     def on_buttons(self, msg: Joy) -> None:
         self.log(self.core.set_buttons(list(msg.buttons), self.now()))
         self.set_status(self.core.status)
+        if not self.core.clutch:
+            self.publish_force(lambda t: self.force.zero("clutch released"))
 
     def on_device(self, msg: PoseStamped) -> None:
         p = msg.pose.position
@@ -100,10 +111,59 @@ class HapticBridgeNode(OMNode):
         out = self.core.device([p.x, p.y, p.z], self.now(), stamp or None)
         self.log(out.messages)
         self.publish(out, msg.header.stamp if stamp else None)
+        if msg.header.frame_id:
+            self.force_frame = msg.header.frame_id
+        self.publish_force(lambda t: self.force.update(self.core.hand, out.engaged, t))
+
+    # ------------------------------------------------------------ force feedback (/touch/servo_cf)
+    def _init_force(self, p, eye) -> None:
+        self.force = ForceFeedback(ForceParams.from_config(p["force"]), eye["center"], eye["radius"] - p["clamp_margin"])
+        self.force_frame = "touch_base"            # until a device sample names its frame
+        self._margin_names = None
+        self.pub_force = self.create_publisher(WrenchStamped, "/touch/servo_cf", STREAM_PUB)
+        self.create_subscription(String, "/controller/status", self.on_controller_status, STREAM_SUB)
+        self.create_subscription(Float64MultiArray, "/controller/margins", self.on_margins, STREAM_SUB)
+        self.create_subscription(String, "/controller/margin_names", self.on_margin_names, LATCHED)
+
+    def on_controller_status(self, msg: String) -> None:
+        try:
+            st = json.loads(msg.data)
+        except ValueError:
+            st = None
+        if not isinstance(st, dict):
+            return self.log(["rejected controller/status: not a JSON object"])
+        self.force.set_status(st, self.now())
+        if st.get("held") and self.force.force.any():
+            self.publish_force(lambda t: self.force.zero(f"controller holding: {st['held']}"))
+
+    def on_margin_names(self, msg: String) -> None:
+        try:
+            names = json.loads(msg.data)
+        except ValueError:
+            names = None
+        if isinstance(names, list) and all(isinstance(n, str) for n in names):
+            self._margin_names = names
+
+    def on_margins(self, msg: Float64MultiArray) -> None:
+        if self._margin_names is None or len(msg.data) != len(self._margin_names):
+            return
+        self.force.set_margins(dict(zip(self._margin_names, (float(v) for v in msg.data))), self.now())
+
+    def publish_force(self, compute) -> None:
+        """Publish ``compute(t)`` (the world force at time t), stamped t, in the device frame."""
+        now = self.get_clock().now()
+        f = ForceFeedback.device_force(compute(now.nanoseconds * 1e-9), self.core.R)
+        msg = WrenchStamped()
+        msg.header.stamp = now.to_msg()
+        msg.header.frame_id = self.force_frame
+        msg.wrench.force.x, msg.wrench.force.y, msg.wrench.force.z = (float(v) for v in f)
+        self.pub_force.publish(msg)
 
     def watchdog(self) -> None:
         out = self.core.check(self.now())
         self.log(out.messages)
+        if not out.engaged or self.force.reason:       # silent device / stale inputs: keep the zero coming
+            self.publish_force(lambda t: self.force.update(self.core.hand, out.engaged, t))
         if not out.engaged and time.monotonic() - self._last_pub > 0.5 * self._watchdog_period:
             self.publish(out, None)          # holding, device silent: keep the target alive
         else:
