@@ -197,3 +197,102 @@ def test_view_in_headless_chromium(tmp_path, cell):
         code = viewer.stop()
     assert code == 0, f"viewer exit code {code}:\n{viewer.output()}"
     assert "redraw failed" not in viewer.output(), viewer.output()
+
+
+# ------------------------------------------------------------------ report --view BAG
+def write_bag(path: Path, cell, params, duration=0.6, every=10):
+    """A small rosbag2 bag (the project's BagWriter, rosbags CDR) of a closed-loop simulation: both
+    arms' joint states, the eye pose and the controller status, and params.yaml."""
+    from rosbags.typesys.stores.ros2_jazzy import (builtin_interfaces__msg__Time as Time,
+                                                   geometry_msgs__msg__Point as Point,
+                                                   geometry_msgs__msg__Pose as Pose,
+                                                   geometry_msgs__msg__PoseStamped as PoseStamped,
+                                                   geometry_msgs__msg__Quaternion as Quaternion,
+                                                   sensor_msgs__msg__JointState as JointState,
+                                                   std_msgs__msg__Header as Header, std_msgs__msg__String as String)
+
+    from orbital_manipulation.core.controller import Controller
+    from orbital_manipulation.core.eye import eye_rotation
+    from orbital_manipulation.core.simulation import circle, simulate
+    from orbital_manipulation.ros.bag import BagWriter, typestore
+    from orbital_manipulation.ros.nodes.common import quat_from_matrix
+
+    ctl = Controller(cell, params, mode="orbital")
+    start = cell.state(cell.q0).arms[0].t + cell.center
+    traj = simulate(ctl, circle(start - np.array([2e-3, 0, 0]), 2e-3, 1.2), duration)
+    ts = typestore()
+    bag = BagWriter(path, params_file=DEFAULT)
+    js_type, cp_type, st_type = "sensor_msgs/msg/JointState", "geometry_msgs/msg/PoseStamped", "std_msgs/msg/String"
+    for a in cell.names:
+        bag.add_topic(f"/{a}/measured_js", js_type)
+    bag.add_topic("/eye/measured_cp", cp_type)
+    bag.add_topic("/controller/status", st_type)
+    init = [traj.rcm[0, 0], traj.rcm[0, 1]]
+    t0 = 1_000_000_000
+    for k in range(0, len(traj.status), every):
+        ns = t0 + int(round(traj.time[k] * 1e9))
+        header = Header(stamp=Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000), frame_id="")
+        for i, sl in enumerate(cell.slices):
+            msg = JointState(header=header, name=list(cell.joint_names[sl]), position=np.asarray(traj.q[k, sl], float),
+                             velocity=np.zeros(6), effort=np.zeros(0))
+            bag.write(f"/{cell.names[i]}/measured_js", ns, ts.serialize_cdr(msg, js_type))
+        x, y, z, w = (float(v) for v in quat_from_matrix(eye_rotation(init, [traj.rcm[k, 0], traj.rcm[k, 1]])))
+        pose = Pose(position=Point(x=float(cell.center[0]), y=float(cell.center[1]), z=float(cell.center[2])),
+                    orientation=Quaternion(x=x, y=y, z=z, w=w))
+        bag.write("/eye/measured_cp", ns, ts.serialize_cdr(PoseStamped(header=header, pose=pose), cp_type))
+        status = {"mode": "orbital", "ok": True, "held": None, "rate_hz": 1000.0, "target": list(traj.target[k]),
+                  "worst": ["C_t", 0.001]}
+        bag.write("/controller/status", ns, ts.serialize_cdr(String(data=json.dumps(status)), st_type))
+    bag.close()
+    return traj
+
+
+def test_report_view_replays_a_bag_with_a_time_slider(tmp_path, cell, params):
+    from orbital_manipulation.tools.view_scene import load_replay, serve_bag
+
+    require_chromium()
+    shots = tmp_path / "replay_screenshots"
+    shots.mkdir()
+    print(f"\nscreenshots: {shots}")
+    bag = tmp_path / "bag"
+    traj = write_bag(bag, cell, params)
+    _, _, rep = load_replay(bag)
+    assert len(rep.times) == len(range(0, len(traj.status), 10)) and len(rep.eye_R) == len(rep.times)
+    # the replay state at a time is the newest sample at or before it
+    k = len(rep.times) // 2
+    st = rep.state(rep.times[k] + 1e-4)
+    assert np.allclose(st.joints, rep.q[k]) and st.status["mode"] == "orbital" and st.eye_angle is not None
+    view = serve_bag(bag, port=free_port(), block=False)
+    browser = None
+    try:
+        browser = Browser()
+        browser.get(view.url)
+        from selenium.webdriver.common.by import By
+
+        first = browser.wait_for(lambda: (lambda img: img if blue_mask(img).sum() > 300 and
+                                          green_mask(img).sum() > 300 else None)(browser.canvas()),
+                                 90.0, "both arms drawn in the replay")
+        save_png(shots / "replay_start.png", first)
+        assert browser.driver.find_elements(By.XPATH, "//*[contains(text(), 'time (s)')]"), "no time slider"
+        # the eye close-up (camera button), then the slider to the end: the needle moved there
+        button = browser.driver.find_element(By.XPATH, "//button[contains(., 'eye close-up')]")
+        button.click()
+        close = browser.wait_for(lambda: (lambda img: img if red_mask(img).sum() > 2000 else None)(browser.canvas()),
+                                 30.0, "the eye close-up (fundus filling the view)")
+        save_png(shots / "closeup_start.png", close)
+        a = browser.canvas()
+        view.slider.value = float(rep.times[-1] / 2)       # half a circle later: the needle 4 mm away
+        b = browser.wait_for(lambda: (lambda img: img if (np.abs(img.astype(int) - a.astype(int)).max(axis=2) > 40).sum()
+                                      > 100 else None)(browser.canvas()), 30.0, "the view following the slider")
+        save_png(shots / "closeup_later.png", b)
+        page = browser.driver.get_screenshot_as_png()
+        (shots / "replay_page.png").write_bytes(page)
+        text = browser.driver.find_element(By.TAG_NAME, "body").text
+        assert "t: " in text and "mode: orbital" in text, text[:500]
+        errors = browser.errors()
+        assert not errors, f"console errors: {errors}"
+    finally:
+        if browser is not None:
+            browser.close()
+        view.stop_player.set()
+        view.stop()

@@ -35,6 +35,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from orbital_manipulation.core.eye import rcm_point, rotation_angle, tip_to_rcm_distance, view_region
+
 NEEDLE_RGB = (30, 90, 230)
 LIGHT_RGB = (40, 170, 70)
 INSTRUMENT_RGB = {0: (20, 40, 140), 1: (170, 140, 20)}
@@ -233,7 +235,8 @@ class CellView:
     """
 
     def __init__(self, cell, controller_params: dict, urdf_xml: str, host: str = "127.0.0.1", port: int = 8080,
-                 controls: dict | None = None, title: str = "orbital_manipulation", panel_pixels: int = 160):
+                 controls: dict | None = None, title: str = "orbital_manipulation", panel_pixels: int = 160,
+                 expect_eye: bool = True):
         import viser
 
         self.cell = cell
@@ -253,6 +256,7 @@ class CellView:
         self.links = CellLinks(urdf_xml)
         self.panel = MicroscopePanel(cell, pixels=panel_pixels)
         self.ports_eye = None          # registered ports (eye frame, relative to c)
+        self.expect_eye = expect_eye   # register the ports only once the eye pose is known
         self._last_numbers = None
         self._last_image_t = 0.0
         self._sent = {}
@@ -280,7 +284,7 @@ class CellView:
         verts, faces = _cap_mesh(0.995 * r, math.radians(60.0))
         s.add_mesh_simple("/eye/fundus", verts, faces, color=FUNDUS_RGB, side="double")
         self.h_ports = None
-        self.h_rcm = s.add_point_cloud("/rcm", np.zeros((2, 3)) + c, colors=RCM_RGB, point_size=0.0012,
+        self.h_rcm = s.add_point_cloud("/rcm", np.zeros((2, 3)) + c, colors=RCM_RGB, point_size=0.0007,
                                        point_shape="circle")
         self.h_target = s.add_icosphere("/target", radius=0.0006, color=TARGET_RGB, position=tuple(c))
         self.h_tips = s.add_point_cloud("/tips", np.zeros((2, 3)) + c, colors=np.array([INSTRUMENT_RGB[0],
@@ -370,11 +374,12 @@ class CellView:
                 self.h_eye.wxyz = wxyz_from_matrix(R)
                 if all(p is not None for p in rcms):
                     self._set_points(self.h_rcm, np.array(rcms))
-                    if self.ports_eye is None:      # registered where the eye model registers: first joints
+                    if self.ports_eye is None and (st.eye_R is not None or not self.expect_eye):
+                        # the ports in the eye frame: the RCMs of the first frame with the eye pose
                         self.ports_eye = [R.T @ (p - self.c) for p in rcms]
                         self.h_ports = self.server.scene.add_point_cloud(
                             "/eye/ports", np.array(self.ports_eye, np.float32), colors=PORT_RGB,
-                            point_size=0.0015, point_shape="diamond")
+                            point_size=0.0009, point_shape="diamond")
                 if all(t is not None for t in tips):
                     self._set_points(self.h_tips, np.array(tips))
                 if tips[1] is not None and len(segs[1][1]):
@@ -385,9 +390,13 @@ class CellView:
                 target = st.status.get("target") if st.status else None
                 if target is not None and len(target) == 3 and all(math.isfinite(v) for v in target):
                     self.h_target.position = tuple(float(v) for v in target)
-                from orbital_manipulation.core.eye import view_region
-
-                self._set_points(self.h_view, _strip(view_region(self.c, self.r, R, self.cell.view_half_angle)))
+                region = np.array(view_region(self.c, self.r, R, self.cell.view_half_angle))
+                self._set_points(self.h_view, _strip(self.c + 0.985 * (region - self.c)))   # just inside the fundus
+            now = time.monotonic()
+            if now - self._last_image_t >= image_period:
+                self._last_image_t = now
+                img = self.panel.image(R, [(tips[0], (60, 140, 255)), (tips[1], (255, 240, 60))])
+                self.h_image.content = _img_html(img)
             numbers = self.numbers(st)
             if numbers != self._last_numbers:
                 self._last_numbers = numbers
@@ -398,11 +407,6 @@ class CellView:
                     self._syncing = True
                     self.h_orbital.value = want
                     self._syncing = False
-            now = time.monotonic()
-            if now - self._last_image_t >= image_period:
-                self._last_image_t = now
-                img = self.panel.image(R, [(tips[0], (60, 140, 255)), (tips[1], (255, 240, 60))])
-                self.h_image.content = _img_html(img)
 
     def _set_points(self, handle, points) -> None:
         """Send geometry only when it changed (a still arm is not re-sent, nor redrawn)."""
@@ -436,8 +440,6 @@ class CellView:
 
 def _rcm(t, l, r) -> np.ndarray:
     """p = t - d l with d the distance back along the shaft to the sphere (core.eye)."""
-    from orbital_manipulation.core.eye import rcm_point, tip_to_rcm_distance
-
     t, l = np.asarray(t, float), np.asarray(l, float)
     try:
         d = tip_to_rcm_distance(t, l, r)[0]
@@ -518,8 +520,6 @@ class Replay:
             k = max(0, int(np.searchsorted(self.status_times, t, side="right")) - 1)
             st.status = self.status[k]
         if st.eye_R is not None:
-            from orbital_manipulation.core.eye import rotation_angle
-
             st.eye_angle = rotation_angle(st.eye_R)
         return st
 
@@ -540,7 +540,8 @@ def load_replay(bag):
 def serve_bag(bag, host: str = "127.0.0.1", port: int = 8080, block: bool = True):
     """``report --view BAG``: the same page with a time slider and a play toggle."""
     cell, params, rep = load_replay(bag)
-    view = CellView(cell, params, cell.urdf(), host=host, port=port, title=f"replay {bag}")
+    view = CellView(cell, params, cell.urdf(), host=host, port=port, title=f"replay {bag}",
+                    expect_eye=bool(len(rep.eye_times)))
     t_end = float(rep.times[-1])
     g = view.server.gui
     with g.add_folder("replay"):
@@ -566,6 +567,7 @@ def serve_bag(bag, host: str = "127.0.0.1", port: int = 8080, block: bool = True
 
     threading.Thread(target=player, daemon=True, name="replay-player").start()
     view.stop_player = stop
+    view.slider, view.play = slider, play
     print(f"replaying {bag} ({t_end:.2f} s) at {view.url}  (Ctrl-C to stop)", flush=True)
     if not block:
         return view

@@ -446,11 +446,26 @@ def make_report(bag, out, max_samples=4000) -> dict:
 
 def add_arguments(p):
     p.add_argument("bag", metavar="BAG_DIR", help="rosbag2 folder recorded by the node graph (with params.yaml)")
-    p.add_argument("--out", required=True, help="output folder for the PNGs and summary.md")
+    p.add_argument("--out", help="output folder for the PNGs and summary.md (required unless --view)")
     p.add_argument("--max-samples", type=int, default=4000, help="joint samples evaluated at most (default 4000)")
+    p.add_argument("--view", action="store_true",
+                   help="replay the bag in the browser view (tools.view_scene) with a time slider instead")
+    p.add_argument("--port", type=int, default=8080, help="--view: port on 127.0.0.1 (default 8080)")
 
 
 def main(args) -> int:
+    if getattr(args, "view", False):
+        from orbital_manipulation.tools.view_scene import serve_bag
+
+        try:
+            serve_bag(args.bag, port=args.port)
+        except (FileNotFoundError, ValueError) as exc:
+            print(f"report: {exc}")
+            return 2
+        return 0
+    if not args.out:
+        print("report: --out DIR is required (or --view)")
+        return 2
     try:
         s = make_report(args.bag, args.out, args.max_samples)
     except (FileNotFoundError, ValueError) as exc:
