@@ -13,7 +13,7 @@ import pytest
 
 REPO = Path(__file__).resolve().parent.parent
 COLCON = Path(sys.executable).parent / "colcon"
-NODES = ["arm_interface", "vfi_controller", "haptic_bridge", "eye_model", "touch_device", "recorder"]
+NODES = ["arm_interface", "vfi_controller", "haptic_bridge", "eye_model", "touch_device", "recorder", "viewer"]
 
 
 @pytest.fixture(scope="module")

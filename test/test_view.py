@@ -100,12 +100,22 @@ class CellPublisher:
         self.pub_angle = n.create_publisher(Float64, "/eye/angle", STREAM_PUB)
         self.pub_status = n.create_publisher(String, "/controller/status", STREAM_PUB)
         self.JointState, self.PoseStamped, self.Float64, self.String = JointState, PoseStamped, Float64, String
+        from std_srvs.srv import SetBool, Trigger
+
+        self.calls = []          # the controller's services as the page calls them
+        for name, srv in (("hold", Trigger), ("resume", Trigger), ("set_orbital", SetBool)):
+            n.create_service(srv, f"/controller/{name}", lambda req, res, name=name: self.serve(name, req, res))
         self.t0 = time.monotonic()
         self.frozen = None
         self.needle_q1 = None
         n.create_timer(1.0 / rate_hz, self.tick)
         self.thread = threading.Thread(target=self._spin, daemon=True)
         self.thread.start()
+
+    def serve(self, name, req, res):
+        self.calls.append((name, getattr(req, "data", None)))
+        res.success, res.message = True, f"{name} done"
+        return res
 
     def _spin(self):
         try:
@@ -146,6 +156,14 @@ def test_view_in_headless_chromium(tmp_path, cell):
     pub = browser = None
     try:
         url = viewer.url()
+        # the page is served on 127.0.0.1 only: every listening socket of the node is on loopback
+        import psutil
+
+        proc = psutil.Process(viewer.proc.pid)
+        conns = proc.net_connections(kind="inet") if hasattr(proc, "net_connections") else proc.connections(kind="inet")
+        listening = [c.laddr for c in conns if c.status == psutil.CONN_LISTEN]
+        assert listening and all(a.ip == "127.0.0.1" for a in listening), listening
+        assert int(url.rsplit(":", 1)[1]) in [a.port for a in listening]
         pub = CellPublisher(cell)
         browser = Browser()
         browser.get(url)
@@ -186,8 +204,22 @@ def test_view_in_headless_chromium(tmp_path, cell):
         assert near_needle.sum() >= 0.8 * n_changed, (int(near_needle.sum()), n_changed)
         lg_only = green & ~dilate(blue, 6)
         assert (changed & lg_only).sum() <= 0.01 * max(lg_only.sum(), 1), "the light-guide arm changed"
+        # the controls call the controller's services (asynchronously) and show the reply
+        from selenium.webdriver.common.by import By
+
+        drv = browser.driver
+        drv.find_element(By.XPATH, "//button[normalize-space(.)='hold']").click()
+        browser.wait_for(lambda: ("hold", None) in pub.calls or None, 30.0, "controller/hold called")
+        browser.wait_for(lambda: "hold done" in drv.find_element(By.TAG_NAME, "body").text or None, 30.0,
+                         "the hold reply on the page")
+        drv.find_element(By.XPATH, "//button[normalize-space(.)='resume']").click()
+        browser.wait_for(lambda: ("resume", None) in pub.calls or None, 30.0, "controller/resume called")
+        box = drv.find_element(By.XPATH, "//input[@type='checkbox']")
+        drv.execute_script("arguments[0].click();", box)
+        browser.wait_for(lambda: ("set_orbital", False) in pub.calls or None, 30.0, "controller/set_orbital(false)")
         errors = browser.errors()
         assert not errors, f"console errors: {errors}"
+        print(f"service calls from the page: {pub.calls}")
         print(f"changed pixels {n_changed}, {near_needle.sum()} of them on the needle arm; canvas {W}x{H}")
     finally:
         if browser is not None:
