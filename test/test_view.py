@@ -214,8 +214,10 @@ def test_view_in_headless_chromium(tmp_path, cell):
                          "the hold reply on the page")
         drv.find_element(By.XPATH, "//button[normalize-space(.)='resume']").click()
         browser.wait_for(lambda: ("resume", None) in pub.calls or None, 30.0, "controller/resume called")
-        box = drv.find_element(By.XPATH, "//input[@type='checkbox']")
-        drv.execute_script("arguments[0].click();", box)
+        from selenium.webdriver.common.action_chains import ActionChains
+
+        label = drv.find_element(By.XPATH, "//label[contains(., 'orbital manipulation')]")   # Mantine hides the input
+        ActionChains(drv).move_to_element(label).click().perform()
         browser.wait_for(lambda: ("set_orbital", False) in pub.calls or None, 30.0, "controller/set_orbital(false)")
         errors = browser.errors()
         assert not errors, f"console errors: {errors}"

@@ -260,6 +260,7 @@ class CellView:
         self._last_numbers = None
         self._last_image_t = 0.0
         self._sent = {}
+        self._reported_mode = None
         self._build_scene()
         self._build_gui(controls)
 
@@ -401,11 +402,14 @@ class CellView:
             if numbers != self._last_numbers:
                 self._last_numbers = numbers
                 self.h_numbers.content = numbers
-            if self.h_orbital is not None and st.status.get("mode") in ("orbital", "fixed"):
-                want = st.status["mode"] == "orbital"
-                if self.h_orbital.value != want:
+            mode = st.status.get("mode") if st.status else None
+            if self.h_orbital is not None and mode in ("orbital", "fixed") and mode != self._reported_mode:
+                # follow the controller's mode when it changes (not on every frame: that would undo
+                # a click before the controller has switched)
+                self._reported_mode = mode
+                if self.h_orbital.value != (mode == "orbital"):
                     self._syncing = True
-                    self.h_orbital.value = want
+                    self.h_orbital.value = mode == "orbital"
                     self._syncing = False
 
     def _set_points(self, handle, points) -> None:
