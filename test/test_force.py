@@ -305,10 +305,15 @@ def test_bridge_node_publishes_servo_cf_bounded_rate_limited_and_zero_on_release
         t = np.array([stamp_ns(m.header.stamp) * 1e-9 for m in push])
         steps = np.linalg.norm(np.diff([[m.wrench.force.x, m.wrench.force.y, m.wrench.force.z] for m in push], axis=0), axis=1)
         allowed = fp.rate_limit * np.minimum(np.diff(t), MAX_FORCE_DT)
-        assert np.all(steps <= allowed + 1e-9), (steps.max(), np.diff(t).max())
-        print(f"\nnode: {len(push)} servo_cf during the push, largest step {steps.max():.3f} N "
-              f"(allowed there {allowed[steps.argmax()]:.3f} N), max {mags.max():.3f} N, longest gap "
-              f"{1e3 * np.diff(t).max():.1f} ms, rate limit {fp.rate_limit} N/s")
+        # every change within the rate limit, except a drop to exactly zero: a fault (here: the
+        # probe's 100 Hz streams stalling beyond the timeout on the loaded machine) zeroes at once
+        dropped = mags[1:] == 0.0
+        assert np.all((steps <= allowed + 1e-9) | dropped), (steps[~dropped].max(), np.diff(t).max())
+        kept = np.where(dropped, 0.0, steps)
+        print(f"\nnode: {len(push)} servo_cf during the push, largest step {kept.max():.3f} N "
+              f"(allowed there {allowed[kept.argmax()]:.3f} N), max {mags.max():.3f} N, longest gap "
+              f"{1e3 * np.diff(t).max():.1f} ms, rate limit {fp.rate_limit} N/s, {int(dropped.sum())} drops to 0 "
+              f"(stale inputs)")
         # clutch release: the very next force is zero, and it stays zero
         state["clutch"] = 0
         k = len(forces)

@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from orbital_manipulation.core.eye import rcm_point, rotation_angle, tip_to_rcm_distance, view_region
+from orbital_manipulation.core.eye import rotation_angle, tip_to_rcm_distance, view_region
 
 NEEDLE_RGB = (30, 90, 230)
 LIGHT_RGB = (40, 170, 70)
@@ -442,14 +442,14 @@ class CellView:
         self.server.stop()
 
 
-def _rcm(t, l, r) -> np.ndarray:
-    """p = t - d l with d the distance back along the shaft to the sphere (core.eye)."""
+def _rcm(t, l, r) -> np.ndarray | None:
+    """p = t - d l (paper eq. 10) with d the distance back along the shaft to the sphere (core.eye)."""
     t, l = np.asarray(t, float), np.asarray(l, float)
     try:
-        d = tip_to_rcm_distance(t, l, r)[0]
+        d = tip_to_rcm_distance(t, l, r)
     except ValueError:           # the shaft misses the eye (an arm outside it): no insertion point
         return None
-    return rcm_point(t, l, float(d))
+    return t - float(d) * l
 
 
 def _img_html(img: np.ndarray, width_px: int = 240) -> str:
