@@ -6,9 +6,10 @@ instead, so they are not required here, and ``colcon build`` uses package.xml's 
 """
 
 import os
+import runpy
 from glob import glob
 
-from setuptools import find_packages, setup
+from setuptools import find_namespace_packages, setup
 
 PACKAGE = "orbital_manipulation"
 
@@ -21,7 +22,6 @@ requires = [
     "rosbags>=0.10",
     "matplotlib>=3.7",
     "numba>=0.59",         # the compiled constraint stack (docs/compiled_stack.md)
-    "viser>=1.0",          # the browser view (viewer node, report --view)
 ]
 if not os.environ.get("ROS_DISTRO"):
     requires += [
@@ -30,12 +30,15 @@ if not os.environ.get("ROS_DISTRO"):
         "ros-jazzy-std-srvs",
     ]
 
-NODES = ["arm_interface", "vfi_controller", "haptic_bridge", "eye_model", "touch_device", "recorder", "viewer"]
+# the node list lives in the contract module (read as a file: setup.py must not import the package)
+_contract = runpy.run_path(os.path.join(os.path.dirname(os.path.abspath(__file__)), PACKAGE, "ros", "interfaces.py"))
+NODES, HOST = list(_contract["NODES"]), _contract["HOST"]
 
 setup(
     name=PACKAGE,
     version="0.1.0",
-    packages=find_packages(exclude=["test", "test.*"]),
+    # core/, devices/, ros/, tools/ have no __init__.py: namespace packages, which find_packages skips
+    packages=find_namespace_packages(include=[PACKAGE, f"{PACKAGE}.*"]),
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
@@ -44,7 +47,7 @@ setup(
     ],
     install_requires=requires,
     extras_require={"test": ["pytest>=7", "hypothesis>=6", "example-robot-data>=4", "colcon-common-extensions",
-                             "psutil>=5", "selenium>=4"]},
+                             "psutil>=5"]},
     python_requires=">=3.11",
     zip_safe=False,
     maintainer="orbital_manipulation developers",
@@ -54,6 +57,7 @@ setup(
     tests_require=["pytest"],
     entry_points={
         "console_scripts": [f"{PACKAGE} = {PACKAGE}.cli:main"]
-        + [f"{n} = {PACKAGE}.ros.nodes.{n}:main" for n in NODES],
+        + [f"{n} = {PACKAGE}.ros.nodes.{n}:main" for n in NODES]
+        + [f"{HOST} = {PACKAGE}.ros.control_host:main"],
     },
 )

@@ -55,6 +55,9 @@
       constraints:
         rcm: {safe_distance: 0.0005, gain: 0.01}          # C_R (fixed mode)
         retina: {margin: 0.001, gain: 1.0}                # C_r: |t2| <= r - margin
+        eye_wall: {enabled: true, margin: 0.0, gain: 1.0} # C_w (extension, docs/reach.md): needle |t1| <= r - margin;
+                                                          # enabled false: exactly the paper's stacks;
+                                                          # 0: fundus targets lie on the retina, the needle may touch it
         shaft: {safe_distance: 0.001, gain: 1.0}          # C_s
         trocar: {safe_distance: 0.005, gain: 1.0}         # C_tr (fixed mode)
         microscope: {safe_distance: 0.020, gain: 1.0}     # C_m
@@ -65,6 +68,11 @@
         rotation: {gain: 1.0, height_fraction: 0.5, min_start_margin: 0.001}  # C_rot1, C_rot2
         orbital_trocar: {safe_distance: 0.005, gain: 1.0} # C'_tr (orbital mode)
       qp: {eps_abs: 1.0e-9, max_iter: 1000, rho: 1.0e-7}   # ProxSuite: tolerance, iterations, proximal rho
+      step_budget:                   # bounded step time (docs/reach.md): the retry and the step check's re-solves
+        max_iter: 400                # ProxSuite iterations of all of a step's extra solves together (per solve at most 100)
+        time_fraction: 0.5           # ... and the wall time of the step before an extra solve may start, times T;
+                                     # beyond either the arms hold ("step overrun"). Time only where the caller
+                                     # gives the controller a clock (the nodes); offline runs count iterations only
 
 # ---------------------------------------------------------------- robot-side nodes
 /needle_arm/arm_interface:
@@ -87,7 +95,15 @@
     state_timeout: 0.05              # s: older joint states -> hold still
     step_timeout: 0.05               # s: lockstep, wait at most this for an arm to reach its set-point
     publish_rate_hz: 100.0           # /controller/margins, /controller/status, /controller/rcm
+    step_deadline: 2.0               # x T: a step that took longer (wall clock) is dropped: hold "step overrun"
     publish_description: true        # latched /robot_description
+/**/control_host:                   # the composed layout (docs/control_host.md)
+  ros__parameters:
+    sched_priority: 50               # SCHED_FIFO priority of the loop thread (1-99; needs root or CAP_SYS_NICE, else
+                                     # one warning and normal scheduling, as ros2_control's controller manager); 0 = normal
+    cpu_affinity: []                 # CPUs for the loop thread, e.g. [1]; [] = any
+    publish_queue: 1000              # cycles the publisher thread may lag behind before records are dropped
+    record_full_rate: true           # /controller/servo_jp and /controller/measured_js every cycle (the replay's record)
 /**/eye_model:
   ros__parameters:
     rate_hz: 30.0
