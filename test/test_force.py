@@ -20,8 +20,8 @@ import pytest
 from orbital_manipulation.devices.haptic import (MAX_FORCE_DT, ForceFeedback, ForceParams, HapticBridge,
                                                  HapticParams, rpy_matrix)
 
-T_CTRL = 0.002      # controller period of the closed loop (s)
-EVERY = 5           # inputs and force at 100 Hz
+T_CTRL = 0.001      # controller period of the closed loop (s): the real T (a longer step trips the step check)
+EVERY = 10          # inputs and force at 100 Hz
 MONOTONE_TOL = 1e-3  # N: 0.03 % of the 3.3 N range, far below what a Touch renders
 
 
@@ -32,6 +32,8 @@ def closed_loop(cell, params, direction, duration, speed=0.003, light_guide_task
 
     p = copy.deepcopy(params)
     p["light_guide_task"] = light_guide_task
+    if "step_budget" in p:      # offline: no step deadline; the push must not hold on a budget overrun
+        p["step_budget"]["max_iter"] = 100000
     ctl = Controller(cell, p, q=cell.q0)
     ctl.period = T_CTRL
     hp = HapticParams(scale=0.1, cutoff_hz=6.0, max_speed=0.01, center=tuple(cell.center), radius=cell.radius - 0.002)
