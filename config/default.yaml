@@ -128,6 +128,17 @@
     clutch_button: 0                 # Joy button held = engaged
     watchdog_rate_hz: 20.0           # silence check; holds re-sent while not following
     frame_id: world
+    force:                           # /touch/servo_cf: pushes the hand back when a constraint holds the needle
+      enabled: true
+      max_force: 3.3                 # N: saturation (a Geomagic Touch's peak force)
+      rate_limit: 50.0               # N/s: the force changes at most 0.5 N per 10 ms
+      onset: 0.002                   # m: binding margin where the force begins (full at 0)
+      onset_rad: 0.05                # rad: the same for C_i (an angle)
+      deadband: 0.0005               # m: hand-to-needle error of free motion (filter and tracking lag)
+      full: 0.003                    # m: hand-to-needle error of full force
+      cutoff_hz: 4.0                 # low-pass of the force: the QP's active-set chatter must not buzz
+      timeout: 0.2                   # s: older controller status/margins or needle tip -> zero force
+      ignore: [D_OM]                 # margins that never bind the needle (the D_OM band sits at its edge)
 /**/touch_device:
   ros__parameters:
     pattern: circle                  # circle | raster | csv
@@ -140,3 +151,15 @@
     circle: {radius: 0.03, period: 8.0}            # 30 mm device circle -> 3 mm needle circle
     raster: {width: 0.06, height: 0.06, spacing: 0.01, speed: 0.02, center_offset: [-0.03, 0.0, 0.0]}
     csv: {file: "", loop: true}      # t,x,y,z[,qx,qy,qz,qw][,clutch] in s and m
+/**/viewer:
+  ros__parameters:
+    port: 8080                       # http://127.0.0.1:8080 (served on this machine only; next free port if taken)
+    rate_hz: 30.0                    # redraw (3D scene, numbers): 1..60 Hz
+    image_rate_hz: 5.0               # microscope panel
+    panel_pixels: 120
+    needle_js_topic: needle_arm/measured_js          # raw, depth 1, read at the redraw only
+    light_guide_js_topic: light_guide_arm/measured_js
+    eye_topic: eye/measured_cp
+    eye_angle_topic: eye/angle
+    status_topic: controller/status
+    description_topic: robot_description

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 ARMS = ("needle_arm", "light_guide_arm")
 
 #: the rclpy nodes (console scripts ``ros2 run orbital_manipulation <node>``)
-NODES = ("arm_interface", "vfi_controller", "haptic_bridge", "eye_model", "touch_device", "recorder")
+NODES = ("arm_interface", "vfi_controller", "haptic_bridge", "eye_model", "touch_device", "recorder", "viewer")
 #: the composed control host (one process: vfi_controller + both arm_interface nodes, one loop thread)
 HOST = "control_host"
 #: every executable the package installs for ``ros2 run`` (console scripts in setup.py)
@@ -61,6 +61,8 @@ TOPICS: tuple[Topic, ...] = (
           "touch_device.buttons_rate_hz and on change"),
     Topic("/needle_arm/servo_cp", "geometry_msgs/msg/PoseStamped", "stream", "haptic_bridge", "per device sample"),
     Topic("/haptic/status", "std_msgs/msg/String", "latched", "haptic_bridge", "on change"),
+    Topic("/touch/servo_cf", "geometry_msgs/msg/WrenchStamped", "stream", "haptic_bridge",
+          "per device sample, at once zero on clutch release / fault, watchdog_rate_hz while zero"),
     *_arm_topics(),
     Topic("/eye/measured_cp", "geometry_msgs/msg/PoseStamped", "stream", "eye_model", "eye_model.rate_hz"),
     Topic("/eye/markers", "visualization_msgs/msg/MarkerArray", "stream", "eye_model", "eye_model.rate_hz"),
@@ -136,9 +138,14 @@ CONTROLLER_NODE = NodeEntry("vfi_controller", "vfi_controller", "vfi_controller"
 HOSTED_NODES = (CONTROLLER_NODE,) + ARM_NODES
 
 
-def layout_nodes(layout: str = "composed", input_mode: str = "scripted") -> list[tuple[NodeEntry, tuple]]:
+#: the browser view (``launch --view``), started last
+VIEWER_NODE = NodeEntry("viewer", "viewer", "viewer")
+
+
+def layout_nodes(layout: str = "composed", input_mode: str = "scripted", view: bool = False) -> list[tuple[NodeEntry, tuple]]:
     """The processes of a layout in start order (the recorder first, so it records from the
-    start), each with the rclpy nodes it holds: ``[(process, (node, ...)), ...]``."""
+    start), each with the rclpy nodes it holds: ``[(process, (node, ...)), ...]``; ``view`` adds
+    the viewer last."""
     if layout not in LAYOUTS:
         raise ValueError(f"unknown layout {layout!r} (expected one of {LAYOUTS})")
     out = [(NodeEntry("recorder", "recorder", "recorder"), ())]
@@ -150,4 +157,6 @@ def layout_nodes(layout: str = "composed", input_mode: str = "scripted") -> list
             (NodeEntry("haptic_bridge", "haptic_bridge", "haptic_bridge"), ())]
     if input_mode == "scripted":
         out.append((NodeEntry("touch_device", "touch_device", "touch_device"), ()))
+    if view:
+        out.append((VIEWER_NODE, ()))
     return out

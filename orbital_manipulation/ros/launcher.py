@@ -78,11 +78,13 @@ class NodeSpec:
         return args
 
 
-def graph_nodes(input_mode: str = "scripted", layout: str = "composed") -> list[NodeSpec]:
-    """The processes in start order (the recorder first, so it records from the start)."""
+def graph_nodes(input_mode: str = "scripted", layout: str = "composed", view: bool = False) -> list[NodeSpec]:
+    """The processes in start order (the recorder first, so it records from the start); ``view``
+    adds the browser view (the viewer node, last)."""
     from orbital_manipulation.ros.interfaces import layout_nodes
 
-    return [NodeSpec(p.label, p.executable, p.name, p.namespace, hosted) for p, hosted in layout_nodes(layout, input_mode)]
+    return [NodeSpec(p.label, p.executable, p.name, p.namespace, hosted)
+            for p, hosted in layout_nodes(layout, input_mode, view)]
 
 
 def node_specs(specs: list[NodeSpec]) -> list[NodeSpec]:
@@ -117,6 +119,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--connect-timeout", type=float, default=30.0, metavar="S",
                         help="seconds to wait for the graph to connect (default 30)")
     parser.add_argument("--quiet", action="store_true", help="no progress line, no echoed node warnings")
+    parser.add_argument("--view", action="store_true",
+                        help="also start the browser view (viewer node; prints http://127.0.0.1:<viewer.port>)")
 
 
 # ------------------------------------------------------------------ configuration
@@ -137,7 +141,7 @@ def build_config(args, bag: Path, params_path: Path) -> dict:
         over["/**/touch_device"]["ros__parameters"]["csv"] = {"file": str(Path(args.csv).resolve())}
     over["/**/recorder"] = {"ros__parameters": {"bag_path": str(bag), "config_path": str(params_path)}}
     data = deep_merge(data, over)
-    for spec in node_specs(graph_nodes(args.input, getattr(args, "layout", "composed"))):
+    for spec in node_specs(graph_nodes(args.input, getattr(args, "layout", "composed"), getattr(args, "view", False))):
         if spec.name not in NODE_SCHEMAS:
             continue
         try:
@@ -195,7 +199,10 @@ class Child:
         for line in self.proc.stdout:
             self.log.write(line)
             self.tail = (self.tail + [line.rstrip()])[-20:]
-            if self.echo and not self.stopping and ("[ERROR]" in line or "[WARN]" in line or "Traceback" in line):
+            if line.startswith("viewer: open "):       # the browser view's URL (launch --view)
+                sys.stdout.write(f"\r\033[K{line.strip()}\n")
+                sys.stdout.flush()
+            elif self.echo and not self.stopping and ("[ERROR]" in line or "[WARN]" in line or "Traceback" in line):
                 sys.stderr.write(f"\r\033[K[{self.spec.label}] {line.strip()}\n")
         self.log.flush()
 
@@ -646,7 +653,7 @@ def main(args) -> int:
 
     shared = data["/**"]["ros__parameters"]["controller"]
     layout = getattr(args, "layout", "composed")
-    specs = graph_nodes(args.input, layout)
+    specs = graph_nodes(args.input, layout, getattr(args, "view", False))
     print(f"orbital_manipulation launch: {layout} layout, mode {shared['mode']}, {shared['rate_hz']:.0f} Hz, "
           f"input {args.input}"
           + (f" (pattern {data['/**/touch_device']['ros__parameters']['pattern']})" if args.input == "scripted" else "")

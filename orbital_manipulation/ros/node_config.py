@@ -59,6 +59,19 @@ NODE_SCHEMAS: dict[str, dict] = {
         "clutch_button": Num(integer=True, min=0, max=63),   # Joy button index of the clutch
         "watchdog_rate_hz": RATE,               # silence check + hold output rate
         "frame_id": Str(allow_empty=False),     # frame of /needle_arm/servo_cp (world)
+        # force feedback on /touch/servo_cf (devices.haptic.ForceFeedback)
+        "force": {
+            "enabled": Bool(),
+            "max_force": Num(min=0.0, max=20.0),        # N, saturation (Geomagic Touch: 3.3)
+            "rate_limit": Num(gt=0.0, max=10000.0),     # N/s, largest change of the force
+            "onset": Num(gt=0.0, max=0.1),              # m: margin where the force begins
+            "onset_rad": Num(gt=0.0, max=3.2),          # rad: the same for angular margins (C_i)
+            "deadband": Num(min=0.0, max=0.1),          # m: hand-to-needle error ignored
+            "full": Num(gt=0.0, max=0.1),               # m: hand-to-needle error of full force (> deadband)
+            "cutoff_hz": Num(gt=0.0, max=1000.0),       # low-pass of the force (no buzz from QP chatter)
+            "timeout": SECONDS,                         # s: older controller status/margins/tip -> zero
+            "ignore": StrList(),                        # margin name prefixes that never bind the needle
+        },
     },
     # the scripted haptic device (orbital_manipulation.devices.patterns, node touch_device)
     "touch_device": {
@@ -74,5 +87,18 @@ NODE_SCHEMAS: dict[str, dict] = {
                    "spacing": Num(gt=0.0, max=1.0), "speed": Num(gt=0.0, max=1.0),
                    "center_offset": NumList(length=3)},
         "csv": {"file": Str(), "loop": Bool()},   # t,x,y,z[,qx,qy,qz,qw][,clutch] (s, m)
+    },
+    # the browser view (orbital_manipulation.tools.view_scene, node viewer), served on 127.0.0.1 only
+    "viewer": {
+        "port": Num(integer=True, min=1024, max=65535),   # http://127.0.0.1:<port> (the next free one if taken)
+        "rate_hz": Num(min=1.0, max=60.0),              # redraw rate (the 3D scene and the numbers)
+        "image_rate_hz": Num(min=0.5, max=30.0),        # microscope panel redraw rate
+        "panel_pixels": Num(integer=True, min=32, max=512),   # microscope panel size (pixels a side)
+        "needle_js_topic": Str(allow_empty=False),      # joint states of the needle arm
+        "light_guide_js_topic": Str(allow_empty=False),  # ... and of the light-guide arm
+        "eye_topic": Str(allow_empty=False),            # eye pose (rotation R_e)
+        "eye_angle_topic": Str(allow_empty=False),      # eye rotation angle
+        "status_topic": Str(allow_empty=False),         # controller/status JSON
+        "description_topic": Str(allow_empty=False),    # the cell URDF (latched)
     },
 }
