@@ -124,3 +124,116 @@ def test_fov_from_the_bag(recorded, tmp_path, cell):
     assert res["area_mm2"]["orbital"] > res["area_mm2"]["fixed"]
     assert res["area_mm2"]["fixed"] == pytest.approx(res["static_cap_area_mm2"], rel=1e-2)
     assert (out / "fov.png").stat().st_size > 20000
+
+
+# ---------------------------------------------------------------- one time base (issue 13)
+def _graph_shaped_bag(path, cell, params, traj, every, hold_s=2.0):
+    """A bag shaped like the node graph's, written with the recorder's writer (``BagWriter``):
+    the arms stand still for ``hold_s`` (their joint states recorded from t0), then the
+    controller registers (latched /controller/registration) and commands the steps of ``traj``
+    (servo_jp stamped at send time, each a coordinated step), the bridge's targets (servo_cp,
+    device stamps), the arms' joint states and tip poses after each step, and header-less
+    /controller/status JSON. Returns (t0 ns, per step: command stamp ns)."""
+    from orbital_manipulation.core.config import default_config_path
+    from orbital_manipulation.ros.bag import BagWriter, typestore
+
+    ts = typestore()
+    T = ts.types
+    Time, Header = T["builtin_interfaces/msg/Time"], T["std_msgs/msg/Header"]
+    JS, String = T["sensor_msgs/msg/JointState"], T["std_msgs/msg/String"]
+    PS, Pose = T["geometry_msgs/msg/PoseStamped"], T["geometry_msgs/msg/Pose"]
+    Point, Quat = T["geometry_msgs/msg/Point"], T["geometry_msgs/msg/Quaternion"]
+
+    def header(ns, frame=""):
+        return Header(stamp=Time(sec=ns // 10**9, nanosec=ns % 10**9), frame_id=frame)
+
+    def js(ns, names, q, v=None, frame=""):
+        return JS(header=header(ns, frame), name=list(names), position=np.asarray(q, float),
+                  velocity=np.zeros(0) if v is None else np.asarray(v, float), effort=np.zeros(0))
+
+    def pose(ns, p):
+        return PS(header=header(ns, "world"), pose=Pose(position=Point(x=float(p[0]), y=float(p[1]), z=float(p[2])),
+                                                        orientation=Quat(x=0.0, y=0.0, z=0.0, w=1.0)))
+
+    w = BagWriter(path, params_file=default_config_path())
+    types = {"/controller/registration": JS, "/controller/mode": String, "/controller/status": String,
+             "/needle_arm/servo_cp": PS, "/needle_arm/measured_cp": PS,
+             **{f"/{a}/{t}": JS for a in cell.names for t in ("measured_js", "servo_jp")}}
+    for topic, cls in types.items():
+        w.add_topic(topic, cls.__msgtype__, latched=topic in ("/controller/registration", "/controller/mode"))
+
+    def put(topic, recv_ns, msg):
+        w.write(topic, recv_ns, ts.serialize_cdr(msg, type(msg).__msgtype__))
+
+    t0 = 1_000 * 10**9
+    put("/controller/mode", t0, String(data="orbital"))
+    for j in range(int(hold_s * 100)):                      # standing still, 100 Hz
+        ns = t0 + j * 10_000_000
+        for a, sl in zip(cell.names, cell.slices):
+            put(f"/{a}/measured_js", ns + 300_000, js(ns, cell.joint_names[sl], traj.q[0, sl]))
+    t_reg = t0 + int(hold_s * 1e9)
+    put("/controller/registration", t_reg + 50_000, js(t_reg, cell.joint_names, traj.q[0], frame="orbital"))
+    sent = []
+    for k in range(0, len(traj.target), every):
+        st = t_reg + int(round(traj.time[k] * 1e9)) + 1_000
+        sent.append(st)
+        put("/needle_arm/servo_cp", st + 200_000, pose(st - 100, traj.target[k]))
+        for a, sl in zip(cell.names, cell.slices):
+            v = (traj.q[k + 1, sl] - traj.q[k, sl]) / traj.time[1]
+            put(f"/{a}/servo_jp", st + 300_000, js(st, cell.joint_names[sl], traj.q[k + 1, sl], v))
+            put(f"/{a}/measured_js", st + 400_000, js(st + 100_000, cell.joint_names[sl], traj.q[k + 1, sl], v))
+        tip = cell.state(traj.q[k + 1]).arms[0].t + cell.center
+        put("/needle_arm/measured_cp", st + 450_000, pose(st + 100_000, tip))
+        put("/controller/status", st + 500_000, String(data=json.dumps({"ok": True, "solve_time_us": 40.0})))
+    w.close()
+    return t0, t_reg, sent
+
+
+@pytest.fixture(scope="module")
+def graph_bag(tmp_path_factory, cell_and_params):
+    cell, params = cell_and_params
+    ctl = Controller(cell, params, mode="orbital")
+    start = cell.state(cell.q0).arms[0].t + cell.center
+    # a period that does not divide the 2 s hold (a 2 s shift must show)
+    traj = simulate(ctl, circle(start - np.array([2e-3, 0, 0]), 2e-3, 1.7), 2.5)
+    bag = tmp_path_factory.mktemp("graph_bag") / "bag"
+    every = 2
+    t0, t_reg, sent = _graph_shaped_bag(bag, cell, params, traj, every)
+    steps = list(range(0, len(traj.target), every))
+    tips = np.array([cell.state(traj.q[k + 1]).arms[0].t + cell.center for k in steps])
+    err_mm = 1e3 * np.linalg.norm(tips - traj.target[steps], axis=1)
+    return bag, traj, t0, t_reg, sent, err_mm
+
+
+def test_report_puts_every_series_on_the_header_stamp_time_base(graph_bag, tmp_path):
+    """The quick-start bug: the joint samples started at the registration while the targets
+    started at the first joint state, 2 s apart: a tracking median of 3 mm instead of 0.07."""
+    from orbital_manipulation.tools.studies.bag_report import read_bag
+
+    bag, traj, t0, t_reg, sent, err_mm = graph_bag
+    data = read_bag(bag)
+    assert data.t0_ns == t0
+    # the registration sample, then each executed step at its command stamp
+    assert data.times[0] == pytest.approx((t_reg - t0) * 1e-9, abs=1e-12)
+    np.testing.assert_allclose(data.times[1:], (np.array(sent) - t0) * 1e-9, atol=1e-12)
+    np.testing.assert_allclose(data.target_times, (np.array(sent) - 100 - t0) * 1e-9, atol=1e-12)
+    # header-less status: its receive time mapped onto the header clock (0.5 ms after the
+    # send stamp, received 0.5 ms later; the joint states lag their stamps by 0.3 ms)
+    assert np.max(np.abs(data.status_times - (np.array(sent) - t0) * 1e-9)) < 1e-3
+    out = tmp_path / "report"
+    assert cli_main(["report", str(bag), "--out", str(out)]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["tracking_error_mm"]["median"] == pytest.approx(float(np.median(err_mm)), rel=1e-9)
+    assert s["tracking_error_mm"]["max"] == pytest.approx(float(err_mm.max()), rel=1e-9)
+    assert s["duration_s"] == pytest.approx((sent[-1] + 100_000 - t0) * 1e-9, abs=1e-9)
+
+
+def test_launcher_summary_and_report_agree_on_the_same_bag(graph_bag, tmp_path):
+    from orbital_manipulation.ros.launcher import summarize_bag
+
+    bag, traj, t0, t_reg, sent, err_mm = graph_bag
+    summ = summarize_bag(bag)
+    assert summ.tracking_mm["median"] == pytest.approx(float(np.median(err_mm)), rel=1e-9)
+    assert summ.duration == pytest.approx((sent[-1] + 100_000 - t0) * 1e-9, abs=1e-9)
+    assert summ.safety_samples == len(sent) + 1 and not summ.violations, summ.text()
+    assert summ.control_rate == pytest.approx((len(sent) - 1) / ((sent[-1] - sent[0]) * 1e-9), rel=1e-9)

@@ -237,12 +237,12 @@ def test_bag_holds_every_contracted_topic_with_the_standard_types(run_name, requ
 
 @pytest.mark.parametrize("run_name", ["orbital", "fixed"])
 def test_replayed_joint_states_satisfy_every_constraint(run_name, request):
-    from orbital_manipulation.core.safety_check import check_bag
+    from orbital_manipulation.ros.bag import check_bag, read_joint_samples
 
-    from orbital_manipulation.core.safety_check import read_bag
-
-    report = check_bag(request.getfixturevalue(run_name)["bag"])
-    counts = read_bag.last_counts          # the replay is over the coordinated steps the arms made
+    samples = read_joint_samples(request.getfixturevalue(run_name)["bag"])
+    report = check_bag(None, samples=samples)
+    # the replay is over the coordinated steps the arms made
+    counts = {"executed_steps": samples.executed_steps, "planned_steps": samples.planned_steps}
     assert report.samples > 20 * DURATION, (report.samples, counts)   # a loaded 2-core VM loops at > 20 Hz
     assert report.ok, report.summary()
 

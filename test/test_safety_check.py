@@ -12,6 +12,7 @@ import pytest
 import yaml
 
 from orbital_manipulation.core import safety_check as sc
+from orbital_manipulation.ros.bag import check_bag
 from orbital_manipulation.core.controller import Controller
 from orbital_manipulation.core.simulation import circle, simulate
 
@@ -180,7 +181,7 @@ def test_check_bag_reads_joint_states_modes_and_parameters(cell, params, tmp_pat
     data["/**"]["ros__parameters"]["controller"]["mode"] = "fixed"
     bag = tmp_path / "bag"
     _write_graph_like_bag(bag, cell, traj, data, mode_switch_time=traj.time[150])
-    rep_bag = sc.check_bag(bag)
+    rep_bag = check_bag(bag)
     rep_sim = sc.check_simulation(ctl, params, traj)
     assert rep_bag.samples == len(traj.q)
     assert rep_bag.modes[149] == "fixed" and rep_bag.modes[150] == "orbital"
@@ -193,13 +194,13 @@ def test_check_bag_reads_joint_states_modes_and_parameters(cell, params, tmp_pat
     strict["/**"]["ros__parameters"]["controller"]["constraints"]["trocar"]["safe_distance"] = 0.012
     bag2 = tmp_path / "bag2"
     _write_graph_like_bag(bag2, cell, traj, strict, mode_switch_time=traj.time[150])
-    rep2 = sc.check_bag(bag2)
+    rep2 = check_bag(bag2)
     assert any(v.constraint.startswith("C_tr.") for v in rep2.violations), rep2.summary()
 
 
 def test_check_bag_refuses_a_folder_without_parameters(tmp_path):
     with pytest.raises(FileNotFoundError, match="params.yaml"):
-        sc.check_bag(tmp_path)
+        check_bag(tmp_path)
 
 
 def test_a_recording_started_mid_run_is_checked_against_the_start_registration(cell, params):

@@ -23,23 +23,16 @@ validates both implementations. Extra invariants the controller has no row for:
 ``C_j.lower/upper.<joint>`` (rad) and, when sample times are given, ``velocity.<joint>``
 (rad/s, velocity limit minus |finite-difference velocity|).
 
-Public API (ROS-free; the bag reader imports ``rosbags`` only):
+Public API (ROS-free, arrays in; reading a bag is the bag layer's: ``ros/bag.py``
+``read_joint_samples`` and ``check_bag`` feed this module):
 
 ``check_trajectory(cell, params, q, modes, times=None, tolerance=TOLERANCE) -> SafetyReport``
     ``params`` is the validated ``controller`` section (``load_cell()[1]``); ``modes`` is one
     mode for all samples or a sequence of N (or N - 1, the last one is then repeated).
 ``check_simulation(controller_or_cell, params, trajectory)``
     the same for a ``simulation.Trajectory``.
-``check_bag(path, tolerance=TOLERANCE) -> SafetyReport``
-    a rosbag2 folder recorded by the node graph: joint samples from
-    ``/needle_arm/measured_js`` and ``/light_guide_arm/measured_js`` (paired by header stamp:
-    each needle sample with the nearest light-guide sample), the joint velocities the arms
-    report in those messages, the mode from the controller's latched ``/controller/mode``
-    (before its first message: the ``controller.mode`` parameter; a switch re-registers at
-    the first sample after it, which may be up to a sample later than the controller's own
-    registration), the parameters from the ``params.yaml`` the recorder stores in the bag.
-    The registration at start is the first joint sample: record from before the controller
-    starts moving the arms (the launcher starts the recorder first).
+``executed_steps``, ``pair_joint_samples``, ``finite_difference_velocities``
+    how a bag's joint states become samples (per arm: stamps, positions, velocities).
 
 ``SafetyReport``: ``worst`` {constraint: worst margin}, ``worst_index`` {constraint: sample
 index}, ``violations`` (list of ``Violation``: margin < -tolerance, one per constraint with
@@ -55,19 +48,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
 
 TOLERANCE = 1e-6
 MODES = ("fixed", "orbital")
-# Topics the controller node may publish its mode on (std_msgs/String "fixed"/"orbital"),
-# first match wins; see ``check_bag``.
-MODE_TOPICS = ("/controller/mode",)
-JOINT_TOPICS = ("/needle_arm/measured_js", "/light_guide_arm/measured_js")
-COMMAND_TOPICS = ("/needle_arm/servo_jp", "/light_guide_arm/servo_jp")   # one stamp per coordinated step
-REGISTRATION_TOPIC = "/controller/registration"   # where (and when) the controller registered the RCMs
 
 
 # ------------------------------------------------------------------ report
@@ -381,7 +367,7 @@ def common_margins(report: SafetyReport, controller_margins: dict) -> dict:
     return out
 
 
-# ------------------------------------------------------------------ bags
+# ------------------------------------------------------------------ joint samples of a recording
 def executed_steps(series, commands):
     """The coordinated steps both arms executed, as measured.
 
@@ -408,9 +394,10 @@ def executed_steps(series, commands):
             len(rows), len(stamps))
 
 
-def _pair_joint_samples(series, cell):
-    """Pair the two arms' measured_js by time: for each needle sample, the light-guide sample
-    nearest in time (header stamps). Returns (times, q, velocities, |time skew|)."""
+def pair_joint_samples(series):
+    """Pair the two arms' joint samples by time: for each needle sample, the light-guide sample
+    nearest in time. ``series``: per arm (stamps ns, q, velocities). Returns (stamps, q,
+    velocities, |time skew| ns)."""
     (ta, qa, va), (tb, qb, vb) = series
     idx = np.searchsorted(tb, ta)
     idx = np.clip(idx, 1, len(tb) - 1) if len(tb) > 1 else np.zeros_like(idx)
@@ -422,117 +409,11 @@ def _pair_joint_samples(series, cell):
     return ta, q, np.hstack([va, vb[idx]]), np.abs(ta - tb[idx])
 
 
-def read_bag(path, cell=None):
-    """Joint samples, modes and parameters of a graph bag: (cell, params, times, q, modes, velocities).
-
-    Joint states are ordered by the cell's joint names (a message missing a joint is skipped).
-    When the bag holds the controller's commands, the samples are the coordinated steps both
-    arms executed, as measured (``executed_steps``; counts in ``read_bag.last_counts``).
-    the mode is the last message on the first of ``MODE_TOPICS`` present at or before each
-    sample (before the first one: the ``controller.mode`` parameter).
-    """
-    from rosbags.highlevel import AnyReader
-
-    from orbital_manipulation.core.cell import Cell
-    from orbital_manipulation.core.config import SHARED, node_parameters, read_parameter_file, validate
-
-    path = Path(path)
-    params_file = path / "params.yaml"
-    if not params_file.is_file():
-        raise FileNotFoundError(f"{params_file}: the recorder stores the parameter file in the bag folder")
-    shared = validate(node_parameters(read_parameter_file(params_file), None), SHARED)
-    if cell is None:
-        cell = Cell.from_config(shared["cell"])
-    params = shared["controller"]
-    joints = [list(cell.joint_names[s]) for s in cell.slices]
-    series = [([], [], []), ([], [], [])]
-    mode_msgs = []
-    with AnyReader([path]) as reader:
-        topics = {c.topic for c in reader.connections}
-        mode_topic = next((t for t in MODE_TOPICS if t in topics), None)
-        wanted = [c for c in reader.connections
-                  if c.topic in JOINT_TOPICS or c.topic == mode_topic or c.topic in COMMAND_TOPICS]
-        wanted += [c for c in reader.connections if c.topic == REGISTRATION_TOPIC]
-        commands = ({}, {})
-        registrations = []
-        for conn, stamp, raw in reader.messages(connections=wanted):
-            msg = reader.deserialize(raw, conn.msgtype)
-            if conn.topic == REGISTRATION_TOPIC:
-                pos = dict(zip(msg.name, msg.position))
-                registrations.append((int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec),
-                                      np.array([pos[n] for n in cell.joint_names]), str(msg.header.frame_id)))
-                continue
-            if conn.topic in COMMAND_TOPICS:
-                i = COMMAND_TOPICS.index(conn.topic)
-                pos = dict(zip(msg.name, msg.position))
-                if len(msg.position) == 0 or not all(n in pos for n in joints[i]):
-                    continue                    # a hold (stop where you are), not a planned step
-                vel = dict(zip(msg.name, msg.velocity)) if len(msg.velocity) == len(msg.name) else {}
-                commands[i][int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)] = (
-                    np.array([pos[n] for n in joints[i]]), np.array([vel.get(n, math.nan) for n in joints[i]]))
-                continue
-            if conn.topic == mode_topic:
-                mode_msgs.append((int(stamp), str(msg.data)))
-                continue
-            i = JOINT_TOPICS.index(conn.topic)
-            pos = dict(zip(msg.name, msg.position))
-            if not all(n in pos for n in joints[i]):
-                continue
-            series[i][0].append(int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec))
-            series[i][1].append([pos[n] for n in joints[i]])
-            vel = dict(zip(msg.name, msg.velocity)) if len(msg.velocity) == len(msg.name) else {}
-            series[i][2].append([vel.get(n, math.nan) for n in joints[i]])
-    if not series[0][0] or not series[1][0]:
-        raise ValueError(f"{path}: no joint states on {JOINT_TOPICS}")
-    arrays = []
-    for ts, qs, vs in series:
-        ts, qs, vs = np.asarray(ts, dtype=np.int64), np.asarray(qs, float), np.asarray(vs, float)
-        order = np.argsort(ts, kind="stable")
-        ts, qs, vs = ts[order], qs[order], vs[order]
-        # without a reported velocity: finite differences of the arm's own samples
-        dt = np.diff(ts) * 1e-9
-        fd = np.full_like(qs, np.nan)
-        good = dt > 0
-        fd[:-1][good] = np.diff(qs, axis=0)[good] / dt[good, None]
-        arrays.append((ts, qs, np.where(np.isnan(vs), fd, vs)))
-    stamps = None
-    if commands[0] and commands[1] and registrations:   # the graph's lockstep bags: executed steps
-        stamps, q, velocities, executed, planned = executed_steps(arrays, commands)
-        read_bag.last_counts = {"executed_steps": executed, "planned_steps": planned}
-        if executed == 0:
-            stamps = None
-    if stamps is None:                # a recording without the controller's commands: nearest in time
-        stamps, q, velocities, _ = _pair_joint_samples(arrays, cell)
-        read_bag.last_counts = {}
-    elif registrations:               # insert where the controller registered, in its own clock
-        reg_t = np.array([r[0] for r in registrations], dtype=np.int64)
-        stamps = np.concatenate([stamps, reg_t])
-        q = np.vstack([q, [r[1] for r in registrations]])
-        velocities = np.vstack([velocities, np.zeros((len(registrations), cell.n))])
-        order = np.argsort(stamps, kind="stable")
-        stamps, q, velocities = stamps[order], q[order], velocities[order]
-        k = np.searchsorted(reg_t[np.argsort(reg_t)], stamps, side="right") - 1
-        reg_modes = [registrations[j][2] for j in np.argsort(reg_t)]
-        modes = [params["mode"] if j < 0 else reg_modes[j] for j in k]
-        modes = [m if m in MODES else params["mode"] for m in modes]
-        return cell, params, (stamps - stamps[0]) * 1e-9, q, modes, velocities
-    modes = [params["mode"]] * len(stamps)
-    if mode_msgs:
-        mt = np.array([m[0] for m in mode_msgs], dtype=np.int64)
-        mv = [m[1] for m in mode_msgs]
-        # mode messages are stamped by receive time in the bag; joint samples by header stamp
-        k = np.searchsorted(mt, stamps, side="right") - 1
-        modes = [params["mode"] if j < 0 else mv[j] for j in k]
-        modes = [m if m in MODES else params["mode"] for m in modes]
-    times = (stamps - stamps[0]) * 1e-9                    # s since the first sample
-    return cell, params, times, q, modes, velocities
-
-
-def check_bag(path, tolerance: float = TOLERANCE, cell=None, start_q=None) -> SafetyReport:
-    """Run ``check_trajectory`` over a rosbag2 folder recorded by the node graph.
-
-    ``start_q``: where the controller registered, for a bag started after the controller
-    (default: the bag's first joint sample)."""
-    cell, params, times, q, modes, velocities = read_bag(path, cell)
-    return check_trajectory(cell, params, q, modes, times=times, tolerance=tolerance, velocities=velocities,
-                            start_q=start_q)
+def finite_difference_velocities(stamps_ns, q):
+    """Forward finite differences of joint samples (rad/s; nan at the last sample and where two
+    stamps coincide)."""
+    dt = np.diff(np.asarray(stamps_ns, dtype=np.int64)) * 1e-9
+    fd = np.full_like(np.asarray(q, float), np.nan)
+    good = dt > 0
+    fd[:-1][good] = np.diff(q, axis=0)[good] / dt[good, None]
+    return fd

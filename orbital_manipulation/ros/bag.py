@@ -7,7 +7,18 @@ the result (metadata.yaml + one .mcap) is a rosbag2 Jazzy bag that ``ros2 bag in
 Foxglove and ``rosbags.highlevel.AnyReader`` read. The parameter file used for the run is
 stored next to it as ``params.yaml``.
 
-``read_bag(path)`` returns every message deserialised, per topic, for reports and tests.
+The bag layer: every reader of a bag in the package goes through this module (the report,
+the launcher's summary, the safety replay, the bench), so there is one time base:
+
+* ``read_bag(path, topics)``: every message deserialised, per topic (``TopicData``), with
+  ``stamps``: the header stamp of each message (ns), or, for a message without a header, its
+  receive time mapped onto the header-stamp clock (``REFERENCE_TOPIC``);
+* ``time_origin(data)``: t = 0 of a bag (the first joint-state header stamp); ``seconds``;
+* ``read_joint_samples(path)``: the configurations (N x 12), modes and parameters of a graph
+  bag; ``check_bag(path)``: the independent safety replay of them (core.safety_check);
+* ``stamp_ns``/``header_ns``: the only builtin_interfaces/Time -> ns conversion.
+
+It imports rosbags (never rclpy).
 """
 
 from __future__ import annotations
@@ -17,6 +28,8 @@ import json
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
+
+import numpy as np
 
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
@@ -43,6 +56,7 @@ CONTRACT_TOPICS: dict[str, str] = {
     "/controller/registration": "sensor_msgs/msg/JointState",
     "/controller/rcm": "geometry_msgs/msg/PoseArray",
     "/robot_description": "std_msgs/msg/String",
+    "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
 }
 
 #: topics published transient local (latched): the recorder subscribes to them the same way
@@ -128,28 +142,112 @@ class BagWriter:
             self._writer.close()
 
 
-# ------------------------------------------------------------------ reading back
+# ------------------------------------------------------------------ stamps: the one time base
+#: the topic whose (receive time, header stamp) pairs map a header-less message's receive time
+#: onto the header-stamp clock (the needle arm's joint states: recorded all run long)
+REFERENCE_TOPIC = "/needle_arm/measured_js"
+JOINT_TOPICS = tuple(f"/{a}/measured_js" for a in ARMS)
+COMMAND_TOPICS = tuple(f"/{a}/servo_jp" for a in ARMS)     # one stamp per coordinated step
+MODE_TOPIC = "/controller/mode"
+REGISTRATION_TOPIC = "/controller/registration"   # where (and when) the controller registered the RCMs
+DIAGNOSTICS_TOPIC = "/diagnostics"
+
+
+def stamp_ns(stamp) -> int:
+    """builtin_interfaces/Time (rclpy's or rosbags') -> integer nanoseconds. The only such
+    conversion of the package: every series of a bag is put on this clock."""
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+def header_ns(msg) -> int | None:
+    """The header stamp of ``msg`` in ns, or None (no header, or a zero stamp: never set)."""
+    st = getattr(getattr(msg, "header", None), "stamp", None)
+    if st is None:
+        return None
+    ns = stamp_ns(st)
+    return ns if ns > 0 else None
+
+
 @dataclass
 class TopicData:
+    """One topic of a bag: its messages in log order, with two clocks.
+
+    ``times``: when the recorder received each message (the bag's log time, ns);
+    ``stamps``: **the time base** (ns): the header stamp, or, for a message without one
+    (std_msgs/String status, Float64MultiArray margins ...), its receive time mapped onto the
+    header-stamp clock through ``REFERENCE_TOPIC`` (``read_bag`` fills it).
+    """
+
     msgtype: str
     times: list = field(default_factory=list)        # bag (receive) time, ns
     messages: list = field(default_factory=list)     # deserialised rosbags message objects
+    stamps: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+
+    def __len__(self) -> int:
+        return len(self.messages)
+
+
+def _receive_to_stamp(reference: TopicData | None):
+    """A function receive time (ns) -> header-stamp clock (ns), from the reference topic: the
+    offset stamp - receive interpolated over the run (constant beyond its ends); identity
+    without a reference."""
+    if reference is None or not len(reference):
+        return lambda t: np.asarray(t, dtype=np.int64)
+    recv = np.asarray(reference.times, dtype=np.int64)
+    st = np.array([header_ns(m) or t for m, t in zip(reference.messages, reference.times)], dtype=np.int64)
+    order = np.argsort(recv, kind="stable")
+    recv, st = recv[order], np.maximum.accumulate(st[order])
+    offset = (st - recv).astype(float)
+    return lambda t: (np.asarray(t, dtype=np.int64)
+                      + np.rint(np.interp(np.asarray(t, float), recv.astype(float), offset)).astype(np.int64))
 
 
 def read_bag(path: str | Path, topics=None) -> dict[str, TopicData]:
-    """Every message of the bag (optionally only ``topics``), per topic, in time order."""
+    """Every message of the bag (optionally only ``topics``), per topic, in log order, each
+    with its ``stamps`` on the one time base (see ``TopicData``)."""
     from rosbags.highlevel import AnyReader
 
     out: dict[str, TopicData] = {}
     with AnyReader([Path(path)], default_typestore=typestore()) as reader:
-        conns = [c for c in reader.connections if topics is None or c.topic in topics]
+        want = None if topics is None else set(topics) | {REFERENCE_TOPIC}
+        conns = [c for c in reader.connections if want is None or c.topic in want]
         for c in conns:
             out.setdefault(c.topic, TopicData(c.msgtype))
         for conn, t, raw in reader.messages(connections=conns):
             d = out[conn.topic]
             d.times.append(t)
             d.messages.append(reader.deserialize(raw, conn.msgtype))
+    to_stamp = _receive_to_stamp(out.get(REFERENCE_TOPIC))
+    for d in out.values():
+        own = [header_ns(m) for m in d.messages]
+        mapped = to_stamp(d.times) if any(s is None for s in own) else None
+        d.stamps = np.array([s if s is not None else mapped[k] for k, s in enumerate(own)], dtype=np.int64)
+    if topics is not None and REFERENCE_TOPIC not in topics:
+        out.pop(REFERENCE_TOPIC, None)
     return out
+
+
+def time_origin(data: dict[str, TopicData]) -> int:
+    """t = 0 of every series read from one bag: the first joint-state header stamp (either
+    arm), else the first stamp of any topic."""
+    firsts = [int(data[t].stamps.min()) for t in JOINT_TOPICS if t in data and len(data[t])]
+    if not firsts:
+        firsts = [int(d.stamps.min()) for d in data.values() if len(d)]
+    return min(firsts) if firsts else 0
+
+
+def seconds(stamps, origin_ns: int) -> np.ndarray:
+    """Stamps (ns) as seconds since ``origin_ns``."""
+    return (np.asarray(stamps, dtype=np.int64) - int(origin_ns)) * 1e-9
+
+
+def joint_state_span(data: dict[str, TopicData]) -> float:
+    """Duration of a recording (s): first to last joint-state header stamp (either arm)."""
+    spans = [data[t].stamps for t in JOINT_TOPICS if t in data and len(data[t])]
+    if not spans:
+        return 0.0
+    allst = np.concatenate(spans)
+    return float((allst.max() - allst.min()) * 1e-9)
 
 
 def bag_topics(path: str | Path) -> dict[str, tuple[str, int]]:
@@ -158,6 +256,12 @@ def bag_topics(path: str | Path) -> dict[str, tuple[str, int]]:
 
     with AnyReader([Path(path)], default_typestore=typestore()) as reader:
         return {c.topic: (c.msgtype, c.msgcount) for c in reader.connections}
+
+
+def bag_bytes(path: str | Path) -> int:
+    """Size of a bag folder on disk (without the launcher's copied node logs)."""
+    path = Path(path)
+    return sum(f.stat().st_size for f in path.rglob("*") if f.is_file() and f.parent.name != "logs")
 
 
 def json_messages(data: TopicData) -> list:
@@ -169,3 +273,156 @@ def read_params(path: str | Path) -> str | None:
     """The parameter file stored in the bag folder, or None."""
     p = Path(path) / PARAMS_NAME
     return p.read_text() if p.is_file() else None
+
+
+def quaternion(msg) -> np.ndarray:
+    """(x, y, z, w) of a PoseStamped / Pose."""
+    o = getattr(msg, "pose", msg).orientation
+    return np.array([o.x, o.y, o.z, o.w], float)
+
+
+def position(msg) -> np.ndarray:
+    """(x, y, z) of a PoseStamped / Pose."""
+    p = getattr(msg, "pose", msg).position
+    return np.array([p.x, p.y, p.z], float)
+
+
+# ------------------------------------------------------------------ joint samples of a graph bag
+@dataclass
+class JointSamples:
+    """The configurations of a graph bag, on the one time base.
+
+    ``stamps`` (N,) header stamps (ns); ``q`` (N, n) ordered by the cell's joint names;
+    ``modes`` (N,); ``velocities`` (N, n) as the arms reported them (finite differences where
+    not); ``executed_steps``/``planned_steps``: the coordinated steps both arms executed, of
+    those the controller commanded (None for a recording without the controller's commands).
+    """
+
+    cell: object
+    params: dict
+    stamps: np.ndarray
+    q: np.ndarray
+    modes: list
+    velocities: np.ndarray
+    executed_steps: int | None = None
+    planned_steps: int | None = None
+
+    def times(self, origin_ns: int | None = None) -> np.ndarray:
+        """Seconds since ``origin_ns`` (default: the first sample)."""
+        return seconds(self.stamps, self.stamps[0] if origin_ns is None else origin_ns)
+
+
+def bag_parameters(path: str | Path, cell=None):
+    """(cell, validated controller parameters, validated shared section) from the bag's params.yaml."""
+    from orbital_manipulation.core.cell import Cell
+    from orbital_manipulation.core.config import SHARED, node_parameters, read_parameter_file, validate
+
+    params_file = Path(path) / PARAMS_NAME
+    if not params_file.is_file():
+        raise FileNotFoundError(f"{params_file}: the recorder stores the parameter file in the bag folder")
+    shared = validate(node_parameters(read_parameter_file(params_file), None), SHARED)
+    if cell is None:
+        cell = Cell.from_config(shared["cell"])
+    return cell, shared["controller"], shared
+
+
+SAMPLE_TOPICS = (*JOINT_TOPICS, *COMMAND_TOPICS, MODE_TOPIC, REGISTRATION_TOPIC)
+
+
+def read_joint_samples(path: str | Path, cell=None, data: dict | None = None) -> JointSamples:
+    """Joint samples, modes and parameters of a graph bag (``data``: ``read_bag`` output
+    holding at least ``SAMPLE_TOPICS``, to read the bag once).
+
+    When the bag holds the controller's commands and registrations, the samples are the
+    coordinated steps both arms executed, as measured (``core.safety_check.executed_steps``),
+    plus the registrations in the controller's own clock; otherwise each needle sample with the
+    light-guide sample nearest in time. The mode: the registration's (``frame_id``) in force, or
+    the last ``/controller/mode`` at or before each sample, before either the ``controller.mode``
+    parameter. Every time is a header stamp (``TopicData.stamps``).
+    """
+    from orbital_manipulation.core.safety_check import MODES, executed_steps, finite_difference_velocities, pair_joint_samples
+
+    path = Path(path)
+    cell, params, _ = bag_parameters(path, cell)
+    if data is None:
+        data = read_bag(path, [t for t in SAMPLE_TOPICS if t in bag_topics(path)])
+    joints = [list(cell.joint_names[s]) for s in cell.slices]
+
+    def ordered(msg, names, field_name):
+        values = getattr(msg, field_name)
+        if len(values) != len(msg.name):
+            return None
+        pos = dict(zip(msg.name, values))
+        return np.array([pos[n] for n in names]) if all(n in pos for n in names) else None
+
+    arrays = []
+    for i, topic in enumerate(JOINT_TOPICS):
+        d = data.get(topic)
+        ts, qs, vs = [], [], []
+        for st, msg in zip(d.stamps if d else (), d.messages if d else ()):
+            q = ordered(msg, joints[i], "position")
+            if q is None:
+                continue
+            v = ordered(msg, joints[i], "velocity")
+            ts.append(st)
+            qs.append(q)
+            vs.append(np.full(len(q), np.nan) if v is None else v)
+        if not ts:
+            raise ValueError(f"{path}: no joint states on {JOINT_TOPICS}")
+        ts, qs, vs = np.asarray(ts, dtype=np.int64), np.asarray(qs, float), np.asarray(vs, float)
+        order = np.argsort(ts, kind="stable")
+        ts, qs, vs = ts[order], qs[order], vs[order]
+        arrays.append((ts, qs, np.where(np.isnan(vs), finite_difference_velocities(ts, qs), vs)))
+    commands = ({}, {})
+    for i, topic in enumerate(COMMAND_TOPICS):
+        d = data.get(topic)
+        for st, msg in zip(d.stamps if d else (), d.messages if d else ()):
+            q = ordered(msg, joints[i], "position")
+            if q is None or len(msg.position) == 0:
+                continue                    # a hold (stop where you are), not a planned step
+            v = ordered(msg, joints[i], "velocity")
+            commands[i][int(st)] = (q, np.full(len(q), np.nan) if v is None else v)
+    registrations = []
+    d = data.get(REGISTRATION_TOPIC)
+    for st, msg in zip(d.stamps if d else (), d.messages if d else ()):
+        q = ordered(msg, list(cell.joint_names), "position")
+        if q is not None:
+            registrations.append((int(st), q, str(msg.header.frame_id)))
+    registrations.sort(key=lambda r: r[0])
+
+    def valid(m):
+        return m if m in MODES else params["mode"]
+
+    if commands[0] and commands[1] and registrations:   # the graph's lockstep bags: executed steps
+        stamps, q, velocities, executed, planned = executed_steps(arrays, commands)
+        if executed:
+            reg_t = np.array([r[0] for r in registrations], dtype=np.int64)
+            stamps = np.concatenate([stamps, reg_t])
+            q = np.vstack([q, [r[1] for r in registrations]])
+            velocities = np.vstack([velocities, np.zeros((len(registrations), cell.n))])
+            order = np.argsort(stamps, kind="stable")
+            stamps, q, velocities = stamps[order], q[order], velocities[order]
+            k = np.searchsorted(reg_t, stamps, side="right") - 1
+            modes = [params["mode"] if j < 0 else valid(registrations[j][2]) for j in k]
+            return JointSamples(cell, params, stamps, q, modes, velocities, executed, planned)
+    # a recording without the controller's commands: nearest in time
+    stamps, q, velocities, _ = pair_joint_samples(arrays)
+    modes = [params["mode"]] * len(stamps)
+    d = data.get(MODE_TOPIC)
+    if d is not None and len(d):
+        k = np.searchsorted(d.stamps, stamps, side="right") - 1
+        modes = [params["mode"] if j < 0 else valid(str(d.messages[j].data)) for j in k]
+    return JointSamples(cell, params, stamps, q, modes, velocities)
+
+
+def check_bag(path: str | Path, tolerance: float | None = None, cell=None, start_q=None, samples=None):
+    """The independent safety replay (``core.safety_check.check_trajectory``) of a graph bag.
+
+    ``start_q``: where the controller registered, for a bag started after the controller
+    (default: the bag's first joint sample). ``samples``: ``read_joint_samples`` output."""
+    from orbital_manipulation.core.safety_check import TOLERANCE, check_trajectory
+
+    js = samples if samples is not None else read_joint_samples(path, cell)
+    return check_trajectory(js.cell, js.params, js.q, js.modes, times=js.times(),
+                            tolerance=TOLERANCE if tolerance is None else tolerance,
+                            velocities=js.velocities, start_q=start_q)

@@ -26,7 +26,7 @@ What it does, in order:
    and the rest are stopped.
 6. Stops every node (SIGINT; SIGTERM then SIGKILL after a timeout), the recorder last so that
    the bag is complete, then prints a summary computed from the recorded bag: duration,
-   control rate achieved, worst margin per constraint (``safety_check.check_bag``: the joint
+   control rate achieved, worst margin per constraint (``ros.bag.check_bag``: the joint
    states replayed through an independent kinematic check), eye rotation range, tracking error,
    device-to-command latency, bag size.
 
@@ -255,7 +255,7 @@ class Monitor:
         from sensor_msgs.msg import JointState
         from std_msgs.msg import String
 
-        from orbital_manipulation.ros.nodes.common import STREAM_SUB, LATCHED
+        from orbital_manipulation.ros.nodes.common import LATCHED, STREAM_SUB, stamp_ns
 
         self.rclpy = rclpy
         self.node = rclpy.create_node("om_launcher")
@@ -289,7 +289,7 @@ class Monitor:
         self.latency_ns: list[int] = []
 
         def on_touch(msg):
-            st = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+            st = stamp_ns(msg.header.stamp)
             if len(self.touch_stamps) == self.touch_stamps.maxlen:
                 self.touch_set.discard(self.touch_stamps[0])
             self.touch_stamps.append(st)
@@ -298,7 +298,7 @@ class Monitor:
 
         def on_target(msg):
             now = self.node.get_clock().now().nanoseconds
-            st = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+            st = stamp_ns(msg.header.stamp)
             if st in self.touch_set and self.measuring:
                 self.latency_ns.append(now - st)
             self.count["/needle_arm/servo_cp"] = self.count.get("/needle_arm/servo_cp", 0) + 1
@@ -489,101 +489,80 @@ class Summary:
         return d
 
 
-def _stamp(msg) -> int:
-    return int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
-
-
 def _angle_tilt(q):
-    """Eye rotation angle and tilt (angle between R(-e_z) and -e_z) of a quaternion (x, y, z, w)."""
-    x, y, z, w = q / np.linalg.norm(q)
-    angle = 2.0 * math.acos(min(1.0, abs(w)))
-    # third column of R -> R e_z; tilt is the angle between R e_z and e_z
-    rz = np.array([2 * (x * z + y * w), 2 * (y * z - x * w), 1 - 2 * (x * x + y * y)])
-    tilt = math.acos(max(-1.0, min(1.0, rz[2])))
-    return math.degrees(angle), math.degrees(tilt)
+    """Eye rotation angle and tilt (angle between R e_z and e_z), degrees, of a quaternion (x, y, z, w)."""
+    from orbital_manipulation.core.eye import rotation_angle, tilt_angle
+    from orbital_manipulation.core.geometry import matrix_from_quat
+
+    R = matrix_from_quat(q)
+    return math.degrees(rotation_angle(R)), math.degrees(tilt_angle(R))
 
 
 def summarize_bag(path, safety: bool = True) -> Summary:
-    """Everything the launcher reports, computed from the bag (the truth of the record)."""
-    from rosbags.highlevel import AnyReader
+    """Everything the launcher reports, computed from the bag (the truth of the record), on
+    the bag layer's one time base (``ros.bag``: header stamps)."""
+    from orbital_manipulation.ros import bag as B
 
     path = Path(path)
     s = Summary(bag=str(path))
-    s.bag_bytes = sum(f.stat().st_size for f in path.rglob("*") if f.is_file() and f.parent.name != "logs")
-    servo_log, servo_cp, touch, tip, eye, modes = [], [], [], [], [], []
-    eye_model = {"/eye/angle": [], "/eye/tilt": []}
-    wanted = {"/needle_arm/servo_jp", "/needle_arm/servo_cp", "/touch/measured_cp",
-              "/needle_arm/measured_cp", "/eye/measured_cp", "/controller/mode", "/eye/angle", "/eye/tilt"}
-    with AnyReader([path]) as reader:
-        s.topics = {c.topic: c.msgtype for c in reader.connections}
-        s.duration = (reader.end_time - reader.start_time) * 1e-9 if reader.message_count else 0.0
-        conns = [c for c in reader.connections if c.topic in wanted]
-        for conn, t_log, raw in reader.messages(connections=conns):
-            topic = conn.topic
-            if topic == "/needle_arm/servo_jp":
-                servo_log.append(t_log)
-                continue
-            msg = reader.deserialize(raw, conn.msgtype)
-            if topic in eye_model:
-                eye_model[topic].append(math.degrees(float(msg.data)))
-            elif topic == "/controller/mode":
-                modes.append(str(msg.data))
-            elif topic == "/eye/measured_cp":
-                o = msg.pose.orientation
-                eye.append(_angle_tilt(np.array([o.x, o.y, o.z, o.w])))
-            else:
-                p = msg.pose.position
-                row = (t_log, _stamp(msg), np.array([p.x, p.y, p.z]))
-                {"/needle_arm/servo_cp": servo_cp, "/touch/measured_cp": touch,
-                 "/needle_arm/measured_cp": tip}[topic].append(row)
-    s.modes = list(dict.fromkeys(modes))
-    servo_log = np.asarray(servo_log, dtype=np.int64)
-    if len(servo_log) > 1:
-        span = (servo_log[-1] - servo_log[0]) * 1e-9
-        s.control_rate = (len(servo_log) - 1) / span if span > 0 else 0.0
-        s.period_p99_ms = float(np.percentile(np.diff(servo_log), 99) * 1e-6)
+    s.bag_bytes = B.bag_bytes(path)
+    topics = B.bag_topics(path)
+    s.topics = {t: v[0] for t, v in topics.items()}
+    wanted = {"/needle_arm/servo_cp", "/touch/measured_cp", "/needle_arm/measured_cp", "/eye/measured_cp",
+              "/eye/angle", "/eye/tilt", *B.SAMPLE_TOPICS}
+    data = B.read_bag(path, [t for t in wanted if t in topics])
+    s.duration = B.joint_state_span(data)
+    empty = B.TopicData("")
+    s.modes = list(dict.fromkeys(str(m.data) for m in data.get(B.MODE_TOPIC, empty).messages))
+    servo = data.get("/needle_arm/servo_jp", empty)
+    sent = np.sort(servo.stamps)                  # when the controller sent each command
+    if len(sent) > 1:
+        span = (sent[-1] - sent[0]) * 1e-9
+        s.control_rate = (len(sent) - 1) / span if span > 0 else 0.0
+        s.period_p99_ms = float(np.percentile(np.diff(sent), 99) * 1e-6)
     else:
         s.errors.append("no /needle_arm/servo_jp in the bag: the controller never commanded the arm")
-    if eye_model["/eye/angle"] and eye_model["/eye/tilt"]:     # the eye model's own numbers
-        a, t = np.array(eye_model["/eye/angle"]), np.array(eye_model["/eye/tilt"])
+    angle, tilt = data.get("/eye/angle", empty), data.get("/eye/tilt", empty)
+    eye = data.get("/eye/measured_cp", empty)
+    if len(angle) and len(tilt):     # the eye model's own numbers
+        a = np.degrees([float(m.data) for m in angle.messages])
+        t = np.degrees([float(m.data) for m in tilt.messages])
         s.eye_angle_deg = (float(a.min()), float(a.max()))
         s.eye_tilt_deg = (float(t.min()), float(t.max()))
-    elif eye:
-        e = np.array(eye)
+    elif len(eye):
+        e = np.array([_angle_tilt(B.quaternion(m)) for m in eye.messages])
         s.eye_angle_deg = (float(e[:, 0].min()), float(e[:, 0].max()))
         s.eye_tilt_deg = (float(e[:, 1].min()), float(e[:, 1].max()))
-    if servo_cp and tip:
-        tc = np.array([r[1] for r in servo_cp])          # servo_cp header stamps (= device stamps)
-        tl = np.array([r[0] for r in servo_cp])
-        order = np.argsort(tl)
-        tl = tl[order]
-        # tracking: each measured tip (header stamp) against the latest target stamped before it
-        # (header stamps: the recorder's receive times lag under load)
-        by_stamp = np.argsort(tc, kind="stable")
-        ts, targets = tc[by_stamp], np.array([servo_cp[i][2] for i in by_stamp])
-        tt = np.array([r[1] for r in tip])
-        k = np.searchsorted(ts, tt, side="right") - 1
+    target, tip = data.get("/needle_arm/servo_cp", empty), data.get("/needle_arm/measured_cp", empty)
+    if len(target) and len(tip):
+        # tracking: each measured tip against the latest target stamped before it
+        by_stamp = np.argsort(target.stamps, kind="stable")
+        ts = target.stamps[by_stamp]
+        targets = np.array([B.position(target.messages[i]) for i in by_stamp])
+        k = np.searchsorted(ts, tip.stamps, side="right") - 1
         ok = k >= 0
-        err = np.linalg.norm(np.array([r[2] for r in tip])[ok] - targets[k[ok]], axis=1) * 1e3
+        err = np.linalg.norm(np.array([B.position(m) for m in tip.messages])[ok] - targets[k[ok]], axis=1) * 1e3
         if err.size:
             s.tracking_mm = {"median": float(np.median(err)), "p95": float(np.percentile(err, 95)),
                              "max": float(err.max())}
-        touch_stamps = {r[1] for r in touch}
-        from_device = np.array([r[1] in touch_stamps for r in servo_cp])
+        # latency: the recorder's receive times against the device stamps (a latency, not a series)
+        touch_stamps = set(data.get("/touch/measured_cp", empty).stamps.tolist())
+        tc = target.stamps
+        tl = np.asarray(target.times, dtype=np.int64)
+        from_device = np.array([int(x) in touch_stamps for x in tc])
         if from_device.any():
-            bridge = (tl - tc[order])[from_device[order]] * 1e-6
-            j = np.searchsorted(servo_log, tl[from_device[order]], side="left")
-            good = j < len(servo_log)
-            cmd = (servo_log[j[good]] - tc[order][from_device[order]][good]) * 1e-6
+            bridge = (tl - tc)[from_device] * 1e-6
+            servo_recv = np.sort(np.asarray(servo.times, dtype=np.int64))
+            j = np.searchsorted(servo_recv, tl[from_device], side="left")
+            good = j < len(servo_recv)
+            cmd = (servo_recv[j[good]] - tc[from_device][good]) * 1e-6
             s.latency_ms = {"bridge_median": float(np.median(bridge)), "bridge_p99": float(np.percentile(bridge, 99)),
                             "command_median": float(np.median(cmd)) if cmd.size else math.nan,
                             "command_p99": float(np.percentile(cmd, 99)) if cmd.size else math.nan,
                             "samples": int(from_device.sum())}
     if safety:
         try:
-            from orbital_manipulation.core.safety_check import check_bag
-
-            report = check_bag(path)
+            report = B.check_bag(path, samples=B.read_joint_samples(path, data=data))
             s.worst = dict(report.worst)
             s.violations = list(report.violations)
             s.safety_samples = report.samples

@@ -307,17 +307,13 @@ def _node_label(cmd: str) -> str | None:
 
 def _servo_send_times(bag: Path) -> np.ndarray:
     """When the controller sent each needle-arm command: the header stamps of /needle_arm/servo_jp
-    (``vfi_controller.send`` stamps a coordinated step when it publishes it). The bag's log times
-    are when the recorder received them, which adds the recorder's own scheduling to every cycle."""
-    from rosbags.highlevel import AnyReader
+    (``vfi_controller.send`` stamps a coordinated step when it publishes it; the bag layer's
+    time base). The bag's log times are when the recorder received them, which adds the
+    recorder's own scheduling to every cycle."""
+    from orbital_manipulation.ros.bag import read_bag
 
-    with AnyReader([bag]) as reader:
-        conns = [c for c in reader.connections if c.topic == "/needle_arm/servo_jp"]
-        stamps = []
-        for conn, _, raw in reader.messages(connections=conns):
-            st = reader.deserialize(raw, conn.msgtype).header.stamp
-            stamps.append(st.sec * 1_000_000_000 + st.nanosec)
-        return np.sort(np.array(stamps, dtype=np.int64))
+    d = read_bag(bag, ["/needle_arm/servo_jp"]).get("/needle_arm/servo_jp")
+    return np.sort(d.stamps) if d is not None else np.zeros(0, dtype=np.int64)
 
 
 def graph_bench(rate_hz: float, seconds: float, workdir: Path | None = None) -> dict:

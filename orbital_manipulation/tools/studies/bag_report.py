@@ -31,31 +31,16 @@ import numpy as np
 
 from orbital_manipulation.core.controller import Controller
 from orbital_manipulation.core.eye import eye_rotation, orbital_distance, rotation_angle, tilt_angle
+from orbital_manipulation.core.geometry import matrix_from_quat
 
 ARMS = ("needle_arm", "light_guide_arm")
-
-
-def quat_to_matrix(x, y, z, w) -> np.ndarray:
-    """Rotation matrix of a unit quaternion (x, y, z, w)."""
-    n = math.sqrt(x * x + y * y + z * z + w * w) or 1.0
-    x, y, z, w = x / n, y / n, z / n, w / n
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
-
-
-def _stamp(msg, fallback_ns):
-    st = getattr(getattr(msg, "header", None), "stamp", None)
-    if st is None:
-        return int(fallback_ns)
-    ns = int(st.sec) * 1_000_000_000 + int(st.nanosec)
-    return ns if ns > 0 else int(fallback_ns)
 
 
 # ---------------------------------------------------------------- reading
 @dataclass
 class BagData:
-    """What the report needs from a bag; times in s since the first joint sample."""
+    """What the report needs from a bag; every time in s since ``t0_ns`` (the bag layer's
+    ``time_origin``: the first joint-state header stamp)."""
 
     path: str
     cell: object
@@ -75,66 +60,73 @@ class BagData:
     margins: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
     command_times: dict = field(default_factory=dict)                       # arm -> (K,) s
     topics: dict = field(default_factory=dict)                              # topic -> (type, count)
+    duration_s: float = 0.0               # first to last joint-state stamp
+    diagnostics: list = field(default_factory=list)   # (t s, status name, level, message) changes
 
 
 def read_bag(path) -> BagData:
-    """Joint samples (paired by header stamp, ordered by the cell's joint names), modes and the
-    parameters via ``safety_check.read_bag``; targets, eye, controller status/margins and
-    command stamps from the other topics when present."""
-    from orbital_manipulation.core import safety_check
-    from orbital_manipulation.ros.bag import bag_topics
-    from orbital_manipulation.ros.bag import read_bag as read_all
+    """Joint samples (``ros.bag.read_joint_samples``), targets, eye, controller status/margins
+    and command stamps, every series on the bag layer's one time base (header stamps, seconds
+    since ``ros.bag.time_origin``: the first joint-state stamp)."""
+    from orbital_manipulation.ros import bag as B
 
     path = Path(path)
-    # (cell, params, times, q, modes, ...): later items (e.g. velocities) are not needed here
-    cell, params, times, q, modes = safety_check.read_bag(path)[:5]
-    topics = bag_topics(path)
-    wanted = ["/needle_arm/servo_cp", "/eye/measured_cp", "/controller/status", "/controller/margins",
-              "/controller/margin_names", "/needle_arm/servo_jp", "/light_guide_arm/servo_jp",
-              "/needle_arm/measured_js", "/light_guide_arm/measured_js"]
-    raw = read_all(path, [t for t in wanted if t in topics])
-    js = raw["/needle_arm/measured_js"]
-    first = min(_stamp(m, t) for m, t in zip(js.messages, js.times))
-    # safety_check's times are relative to the first paired needle sample
-    t0_ns = first
-    rel = lambda ns: (np.asarray(ns, dtype=np.int64) - t0_ns) * 1e-9  # noqa: E731
-    # Topics without a header (controller/status, controller/margins) only have the recorder's
-    # receive time, which lags the header stamps when the recorder falls behind: map receive
-    # time -> stamp time through the needle joint states (recorded in arrival order).
-    js_recv = np.asarray(js.times, dtype=np.int64)
-    js_stamp = np.array([_stamp(m, t) for m, t in zip(js.messages, js.times)], dtype=np.int64)
-    order = np.argsort(js_recv, kind="stable")
-    js_recv, js_stamp = js_recv[order], np.maximum.accumulate(js_stamp[order])
-    recv_rel = lambda ns: rel(np.interp(np.asarray(ns, float), js_recv.astype(float),  # noqa: E731
-                                        js_stamp.astype(float)).astype(np.int64)) if len(js_recv) > 1 else rel(ns)
-    data = BagData(str(path), cell, params, np.asarray(times, float), np.asarray(q, float), list(modes), t0_ns,
-                   topics=topics)
+    topics = B.bag_topics(path)
+    wanted = {*B.SAMPLE_TOPICS, "/needle_arm/servo_cp", "/eye/measured_cp", "/controller/status",
+              "/controller/margins", "/controller/margin_names", B.DIAGNOSTICS_TOPIC}
+    raw = B.read_bag(path, [t for t in wanted if t in topics])
+    js = B.read_joint_samples(path, data=raw)
+    t0_ns = B.time_origin(raw)
+
+    def rel(topic):
+        return B.seconds(raw[topic].stamps, t0_ns)
+
+    data = BagData(str(path), js.cell, js.params, js.times(t0_ns), np.asarray(js.q, float), list(js.modes), t0_ns,
+                   topics=topics, duration_s=B.joint_state_span(raw))
     if "/needle_arm/servo_cp" in raw:
         d = raw["/needle_arm/servo_cp"]
-        data.target_times = rel([_stamp(m, t) for m, t in zip(d.messages, d.times)])
-        data.targets = np.array([[m.pose.position.x, m.pose.position.y, m.pose.position.z] for m in d.messages])
+        data.target_times = rel("/needle_arm/servo_cp")
+        data.targets = np.array([B.position(m) for m in d.messages]).reshape(-1, 3)
     if "/eye/measured_cp" in raw:
         d = raw["/eye/measured_cp"]
-        data.eye_times = rel([_stamp(m, t) for m, t in zip(d.messages, d.times)])
-        data.eye_R = [quat_to_matrix(m.pose.orientation.x, m.pose.orientation.y, m.pose.orientation.z,
-                                     m.pose.orientation.w) for m in d.messages]
+        data.eye_times = rel("/eye/measured_cp")
+        data.eye_R = [matrix_from_quat(B.quaternion(m)) for m in d.messages]
     if "/controller/status" in raw:
-        d = raw["/controller/status"]
-        data.status_times = recv_rel(d.times)
-        data.status = [json.loads(m.data) for m in d.messages]
+        data.status_times = rel("/controller/status")
+        data.status = B.json_messages(raw["/controller/status"])
     if "/controller/margins" in raw and "/controller/margin_names" in raw:
         names = json.loads(raw["/controller/margin_names"].messages[-1].data)
         d = raw["/controller/margins"]
-        rows = [list(m.data) for m in d.messages if len(m.data) == len(names)]
-        if rows:
+        keep = [k for k, m in enumerate(d.messages) if len(m.data) == len(names)]
+        if keep:
             data.margin_names = names
-            data.margin_times = recv_rel([t for m, t in zip(d.messages, d.times) if len(m.data) == len(names)])
-            data.margins = np.array(rows, float)
+            data.margin_times = rel("/controller/margins")[keep]
+            data.margins = np.array([list(d.messages[k].data) for k in keep], float)
+    if B.DIAGNOSTICS_TOPIC in raw:
+        data.diagnostics = diagnostic_events(raw[B.DIAGNOSTICS_TOPIC], t0_ns)
     for arm in ARMS:
         topic = f"/{arm}/servo_jp" if f"/{arm}/servo_jp" in raw else f"/{arm}/measured_js"
-        d = raw[topic]
-        data.command_times[arm] = np.sort(rel([_stamp(m, t) for m, t in zip(d.messages, d.times)]))
+        data.command_times[arm] = np.sort(rel(topic))
     return data
+
+
+def diagnostic_events(d, t0_ns) -> list:
+    """Every change of level of every status in /diagnostics: (t s, name, level name, message)."""
+    from orbital_manipulation.ros.bag import seconds
+
+    out, last = [], {}
+    for st, msg in zip(seconds(d.stamps, t0_ns), d.messages):
+        for status in msg.status:
+            level = LEVEL_NAMES.get(int.from_bytes(status.level, "little") if isinstance(status.level, bytes)
+                                    else int(status.level), str(status.level))
+            if last.get(status.name) != (level, status.message):
+                if status.name in last or level != "OK":
+                    out.append((float(st), status.name, level, str(status.message)))
+                last[status.name] = (level, status.message)
+    return out
+
+
+LEVEL_NAMES = {0: "OK", 1: "WARN", 2: "ERROR", 3: "STALE"}
 
 
 # ---------------------------------------------------------------- analysis (plain arrays)
@@ -360,7 +352,7 @@ def _pct(v, p):
 
 
 def summary(a, data) -> dict:
-    s = {"bag": data.path, "duration_s": float(data.times[-1] - data.times[0]) if len(data.times) else 0.0,
+    s = {"bag": data.path, "duration_s": float(data.duration_s),
          "joint_samples": int(len(data.times)), "modes": sorted(set(data.modes)),
          "topics": {k: v[1] for k, v in data.topics.items()}}
     if "tracking_error" in a:
