@@ -140,6 +140,59 @@ def test_arm_interface_rejects_bad_commands_with_a_reason(probe, test_arm, cell)
     assert test_arm.proc.poll() is None, "the arm interface must not crash on bad input"
 
 
+# ------------------------------------------------------------------ eye_model alone: its reference
+def test_eye_angle_is_measured_from_the_controllers_registration(probe, logs, cell, params):
+    """The eye's reference is /controller/registration, not the first joint states it receives
+    (in the quick-start run those came 2.3 s into the motion: the angle was up to 15 deg off)."""
+    from orbital_manipulation.core.controller import Controller
+    from orbital_manipulation.core.simulation import circle, simulate
+    from orbital_manipulation.ros.nodes.common import LATCHED
+
+    ctl = Controller(cell, params, mode="orbital")
+    start = cell.state(cell.q0).arms[0].t + cell.center
+    traj = simulate(ctl, circle(start - np.array([2e-3, 0, 0]), 2e-3, 1.0), 0.5)
+    k = int(np.argmax(traj.eye_angle))
+    assert traj.eye_angle[k] > math.radians(0.5)
+    ns = "/eye_ref"
+    node = NodeProcess("eye_model", logs, ns=ns)
+    try:
+        probe.record(Float64, f"{ns}/eye/angle", keep=False)
+        angle = probe.msgs[f"{ns}/eye/angle"]
+        js = [probe.node.create_publisher(JointState, f"{ns}/{a}/measured_js", STREAM_PUB) for a in cell.names]
+        reg = probe.node.create_publisher(JointState, f"{ns}/controller/registration", LATCHED)
+
+        def publish_moved():      # the arms already stand at step k (the eye model came up late)
+            for i, sl in enumerate(cell.slices):
+                js[i].publish(joint_state_msg(cell.joint_names[sl], traj.q[k, sl]))
+
+        probe.spin_until(lambda: all(p.get_subscription_count() > 0 for p in js), 30, "eye_model subscribed")
+        for _ in range(20):
+            publish_moved()
+            probe.spin_batch()
+        registration = joint_state_msg(cell.joint_names, traj.q[0], np.zeros(cell.n))
+        registration.header.frame_id = "orbital"
+        reg.publish(registration)
+
+        def measured_from_registration():
+            publish_moved()
+            return angle and abs(angle[-1].data - traj.eye_angle[k]) < 1e-9
+
+        probe.spin_until(measured_from_registration, 30,
+                         f"eye/angle = {math.degrees(traj.eye_angle[k]):.3f} deg (from the registration at q0)")
+        # a re-registration (a mode switch) at the current configuration: the angle restarts at 0
+        registration = joint_state_msg(cell.joint_names, traj.q[k], np.zeros(cell.n))
+        registration.header.frame_id = "orbital"
+        reg.publish(registration)
+
+        def restarted():
+            publish_moved()
+            return angle and abs(angle[-1].data) < 1e-6     # arccos near 1: ~1e-8 of round-off
+
+        probe.spin_until(restarted, 30, "eye/angle 0 after re-registration at the current joint states")
+    finally:
+        assert node.stop() == 0, node.output()
+
+
 # ------------------------------------------------------------------ controller + two arms + eye model
 @pytest.fixture(scope="module")
 def graph(logs):

@@ -3,12 +3,15 @@
     ros2 run orbital_manipulation eye_model --ros-args --params-file config/default.yaml
 
 From both arms' joint states it computes the RCM points p_i = t_i - d_i l_i (paper eq. 10) and
-the eye rotation R_e that maps the insertion points registered at the first joint states onto
-the current RCMs (MATH.md section 7, Kabsch on the RCM directions). In fixed-RCM mode the eye
-does not rotate (R_e is kept), so the node follows the controller's latched ``controller/mode``
-(before it arrives: ``controller.mode`` of the parameter file).
+the eye rotation R_e that maps the insertion points onto the current RCMs (MATH.md section 7,
+Kabsch on the RCM directions). The insertion points are the controller's: the RCMs at the joint
+states of its latched ``controller/registration`` (the start and every mode switch; the mode in
+``header.frame_id``), so ``eye/angle`` is the rotation the controller and the report compute.
+Until a registration arrives the node publishes nothing (it says so once). In fixed-RCM mode
+the eye does not rotate (R_e is kept); ``controller/mode`` is followed too.
 
-Subscribes: needle_arm/measured_js, light_guide_arm/measured_js (JointState), controller/mode (String, latched)
+Subscribes: needle_arm/measured_js, light_guide_arm/measured_js (JointState),
+controller/registration (JointState, latched), controller/mode (String, latched)
 Publishes at ``rate_hz``:
     eye/measured_cp  geometry_msgs/PoseStamped  eye centre c and rotation R_e ("world")
     eye/angle        std_msgs/Float64           rotation angle of R_e (rad)
@@ -76,6 +79,8 @@ class EyeModelNode(OMNode):
         for i, a in enumerate(self.cell.names):
             self.create_subscription(JointState, f"{a}/measured_js", lambda m, i=i: self.on_js(i, m), STREAM_SUB)
         self.create_subscription(String, "controller/mode", self.on_mode, LATCHED)
+        self.create_subscription(JointState, "controller/registration", self.on_registration, LATCHED)
+        self.registered_at = None
         self.create_timer(1.0 / p["rate_hz"], self.tick)
 
     def on_js(self, i, msg) -> None:
@@ -84,21 +89,36 @@ class EyeModelNode(OMNode):
         except ValueError as exc:
             self.log_state(f"js{i}", f"rejected {self.cell.names[i]}/measured_js: {exc}")
 
+    def on_registration(self, msg) -> None:
+        """The controller (re-)registered the insertion points at these joint states: the eye's
+        reference from now on (R_e = I there, as the controller's own eye model)."""
+        try:
+            q = joint_positions(msg, list(self.cell.joint_names))
+            rcms = [a.p for a in self.cell.state(q).arms]
+        except ValueError as exc:
+            self.log_state("registration", f"rejected controller/registration: {exc}")
+            return
+        self.eye = EyeModel(self.cell.center, self.cell.radius, rcms)
+        self.registered_at = q
+        if msg.header.frame_id in ("orbital", "fixed"):
+            self.mode = msg.header.frame_id
+        self.get_logger().info(f"insertion points registered by the controller ({self.mode} mode)")
+
     def on_mode(self, msg) -> None:
         if msg.data in ("orbital", "fixed") and msg.data != self.mode:
             self.get_logger().info(f"mode {msg.data}")
             self.mode = msg.data
 
     def tick(self) -> None:
+        if self.eye is None:
+            self.log_state("wait", "waiting for controller/registration (the insertion points the eye "
+                           "rotation is measured from)", "info")
+            return
         if self.q[0] is None or self.q[1] is None:
             return
         q = np.concatenate(self.q)
         state = self.cell.state(q)
-        rcms = [a.p for a in state.arms]
-        if self.eye is None:
-            self.eye = EyeModel(self.cell.center, self.cell.radius, rcms)
-            self.get_logger().info("registered the insertion points at the first joint states")
-        R = self.eye.update(rcms, self.mode == "orbital")
+        R = self.eye.update([a.p for a in state.arms], self.mode == "orbital")
         stamp = self.get_clock().now().to_msg()
         self.pub_cp.publish(pose_msg(self.cell.center, R, stamp=stamp))
         self.pub_angle.publish(Float64(data=float(self.eye.angle)))
