@@ -114,3 +114,20 @@ def test_default_patterns_through_the_bridge_move_the_needle_a_few_mm_horizontal
     extent = x.max(axis=0) - x.min(axis=0)
     assert 0.004 <= extent[0] <= 0.008 and 0.004 <= extent[1] <= 0.008  # a few mm each way
     assert np.all(np.linalg.norm(x - cell.center, axis=1) <= cell.radius - hp["clamp_margin"] + 1e-12)
+
+
+@pytest.mark.parametrize("body, where, what", [
+    ("0,0,0,0\n0.1,0,0\n", "line 3, column 4 (z)", "empty"),                  # a short row (the NoneType leak)
+    ("0,0,0,0\n0.1,0,abc,0\n", "line 3, column 3 (y)", "not a number: 'abc'"),
+    ("0,0,0,0\n0.1,0,0,nan\n", "line 3, column 4 (z)", "must be finite"),
+    ("0,0,0,0\n0.1,0,0,0\n0.1,0,0,0\n", "line 4, column 1 (t)", "must increase strictly"),
+    ("0,0,0,0\n0.1,0,0,0,7\n", "line 3", "5 fields, the header names 4"),
+])
+def test_csv_errors_name_the_file_line_and_column(tmp_path, body, where, what):
+    f = tmp_path / "poses.csv"
+    f.write_text("t,x,y,z\n" + body)
+    with pytest.raises(PatternError) as info:
+        CsvPlayback(f)
+    text = str(info.value)
+    assert f"{f}, {where}" in text and what in text, text
+    assert "NoneType" not in text and "float()" not in text, text

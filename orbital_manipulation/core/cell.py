@@ -333,7 +333,8 @@ class Cell:
 
 
 def load_cell(path=None) -> tuple[Cell, dict]:
-    """The cell and the validated controller parameters of a complete parameter file."""
+    """The cell and the validated controller parameters of a (partial) parameter file layered
+    over config/default.yaml (None: the defaults)."""
     from orbital_manipulation.core.config import load_shared
 
     shared = load_shared(path)

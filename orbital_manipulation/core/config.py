@@ -186,8 +186,46 @@ def validate(params: dict, schema: dict, prefix: str = "") -> dict:
             out[key] = spec.check(full, params[key])
     for key in params:
         if key not in schema:
-            raise ConfigError(prefix + key, "unknown parameter")
+            raise ConfigError(prefix + key, "unknown parameter" + suggestion(prefix + key, schema, prefix))
     return out
+
+
+def schema_keys(schema: dict, prefix: str = "") -> list[str]:
+    """Every dotted key of a schema (``controller.constraints.rcm.gain`` ...)."""
+    out = []
+    for key, spec in schema.items():
+        out += schema_keys(spec, prefix + key + ".") if isinstance(spec, dict) else [prefix + key]
+    return out
+
+
+def suggestion(key: str, schema: dict, prefix: str = "") -> str:
+    """``"; did you mean 'controller.eta'?"`` (difflib) for an unknown dotted ``key``, or ""."""
+    import difflib
+
+    candidates = schema_keys(schema, prefix) + [prefix + k for k, v in schema.items() if isinstance(v, dict)]
+    close = difflib.get_close_matches(key, candidates, n=1, cutoff=0.6)
+    return f"; did you mean '{close[0]}'?" if close else ""
+
+
+def cli_number(spec: "Num", what: str = ""):
+    """An argparse ``type=`` for a number checked by ``spec`` (finite, in range): a bad value is
+    refused by argparse (message naming the option, exit 2) before anything starts."""
+    import argparse
+
+    def parse(text: str):
+        try:
+            value = int(text) if spec.integer else float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {'an integer' if spec.integer else 'a number'}, "
+                                             f"got {text!r}{what}") from None
+        try:
+            return spec.check("value", value)
+        except ConfigError as exc:
+            reason = str(exc).split(": ", 1)[1].rsplit(", got ", 1)[0]
+            raise argparse.ArgumentTypeError(f"{reason}, got {text}{what}") from None
+
+    parse.__name__ = "integer" if spec.integer else "number"     # argparse names the type in errors
+    return parse
 
 
 # ------------------------------------------------------------- parameter files
@@ -253,8 +291,9 @@ def merge_files(user_path: str | Path | None) -> dict:
 
 
 def load_shared(path: str | Path | None = None) -> dict:
-    """Validated ``cell`` + ``controller`` parameters of a complete parameter file."""
-    data = read_parameter_file(path or default_config_path())
+    """Validated ``cell`` + ``controller`` parameters of a (possibly partial) parameter file
+    layered over ``config/default.yaml`` (``merge_files``: as ``launch --config`` does)."""
+    data = merge_files(path)
     shared = node_parameters(data, None)
     return validate(shared, SHARED)
 

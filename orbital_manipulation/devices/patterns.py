@@ -130,7 +130,11 @@ class CsvPlayback(Pattern):
         path = Path(path)
         try:
             with path.open(newline="") as f:
-                rows = list(csv.DictReader(f))
+                reader = csv.DictReader(f)
+                rows, lines = [], []
+                for r in reader:
+                    rows.append(r)
+                    lines.append(reader.line_num)
         except OSError as exc:
             raise PatternError(key, f"cannot read {path}: {exc}") from exc
         if not rows:
@@ -139,16 +143,34 @@ class CsvPlayback(Pattern):
         missing = {"t", "x", "y", "z"} - cols
         if missing:
             raise PatternError(key, f"{path}: missing columns {sorted(missing)} (need t,x,y,z)")
-        try:
-            data = {k: np.array([float(r[k]) for r in rows]) for k in cols if k}
-        except (TypeError, ValueError) as exc:
-            raise PatternError(key, f"{path}: not a number: {exc}") from exc
+        header = list(rows[0])
+        # line numbers as an editor shows them: the header is line 1 (DictReader's line_num
+        # counts physical lines, so quoted multi-line fields still point at the right line)
+        columns = [k for k in header if k]
+        data = {k: np.empty(len(rows)) for k in columns}
+        for i, (line, r) in enumerate(zip(lines, rows)):
+            extra = r.get(None)
+            if extra:
+                raise PatternError(key, f"{path}, line {line}: {len(header) + len(extra)} fields, "
+                                        f"the header names {len(header)} ({','.join(header)})")
+            for k in columns:
+                text = r[k]
+                where = f"{path}, line {line}, column {header.index(k) + 1} ({k})"
+                if text is None or not text.strip():
+                    raise PatternError(key, f"{where}: empty (each row needs a value in every column)")
+                try:
+                    v = float(text)
+                except ValueError:
+                    raise PatternError(key, f"{where}: not a number: {text.strip()!r}") from None
+                if not math.isfinite(v):
+                    raise PatternError(key, f"{where}: {text.strip()} (must be finite)")
+                data[k][i] = v
         self.t = data["t"]
-        if len(self.t) > 1 and np.any(np.diff(self.t) <= 0):
-            raise PatternError(key, f"{path}: column t must increase strictly")
-        for k, v in data.items():
-            if not np.all(np.isfinite(v)):
-                raise PatternError(key, f"{path}: column {k} holds NaN/Inf")
+        back = np.flatnonzero(np.diff(self.t) <= 0)
+        if back.size:
+            i = int(back[0]) + 1
+            raise PatternError(key, f"{path}, line {lines[i]}, column {header.index('t') + 1} (t): "
+                                    f"{self.t[i]:g} s after {self.t[i - 1]:g} s (t must increase strictly)")
         self.xyz = np.stack([data["x"], data["y"], data["z"]], axis=1)
         self.quat = (np.stack([data[k] for k in ("qx", "qy", "qz", "qw")], axis=1)
                      if {"qx", "qy", "qz", "qw"} <= cols else None)

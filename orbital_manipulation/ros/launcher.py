@@ -87,6 +87,12 @@ def graph_nodes(input_mode: str = "scripted") -> list[NodeSpec]:
 
 
 def add_arguments(parser) -> None:
+    from orbital_manipulation.core.config import Num, cli_number
+
+    # numbers are checked by argparse (finite, in range): a bad value exits 2 before anything starts
+    seconds0 = cli_number(Num(min=0.0, max=1e6), " (seconds; 0 = until Ctrl-C)")
+    seconds = cli_number(Num(gt=0.0, max=3600.0), " (seconds)")
+    rate = cli_number(Num(gt=0.0, max=10000.0), " (Hz)")
     parser.add_argument("--mode", choices=("orbital", "fixed"), default=None,
                         help="controller mode (default: controller.mode of the configuration, orbital)")
     parser.add_argument("--pattern", choices=("circle", "raster", "csv"), default=None,
@@ -97,13 +103,13 @@ def add_arguments(parser) -> None:
                         help="a (partial) ROS 2 parameter file layered over config/default.yaml")
     parser.add_argument("--bag", metavar="DIR", default=None,
                         help="bag folder to write (default: runs/<UTC date-time>); must not exist")
-    parser.add_argument("--duration", type=float, default=30.0, metavar="S",
+    parser.add_argument("--duration", type=seconds0, default=30.0, metavar="S",
                         help="seconds to run once the graph is connected (default 30; 0 = until Ctrl-C)")
     parser.add_argument("--input", choices=("scripted", "topic"), default="scripted",
                         help="scripted: the scripted touch_device; topic: wait for a real device on /touch/*")
-    parser.add_argument("--rate-hz", type=float, default=None, metavar="HZ",
+    parser.add_argument("--rate-hz", type=rate, default=None, metavar="HZ",
                         help="control rate (default: controller.rate_hz, 1000)")
-    parser.add_argument("--connect-timeout", type=float, default=30.0, metavar="S",
+    parser.add_argument("--connect-timeout", type=seconds, default=30.0, metavar="S",
                         help="seconds to wait for the graph to connect (default 30)")
     parser.add_argument("--quiet", action="store_true", help="no progress line, no echoed node warnings")
 
@@ -118,7 +124,7 @@ def build_config(args, bag: Path, params_path: Path) -> dict:
     over = {"/**": {"ros__parameters": {"controller": {}}}}
     if args.mode:
         over["/**"]["ros__parameters"]["controller"]["mode"] = args.mode
-    if args.rate_hz:
+    if args.rate_hz is not None:
         over["/**"]["ros__parameters"]["controller"]["rate_hz"] = float(args.rate_hz)
     if args.pattern or args.csv:
         over["/**/touch_device"] = {"ros__parameters": {"pattern": "csv" if args.csv else args.pattern}}
@@ -126,6 +132,7 @@ def build_config(args, bag: Path, params_path: Path) -> dict:
         over["/**/touch_device"]["ros__parameters"]["csv"] = {"file": str(Path(args.csv).resolve())}
     over["/**/recorder"] = {"ros__parameters": {"bag_path": str(bag), "config_path": str(params_path)}}
     data = deep_merge(data, over)
+    check_shared_section(data)
     for spec in graph_nodes(args.input):
         if spec.name not in NODE_SCHEMAS:
             continue
@@ -141,6 +148,28 @@ def build_config(args, bag: Path, params_path: Path) -> dict:
         except ConfigError as exc:
             raise ConfigError(exc.key, f"{str(exc).split(': ', 1)[1]} (node {spec.label})") from exc
     return data
+
+
+def check_shared_section(data: dict) -> None:
+    """The ``/**`` section holds the keys every node shares (``cell``, ``controller``): an unknown
+    key there is named as a shared key, with the closest valid one, and, when it is a node's
+    own key, the section it belongs in (``/**/<node>``)."""
+    from orbital_manipulation.core.config import SHARED, ConfigError, node_parameters, schema_keys, suggestion, validate
+    from orbital_manipulation.ros.node_config import NODE_SCHEMAS
+
+    shared = node_parameters(data, None)
+    try:
+        validate(shared, SHARED)
+    except ConfigError as exc:
+        reason = str(exc).split(": ", 1)[1]
+        if reason.startswith("unknown parameter"):
+            owners = [n for n, schema in NODE_SCHEMAS.items() if exc.key in schema_keys(schema)]
+            if owners:
+                reason = (f"unknown shared key: '{exc.key}' is a parameter of node(s) {owners}, "
+                          f"not shared; put it in the section of the node it is meant for ('/**/{owners[0]}')")
+            else:
+                reason = "unknown shared key" + (suggestion(exc.key, SHARED) or reason[len("unknown parameter"):])
+        raise ConfigError(exc.key, f"{reason} (section '/**', shared by every node)") from exc
 
 
 def child_environment(log_dir: Path) -> dict:

@@ -48,14 +48,16 @@ OPENBLAS_VARS = ("OPENBLAS_CORETYPE", "OPENBLAS_L2_SIZE")
 
 
 def add_arguments(parser) -> None:
+    from orbital_manipulation.core.config import Num, cli_number
+
     parser.add_argument("--quick", action="store_true", help="shortened run (whole bench under a minute)")
     parser.add_argument("--json", metavar="FILE", default=None, help="write every figure to FILE")
-    parser.add_argument("--steps", type=int, default=None, metavar="N",
+    parser.add_argument("--steps", type=cli_number(Num(integer=True, min=10, max=10**7)), default=None, metavar="N",
                         help="timed control steps per stack (default 5000, --quick 1500)")
     parser.add_argument("--graph", dest="graph", action="store_true", default=True,
                         help="also benchmark the ROS 2 node graph (default)")
     parser.add_argument("--no-graph", dest="graph", action="store_false", help="skip the node graph")
-    parser.add_argument("--graph-seconds", type=float, default=None, metavar="S",
+    parser.add_argument("--graph-seconds", type=cli_number(Num(gt=0.0, max=3600.0), " (seconds)"), default=None, metavar="S",
                         help="seconds of graph run per rate once connected (default 30, --quick 3)")
     parser.add_argument("--no-scaling", action="store_true", help="skip the rows / DOF scaling runs")
 

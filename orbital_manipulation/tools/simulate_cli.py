@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import sys
 
 import numpy as np
 
@@ -12,16 +13,31 @@ from orbital_manipulation.core.simulation import circle, simulate
 
 
 def add_arguments(p):
-    p.add_argument("--config", help="complete parameter file (default: the embedded config/default.yaml)")
+    from orbital_manipulation.core.config import Num, cli_number
+
+    p.add_argument("--config", help="a (partial) ROS 2 parameter file layered over config/default.yaml "
+                                    "(as `launch --config`)")
     p.add_argument("--mode", choices=("orbital", "fixed"), default=None)
-    p.add_argument("--duration", type=float, default=4.0, help="simulated seconds (default 4)")
-    p.add_argument("--radius-mm", type=float, default=3.0, help="radius of the needle-tip circle")
+    p.add_argument("--duration", type=cli_number(Num(gt=0.0, max=3600.0), " (seconds)"), default=4.0,
+                   help="simulated seconds (default 4)")
+    p.add_argument("--radius-mm", type=cli_number(Num(gt=0.0, max=100.0), " (mm)"), default=3.0,
+                   help="radius of the needle-tip circle, mm (default 3)")
     p.add_argument("--json", help="write the summary here")
 
 
 def main(args) -> int:
-    cell, params = load_cell(args.config)
-    ctl = Controller(cell, params, mode=args.mode)
+    from orbital_manipulation.core.config import ConfigError
+    from orbital_manipulation.core.controller import StartupError
+
+    try:
+        cell, params = load_cell(args.config)
+        ctl = Controller(cell, params, mode=args.mode)
+    except ConfigError as exc:
+        print(f"error: bad configuration: {exc}", file=sys.stderr)
+        return 2
+    except StartupError as exc:
+        print(f"error: start-up check failed: {exc}", file=sys.stderr)
+        return 3
     start = cell.state(cell.q0).arms[0].t + cell.center
     target = circle(start - np.array([args.radius_mm * 1e-3, 0, 0]), args.radius_mm * 1e-3, args.duration)
     traj = simulate(ctl, target, args.duration)

@@ -439,7 +439,10 @@ def make_report(bag, out, max_samples=4000) -> dict:
 def add_arguments(p):
     p.add_argument("bag", metavar="BAG_DIR", help="rosbag2 folder recorded by the node graph (with params.yaml)")
     p.add_argument("--out", required=True, help="output folder for the PNGs and summary.md")
-    p.add_argument("--max-samples", type=int, default=4000, help="joint samples evaluated at most (default 4000)")
+    from orbital_manipulation.core.config import Num, cli_number
+
+    p.add_argument("--max-samples", type=cli_number(Num(integer=True, min=2, max=10**7)), default=4000,
+                   help="joint samples evaluated at most (default 4000)")
 
 
 def main(args) -> int:

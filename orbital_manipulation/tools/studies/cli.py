@@ -4,26 +4,31 @@ from __future__ import annotations
 
 
 def add_arguments(p):
+    from orbital_manipulation.core.config import Num, cli_number
+
+    count = cli_number(Num(integer=True, min=1, max=100000))
+    seconds = cli_number(Num(gt=0.0, max=3600.0), " (seconds)")
+    mm = cli_number(Num(gt=0.0, max=100.0), " (mm)")
     sub = p.add_subparsers(dest="study", metavar="STUDY")
     sub.required = True
     m = sub.add_parser("manipulability", help="paper Fig. 7: Yoshikawa's measure at the 149 fundus targets")
     m.add_argument("--out", required=True, help="output folder (manipulability.csv/.json/.png)")
-    m.add_argument("--config", help="complete parameter file (default: the embedded config/default.yaml)")
+    m.add_argument("--config", help="a (partial) ROS 2 parameter file layered over config/default.yaml")
     g = m.add_mutually_exclusive_group()
-    g.add_argument("--targets", type=int, help="run only N targets spread over the disc (default: all 149)")
+    g.add_argument("--targets", type=count, help="run only N targets spread over the disc (default: all 149)")
     g.add_argument("--quick", action="store_true", help="7 targets spread over the disc")
-    m.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
-    m.add_argument("--max-time", type=float, default=4.0, help="simulated seconds per positioning at most (default 4)")
-    m.add_argument("--reached-tol-mm", type=float, default=0.1, help="tip error counted as reached (default 0.1 mm)")
+    m.add_argument("--workers", type=count, default=2, help="worker processes (default 2)")
+    m.add_argument("--max-time", type=seconds, default=4.0, help="simulated seconds per positioning at most (default 4)")
+    m.add_argument("--reached-tol-mm", type=mm, default=0.1, help="tip error counted as reached (default 0.1 mm)")
     f = sub.add_parser("fov", help="paper Fig. 8: fundus area seen through the pupil, fixed vs orbital")
     f.add_argument("--out", required=True, help="output folder (fov.json, fov.png)")
-    f.add_argument("--config", help="complete parameter file (default: the embedded config/default.yaml)")
+    f.add_argument("--config", help="a (partial) ROS 2 parameter file layered over config/default.yaml")
     f.add_argument("--bag", help="score a recorded experiment bag instead of the scripted simulation")
     f.add_argument("--quick", action="store_true", help="a short raster and a coarser grid")
-    f.add_argument("--grid-mm", type=float, default=None, help="fundus grid spacing (default 0.1 mm, quick 0.2)")
-    f.add_argument("--speed-mm-s", type=float, default=5.0, help="scripted tip speed (default 5 mm/s)")
-    f.add_argument("--raster-half-mm", type=float, default=None, help="raster half-width (default 5 mm, quick 3)")
-    f.add_argument("--line-spacing-mm", type=float, default=None, help="raster line spacing (default 2.5 mm, quick 3)")
+    f.add_argument("--grid-mm", type=mm, default=None, help="fundus grid spacing (default 0.1 mm, quick 0.2)")
+    f.add_argument("--speed-mm-s", type=cli_number(Num(gt=0.0, max=1000.0), " (mm/s)"), default=5.0, help="scripted tip speed (default 5 mm/s)")
+    f.add_argument("--raster-half-mm", type=mm, default=None, help="raster half-width (default 5 mm, quick 3)")
+    f.add_argument("--line-spacing-mm", type=mm, default=None, help="raster line spacing (default 2.5 mm, quick 3)")
 
 
 def main(args) -> int:
