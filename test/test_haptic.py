@@ -194,3 +194,19 @@ def test_missing_clutch_button_counts_as_released():
     msgs = b.set_buttons([], 0.01)
     assert any("no button 0" in m for m in msgs) and "clutch released" in msgs
     assert not b.device([0.01, 0, 0], 0.02).engaged
+
+
+def test_a_live_scale_change_rescales_motion_from_now_on_without_a_jump():
+    b = bridge()
+    engage(b, [0.1, 0.1, 0.1])
+    out = b.device([0.11, 0.1, 0.1], 0.01)                  # 10 mm of device -> 1 mm of needle
+    assert np.allclose(out.target - TIP0, [0.001, 0, 0], atol=1e-12)
+    b.set_live(scale=0.2)
+    out = b.device([0.11, 0.1, 0.1], 0.02)                  # same device position: the target stays
+    assert np.allclose(out.target - TIP0, [0.001, 0, 0], atol=1e-12)
+    out = b.device([0.12, 0.1, 0.1], 0.03)                  # the next 10 mm: 2 mm
+    assert np.allclose(out.target - TIP0, [0.003, 0, 0], atol=1e-12)
+    b.set_live(max_speed=0.5, cutoff_hz=3.0)
+    assert (b.p.max_speed, b.p.cutoff_hz) == (0.5, 3.0)
+    with pytest.raises(ValueError, match="not live"):
+        b.set_live(timeout=1.0)

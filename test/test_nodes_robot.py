@@ -371,3 +371,48 @@ def DEFAULT_TEXT():  # noqa: N802
     from node_helpers import DEFAULT
 
     return DEFAULT.read_text()
+
+
+# ------------------------------------------------------------------ run-time parameters
+def test_parameters_are_read_only_with_ranges_except_the_bridges_live_ones(probe, logs):
+    """`ros2 param set` on a start-up parameter is refused (it was silently ignored); the
+    bridge's scale, max_speed and cutoff_hz take effect live, checked by the schema."""
+    from rcl_interfaces.msg import Parameter as ParameterMsg, ParameterType, ParameterValue
+    from rcl_interfaces.srv import DescribeParameters, GetParameters, SetParameters
+
+    # in its own namespace, its absolute topics remapped away from the graph of this module
+    node = NodeProcess("haptic_bridge", logs, ns="/live", label="live_bridge",
+                       remap=["/needle_arm/servo_cp:=/live/servo_cp", "/needle_arm/measured_cp:=/live/tip"])
+    try:
+        def set_double(name, value):
+            req = SetParameters.Request(parameters=[ParameterMsg(name=name, value=ParameterValue(
+                type=ParameterType.PARAMETER_DOUBLE, double_value=value))])
+            return probe.call(SetParameters, "/live/haptic_bridge/set_parameters", req, timeout=30).results[0]
+
+        r = set_double("scale", 0.2)
+        assert r.successful, r.reason
+        got = probe.call(GetParameters, "/live/haptic_bridge/get_parameters", GetParameters.Request(names=["scale"]))
+        assert got.values[0].double_value == 0.2
+        r = set_double("scale", 0.0)                # the schema: scale > 0
+        assert not r.successful and "scale" in r.reason, r.reason
+        r = set_double("max_speed", float("nan"))
+        assert not r.successful and "max_speed" in r.reason, r.reason
+        r = set_double("timeout", 1.0)
+        assert not r.successful and "read-only" in r.reason.lower(), r.reason
+        r = set_double("controller.eta", 2.0)
+        assert not r.successful and "read-only" in r.reason.lower(), r.reason
+        desc = probe.call(DescribeParameters, "/live/haptic_bridge/describe_parameters",
+                          DescribeParameters.Request(names=["scale", "max_jump", "cell.eye.radius"])).descriptors
+        assert [d.read_only for d in desc] == [False, True, True]
+        assert (desc[0].floating_point_range[0].from_value, desc[0].floating_point_range[0].to_value) == (0.0, 10.0)
+        assert desc[2].floating_point_range[0].to_value == 0.1
+        probe.spin_until(lambda: "scale = 0.2 (live)" in node.output(), 10, "the live change logged")
+    finally:
+        assert node.stop() == 0, node.output()
+
+
+def test_arm_interface_without_a_namespace_says_which_namespace_it_needs(logs):
+    proc = NodeProcess("arm_interface", logs, label="arm_no_ns")
+    assert proc.wait(60) == 2
+    out = proc.output()
+    assert "-r __ns:=/needle_arm" in out and "/light_guide_arm" in out and "namespace selects" in out, out

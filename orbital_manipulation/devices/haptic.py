@@ -21,7 +21,7 @@ when good input returns the motion restarts from a fresh anchor, again without a
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -96,6 +96,23 @@ class HapticBridge:
         self._last_raw_t = None        # ... and when it came (a jump is checked only against a recent one)
         self._need_anchor = True
         self.rejected = 0
+
+    #: parameters that may change while the bridge runs (``set_live``)
+    LIVE = ("scale", "cutoff_hz", "max_speed")
+
+    def set_live(self, **changes) -> None:
+        """Change ``scale``, ``cutoff_hz`` or ``max_speed`` while running (already validated).
+
+        A new scale while engaged re-anchors the device motion where the unfiltered target is
+        now, so the target does not jump: only the motion from now on is scaled by the new value.
+        """
+        unknown = set(changes) - set(self.LIVE)
+        if unknown:
+            raise ValueError(f"not live parameters: {sorted(unknown)} (live: {list(self.LIVE)})")
+        if "scale" in changes and not self._need_anchor and self._anchor_dev is not None and self._last_raw is not None:
+            self._anchor_tip = self._anchor_tip + self.p.scale * (self.R @ (self._last_raw - self._anchor_dev))
+            self._anchor_dev = self._last_raw.copy()
+        self.p = replace(self.p, **{k: float(v) for k, v in changes.items()})
 
     # ------------------------------------------------------------------ inputs
     def set_tip(self, position) -> str | None:

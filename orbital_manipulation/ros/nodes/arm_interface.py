@@ -30,17 +30,29 @@ from geometry_msgs.msg import PoseStamped
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 
-from orbital_manipulation.devices.arm_backend import make_backend
 from orbital_manipulation.core.cell import Cell
+from orbital_manipulation.core.config import ConfigError
+from orbital_manipulation.devices.arm_backend import make_backend
 from orbital_manipulation.ros.nodes.common import LATCHED, STREAM_PUB, OMNode, joint_state_msg, log_at, main_for, pose_msg
 
 
 LOG_TIMEOUT_AFTER = 0.1   # s: a command-timeout hold is logged once it lasts this long
 
 
+NAMESPACE_HINT = ("arm_interface runs once per arm, in the arm's namespace: start it with "
+                  "`-r __ns:=/needle_arm` (or `-r __ns:=/light_guide_arm`). The namespace selects its "
+                  "section of the parameter file (/needle_arm/arm_interface: arm, rate_hz ...) and puts its "
+                  "topics where the controller expects them (/needle_arm/measured_js, servo_jp ...)")
+
+
 class ArmInterface(OMNode):
     def __init__(self):
-        super().__init__("arm_interface")
+        try:
+            super().__init__("arm_interface")
+        except ConfigError as exc:
+            if exc.key == "arm" and str(exc).endswith("missing"):
+                raise ConfigError("arm", f"missing: {NAMESPACE_HINT}") from exc
+            raise
         p = self.params
         self.cell = Cell.from_config(p["cell"])
         self.arm_name = p["arm"]

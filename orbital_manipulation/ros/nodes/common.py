@@ -122,19 +122,29 @@ class OMNode(Node):
     Subclasses call ``super().__init__(name)`` first, then use ``self.params``. Override
     ``cleanup()`` for work that must happen on shutdown (the recorder closes its bag).
     Set ``self.exit_code`` to stop ``run_node``'s spin loop with that code.
+
+    Every parameter is declared **read-only** (``ParameterDescriptor(read_only=True)``, with the
+    schema's range as ``FloatingPointRange``/``IntegerRange`` where it has one): ``ros2 param
+    set`` is refused instead of silently ignored. The few a subclass lists in ``LIVE`` take
+    effect while running: a new value is checked by the schema, then handed to
+    ``apply_live(name, value)`` (and ``self.params`` updated); a bad value is refused with the
+    schema's reason.
     """
+
+    #: dotted parameter names that may be set at run time (the rest are read-only)
+    LIVE: tuple = ()
 
     def __init__(self, name: str, schema: str | None = None, **kwargs):
         super().__init__(name, automatically_declare_parameters_from_overrides=False, **kwargs)
         self.exit_code = None
         self.throttle = Throttle()
-        flat = {}
+        flat, types = {}, {}
         for pname, p in self._parameter_overrides.items():
             if pname.startswith("qos_overrides.") or pname == "use_sim_time":
                 continue
+            types[pname] = p
             if p.type_ == Parameter.Type.NOT_SET:
                 flat[pname] = []           # rcl cannot type an empty list
-                self.declare_parameter(pname, None, ParameterDescriptor(dynamic_typing=True))
             else:
                 value = p.value
                 if isinstance(value, (list, tuple)):
@@ -142,10 +152,43 @@ class OMNode(Node):
                 elif hasattr(value, "tolist"):      # array.array / numpy
                     value = value.tolist()
                 flat[pname] = value
-                self.declare_parameter(pname, p.value)
+        from orbital_manipulation.core.config import SHARED
         from orbital_manipulation.ros.node_config import NODE_SCHEMAS
 
+        self._schema = {**SHARED, **NODE_SCHEMAS[schema or name]}
+        # validate first: a bad value is refused with the schema's message naming the key
         self.params = validate_node(from_ros_overrides(flat), NODE_SCHEMAS[schema or name])
+        for pname, p in types.items():
+            self.declare_parameter(pname, None if p.type_ == Parameter.Type.NOT_SET else p.value,
+                                   parameter_descriptor(pname, p.type_, schema_spec(self._schema, pname),
+                                                        live=pname in self.LIVE))
+        if self.LIVE:
+            self.add_on_set_parameters_callback(self._on_set_parameters)
+
+    def apply_live(self, name: str, value) -> None:
+        """Take a validated new value of a ``LIVE`` parameter into effect (subclasses)."""
+
+    def _on_set_parameters(self, parameters):
+        from rcl_interfaces.msg import SetParametersResult
+
+        checked = []
+        for p in parameters:
+            if p.name not in self.LIVE:
+                return SetParametersResult(successful=False, reason=f"parameter '{p.name}' is read-only "
+                                           f"(set at start-up; live: {list(self.LIVE)})")
+            try:
+                checked.append((p.name, schema_spec(self._schema, p.name).check(p.name, p.value)))
+            except ConfigError as exc:
+                return SetParametersResult(successful=False, reason=str(exc))
+        for pname, value in checked:
+            self.apply_live(pname, value)
+            node = self.params
+            *path, last = pname.split(".")
+            for part in path:
+                node = node[part]
+            node[last] = value
+            self.get_logger().info(f"parameter {pname} = {value} (live)")
+        return SetParametersResult(successful=True)
 
     def cleanup(self) -> None:
         """Called once on shutdown, before the node is destroyed."""
@@ -154,6 +197,39 @@ class OMNode(Node):
         """Log ``text`` when it differs from the last one for ``key`` (then at most every 2 s)."""
         if self.throttle(key, text):
             log_at(self.get_logger(), level, text)
+
+
+def schema_spec(schema: dict, dotted: str):
+    """The spec of a dotted parameter name in a nested schema (None if it has none)."""
+    node = schema
+    for part in dotted.split("."):
+        if not isinstance(node, dict) or part not in node:
+            return None
+        node = node[part]
+    return None if isinstance(node, dict) else node
+
+
+def parameter_descriptor(name: str, ptype, spec, live: bool = False) -> ParameterDescriptor:
+    """Read-only (unless ``live``) descriptor with the schema's range where rclpy can express it:
+    ``FloatingPointRange`` for a real, ``IntegerRange`` for an integer (an exclusive lower bound
+    ``gt`` becomes the inclusive ``from_value``; the schema still refuses the bound itself)."""
+    from rcl_interfaces.msg import FloatingPointRange, IntegerRange
+
+    from orbital_manipulation.core.config import Num
+
+    d = ParameterDescriptor(name=name, read_only=not live, dynamic_typing=ptype == Parameter.Type.NOT_SET,
+                            description="live: takes effect while running" if live else "read-only: set at start-up")
+    if isinstance(spec, Num):
+        lo = spec.gt if spec.gt is not None else spec.min
+        hi = spec.max
+        if ptype == Parameter.Type.DOUBLE and not spec.integer:
+            d.floating_point_range = [FloatingPointRange(from_value=-sys.float_info.max if lo is None else float(lo),
+                                                         to_value=sys.float_info.max if hi is None else float(hi),
+                                                         step=0.0)]
+        elif ptype == Parameter.Type.INTEGER and spec.integer:
+            lo = -(2 ** 63) if lo is None else int(lo) + (1 if spec.gt is not None else 0)
+            d.integer_range = [IntegerRange(from_value=lo, to_value=2 ** 63 - 1 if hi is None else int(hi), step=1)]
+    return d
 
 
 def log_at(logger, level: str, text: str) -> None:

@@ -14,6 +14,10 @@ Publishes:
     /haptic/status         std_msgs/String (latched)  JSON {"state": engaged|released|silent|
                            rejected|waiting, "rejected": count}, on every change
 
+Live parameters: ``scale``, ``max_speed`` and ``cutoff_hz`` take effect while running
+(``ros2 param set``; checked by the schema, a new scale re-anchors without a jump); every other
+parameter is read-only.
+
 The maths is orbital_manipulation.devices.haptic.HapticBridge (clutch without a jump, scaling, rotation,
 tremor low-pass, speed limit, clamp to the ball |x - c| <= r - clamp_margin, silent/bad input
 -> hold). A real Geomagic Touch driver connects by remapping its topics onto /touch/measured_cp
@@ -34,6 +38,9 @@ from orbital_manipulation.ros.nodes.common import LATCHED, STREAM_PUB, STREAM_SU
 
 
 class HapticBridgeNode(OMNode):
+    #: take effect while running (``ros2 param set /haptic_bridge scale 0.2``), checked by the schema
+    LIVE = HapticBridge.LIVE
+
     def __init__(self):
         super().__init__("haptic_bridge")
         p = self.params
@@ -56,6 +63,9 @@ class HapticBridgeNode(OMNode):
             f"scale {p['scale']}, rotation rpy {p['rotation_rpy_deg']} deg, low-pass {p['cutoff_hz']} Hz, "
             f"speed limit {1e3 * p['max_speed']:.1f} mm/s, clamp radius "
             f"{1e3 * (eye['radius'] - p['clamp_margin']):.1f} mm, timeout {1e3 * p['timeout']:.0f} ms")
+
+    def apply_live(self, name: str, value) -> None:
+        self.core.set_live(**{name: value})
 
     def now(self) -> float:
         return self.get_clock().now().nanoseconds * 1e-9
