@@ -104,8 +104,9 @@ def test_report_writes_every_figure_and_the_summary(recorded, tmp_path, cell):
         assert s["worst_margin_recorded"][n] == pytest.approx(float(np.min(v[steps])), abs=1e-12), n
     assert s["eye_angle_deg"]["max"] == pytest.approx(math.degrees(traj.eye_angle[steps].max()), abs=1e-6)
     assert s["eye_angle_deg"]["max"] > 0.5
-    dev = s["D_OM_deviation_over_D_safe"]
-    assert -1.0 <= dev["min"] <= dev["max"] <= 1.0 and dev["max"] > dev["min"]
+    dev = s["D_OM_deviation_mm2"]
+    assert -dev["D_safe"] <= dev["min"] <= dev["max"] <= dev["D_safe"] and dev["max"] > dev["min"]
+    assert s["worst_margin_unit"]["C_i"] == "rad" and s["worst_margin_unit"]["D_OM.lower"] == "m"
     assert s["control_period_ms"]["needle_arm"]["median"] == pytest.approx(EVERY * 1e3 * traj.time[1], rel=1e-6)
     assert 50.0 <= s["solve_time_us"]["median"] <= 56.0
     md = (out / "summary.md").read_text()

@@ -374,7 +374,7 @@ def DEFAULT_TEXT():  # noqa: N802
 
 
 # ------------------------------------------------------------------ run-time parameters
-def test_parameters_are_read_only_with_ranges_except_the_bridges_live_ones(probe, logs):
+def test_parameters_are_read_only_with_ranges_except_the_bridges_live_ones(logs):
     """`ros2 param set` on a start-up parameter is refused (it was silently ignored); the
     bridge's scale, max_speed and cutoff_hz take effect live, checked by the schema."""
     from rcl_interfaces.msg import Parameter as ParameterMsg, ParameterType, ParameterValue
@@ -383,6 +383,7 @@ def test_parameters_are_read_only_with_ranges_except_the_bridges_live_ones(probe
     # in its own namespace, its absolute topics remapped away from the graph of this module
     node = NodeProcess("haptic_bridge", logs, ns="/live", label="live_bridge",
                        remap=["/needle_arm/servo_cp:=/live/servo_cp", "/needle_arm/measured_cp:=/live/tip"])
+    probe = Probe("live_params_probe")       # its own: the module's probe is busy with the graph's streams
     try:
         def set_double(name, value):
             req = SetParameters.Request(parameters=[ParameterMsg(name=name, value=ParameterValue(
@@ -408,6 +409,7 @@ def test_parameters_are_read_only_with_ranges_except_the_bridges_live_ones(probe
         assert desc[2].floating_point_range[0].to_value == 0.1
         probe.spin_until(lambda: "scale = 0.2 (live)" in node.output(), 10, "the live change logged")
     finally:
+        probe.close()
         assert node.stop() == 0, node.output()
 
 

@@ -54,6 +54,8 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from orbital_manipulation.core.units import format_margin
+
 EXIT_OK, EXIT_NODE, EXIT_CONFIG, EXIT_SAFETY = 0, 1, 2, 4
 
 
@@ -499,7 +501,7 @@ class Summary:
         for v in self.violations:
             lines.append(f"    CROSSED {v}")
         if self.worst:
-            lines.append("  worst margin per constraint (mm; mrad for C_i, joint limits; mrad/s for velocity):")
+            lines.append("  worst margin per constraint (>= 0 holds):")
             groups = {}
             for name, m in self.worst.items():
                 group = name.split(".")[0] if name.startswith(("C_j.", "velocity.")) else name
@@ -507,14 +509,20 @@ class Summary:
                     groups[group] = (name, m)
             for group, (name, m) in sorted(groups.items(), key=lambda kv: kv[1][1]):
                 shown = name if group == name else f"{group} (worst: {name.split('.', 1)[1]})"
-                lines.append(f"    {shown:44s} {1e3 * m:10.4f}")
+                lines.append(f"    {shown:44s} {format_margin(name, m):>14s}")
         for e in self.errors:
             lines.append(f"  ERROR {e}")
         return "\n".join(lines)
 
     def to_dict(self):
+        from orbital_manipulation.core.units import si_unit
+
         d = dict(vars(self))
         d["violations"] = [str(v) for v in self.violations]
+        d["units"] = {"duration": "s", "run_time": "s", "control_rate": "Hz", "period_p99_ms": "ms",
+                      "eye_angle_deg": "deg", "eye_tilt_deg": "deg", "tracking_mm": "mm", "latency_ms": "ms",
+                      "live_latency_ms": "ms", "cpu": "share of one core", "bag_bytes": "bytes",
+                      "worst": {n: si_unit(n) for n in self.worst}}
         return d
 
 

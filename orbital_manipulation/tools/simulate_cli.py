@@ -10,6 +10,7 @@ import numpy as np
 from orbital_manipulation.core.cell import load_cell
 from orbital_manipulation.core.controller import Controller
 from orbital_manipulation.core.simulation import circle, simulate
+from orbital_manipulation.core.units import format_margin, margin_unit
 
 
 def add_arguments(p):
@@ -47,13 +48,13 @@ def main(args) -> int:
         "mode": ctl.mode, "steps": len(traj.status), "failed_steps": traj.failures,
         "tracking_error_mm": {"median": 1e3 * float(np.median(err)), "max": 1e3 * float(err.max())},
         "max_eye_angle_deg": float(np.degrees(traj.eye_angle.max())),
-        "worst_margin_mm": {k: 1e3 * v for k, v in worst.items()},
+        "worst_margin": {k: {"value": margin_unit(k)[0] * v, "unit": margin_unit(k)[1]} for k, v in worst.items()},
     }
     print(f"mode {ctl.mode}: {summary['steps']} steps, {traj.failures} held, "
           f"tracking error median {summary['tracking_error_mm']['median']:.3f} mm, "
           f"max eye angle {summary['max_eye_angle_deg']:.2f} deg")
     name, value = min(worst.items(), key=lambda kv: kv[1])
-    print(f"tightest constraint: {name} margin {1e3 * value:.4f} (mm or mrad)")
+    print(f"tightest constraint: {name} margin {format_margin(name, value)}")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(summary, f, indent=2)

@@ -32,6 +32,7 @@ import numpy as np
 from orbital_manipulation.core.controller import Controller
 from orbital_manipulation.core.eye import eye_rotation, orbital_distance, rotation_angle, tilt_angle
 from orbital_manipulation.core.geometry import matrix_from_quat
+from orbital_manipulation.core.units import ROUND_OFF, format_margin, margin_unit, si_unit
 
 ARMS = ("needle_arm", "light_guide_arm")
 
@@ -226,6 +227,7 @@ def plot_trajectories(a, path):
         if a["light_guide_task"] == "hold":
             ax.axhline(1e3 * a["light_guide_hold"][i], color="tab:green", ls=":", label="light-guide hold target")
         ax.set_title(f"{lab} (world, mm)")
+        ax.set_ylabel(f"{lab} (mm)")
         ax.set_xlabel("t (s)")
         ax.grid(alpha=0.3)
         c = ax
@@ -236,6 +238,8 @@ def plot_trajectories(a, path):
         ax.plot(1e3 * a["target"][:, 0], 1e3 * a["target"][:, 1], "--", label="target")
     ax.plot(1e3 * a["light_guide_tip"][:, 0], 1e3 * a["light_guide_tip"][:, 1], label="light-guide tip")
     ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x (mm, world)")
+    ax.set_ylabel("y (mm, world)")
     ax.set_title("image plane (world x-y, mm)")
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
@@ -243,11 +247,13 @@ def plot_trajectories(a, path):
     if "tracking_error" in a:
         ax.plot(t, 1e3 * a["tracking_error"])
     ax.set_title("needle tracking error |tip - target| (mm)")
+    ax.set_ylabel("mm")
     ax.set_xlabel("t (s)")
     ax.grid(alpha=0.3)
     ax = axes[1, 2]
     ax.plot(t, 1e3 * np.linalg.norm(a["needle_tip"] - a["light_guide_tip"], axis=1))
     ax.set_title("needle tip to light-guide tip (mm)")
+    ax.set_ylabel("mm")
     ax.set_xlabel("t (s)")
     ax.grid(alpha=0.3)
     fig.tight_layout()
@@ -266,14 +272,15 @@ def plot_margins(a, data, path):
     rows = max(1, math.ceil(len(names) / cols))
     fig, axes = plt.subplots(rows, cols, figsize=(3.4 * cols, 2.3 * rows), squeeze=False)
     for ax, n in zip(axes.flat, names):
-        scale, unit = (1.0, "rad") if n.startswith("C_i") and not n.endswith("forward") else (1e3, "mm")
+        scale, unit = margin_unit(n)
         if n in a["margins"]:
             ax.plot(a["times"], scale * a["margins"][n], lw=1, label="recomputed")
         if n in rec:
             ax.plot(rec[n][0], scale * rec[n][1], lw=0.8, ls="--", label="/controller/margins")
         ax.axhline(0.0, color="red", lw=1, label="safe boundary")
         ax.set_title(n, fontsize=8)
-        ax.set_ylabel(unit, fontsize=7)
+        ax.set_ylabel(f"margin ({unit})", fontsize=7)
+        ax.set_xlabel("t (s)", fontsize=7)
         ax.tick_params(labelsize=7)
         ax.grid(alpha=0.3)
     for ax in list(axes.flat)[len(names):]:
@@ -294,7 +301,7 @@ def plot_orbital(a, data, path):
     ax.plot(t, 1e6 * a["D_OM"], label=r"$D_{OM}=|p_1-p_2|^2$")
     ax.plot(t, 1e6 * (a["D_OM_init"] + a["D_safe"]), "r--", lw=1, label=r"band $D_{OM,init}\pm D_{safe}$")
     ax.plot(t, 1e6 * (a["D_OM_init"] - a["D_safe"]), "r--", lw=1)
-    ax.set_ylabel("mm$^2$")
+    ax.set_ylabel(r"$D_{OM}$ (mm$^2$)")
     ax.set_xlabel("t (s)")
     ax.set_title("orbital-manipulation distance (binding in orbital mode)")
     ax.legend(fontsize=8)
@@ -305,7 +312,7 @@ def plot_orbital(a, data, path):
     if data is not None and data.eye_R:
         ax.plot(data.eye_times, [math.degrees(rotation_angle(R)) for R in data.eye_R], "--", lw=0.8,
                 label="eye angle (/eye/measured_cp)")
-    ax.set_ylabel("deg")
+    ax.set_ylabel("angle (deg)")
     ax.set_xlabel("t (s)")
     ax.set_title("eye rotation")
     ax.legend(fontsize=8)
@@ -324,7 +331,7 @@ def plot_timing(data, path):
         ax.plot([x[0] for x in st], [x[1] for x in st], ".", ms=2)
     else:
         ax.text(0.5, 0.5, "no /controller/status solve times in this bag", ha="center", transform=ax.transAxes)
-    ax.set_ylabel("us")
+    ax.set_ylabel("solve time (us)")
     ax.set_xlabel("t (s)")
     ax.set_title("QP solve time (/controller/status)")
     ax.grid(alpha=0.3)
@@ -333,7 +340,7 @@ def plot_timing(data, path):
         if len(tt) > 1:
             ax.plot(tt[1:], 1e3 * np.diff(tt), ".", ms=2, label=arm)
     ax.axhline(1e3 / data.params["rate_hz"], color="red", lw=1, label="T (rate_hz)")
-    ax.set_ylabel("ms")
+    ax.set_ylabel("period (ms)")
     ax.set_xlabel("t (s)")
     ax.set_yscale("log")
     ax.set_title("control period (stamps of servo_jp)")
@@ -359,13 +366,15 @@ def summary(a, data) -> dict:
         e = 1e3 * a["tracking_error"]
         s["tracking_error_mm"] = {"median": _pct(e, 50), "p95": _pct(e, 95), "max": float(np.nanmax(e))}
     s["worst_margin_recomputed"] = {n: float(np.nanmin(v)) for n, v in a["margins"].items() if np.any(np.isfinite(v))}
+    s["worst_margin_unit"] = {n: si_unit(n) for n in s["worst_margin_recomputed"]}
     if len(data.margin_names):
         s["worst_margin_recorded"] = {n: float(np.nanmin(data.margins[:, j])) for j, n in enumerate(data.margin_names)
                                       if np.any(np.isfinite(data.margins[:, j]))}
+        s["worst_margin_unit"].update({n: si_unit(n) for n in s["worst_margin_recorded"]})
     orb = np.array([m == "orbital" for m in a["modes"]])
     if orb.any():
-        dev = (a["D_OM"] - a["D_OM_init"])[orb]
-        s["D_OM_deviation_over_D_safe"] = {"min": float(dev.min() / a["D_safe"]), "max": float(dev.max() / a["D_safe"])}
+        dev = 1e6 * (a["D_OM"] - a["D_OM_init"])[orb]
+        s["D_OM_deviation_mm2"] = {"min": float(dev.min()), "max": float(dev.max()), "D_safe": 1e6 * a["D_safe"]}
     s["eye_angle_deg"] = {"max": float(np.degrees(a["eye_angle"].max()))}
     s["eye_tilt_deg"] = {"max": float(np.degrees(a["eye_tilt"].max()))}
     solve = [x["solve_time_us"] for x in data.status if "solve_time_us" in x]
@@ -381,6 +390,10 @@ def summary(a, data) -> dict:
             per[arm] = {"median": _pct(d, 50), "p99": _pct(d, 99), "max": float(d.max()),
                         "rate_hz": float((len(tt) - 1) / (tt[-1] - tt[0])) if tt[-1] > tt[0] else math.nan}
     s["control_period_ms"] = per
+    s["units"] = {"duration_s": "s", "tracking_error_mm": "mm", "worst_margin_recomputed": "worst_margin_unit (SI)",
+                  "worst_margin_recorded": "worst_margin_unit (SI)", "D_OM_deviation_mm2": "mm^2",
+                  "eye_angle_deg": "deg", "eye_tilt_deg": "deg", "solve_time_us": "us", "control_period_ms": "ms",
+                  "rate_hz": "Hz", "diagnostics": "t in s since the first joint state"}
     return s
 
 
@@ -391,9 +404,10 @@ def summary_markdown(s: dict) -> str:
         e = s["tracking_error_mm"]
         L.append(f"- needle tracking error: median {e['median']:.3f} mm, p95 {e['p95']:.3f} mm, max {e['max']:.3f} mm")
     L.append(f"- eye rotation: max angle {s['eye_angle_deg']['max']:.2f} deg, max tilt {s['eye_tilt_deg']['max']:.2f} deg")
-    if "D_OM_deviation_over_D_safe" in s:
-        d = s["D_OM_deviation_over_D_safe"]
-        L.append(f"- D_OM - D_OM,init in [{d['min']:.3f}, {d['max']:.3f}] x D_safe (band: [-1, 1])")
+    if "D_OM_deviation_mm2" in s:
+        d = s["D_OM_deviation_mm2"]
+        L.append(f"- D_OM - D_OM,init in [{d['min']:.4f}, {d['max']:.4f}] mm^2 "
+                 f"(band: +-D_safe = +-{d['D_safe']:.4f} mm^2)")
     if "solve_time_us" in s:
         t = s["solve_time_us"]
         L.append(f"- QP solve time: median {t['median']:.0f} us, p99 {t['p99']:.0f} us, max {t['max']:.0f} us")
@@ -401,14 +415,15 @@ def summary_markdown(s: dict) -> str:
         L.append(f"- control period ({arm}): median {p['median']:.3f} ms, p99 {p['p99']:.3f} ms, "
                  f"max {p['max']:.2f} ms ({p['rate_hz']:.0f} Hz)")
     L.append(f"- controller status messages: {s['status_messages']}, not ok: {s['status_not_ok']}")
-    L += ["", "## Worst margin per constraint (m; rad for C_i; >= 0 holds)", "",
+    L += ["", "## Worst margin per constraint (>= 0 holds)", "",
           "| constraint | recomputed from joint states | recorded /controller/margins |", "|---|---|---|"]
     rec = s.get("worst_margin_recorded", {})
     for n in sorted(set(s["worst_margin_recomputed"]) | set(rec),
                     key=lambda n: s["worst_margin_recomputed"].get(n, rec.get(n, 0))):
         a = s["worst_margin_recomputed"].get(n)
         b = rec.get(n)
-        f = lambda v: "" if v is None else (f"**{v:.4g}** VIOLATED" if v < 0 else f"{v:.4g}")  # noqa: E731
+        f = lambda v: "" if v is None else (f"**{format_margin(n, v)}**" if v < -ROUND_OFF  # noqa: E731
+                                            else format_margin(n, v))
         L.append(f"| {n} | {f(a)} | {f(b)} |")
     L += ["", "## Topics", "", "| topic | messages |", "|---|---|"]
     L += [f"| {k} | {v} |" for k, v in sorted(s["topics"].items())]

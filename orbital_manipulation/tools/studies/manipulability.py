@@ -296,7 +296,7 @@ def _report(progress, r, dt, done, total, t0):
     if progress:
         progress(f"[{done:3d}/{total}] {r.mode:7s} target {r.target_id:3d} ({r.i_mm:+d},{r.j_mm:+d}) mm: "
                  f"error {r.tip_error_mm:.3f} mm{'' if r.reached else ' NOT REACHED'}, eye {r.eye_angle_deg:5.1f} deg, "
-                 f"w {r.w:.3e}, w_ns {r.w_nullspace:.3e}  ({r.sim_time_s:.2f} s sim, {dt:.1f} s wall, "
+                 f"w {r.w:.3e} (m/rad)^k, w_ns {1e9 * r.w_nullspace:.3e} mm^3/rad^3  ({r.sim_time_s:.2f} s sim, {dt:.1f} s wall, "
                  f"{time.perf_counter() - t0:.0f} s total)", flush=True)
 
 
@@ -310,7 +310,8 @@ def _stats(v):
 
 def summarize(results, wall_time, cell, options) -> dict:
     out = {"targets": len({r.target_id for r in results}), "wall_time_s": wall_time, "options": options,
-           "units": {"w": "product of the singular values of J (J_t, J_p in m/rad): SI",
+           "units": {"w": "product of the singular values of J, every row in m/rad: (m/rad)^7 for J_with "
+                          "(orbital, 7 rows), (m/rad)^12 for J_without (fixed, 12 rows)",
                      "w_nullspace": "m^3/rad^3",
                      "positions": "mm, eye frame relative to the eye centre"},
            "modes": {}}
@@ -381,8 +382,8 @@ def plot(results, cell, path):
     if fixed:
         ax.plot([r.target_id for r in fixed], [scale * r.w for r in fixed], "s-", ms=3, color="tab:red",
                 label=r"$w$ of $J_{without}$ (fixed RCMs)")
-    ax.set_xlabel("target index")
-    ax.set_ylabel(r"Yoshikawa $w$  ($\times 10^{-6}$, SI)")
+    ax.set_xlabel("fundus target id (manipulability.csv target_id)")
+    ax.set_ylabel(r"Yoshikawa $w$ ($10^{-6}$ (m/rad)$^k$, $k$ = rows of $J$: 7 with, 12 without)")
     ax.set_title("(a) manipulability at the targets")
     ax.legend(loc="best")
     ax.grid(alpha=0.3)
@@ -392,7 +393,7 @@ def plot(results, cell, path):
     if orb:
         sc = ax.scatter([r.x_mm for r in orb], [r.y_mm for r in orb], c=[scale * r.w for r in orb], s=110,
                         marker="s", cmap="viridis")
-        fig.colorbar(sc, ax=ax, label=r"$w$ of $J_{with}$ ($\times 10^{-6}$)", fraction=0.046)
+        fig.colorbar(sc, ax=ax, label=r"$w$ of $J_{with}$ ($10^{-6}$ m$^7$/rad$^7$)", fraction=0.046)
         for r in orb:
             if not r.reached:
                 ax.plot(r.x_mm, r.y_mm, "rx", ms=8)
@@ -418,7 +419,7 @@ def plot(results, cell, path):
     if orb:
         ax.plot([r.target_id for r in orb], [1e3 ** 3 * r.w_nullspace_lg_still for r in orb], "--", lw=1,
                 color="tab:cyan", label="orbital, light-guide tip also still")
-    ax.set_xlabel("target index")
+    ax.set_xlabel("fundus target id (manipulability.csv target_id)")
     ax.set_ylabel(r"$w_{ns}=\sqrt{\det(J_{t1}NN^TJ_{t1}^T)}$  (mm$^3$/rad$^3$)")
     ax.set_yscale("log")
     ax.set_title("(c) needle-tip manipulability in the RCM null space")
@@ -464,7 +465,8 @@ def main(args) -> int:
     plot(results, cell, os.path.join(args.out, "manipulability.png"))
     for mode, s in summary["modes"].items():
         print(f"{mode:7s}: reached {s['reached']}/{s['runs']}, w median {s['w']['median']:.3e} "
-              f"(min {s['w']['min']:.3e}, max {s['w']['max']:.3e}), w_ns median {s['w_nullspace']['median']:.3e}, "
+              f"(min {s['w']['min']:.3e}, max {s['w']['max']:.3e}) (m/rad)^k, "
+              f"w_ns median {1e9 * s['w_nullspace']['median']:.3e} mm^3/rad^3, "
               f"max eye angle {s['eye_angle_deg']['max']:.1f} deg, worst margin {s['worst_margin_mm']:.3f} mm "
               f"({s['worst_constraint']})")
     print(f"wrote {args.out}/manipulability.csv, .json, .png in {wall:.0f} s")
