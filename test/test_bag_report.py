@@ -156,10 +156,18 @@ def _graph_shaped_bag(path, cell, params, traj, every, hold_s=2.0):
         return PS(header=header(ns, "world"), pose=Pose(position=Point(x=float(p[0]), y=float(p[1]), z=float(p[2])),
                                                         orientation=Quat(x=0.0, y=0.0, z=0.0, w=1.0)))
 
+    DA, DS, KV = (T[k] for k in ("diagnostic_msgs/msg/DiagnosticArray", "diagnostic_msgs/msg/DiagnosticStatus",
+                                 "diagnostic_msgs/msg/KeyValue"))
+
+    def diag(ns, level, message):
+        return DA(header=header(ns), status=[DS(level=level, name="vfi_controller", message=message,
+                                                hardware_id="orbital_manipulation",
+                                                values=[KV(key="hold reason", value=message)])])
+
     w = BagWriter(path, params_file=default_config_path())
     types = {"/controller/registration": JS, "/controller/mode": String, "/controller/status": String,
              "/needle_arm/servo_cp": PS, "/needle_arm/measured_cp": PS,
-             **{f"/{a}/{t}": JS for a in cell.names for t in ("measured_js", "servo_jp")}}
+             "/diagnostics": DA, **{f"/{a}/{t}": JS for a in cell.names for t in ("measured_js", "servo_jp")}}
     for topic, cls in types.items():
         w.add_topic(topic, cls.__msgtype__, latched=topic in ("/controller/registration", "/controller/mode"))
 
@@ -174,6 +182,10 @@ def _graph_shaped_bag(path, cell, params, traj, every, hold_s=2.0):
             put(f"/{a}/measured_js", ns + 300_000, js(ns, cell.joint_names[sl], traj.q[0, sl]))
     t_reg = t0 + int(hold_s * 1e9)
     put("/controller/registration", t_reg + 50_000, js(t_reg, cell.joint_names, traj.q[0], frame="orbital"))
+    put("/diagnostics", t0 + 10**6, diag(t0 + 10**6, 0, "waiting for joint states"))
+    put("/diagnostics", t_reg + 5 * 10**8, diag(t_reg + 5 * 10**8, 1, "hold requested"))
+    put("/diagnostics", t_reg + 6 * 10**8, diag(t_reg + 6 * 10**8, 1, "hold requested"))   # unchanged
+    put("/diagnostics", t_reg + 7 * 10**8, diag(t_reg + 7 * 10**8, 0, "solved"))
     sent = []
     for k in range(0, len(traj.target), every):
         st = t_reg + int(round(traj.time[k] * 1e9)) + 1_000
@@ -227,6 +239,12 @@ def test_report_puts_every_series_on_the_header_stamp_time_base(graph_bag, tmp_p
     assert s["tracking_error_mm"]["median"] == pytest.approx(float(np.median(err_mm)), rel=1e-9)
     assert s["tracking_error_mm"]["max"] == pytest.approx(float(err_mm.max()), rel=1e-9)
     assert s["duration_s"] == pytest.approx((sent[-1] + 100_000 - t0) * 1e-9, abs=1e-9)
+    # when and why the system left OK, on the same time base
+    assert s["diagnostics"] == [
+        {"t_s": pytest.approx(2.5, abs=1e-9), "node": "vfi_controller", "level": "WARN", "message": "hold requested"},
+        {"t_s": pytest.approx(2.7, abs=1e-9), "node": "vfi_controller", "level": "OK", "message": "solved"}]
+    md = (out / "summary.md").read_text()
+    assert "| 2.500 | vfi_controller | WARN | hold requested |" in md, md
 
 
 def test_launcher_summary_and_report_agree_on_the_same_bag(graph_bag, tmp_path):

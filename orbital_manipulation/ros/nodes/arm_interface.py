@@ -33,7 +33,7 @@ from std_msgs.msg import String
 from orbital_manipulation.core.cell import Cell
 from orbital_manipulation.core.config import ConfigError
 from orbital_manipulation.devices.arm_backend import make_backend
-from orbital_manipulation.ros.nodes.common import LATCHED, STREAM_PUB, OMNode, joint_state_msg, log_at, main_for, pose_msg
+from orbital_manipulation.ros.nodes.common import LATCHED, STREAM_PUB, Diagnostics, OMNode, joint_state_msg, log_at, main_for, pose_msg
 
 
 LOG_TIMEOUT_AFTER = 0.1   # s: a command-timeout hold is logged once it lasts this long
@@ -77,6 +77,7 @@ class ArmInterface(OMNode):
         self._last = time.monotonic()
         self.create_timer(self.period, self.tick)
         self.create_timer(1.0 / p["cp_rate_hz"], self.publish_cp)
+        self.diagnostics = Diagnostics(self, hardware_id=f"{self.arm_name} ({p['backend']} backend)")
         self.set_state("holding", "no command yet")
         self.get_logger().info(f"{self.arm_name}: {p['backend']} backend, {len(self.names)} joints, "
                                f"{p['rate_hz']:.0f} Hz, command timeout {1e3 * p['command_timeout']:.0f} ms")
@@ -93,7 +94,13 @@ class ArmInterface(OMNode):
         msg = String()
         msg.data = json.dumps({"arm": self.arm_name, "state": state, "reason": reason})
         self.pub_status.publish(msg)
-        if reason == "command timeout":
+        # /diagnostics: a hold is WARN, except before the first command and the short
+        # command-timeout gaps between a slow controller's steps (WARN once they last 0.1 s)
+        short = reason == "command timeout"
+        self.diagnostics.update(Diagnostics.OK if state == "following" or short or reason == "no command yet"
+                                else Diagnostics.WARN, "following" if short else f"{state}" + (f": {reason}" if reason else ""),
+                                lambda: {"state": self._state[0], "reason": self._state[1], "configured rate (Hz)": 1.0 / self.period})
+        if short:
             self._timeout_since, self._timeout_logged = time.monotonic(), False
             return
         if was == ("holding", "command timeout") and not self._timeout_logged:
@@ -110,6 +117,8 @@ class ArmInterface(OMNode):
                 time.monotonic() - self._timeout_since >= LOG_TIMEOUT_AFTER:
             self._timeout_logged = True
             self._log_state("holding", f"command timeout: no servo_jp for {LOG_TIMEOUT_AFTER:.1f} s")
+            self.diagnostics.update(Diagnostics.WARN, f"holding: command timeout (no servo_jp for "
+                                                      f"{LOG_TIMEOUT_AFTER:.1f} s)")
 
     # ------------------------------------------------------------ commands
     def on_servo_jp(self, msg: JointState) -> None:

@@ -34,7 +34,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 from orbital_manipulation.core.cell import Cell
 from orbital_manipulation.core.eye import EyeModel
-from orbital_manipulation.ros.nodes.common import LATCHED, STREAM_PUB, STREAM_SUB, OMNode, joint_positions, main_for, pose_msg, quat_from_matrix
+from orbital_manipulation.ros.nodes.common import LATCHED, STREAM_PUB, STREAM_SUB, Diagnostics, OMNode, joint_positions, main_for, pose_msg, quat_from_matrix
 
 
 def view_region(center, radius, R, half_angle, n=48) -> list[np.ndarray]:
@@ -81,6 +81,8 @@ class EyeModelNode(OMNode):
         self.create_subscription(String, "controller/mode", self.on_mode, LATCHED)
         self.create_subscription(JointState, "controller/registration", self.on_registration, LATCHED)
         self.registered_at = None
+        self.diagnostics = Diagnostics(self, hardware_id="eye model")
+        self.diagnostics.update(Diagnostics.WARN, "waiting for controller/registration", self.diagnostic_values)
         self.create_timer(1.0 / p["rate_hz"], self.tick)
 
     def on_js(self, i, msg) -> None:
@@ -103,6 +105,13 @@ class EyeModelNode(OMNode):
         if msg.header.frame_id in ("orbital", "fixed"):
             self.mode = msg.header.frame_id
         self.get_logger().info(f"insertion points registered by the controller ({self.mode} mode)")
+        self.diagnostics.update(Diagnostics.OK, f"registered ({self.mode} mode)")
+
+    def diagnostic_values(self) -> dict:
+        if self.eye is None:
+            return {"mode": self.mode}
+        return {"mode": self.mode, "eye angle (deg)": math.degrees(self.eye.angle),
+                "eye tilt (deg)": math.degrees(self.eye.tilt)}
 
     def on_mode(self, msg) -> None:
         if msg.data in ("orbital", "fixed") and msg.data != self.mode:

@@ -34,7 +34,7 @@ from sensor_msgs.msg import Joy
 from std_msgs.msg import String
 
 from orbital_manipulation.devices.haptic import HapticBridge, HapticParams
-from orbital_manipulation.ros.nodes.common import LATCHED, STREAM_PUB, STREAM_SUB, OMNode, main_for, pose_from_msg, pose_msg, stamp_ns
+from orbital_manipulation.ros.nodes.common import LATCHED, STREAM_PUB, STREAM_SUB, Diagnostics, OMNode, main_for, pose_from_msg, pose_msg, stamp_ns
 
 
 class HapticBridgeNode(OMNode):
@@ -58,11 +58,17 @@ class HapticBridgeNode(OMNode):
         self._last_pub = -1e9
         self._watchdog_period = 1.0 / p["watchdog_rate_hz"]
         self.create_timer(self._watchdog_period, self.watchdog)
+        self.diagnostics = Diagnostics(self, hardware_id="haptic device bridge")
         self.set_status("waiting")
         self.get_logger().info(
             f"scale {p['scale']}, rotation rpy {p['rotation_rpy_deg']} deg, low-pass {p['cutoff_hz']} Hz, "
             f"speed limit {1e3 * p['max_speed']:.1f} mm/s, clamp radius "
             f"{1e3 * (eye['radius'] - p['clamp_margin']):.1f} mm, timeout {1e3 * p['timeout']:.0f} ms")
+
+    def diagnostic_values(self) -> dict:
+        c = self.core
+        return {"device state": c.status, "clutch": c.clutch, "rejected samples": c.rejected,
+                "scale": c.p.scale, "max speed (mm/s)": 1e3 * c.p.max_speed, "cutoff (Hz)": c.p.cutoff_hz}
 
     def apply_live(self, name: str, value) -> None:
         self.core.set_live(**{name: value})
@@ -83,6 +89,9 @@ class HapticBridgeNode(OMNode):
                     self.get_logger().info(m)
 
     def set_status(self, state: str) -> None:
+        # /diagnostics: a silent device or rejected samples (the needle holds) are WARN
+        self.diagnostics.update(Diagnostics.WARN if state in ("silent", "rejected") else Diagnostics.OK,
+                                f"device {state}", self.diagnostic_values)
         if state != self._status:
             self._status = state
             msg = String()

@@ -26,9 +26,9 @@ from pathlib import Path
 import yaml
 from std_msgs.msg import String
 
-from orbital_manipulation.ros.bag import CONTRACT_TOPICS, LATCHED_TOPICS, BagWriter, default_bag_path, ros_type_name
+from orbital_manipulation.ros.bag import CONTRACT_TOPICS, LATCHED_TOPICS, BagWriter, bag_bytes, default_bag_path, ros_type_name
 from orbital_manipulation.core.config import ConfigError
-from orbital_manipulation.ros.nodes.common import LATCHED, RECORD, OMNode, main_for
+from orbital_manipulation.ros.nodes.common import LATCHED, RECORD, Diagnostics, OMNode, main_for
 
 
 def message_class(msgtype: str):
@@ -68,6 +68,11 @@ class Recorder(OMNode):
             self.create_timer(0.5, self.discover)
         self.pub_status = self.create_publisher(String, "recorder/status", LATCHED)
         self.create_timer(1.0, self.publish_status)
+        self.diagnostics = Diagnostics(self, hardware_id="rosbag2 recorder")
+        self.diagnostics.update(Diagnostics.OK, "recording", lambda: {
+            "bag": str(self.path), "bag size (MB)": bag_bytes(self.path) / 1e6,
+            "messages": sum(self.bag.counts.values()),
+            "topics without messages": len([t for t, n in self.bag.counts.items() if n == 0])})
         self.get_logger().info(f"recording {len(self.topics)} topics into {path}")
 
     def publish_status(self) -> None:

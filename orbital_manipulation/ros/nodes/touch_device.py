@@ -19,7 +19,7 @@ from sensor_msgs.msg import Joy
 
 from orbital_manipulation.core.config import ConfigError
 from orbital_manipulation.devices.patterns import PatternError, make_pattern
-from orbital_manipulation.ros.nodes.common import STREAM_PUB, OMNode, main_for
+from orbital_manipulation.ros.nodes.common import STREAM_PUB, Diagnostics, OMNode, main_for
 
 
 class TouchDevice(OMNode):
@@ -39,6 +39,11 @@ class TouchDevice(OMNode):
         self.pub_buttons = self.create_publisher(Joy, "/touch/buttons", STREAM_PUB)
         self.create_timer(1.0 / p["rate_hz"], self.tick)
         self.create_timer(1.0 / p["buttons_rate_hz"], self.publish_buttons)
+        self.diagnostics = Diagnostics(self, hardware_id="scripted haptic device")
+        self.diagnostics.update(Diagnostics.OK, "waiting for a subscriber" if self.wait else "playing",
+                                lambda: {"pattern": p["pattern"], "clutch": self.clutch,
+                                         "t (s)": 0.0 if self.t0 is None
+                                         else (self.get_clock().now().nanoseconds - self.t0) * 1e-9})
         self.get_logger().info(f"pattern {p['pattern']} at {p['rate_hz']:.0f} Hz, clutch schedule "
                                f"{p['clutch_schedule']}" + (", waiting for a subscriber" if self.wait else ""))
 
@@ -47,6 +52,7 @@ class TouchDevice(OMNode):
         if self.t0 is None and (not self.wait or self.pub.get_subscription_count() > 0):
             self.t0 = now.nanoseconds
             self.get_logger().info("pattern clock started")
+            self.diagnostics.update(Diagnostics.OK, "playing")
         if self.t0 is None:
             position, quat, clutch = self.home, (0.0, 0.0, 0.0, 1.0), False
         else:

@@ -67,8 +67,8 @@ from std_srvs.srv import SetBool, Trigger
 
 from orbital_manipulation.core.cell import Cell
 from orbital_manipulation.core.controller import MODES, Controller, StartupError
-from orbital_manipulation.ros.nodes.common import (EXIT_STARTUP, LATCHED, STREAM_PUB, STREAM_SUB, OMNode, joint_positions,
-                     joint_state_msg, log_at, main_for, pose_from_msg, stamp_ns)
+from orbital_manipulation.ros.nodes.common import (EXIT_STARTUP, LATCHED, STREAM_PUB, STREAM_SUB, Diagnostics, OMNode,
+                     joint_positions, joint_state_msg, log_at, main_for, pose_from_msg, stamp_ns)
 
 
 MAX_STEP_PERIOD = 0.01   # s: the longest step integrated at once (= the arms' default command_timeout)
@@ -128,6 +128,7 @@ class VFIController(OMNode):
         self.pub_names = self.create_publisher(String, "controller/margin_names", LATCHED)
         self.pub_mode = self.create_publisher(String, "controller/mode", LATCHED)
         self.pub_rcm = self.create_publisher(PoseArray, "controller/rcm", STREAM_PUB)
+        self.diagnostics = Diagnostics(self)
         self.pub_registration = self.create_publisher(JointState, "controller/registration", LATCHED)
         self.pending_mode = None
         if p["publish_description"]:
@@ -355,6 +356,7 @@ class VFIController(OMNode):
     # ------------------------------------------------------------ outputs
     def report(self, ok: bool, status: str, key) -> None:
         """Log on change; publish status/margins/rcm at publish_rate_hz and on every change."""
+        self.diagnostics.update(diagnostic_level(ok, key, status), status, self.diagnostic_values)
         changed = key != self._last_key
         if changed:
             self._last_key = key
@@ -394,6 +396,33 @@ class VFIController(OMNode):
                 pose.orientation.w = 1.0
                 pa.poses.append(pose)
             self.pub_rcm.publish(pa)
+
+    def diagnostic_values(self) -> dict:
+        """/diagnostics key-values (evaluated at the diagnostics rate only)."""
+        from orbital_manipulation.core.units import format_margin
+
+        rate = (len(self._ticks) - 1) / (self._ticks[-1] - self._ticks[0]) if len(self._ticks) > 1 and \
+            self._ticks[-1] > self._ticks[0] else 0.0
+        out = {"mode": self.controller.mode if self.controller else self.cparams["mode"],
+               "rate (Hz)": rate, "steps": self.steps, "hold reason": self._last_key or ""}
+        res = getattr(self, "last_result", None) if self.controller is not None else None
+        if res is not None:
+            out["solve time (us)"] = 1e6 * res.solve_time
+            if res.margins:
+                name, m = min(res.margins.items(), key=lambda kv: kv[1])
+                out["worst margin constraint"] = name
+                out["worst margin"] = format_margin(name, m)
+        return out
+
+
+def diagnostic_level(ok: bool, key, status: str) -> int:
+    """OK while solving (and before the arms appear); WARN while holding (a request, stale joint
+    states, a rejected input); ERROR when the solver or the core failed (the arms hold)."""
+    if ok or key in ("waiting", "finishing"):
+        return Diagnostics.OK
+    if status.startswith(("solver:", "controller error")):
+        return Diagnostics.ERROR
+    return Diagnostics.WARN
 
 
 main = main_for(VFIController, "vfi_controller")

@@ -13,7 +13,7 @@ parameter file the recorder stores next to it, ``params.yaml``, rebuilds the cel
   rotation angle and tilt (/eye/measured_cp when recorded, else Kabsch on the RCMs);
 * ``timing.png``        the QP solve time (/controller/status) and the control period (stamps
   of /<arm>/servo_jp; else /<arm>/measured_js);
-* ``summary.md``        the numbers.
+* ``summary.md``        the numbers, and when and why a node left OK (``/diagnostics``).
 
 The analysis itself (:func:`analyse`) takes plain arrays (times, joint states, modes, targets),
 so it also runs on a simulation.
@@ -390,6 +390,8 @@ def summary(a, data) -> dict:
             per[arm] = {"median": _pct(d, 50), "p99": _pct(d, 99), "max": float(d.max()),
                         "rate_hz": float((len(tt) - 1) / (tt[-1] - tt[0])) if tt[-1] > tt[0] else math.nan}
     s["control_period_ms"] = per
+    s["diagnostics"] = [{"t_s": t, "node": name, "level": level, "message": message}
+                        for t, name, level, message in data.diagnostics]
     s["units"] = {"duration_s": "s", "tracking_error_mm": "mm", "worst_margin_recomputed": "worst_margin_unit (SI)",
                   "worst_margin_recorded": "worst_margin_unit (SI)", "D_OM_deviation_mm2": "mm^2",
                   "eye_angle_deg": "deg", "eye_tilt_deg": "deg", "solve_time_us": "us", "control_period_ms": "ms",
@@ -425,6 +427,15 @@ def summary_markdown(s: dict) -> str:
         f = lambda v: "" if v is None else (f"**{format_margin(n, v)}**" if v < -ROUND_OFF  # noqa: E731
                                             else format_margin(n, v))
         L.append(f"| {n} | {f(a)} | {f(b)} |")
+    L += ["", "## Diagnostics: when and why a node left OK (/diagnostics)", ""]
+    events = s.get("diagnostics", [])
+    if not events:
+        L.append("no /diagnostics in this bag" if "/diagnostics" not in s["topics"] else "every node stayed OK")
+    else:
+        L += ["| t (s) | node | level | message |", "|---|---|---|---|"]
+        L += [f"| {e['t_s']:.3f} | {e['node']} | {e['level']} | {e['message']} |" for e in events[:200]]
+        if len(events) > 200:
+            L.append(f"| ... | {len(events) - 200} more in summary.json | | |")
     L += ["", "## Topics", "", "| topic | messages |", "|---|---|"]
     L += [f"| {k} | {v} |" for k, v in sorted(s["topics"].items())]
     L += ["", "Figures: trajectories.png, margins.png, orbital.png, timing.png", ""]
