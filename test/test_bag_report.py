@@ -256,3 +256,6 @@ def test_launcher_summary_and_report_agree_on_the_same_bag(graph_bag, tmp_path):
     assert summ.duration == pytest.approx((sent[-1] + 100_000 - t0) * 1e-9, abs=1e-9)
     assert summ.safety_samples == len(sent) + 1 and not summ.violations, summ.text()
     assert summ.control_rate == pytest.approx((len(sent) - 1) / ((sent[-1] - sent[0]) * 1e-9), rel=1e-9)
+    assert summ.diagnostics == ["t    2.50 s  vfi_controller: WARN hold requested",
+                                "t    2.70 s  vfi_controller: OK solved"], summ.diagnostics
+    assert "vfi_controller: WARN hold requested" in summ.text()

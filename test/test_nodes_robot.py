@@ -265,6 +265,35 @@ def test_eye_model_publishes_pose_angle_and_markers(probe, graph, cell):
         assert np.linalg.norm(np.array([p.x, p.y, p.z]) - cell.center) == pytest.approx(cell.radius, abs=1e-9)
 
 
+def test_every_node_publishes_typed_diagnostics_and_a_hold_is_a_warning(probe, graph):
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+
+    probe.record(DiagnosticArray, "/diagnostics", keep=True)
+    diags = probe.msgs["/diagnostics"]
+
+    def latest():
+        out = {}
+        for msg in diags:
+            for st in msg.status:
+                out[st.name] = st
+        return out
+
+    names = {"vfi_controller", "needle_arm/arm_interface", "light_guide_arm/arm_interface", "eye_model"}
+    probe.spin_until(lambda: names <= set(latest()) and latest()["vfi_controller"].level == DiagnosticStatus.OK
+                     and any(kv.key == "solve time (us)" for kv in latest()["vfi_controller"].values),
+                     30, f"/diagnostics from {sorted(names)} with the controller solving")
+    ctl = {kv.key: kv.value for kv in latest()["vfi_controller"].values}
+    assert {"rate (Hz)", "solve time (us)", "worst margin", "worst margin constraint", "hold reason", "mode"} <= set(ctl)
+    assert ctl["worst margin"].split()[-1] in ("mm", "mrad"), ctl      # the margin names its unit
+    probe.spin_until(lambda: latest()["eye_model"].level == DiagnosticStatus.OK
+                     and "registered" in latest()["eye_model"].message, 20, "the eye model OK: registered")
+    assert probe.call(Trigger, "/controller/hold", Trigger.Request()).success
+    probe.spin_until(lambda: latest()["vfi_controller"].level == DiagnosticStatus.WARN
+                     and "hold requested" in latest()["vfi_controller"].message, 20, "the controller WARN: held")
+    assert probe.call(Trigger, "/controller/resume", Trigger.Request()).success
+    probe.spin_until(lambda: latest()["vfi_controller"].level == DiagnosticStatus.OK, 20, "the controller OK again")
+
+
 def test_hold_resume_and_mode_switch_services(probe, graph):
     st = probe.msgs["/controller/status"]
     res = probe.call(Trigger, "/controller/hold", Trigger.Request())

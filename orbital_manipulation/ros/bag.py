@@ -250,6 +250,26 @@ def joint_state_span(data: dict[str, TopicData]) -> float:
     return float((allst.max() - allst.min()) * 1e-9)
 
 
+LEVEL_NAMES = {0: "OK", 1: "WARN", 2: "ERROR", 3: "STALE"}
+
+
+def diagnostic_events(d: TopicData, origin_ns: int) -> list:
+    """When and why a node left OK (and came back), from /diagnostics: every change of level or
+    message of every status after the first, and a first one that is not OK, as
+    (t s since ``origin_ns``, status name, level name, message)."""
+    out, last = [], {}
+    for t, msg in zip(seconds(d.stamps, origin_ns), d.messages):
+        for status in msg.status:
+            raw = status.level
+            level = LEVEL_NAMES.get(raw[0] if isinstance(raw, (bytes, bytearray)) else int(raw), str(raw))
+            now = (level, str(status.message))
+            if last.get(status.name) != now:
+                if status.name in last or level != "OK":
+                    out.append((float(t), str(status.name), level, str(status.message)))
+                last[status.name] = now
+    return out
+
+
 def bag_topics(path: str | Path) -> dict[str, tuple[str, int]]:
     """topic -> (message type, message count) from the bag's metadata."""
     from rosbags.highlevel import AnyReader

@@ -455,6 +455,7 @@ class Summary:
     bag_bytes: int = 0
     topics: dict = field(default_factory=dict)
     errors: list = field(default_factory=list)
+    diagnostics: list = field(default_factory=list)   # "t ... s  node: LEVEL message" changes (/diagnostics)
 
     @property
     def safe(self) -> bool:
@@ -510,6 +511,13 @@ class Summary:
             for group, (name, m) in sorted(groups.items(), key=lambda kv: kv[1][1]):
                 shown = name if group == name else f"{group} (worst: {name.split('.', 1)[1]})"
                 lines.append(f"    {shown:44s} {format_margin(name, m):>14s}")
+        if self.diagnostics:
+            shown = self.diagnostics[:8]
+            lines.append(f"  diagnostics    {len(self.diagnostics)} change(s) of a node's /diagnostics level or message "
+                         "(the report lists all):")
+            lines += [f"    {d}" for d in shown]
+            if len(self.diagnostics) > len(shown):
+                lines.append(f"    ... {len(self.diagnostics) - len(shown)} more")
         for e in self.errors:
             lines.append(f"  ERROR {e}")
         return "\n".join(lines)
@@ -546,9 +554,12 @@ def summarize_bag(path, safety: bool = True) -> Summary:
     topics = B.bag_topics(path)
     s.topics = {t: v[0] for t, v in topics.items()}
     wanted = {"/needle_arm/servo_cp", "/touch/measured_cp", "/needle_arm/measured_cp", "/eye/measured_cp",
-              "/eye/angle", "/eye/tilt", *B.SAMPLE_TOPICS}
+              "/eye/angle", "/eye/tilt", B.DIAGNOSTICS_TOPIC, *B.SAMPLE_TOPICS}
     data = B.read_bag(path, [t for t in wanted if t in topics])
     s.duration = B.joint_state_span(data)
+    if B.DIAGNOSTICS_TOPIC in data:
+        s.diagnostics = [f"t {t:7.2f} s  {name}: {level} {message}"
+                         for t, name, level, message in B.diagnostic_events(data[B.DIAGNOSTICS_TOPIC], B.time_origin(data))]
     empty = B.TopicData("")
     s.modes = list(dict.fromkeys(str(m.data) for m in data.get(B.MODE_TOPIC, empty).messages))
     servo = data.get("/needle_arm/servo_jp", empty)

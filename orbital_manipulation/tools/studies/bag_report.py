@@ -104,30 +104,11 @@ def read_bag(path) -> BagData:
             data.margin_times = rel("/controller/margins")[keep]
             data.margins = np.array([list(d.messages[k].data) for k in keep], float)
     if B.DIAGNOSTICS_TOPIC in raw:
-        data.diagnostics = diagnostic_events(raw[B.DIAGNOSTICS_TOPIC], t0_ns)
+        data.diagnostics = B.diagnostic_events(raw[B.DIAGNOSTICS_TOPIC], t0_ns)
     for arm in ARMS:
         topic = f"/{arm}/servo_jp" if f"/{arm}/servo_jp" in raw else f"/{arm}/measured_js"
         data.command_times[arm] = np.sort(rel(topic))
     return data
-
-
-def diagnostic_events(d, t0_ns) -> list:
-    """Every change of level of every status in /diagnostics: (t s, name, level name, message)."""
-    from orbital_manipulation.ros.bag import seconds
-
-    out, last = [], {}
-    for st, msg in zip(seconds(d.stamps, t0_ns), d.messages):
-        for status in msg.status:
-            level = LEVEL_NAMES.get(int.from_bytes(status.level, "little") if isinstance(status.level, bytes)
-                                    else int(status.level), str(status.level))
-            if last.get(status.name) != (level, status.message):
-                if status.name in last or level != "OK":
-                    out.append((float(st), status.name, level, str(status.message)))
-                last[status.name] = (level, status.message)
-    return out
-
-
-LEVEL_NAMES = {0: "OK", 1: "WARN", 2: "ERROR", 3: "STALE"}
 
 
 # ---------------------------------------------------------------- analysis (plain arrays)
