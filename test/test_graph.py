@@ -49,6 +49,7 @@ CONTRACT = {
     "/controller/status": "std_msgs/msg/String",
     "/controller/margins": "std_msgs/msg/Float64MultiArray",
     "/robot_description": "std_msgs/msg/String",
+    "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",     # every node's typed status (issue 13)
 }
 CLUTCH = [0.5, 4.5, 6.0, 1.0e9]        # released in [4.5, 6.0) s of the pattern clock
 

@@ -1,7 +1,8 @@
 """`orbital_manipulation report BAG_DIR --out DIR`: the plots a researcher looks at first.
 
-Reads a rosbag2 bag of the node graph with ``rosbags`` (``rosbags.highlevel.AnyReader``; the
-parameter file the recorder stores next to it, ``params.yaml``, rebuilds the cell) and writes
+Reads a rosbag2 bag of the node graph through the bag layer (``ros/bag.py``: every series on
+one time base, header stamps; the parameter file the recorder stores next to it,
+``params.yaml``, rebuilds the cell) and writes
 
 * ``trajectories.png``  needle tip vs its target (/needle_arm/servo_cp) and the light-guide tip,
   per axis over time, in the image plane, and the tracking error;
@@ -461,6 +462,6 @@ def main(args) -> int:
     worst = s["worst_margin_recomputed"]
     name = min(worst, key=worst.get) if worst else None
     print(f"bag {args.bag}: {s['duration_s']:.2f} s, modes {s['modes']}, max eye angle {s['eye_angle_deg']['max']:.2f} deg"
-          + (f", tightest {name} {worst[name]:.4g}" if name else ""))
+          + (f", tightest {name} {format_margin(name, worst[name])}" if name else ""))
     print(f"wrote {', '.join(FIGURES)} and summary.md to {args.out}")
     return 0
