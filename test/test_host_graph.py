@@ -74,7 +74,7 @@ def test_the_recorder_dying_does_not_stop_the_loop(graph, gprobe, logs, base):
 
 
 def test_the_host_killed_leaves_a_complete_bag_that_passes_the_safety_replay(graph, gprobe, logs, base):
-    from orbital_manipulation.core.safety_check import check_bag, read_bag
+    from orbital_manipulation.ros.bag import check_bag, read_joint_samples
 
     rec = process("recorder", logs, base, {"/**/recorder": {"bag_path": str(logs / "bag_kill"), "topics": [],
                                                               "config_path": str(base)}}, label="recorder_kill")
@@ -91,6 +91,7 @@ def test_the_host_killed_leaves_a_complete_bag_that_passes_the_safety_replay(gra
     assert rec.stop(signal.SIGINT) == 0, rec.output()
     bag = logs / "bag_kill"
     assert (bag / "metadata.yaml").is_file()
-    report = check_bag(bag, start_q=None)
-    assert read_bag.last_counts.get("executed_steps", 0) > 100, read_bag.last_counts
+    samples = read_joint_samples(bag)
+    report = check_bag(bag, start_q=None, samples=samples)
+    assert samples.executed_steps > 100, (samples.executed_steps, samples.planned_steps)
     assert report.ok, report.summary()

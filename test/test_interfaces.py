@@ -23,11 +23,12 @@ def test_the_recorder_records_the_contract_and_latches_its_latched_topics():
 
 
 def test_the_safety_replay_reads_the_topics_the_host_publishes():
-    # core/ never imports ros/: its copies of the names must equal the contract's
-    from orbital_manipulation.core import safety_check as sc
+    # the bag layer's joint samples (what the safety replay checks) come from contract topics,
+    # the host's full-rate record among them
+    from orbital_manipulation.ros import bag
 
-    assert (sc.PACKED_JOINT_TOPIC, sc.PACKED_COMMAND_TOPIC) == (itf.PACKED_JOINT_TOPIC, itf.PACKED_COMMAND_TOPIC)
-    assert set(sc.JOINT_TOPICS) | set(sc.COMMAND_TOPICS) | {sc.REGISTRATION_TOPIC} <= set(itf.CONTRACT_TOPICS)
+    assert {itf.PACKED_JOINT_TOPIC, itf.PACKED_COMMAND_TOPIC} <= set(bag.SAMPLE_TOPICS)
+    assert set(bag.SAMPLE_TOPICS) <= set(itf.CONTRACT_TOPICS)
 
 
 @pytest.mark.parametrize("layout", itf.LAYOUTS)

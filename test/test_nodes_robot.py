@@ -142,6 +142,59 @@ def test_arm_interface_rejects_bad_commands_with_a_reason(probe, test_arm, cell)
     assert test_arm.proc.poll() is None, "the arm interface must not crash on bad input"
 
 
+# ------------------------------------------------------------------ eye_model alone: its reference
+def test_eye_angle_is_measured_from_the_controllers_registration(probe, logs, cell, params):
+    """The eye's reference is /controller/registration, not the first joint states it receives
+    (in the quick-start run those came 2.3 s into the motion: the angle was up to 15 deg off)."""
+    from orbital_manipulation.core.controller import Controller
+    from orbital_manipulation.core.simulation import circle, simulate
+    from orbital_manipulation.ros.nodes.common import LATCHED
+
+    ctl = Controller(cell, params, mode="orbital")
+    start = cell.state(cell.q0).arms[0].t + cell.center
+    traj = simulate(ctl, circle(start - np.array([2e-3, 0, 0]), 2e-3, 1.0), 0.5)
+    k = int(np.argmax(traj.eye_angle))
+    assert traj.eye_angle[k] > math.radians(0.5)
+    ns = "/eye_ref"
+    node = NodeProcess("eye_model", logs, ns=ns)
+    try:
+        probe.record(Float64, f"{ns}/eye/angle", keep=False)
+        angle = probe.msgs[f"{ns}/eye/angle"]
+        js = [probe.node.create_publisher(JointState, f"{ns}/{a}/measured_js", STREAM_PUB) for a in cell.names]
+        reg = probe.node.create_publisher(JointState, f"{ns}/controller/registration", LATCHED)
+
+        def publish_moved():      # the arms already stand at step k (the eye model came up late)
+            for i, sl in enumerate(cell.slices):
+                js[i].publish(joint_state_msg(cell.joint_names[sl], traj.q[k, sl]))
+
+        probe.spin_until(lambda: all(p.get_subscription_count() > 0 for p in js), 30, "eye_model subscribed")
+        for _ in range(20):
+            publish_moved()
+            probe.spin_batch()
+        registration = joint_state_msg(cell.joint_names, traj.q[0], np.zeros(cell.n))
+        registration.header.frame_id = "orbital"
+        reg.publish(registration)
+
+        def measured_from_registration():
+            publish_moved()
+            return angle and abs(angle[-1].data - traj.eye_angle[k]) < 1e-9
+
+        probe.spin_until(measured_from_registration, 30,
+                         f"eye/angle = {math.degrees(traj.eye_angle[k]):.3f} deg (from the registration at q0)")
+        # a re-registration (a mode switch) at the current configuration: the angle restarts at 0
+        registration = joint_state_msg(cell.joint_names, traj.q[k], np.zeros(cell.n))
+        registration.header.frame_id = "orbital"
+        reg.publish(registration)
+
+        def restarted():
+            publish_moved()
+            return angle and abs(angle[-1].data) < 1e-6     # arccos near 1: ~1e-8 of round-off
+
+        probe.spin_until(restarted, 30, "eye/angle 0 after re-registration at the current joint states")
+    finally:
+        assert node.stop() == 0, node.output()
+
+
 # ------------------------------------------------------------------ controller + two arms + eye model
 @pytest.fixture(scope="module")
 def graph(logs):
@@ -212,6 +265,35 @@ def test_eye_model_publishes_pose_angle_and_markers(probe, graph, cell):
     rcm = markers[2].points
     for p in rcm:   # RCM points lie on the eye sphere
         assert np.linalg.norm(np.array([p.x, p.y, p.z]) - cell.center) == pytest.approx(cell.radius, abs=1e-9)
+
+
+def test_every_node_publishes_typed_diagnostics_and_a_hold_is_a_warning(probe, graph):
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+
+    probe.record(DiagnosticArray, "/diagnostics", keep=True)
+    diags = probe.msgs["/diagnostics"]
+
+    def latest():
+        out = {}
+        for msg in diags:
+            for st in msg.status:
+                out[st.name] = st
+        return out
+
+    names = {"vfi_controller", "needle_arm/arm_interface", "light_guide_arm/arm_interface", "eye_model"}
+    probe.spin_until(lambda: names <= set(latest()) and latest()["vfi_controller"].level == DiagnosticStatus.OK
+                     and any(kv.key == "solve time (us)" for kv in latest()["vfi_controller"].values),
+                     30, f"/diagnostics from {sorted(names)} with the controller solving")
+    ctl = {kv.key: kv.value for kv in latest()["vfi_controller"].values}
+    assert {"rate (Hz)", "solve time (us)", "worst margin", "worst margin constraint", "hold reason", "mode"} <= set(ctl)
+    assert ctl["worst margin"].split()[-1] in ("mm", "mrad"), ctl      # the margin names its unit
+    probe.spin_until(lambda: latest()["eye_model"].level == DiagnosticStatus.OK
+                     and "registered" in latest()["eye_model"].message, 20, "the eye model OK: registered")
+    assert probe.call(Trigger, "/controller/hold", Trigger.Request()).success
+    probe.spin_until(lambda: latest()["vfi_controller"].level == DiagnosticStatus.WARN
+                     and "hold requested" in latest()["vfi_controller"].message, 20, "the controller WARN: held")
+    assert probe.call(Trigger, "/controller/resume", Trigger.Request()).success
+    probe.spin_until(lambda: latest()["vfi_controller"].level == DiagnosticStatus.OK, 20, "the controller OK again")
 
 
 def test_hold_resume_and_mode_switch_services(probe, graph):
@@ -320,3 +402,50 @@ def DEFAULT_TEXT():  # noqa: N802
     from node_helpers import DEFAULT
 
     return DEFAULT.read_text()
+
+
+# ------------------------------------------------------------------ run-time parameters
+def test_parameters_are_read_only_with_ranges_except_the_bridges_live_ones(logs):
+    """`ros2 param set` on a start-up parameter is refused (it was silently ignored); the
+    bridge's scale, max_speed and cutoff_hz take effect live, checked by the schema."""
+    from rcl_interfaces.msg import Parameter as ParameterMsg, ParameterType, ParameterValue
+    from rcl_interfaces.srv import DescribeParameters, GetParameters, SetParameters
+
+    # in its own namespace, its absolute topics remapped away from the graph of this module
+    node = NodeProcess("haptic_bridge", logs, ns="/live", label="live_bridge",
+                       remap=["/needle_arm/servo_cp:=/live/servo_cp", "/needle_arm/measured_cp:=/live/tip"])
+    probe = Probe("live_params_probe")       # its own: the module's probe is busy with the graph's streams
+    try:
+        def set_double(name, value):
+            req = SetParameters.Request(parameters=[ParameterMsg(name=name, value=ParameterValue(
+                type=ParameterType.PARAMETER_DOUBLE, double_value=value))])
+            return probe.call(SetParameters, "/live/haptic_bridge/set_parameters", req, timeout=30).results[0]
+
+        r = set_double("scale", 0.2)
+        assert r.successful, r.reason
+        got = probe.call(GetParameters, "/live/haptic_bridge/get_parameters", GetParameters.Request(names=["scale"]))
+        assert got.values[0].double_value == 0.2
+        r = set_double("scale", 0.0)                # the schema: scale > 0
+        assert not r.successful and "scale" in r.reason, r.reason
+        r = set_double("max_speed", float("nan"))
+        assert not r.successful and "max_speed" in r.reason, r.reason
+        r = set_double("timeout", 1.0)
+        assert not r.successful and "read-only" in r.reason.lower(), r.reason
+        r = set_double("controller.eta", 2.0)
+        assert not r.successful and "read-only" in r.reason.lower(), r.reason
+        desc = probe.call(DescribeParameters, "/live/haptic_bridge/describe_parameters",
+                          DescribeParameters.Request(names=["scale", "max_jump", "cell.eye.radius"])).descriptors
+        assert [d.read_only for d in desc] == [False, True, True]
+        assert (desc[0].floating_point_range[0].from_value, desc[0].floating_point_range[0].to_value) == (0.0, 10.0)
+        assert desc[2].floating_point_range[0].to_value == 0.1
+        probe.spin_until(lambda: "scale = 0.2 (live)" in node.output(), 10, "the live change logged")
+    finally:
+        probe.close()
+        assert node.stop() == 0, node.output()
+
+
+def test_arm_interface_without_a_namespace_says_which_namespace_it_needs(logs):
+    proc = NodeProcess("arm_interface", logs, label="arm_no_ns")
+    assert proc.wait(60) == 2
+    out = proc.output()
+    assert "-r __ns:=/needle_arm" in out and "/light_guide_arm" in out and "namespace selects" in out, out

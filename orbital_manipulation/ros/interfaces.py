@@ -84,6 +84,8 @@ TOPICS: tuple[Topic, ...] = (
     Topic("/controller/measured_js", "sensor_msgs/msg/JointState", "stream", "control_host",
           "composed only: both arms' joint states as read by the loop, every cycle (control rate)"),
     Topic("/robot_description", "std_msgs/msg/String", "latched", "vfi_controller", "once"),
+    Topic("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray", "stream", "every node",
+          "1 Hz and at once on a change of level or message (at most 10 Hz)"),
 )
 
 BY_NAME = {t.name: t for t in TOPICS}

@@ -32,7 +32,7 @@ What it does, in order:
    and the rest are stopped.
 6. Stops every node (SIGINT; SIGTERM then SIGKILL after a timeout), the recorder last so that
    the bag is complete, then prints a summary computed from the recorded bag: duration,
-   control rate achieved, worst margin per constraint (``safety_check.check_bag``: the joint
+   control rate achieved, worst margin per constraint (``ros.bag.check_bag``: the joint
    states replayed through an independent kinematic check), eye rotation range, tracking error,
    device-to-command latency, bag size.
 
@@ -59,6 +59,8 @@ from pathlib import Path
 
 import numpy as np
 import yaml
+
+from orbital_manipulation.core.units import format_margin
 
 EXIT_OK, EXIT_NODE, EXIT_CONFIG, EXIT_SAFETY = 0, 1, 2, 4
 
@@ -97,6 +99,12 @@ def node_specs(specs: list[NodeSpec]) -> list[NodeSpec]:
 
 
 def add_arguments(parser) -> None:
+    from orbital_manipulation.core.config import Num, cli_number
+
+    # numbers are checked by argparse (finite, in range): a bad value exits 2 before anything starts
+    seconds0 = cli_number(Num(min=0.0, max=1e6), " (seconds; 0 = until Ctrl-C)")
+    seconds = cli_number(Num(gt=0.0, max=3600.0), " (seconds)")
+    rate = cli_number(Num(gt=0.0, max=10000.0), " (Hz)")
     parser.add_argument("--mode", choices=("orbital", "fixed"), default=None,
                         help="controller mode (default: controller.mode of the configuration, orbital)")
     parser.add_argument("--pattern", choices=("circle", "raster", "csv"), default=None,
@@ -107,16 +115,16 @@ def add_arguments(parser) -> None:
                         help="a (partial) ROS 2 parameter file layered over config/default.yaml")
     parser.add_argument("--bag", metavar="DIR", default=None,
                         help="bag folder to write (default: runs/<UTC date-time>); must not exist")
-    parser.add_argument("--duration", type=float, default=30.0, metavar="S",
+    parser.add_argument("--duration", type=seconds0, default=30.0, metavar="S",
                         help="seconds to run once the graph is connected (default 30; 0 = until Ctrl-C)")
     parser.add_argument("--input", choices=("scripted", "topic"), default="scripted",
                         help="scripted: the scripted touch_device; topic: wait for a real device on /touch/*")
-    parser.add_argument("--rate-hz", type=float, default=None, metavar="HZ",
+    parser.add_argument("--rate-hz", type=rate, default=None, metavar="HZ",
                         help="control rate (default: controller.rate_hz, 1000)")
     parser.add_argument("--layout", choices=("composed", "distributed"), default="composed",
                         help="composed (default): controller and both arm interfaces in one control host "
                              "process, one loop thread; distributed: three processes in lockstep over topics")
-    parser.add_argument("--connect-timeout", type=float, default=30.0, metavar="S",
+    parser.add_argument("--connect-timeout", type=seconds, default=30.0, metavar="S",
                         help="seconds to wait for the graph to connect (default 30)")
     parser.add_argument("--quiet", action="store_true", help="no progress line, no echoed node warnings")
     parser.add_argument("--view", action="store_true",
@@ -133,7 +141,7 @@ def build_config(args, bag: Path, params_path: Path) -> dict:
     over = {"/**": {"ros__parameters": {"controller": {}}}}
     if args.mode:
         over["/**"]["ros__parameters"]["controller"]["mode"] = args.mode
-    if args.rate_hz:
+    if args.rate_hz is not None:
         over["/**"]["ros__parameters"]["controller"]["rate_hz"] = float(args.rate_hz)
     if args.pattern or args.csv:
         over["/**/touch_device"] = {"ros__parameters": {"pattern": "csv" if args.csv else args.pattern}}
@@ -141,6 +149,7 @@ def build_config(args, bag: Path, params_path: Path) -> dict:
         over["/**/touch_device"]["ros__parameters"]["csv"] = {"file": str(Path(args.csv).resolve())}
     over["/**/recorder"] = {"ros__parameters": {"bag_path": str(bag), "config_path": str(params_path)}}
     data = deep_merge(data, over)
+    check_shared_section(data)
     for spec in node_specs(graph_nodes(args.input, getattr(args, "layout", "composed"), getattr(args, "view", False))):
         if spec.name not in NODE_SCHEMAS:
             continue
@@ -156,6 +165,28 @@ def build_config(args, bag: Path, params_path: Path) -> dict:
         except ConfigError as exc:
             raise ConfigError(exc.key, f"{str(exc).split(': ', 1)[1]} (node {spec.label})") from exc
     return data
+
+
+def check_shared_section(data: dict) -> None:
+    """The ``/**`` section holds the keys every node shares (``cell``, ``controller``): an unknown
+    key there is named as a shared key, with the closest valid one, and, when it is a node's
+    own key, the section it belongs in (``/**/<node>``)."""
+    from orbital_manipulation.core.config import SHARED, ConfigError, node_parameters, schema_keys, suggestion, validate
+    from orbital_manipulation.ros.node_config import NODE_SCHEMAS
+
+    shared = node_parameters(data, None)
+    try:
+        validate(shared, SHARED)
+    except ConfigError as exc:
+        reason = str(exc).split(": ", 1)[1]
+        if reason.startswith("unknown parameter"):
+            owners = [n for n, schema in NODE_SCHEMAS.items() if exc.key in schema_keys(schema)]
+            if owners:
+                reason = (f"unknown shared key: '{exc.key}' is a parameter of node(s) {owners}, "
+                          f"not shared; put it in the section of the node it is meant for ('/**/{owners[0]}')")
+            else:
+                reason = "unknown shared key" + (suggestion(exc.key, SHARED) or reason[len("unknown parameter"):])
+        raise ConfigError(exc.key, f"{reason} (section '/**', shared by every node)") from exc
 
 
 def child_environment(log_dir: Path) -> dict:
@@ -274,7 +305,7 @@ class Monitor:
         from sensor_msgs.msg import JointState
         from std_msgs.msg import String
 
-        from orbital_manipulation.ros.nodes.common import STREAM_SUB, LATCHED
+        from orbital_manipulation.ros.nodes.common import LATCHED, STREAM_SUB, stamp_ns
 
         self.rclpy = rclpy
         self.node = rclpy.create_node("om_launcher")
@@ -308,7 +339,7 @@ class Monitor:
         self.latency_ns: list[int] = []
 
         def on_touch(msg):
-            st = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+            st = stamp_ns(msg.header.stamp)
             if len(self.touch_stamps) == self.touch_stamps.maxlen:
                 self.touch_set.discard(self.touch_stamps[0])
             self.touch_stamps.append(st)
@@ -317,7 +348,7 @@ class Monitor:
 
         def on_target(msg):
             now = self.node.get_clock().now().nanoseconds
-            st = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+            st = stamp_ns(msg.header.stamp)
             if st in self.touch_set and self.measuring:
                 self.latency_ns.append(now - st)
             self.count["/needle_arm/servo_cp"] = self.count.get("/needle_arm/servo_cp", 0) + 1
@@ -445,6 +476,7 @@ class Summary:
     bag_bytes: int = 0
     topics: dict = field(default_factory=dict)
     errors: list = field(default_factory=list)
+    diagnostics: list = field(default_factory=list)   # "t ... s  node: LEVEL message" changes (/diagnostics)
 
     @property
     def safe(self) -> bool:
@@ -492,7 +524,7 @@ class Summary:
         for v in self.violations:
             lines.append(f"    CROSSED {v}")
         if self.worst:
-            lines.append("  worst margin per constraint (mm; mrad for C_i, joint limits; mrad/s for velocity):")
+            lines.append("  worst margin per constraint (>= 0 holds):")
             groups = {}
             for name, m in self.worst.items():
                 group = name.split(".")[0] if name.startswith(("C_j.", "velocity.")) else name
@@ -500,118 +532,109 @@ class Summary:
                     groups[group] = (name, m)
             for group, (name, m) in sorted(groups.items(), key=lambda kv: kv[1][1]):
                 shown = name if group == name else f"{group} (worst: {name.split('.', 1)[1]})"
-                lines.append(f"    {shown:44s} {1e3 * m:10.4f}")
+                lines.append(f"    {shown:44s} {format_margin(name, m):>14s}")
+        if self.diagnostics:
+            shown = self.diagnostics[:8]
+            lines.append(f"  diagnostics    {len(self.diagnostics)} change(s) of a node's /diagnostics level or message "
+                         "(the report lists all):")
+            lines += [f"    {d}" for d in shown]
+            if len(self.diagnostics) > len(shown):
+                lines.append(f"    ... {len(self.diagnostics) - len(shown)} more")
         for e in self.errors:
             lines.append(f"  ERROR {e}")
         return "\n".join(lines)
 
     def to_dict(self):
+        from orbital_manipulation.core.units import si_unit
+
         d = dict(vars(self))
         d["violations"] = [str(v) for v in self.violations]
+        d["units"] = {"duration": "s", "run_time": "s", "control_rate": "Hz", "period_p99_ms": "ms",
+                      "eye_angle_deg": "deg", "eye_tilt_deg": "deg", "tracking_mm": "mm", "latency_ms": "ms",
+                      "live_latency_ms": "ms", "cpu": "share of one core", "bag_bytes": "bytes",
+                      "worst": {n: si_unit(n) for n in self.worst}}
         return d
 
 
-def _stamp(msg) -> int:
-    return int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
-
-
 def _angle_tilt(q):
-    """Eye rotation angle and tilt (angle between R(-e_z) and -e_z) of a quaternion (x, y, z, w)."""
-    x, y, z, w = q / np.linalg.norm(q)
-    angle = 2.0 * math.acos(min(1.0, abs(w)))
-    # third column of R -> R e_z; tilt is the angle between R e_z and e_z
-    rz = np.array([2 * (x * z + y * w), 2 * (y * z - x * w), 1 - 2 * (x * x + y * y)])
-    tilt = math.acos(max(-1.0, min(1.0, rz[2])))
-    return math.degrees(angle), math.degrees(tilt)
+    """Eye rotation angle and tilt (angle between R e_z and e_z), degrees, of a quaternion (x, y, z, w)."""
+    from orbital_manipulation.core.eye import rotation_angle, tilt_angle
+    from orbital_manipulation.core.geometry import matrix_from_quat
+
+    R = matrix_from_quat(q)
+    return math.degrees(rotation_angle(R)), math.degrees(tilt_angle(R))
 
 
 def summarize_bag(path, safety: bool = True) -> Summary:
-    """Everything the launcher reports, computed from the bag (the truth of the record)."""
-    from rosbags.highlevel import AnyReader
+    """Everything the launcher reports, computed from the bag (the truth of the record), on
+    the bag layer's one time base (``ros.bag``: header stamps)."""
+    from orbital_manipulation.ros import bag as B
 
     path = Path(path)
     s = Summary(bag=str(path))
-    s.bag_bytes = sum(f.stat().st_size for f in path.rglob("*") if f.is_file() and f.parent.name != "logs")
-    servo_log, servo_cp, touch, tip, eye, modes = [], [], [], [], [], []
-    eye_model = {"/eye/angle": [], "/eye/tilt": []}
-    from orbital_manipulation.ros.interfaces import PACKED_COMMAND_TOPIC
-
-    with AnyReader([path]) as reader:
-        s.topics = {c.topic: c.msgtype for c in reader.connections}
-        # the control host records every command on the packed topic (the per-arm one is decimated)
-        command_topic = PACKED_COMMAND_TOPIC if any(
-            c.msgcount for c in reader.connections if c.topic == PACKED_COMMAND_TOPIC) else "/needle_arm/servo_jp"
-        s.command_topic = command_topic
-        wanted = {command_topic, "/needle_arm/servo_cp", "/touch/measured_cp",
-                  "/needle_arm/measured_cp", "/eye/measured_cp", "/controller/mode", "/eye/angle", "/eye/tilt"}
-        s.duration = (reader.end_time - reader.start_time) * 1e-9 if reader.message_count else 0.0
-        conns = [c for c in reader.connections if c.topic in wanted]
-        for conn, t_log, raw in reader.messages(connections=conns):
-            topic = conn.topic
-            if topic == command_topic:
-                servo_log.append(t_log)
-                continue
-            msg = reader.deserialize(raw, conn.msgtype)
-            if topic in eye_model:
-                eye_model[topic].append(math.degrees(float(msg.data)))
-            elif topic == "/controller/mode":
-                modes.append(str(msg.data))
-            elif topic == "/eye/measured_cp":
-                o = msg.pose.orientation
-                eye.append(_angle_tilt(np.array([o.x, o.y, o.z, o.w])))
-            else:
-                p = msg.pose.position
-                row = (t_log, _stamp(msg), np.array([p.x, p.y, p.z]))
-                {"/needle_arm/servo_cp": servo_cp, "/touch/measured_cp": touch,
-                 "/needle_arm/measured_cp": tip}[topic].append(row)
-    s.modes = list(dict.fromkeys(modes))
-    servo_log = np.asarray(servo_log, dtype=np.int64)
-    if len(servo_log) > 1:
-        span = (servo_log[-1] - servo_log[0]) * 1e-9
-        s.control_rate = (len(servo_log) - 1) / span if span > 0 else 0.0
-        s.period_p99_ms = float(np.percentile(np.diff(servo_log), 99) * 1e-6)
+    s.bag_bytes = B.bag_bytes(path)
+    topics = B.bag_topics(path)
+    s.topics = {t: v[0] for t, v in topics.items()}
+    wanted = {"/needle_arm/servo_cp", "/touch/measured_cp", "/needle_arm/measured_cp", "/eye/measured_cp",
+              "/eye/angle", "/eye/tilt", B.DIAGNOSTICS_TOPIC, *B.SAMPLE_TOPICS}
+    data = B.read_bag(path, [t for t in wanted if t in topics])
+    s.duration = B.joint_state_span(data)
+    if B.DIAGNOSTICS_TOPIC in data:
+        s.diagnostics = [f"t {t:7.2f} s  {name}: {level} {message}"
+                         for t, name, level, message in B.diagnostic_events(data[B.DIAGNOSTICS_TOPIC], B.time_origin(data))]
+    empty = B.TopicData("")
+    s.modes = list(dict.fromkeys(str(m.data) for m in data.get(B.MODE_TOPIC, empty).messages))
+    # the control host records every command on the packed topic (the per-arm one is decimated)
+    s.command_topic = B.PACKED_COMMAND_TOPIC if len(data.get(B.PACKED_COMMAND_TOPIC, empty)) else "/needle_arm/servo_jp"
+    servo = data.get(s.command_topic, empty)
+    sent = np.sort(servo.stamps)                  # when the controller sent each command
+    if len(sent) > 1:
+        span = (sent[-1] - sent[0]) * 1e-9
+        s.control_rate = (len(sent) - 1) / span if span > 0 else 0.0
+        s.period_p99_ms = float(np.percentile(np.diff(sent), 99) * 1e-6)
     else:
-        s.errors.append(f"no {command_topic} in the bag: the controller never commanded the arm")
-    if eye_model["/eye/angle"] and eye_model["/eye/tilt"]:     # the eye model's own numbers
-        a, t = np.array(eye_model["/eye/angle"]), np.array(eye_model["/eye/tilt"])
+        s.errors.append(f"no {s.command_topic} in the bag: the controller never commanded the arm")
+    angle, tilt = data.get("/eye/angle", empty), data.get("/eye/tilt", empty)
+    eye = data.get("/eye/measured_cp", empty)
+    if len(angle) and len(tilt):     # the eye model's own numbers
+        a = np.degrees([float(m.data) for m in angle.messages])
+        t = np.degrees([float(m.data) for m in tilt.messages])
         s.eye_angle_deg = (float(a.min()), float(a.max()))
         s.eye_tilt_deg = (float(t.min()), float(t.max()))
-    elif eye:
-        e = np.array(eye)
+    elif len(eye):
+        e = np.array([_angle_tilt(B.quaternion(m)) for m in eye.messages])
         s.eye_angle_deg = (float(e[:, 0].min()), float(e[:, 0].max()))
         s.eye_tilt_deg = (float(e[:, 1].min()), float(e[:, 1].max()))
-    if servo_cp and tip:
-        tc = np.array([r[1] for r in servo_cp])          # servo_cp header stamps (= device stamps)
-        tl = np.array([r[0] for r in servo_cp])
-        order = np.argsort(tl)
-        tl = tl[order]
-        # tracking: each measured tip (header stamp) against the latest target stamped before it
-        # (header stamps: the recorder's receive times lag under load)
-        by_stamp = np.argsort(tc, kind="stable")
-        ts, targets = tc[by_stamp], np.array([servo_cp[i][2] for i in by_stamp])
-        tt = np.array([r[1] for r in tip])
-        k = np.searchsorted(ts, tt, side="right") - 1
+    target, tip = data.get("/needle_arm/servo_cp", empty), data.get("/needle_arm/measured_cp", empty)
+    if len(target) and len(tip):
+        # tracking: each measured tip against the latest target stamped before it
+        by_stamp = np.argsort(target.stamps, kind="stable")
+        ts = target.stamps[by_stamp]
+        targets = np.array([B.position(target.messages[i]) for i in by_stamp])
+        k = np.searchsorted(ts, tip.stamps, side="right") - 1
         ok = k >= 0
-        err = np.linalg.norm(np.array([r[2] for r in tip])[ok] - targets[k[ok]], axis=1) * 1e3
+        err = np.linalg.norm(np.array([B.position(m) for m in tip.messages])[ok] - targets[k[ok]], axis=1) * 1e3
         if err.size:
             s.tracking_mm = {"median": float(np.median(err)), "p95": float(np.percentile(err, 95)),
                              "max": float(err.max())}
-        touch_stamps = {r[1] for r in touch}
-        from_device = np.array([r[1] in touch_stamps for r in servo_cp])
+        # latency: the recorder's receive times against the device stamps (a latency, not a series)
+        touch_stamps = set(data.get("/touch/measured_cp", empty).stamps.tolist())
+        tc = target.stamps
+        tl = np.asarray(target.times, dtype=np.int64)
+        from_device = np.array([int(x) in touch_stamps for x in tc])
         if from_device.any():
-            bridge = (tl - tc[order])[from_device[order]] * 1e-6
-            j = np.searchsorted(servo_log, tl[from_device[order]], side="left")
-            good = j < len(servo_log)
-            cmd = (servo_log[j[good]] - tc[order][from_device[order]][good]) * 1e-6
+            bridge = (tl - tc)[from_device] * 1e-6
+            servo_recv = np.sort(np.asarray(servo.times, dtype=np.int64))
+            j = np.searchsorted(servo_recv, tl[from_device], side="left")
+            good = j < len(servo_recv)
+            cmd = (servo_recv[j[good]] - tc[from_device][good]) * 1e-6
             s.latency_ms = {"bridge_median": float(np.median(bridge)), "bridge_p99": float(np.percentile(bridge, 99)),
                             "command_median": float(np.median(cmd)) if cmd.size else math.nan,
                             "command_p99": float(np.percentile(cmd, 99)) if cmd.size else math.nan,
                             "samples": int(from_device.sum())}
     if safety:
         try:
-            from orbital_manipulation.core.safety_check import check_bag
-
-            report = check_bag(path)
+            report = B.check_bag(path, samples=B.read_joint_samples(path, data=data))
             s.worst = dict(report.worst)
             s.violations = list(report.violations)
             s.safety_samples = report.samples

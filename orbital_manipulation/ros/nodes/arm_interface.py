@@ -36,17 +36,29 @@ from geometry_msgs.msg import PoseStamped
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 
-from orbital_manipulation.devices.arm_backend import make_backend
 from orbital_manipulation.core.cell import Cell
-from orbital_manipulation.ros.nodes.common import LATCHED, STREAM_PUB, OMNode, joint_state_msg, log_at, main_for, pose_msg
+from orbital_manipulation.core.config import ConfigError
+from orbital_manipulation.devices.arm_backend import make_backend
+from orbital_manipulation.ros.nodes.common import LATCHED, STREAM_PUB, Diagnostics, OMNode, joint_state_msg, log_at, main_for, pose_msg
 
 
 LOG_TIMEOUT_AFTER = 0.1   # s: a command-timeout hold is logged once it lasts this long
 
 
+NAMESPACE_HINT = ("arm_interface runs once per arm, in the arm's namespace: start it with "
+                  "`-r __ns:=/needle_arm` (or `-r __ns:=/light_guide_arm`). The namespace selects its "
+                  "section of the parameter file (/needle_arm/arm_interface: arm, rate_hz ...) and puts its "
+                  "topics where the controller expects them (/needle_arm/measured_js, servo_jp ...)")
+
+
 class ArmInterface(OMNode):
     def __init__(self, namespace: str | None = None, hosted: bool = False):
-        super().__init__("arm_interface", **({"namespace": namespace} if namespace else {}))
+        try:
+            super().__init__("arm_interface", **({"namespace": namespace} if namespace else {}))
+        except ConfigError as exc:
+            if exc.key == "arm" and str(exc).endswith("missing"):
+                raise ConfigError("arm", f"missing: {NAMESPACE_HINT}") from exc
+            raise
         self.hosted = hosted
         p = self.params
         self.cell = Cell.from_config(p["cell"])
@@ -74,6 +86,7 @@ class ArmInterface(OMNode):
             self.create_subscription(JointState, "servo_jp", self.on_servo_jp, STREAM_PUB)
             self.create_timer(self.period, self.tick)
             self.create_timer(self.cp_period, self.publish_cp)
+        self.diagnostics = Diagnostics(self, hardware_id=f"{self.arm_name} ({p['backend']} backend)")
         self.set_state("holding", "no command yet")
         self.get_logger().info(f"{self.arm_name}: {p['backend']} backend, {len(self.names)} joints, "
                                + ("in the control host, " if hosted else "")
@@ -91,7 +104,13 @@ class ArmInterface(OMNode):
         msg = String()
         msg.data = json.dumps({"arm": self.arm_name, "state": state, "reason": reason})
         self.pub_status.publish(msg)
-        if reason == "command timeout":
+        # /diagnostics: a hold is WARN, except before the first command and the short
+        # command-timeout gaps between a slow controller's steps (WARN once they last 0.1 s)
+        short = reason == "command timeout"
+        self.diagnostics.update(Diagnostics.OK if state == "following" or short or reason == "no command yet"
+                                else Diagnostics.WARN, "following" if short else f"{state}" + (f": {reason}" if reason else ""),
+                                lambda: {"state": self._state[0], "reason": self._state[1], "configured rate (Hz)": 1.0 / self.period})
+        if short:
             self._timeout_since, self._timeout_logged = time.monotonic(), False
             return
         if was == ("holding", "command timeout") and not self._timeout_logged:
@@ -108,6 +127,8 @@ class ArmInterface(OMNode):
                 time.monotonic() - self._timeout_since >= LOG_TIMEOUT_AFTER:
             self._timeout_logged = True
             self._log_state("holding", f"command timeout: no servo_jp for {LOG_TIMEOUT_AFTER:.1f} s")
+            self.diagnostics.update(Diagnostics.WARN, f"holding: command timeout (no servo_jp for "
+                                                      f"{LOG_TIMEOUT_AFTER:.1f} s)")
 
     # ------------------------------------------------------------ commands
     def on_servo_jp(self, msg: JointState) -> None:

@@ -52,6 +52,9 @@ from rclpy.parameter import Parameter
 
 from orbital_manipulation.core.config import ConfigError, from_ros_overrides, validate_node
 from orbital_manipulation.ros.interfaces import qos_profile
+# quaternions: one home, core/geometry.py; stamps: one home, ros/bag.py (the bag layer)
+from orbital_manipulation.core.geometry import matrix_from_quat, quat_from_matrix  # noqa: F401
+from orbital_manipulation.ros.bag import stamp_ns  # noqa: F401
 
 LOCALHOST_ENV = "ROS_AUTOMATIC_DISCOVERY_RANGE"
 
@@ -119,19 +122,29 @@ class OMNode(Node):
     Subclasses call ``super().__init__(name)`` first, then use ``self.params``. Override
     ``cleanup()`` for work that must happen on shutdown (the recorder closes its bag).
     Set ``self.exit_code`` to stop ``run_node``'s spin loop with that code.
+
+    Every parameter is declared **read-only** (``ParameterDescriptor(read_only=True)``, with the
+    schema's range as ``FloatingPointRange``/``IntegerRange`` where it has one): ``ros2 param
+    set`` is refused instead of silently ignored. The few a subclass lists in ``LIVE`` take
+    effect while running: a new value is checked by the schema, then handed to
+    ``apply_live(name, value)`` (and ``self.params`` updated); a bad value is refused with the
+    schema's reason.
     """
+
+    #: dotted parameter names that may be set at run time (the rest are read-only)
+    LIVE: tuple = ()
 
     def __init__(self, name: str, schema: str | None = None, **kwargs):
         super().__init__(name, automatically_declare_parameters_from_overrides=False, **kwargs)
         self.exit_code = None
         self.throttle = Throttle()
-        flat = {}
+        flat, types = {}, {}
         for pname, p in self._parameter_overrides.items():
             if pname.startswith("qos_overrides.") or pname == "use_sim_time":
                 continue
+            types[pname] = p
             if p.type_ == Parameter.Type.NOT_SET:
                 flat[pname] = []           # rcl cannot type an empty list
-                self.declare_parameter(pname, None, ParameterDescriptor(dynamic_typing=True))
             else:
                 value = p.value
                 if isinstance(value, (list, tuple)):
@@ -139,10 +152,43 @@ class OMNode(Node):
                 elif hasattr(value, "tolist"):      # array.array / numpy
                     value = value.tolist()
                 flat[pname] = value
-                self.declare_parameter(pname, p.value)
+        from orbital_manipulation.core.config import SHARED
         from orbital_manipulation.ros.node_config import NODE_SCHEMAS
 
+        self._schema = {**SHARED, **NODE_SCHEMAS[schema or name]}
+        # validate first: a bad value is refused with the schema's message naming the key
         self.params = validate_node(from_ros_overrides(flat), NODE_SCHEMAS[schema or name])
+        for pname, p in types.items():
+            self.declare_parameter(pname, None if p.type_ == Parameter.Type.NOT_SET else p.value,
+                                   parameter_descriptor(pname, p.type_, schema_spec(self._schema, pname),
+                                                        live=pname in self.LIVE))
+        if self.LIVE:
+            self.add_on_set_parameters_callback(self._on_set_parameters)
+
+    def apply_live(self, name: str, value) -> None:
+        """Take a validated new value of a ``LIVE`` parameter into effect (subclasses)."""
+
+    def _on_set_parameters(self, parameters):
+        from rcl_interfaces.msg import SetParametersResult
+
+        checked = []
+        for p in parameters:
+            if p.name not in self.LIVE:
+                return SetParametersResult(successful=False, reason=f"parameter '{p.name}' is read-only "
+                                           f"(set at start-up; live: {list(self.LIVE)})")
+            try:
+                checked.append((p.name, schema_spec(self._schema, p.name).check(p.name, p.value)))
+            except ConfigError as exc:
+                return SetParametersResult(successful=False, reason=str(exc))
+        for pname, value in checked:
+            self.apply_live(pname, value)
+            node = self.params
+            *path, last = pname.split(".")
+            for part in path:
+                node = node[part]
+            node[last] = value
+            self.get_logger().info(f"parameter {pname} = {value} (live)")
+        return SetParametersResult(successful=True)
 
     def cleanup(self) -> None:
         """Called once on shutdown, before the node is destroyed."""
@@ -151,6 +197,39 @@ class OMNode(Node):
         """Log ``text`` when it differs from the last one for ``key`` (then at most every 2 s)."""
         if self.throttle(key, text):
             log_at(self.get_logger(), level, text)
+
+
+def schema_spec(schema: dict, dotted: str):
+    """The spec of a dotted parameter name in a nested schema (None if it has none)."""
+    node = schema
+    for part in dotted.split("."):
+        if not isinstance(node, dict) or part not in node:
+            return None
+        node = node[part]
+    return None if isinstance(node, dict) else node
+
+
+def parameter_descriptor(name: str, ptype, spec, live: bool = False) -> ParameterDescriptor:
+    """Read-only (unless ``live``) descriptor with the schema's range where rclpy can express it:
+    ``FloatingPointRange`` for a real, ``IntegerRange`` for an integer (an exclusive lower bound
+    ``gt`` becomes the inclusive ``from_value``; the schema still refuses the bound itself)."""
+    from rcl_interfaces.msg import FloatingPointRange, IntegerRange
+
+    from orbital_manipulation.core.config import Num
+
+    d = ParameterDescriptor(name=name, read_only=not live, dynamic_typing=ptype == Parameter.Type.NOT_SET,
+                            description="live: takes effect while running" if live else "read-only: set at start-up")
+    if isinstance(spec, Num):
+        lo = spec.gt if spec.gt is not None else spec.min
+        hi = spec.max
+        if ptype == Parameter.Type.DOUBLE and not spec.integer:
+            d.floating_point_range = [FloatingPointRange(from_value=-sys.float_info.max if lo is None else float(lo),
+                                                         to_value=sys.float_info.max if hi is None else float(hi),
+                                                         step=0.0)]
+        elif ptype == Parameter.Type.INTEGER and spec.integer:
+            lo = -(2 ** 63) if lo is None else int(lo) + (1 if spec.gt is not None else 0)
+            d.integer_range = [IntegerRange(from_value=lo, to_value=2 ** 63 - 1 if hi is None else int(hi), step=1)]
+    return d
 
 
 def log_at(logger, level: str, text: str) -> None:
@@ -291,41 +370,6 @@ RECORD = qos_profile("record")
 
 
 # ------------------------------------------------------------------ conversions
-def quat_from_matrix(R) -> np.ndarray:
-    """Unit quaternion (x, y, z, w) of a rotation matrix (Shepperd's method)."""
-    R = np.asarray(R, float)
-    t = R[0, 0] + R[1, 1] + R[2, 2]
-    if t > 0.0:
-        s = 2.0 * np.sqrt(t + 1.0)
-        q = [(R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s, 0.25 * s]
-    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
-        s = 2.0 * np.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
-        q = [0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s, (R[2, 1] - R[1, 2]) / s]
-    elif R[1, 1] > R[2, 2]:
-        s = 2.0 * np.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2])
-        q = [(R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s, (R[0, 2] - R[2, 0]) / s]
-    else:
-        s = 2.0 * np.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
-        q = [(R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s, (R[1, 0] - R[0, 1]) / s]
-    q = np.asarray(q)
-    return q / np.linalg.norm(q)
-
-
-def matrix_from_quat(q) -> np.ndarray:
-    """Rotation matrix of a quaternion (x, y, z, w); normalised first."""
-    x, y, z, w = np.asarray(q, float) / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
-
-
-def stamp_ns(stamp) -> int:
-    """builtin_interfaces/Time -> integer nanoseconds."""
-    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
-
-
 def pose_msg(position, rotation=None, stamp=None, frame_id: str = "world"):
     """geometry_msgs/PoseStamped from a position (3,) and a rotation matrix (identity if None)."""
     from geometry_msgs.msg import PoseStamped
@@ -412,6 +456,65 @@ def point_msg(position, stamp=None, frame_id: str = "world"):
         msg.header.stamp = stamp
     msg.point.x, msg.point.y, msg.point.z = (float(v) for v in position)
     return msg
+
+
+class Diagnostics:
+    """The node's typed status on ``/diagnostics`` (diagnostic_msgs/DiagnosticArray, one
+    DiagnosticStatus named after the node), as ROS 2 tools (rqt_runtime_monitor, Foxglove,
+    diagnostic_aggregator) expect: ``level`` OK / WARN / ERROR, a ``message`` and key-values.
+
+    ``update(level, message, values)`` is cheap (call it from any loop, even at 1 kHz):
+    ``values`` is a callable returning ``{key: value}``, evaluated only when published. The
+    status is published every ``period`` s and at once when level or message change (at most
+    every ``min_interval`` s; a change inside it goes out with the next publication).
+    """
+
+    OK, WARN, ERROR = 0, 1, 2
+
+    def __init__(self, node, hardware_id: str = "orbital_manipulation", period: float = 1.0,
+                 min_interval: float = 0.1):
+        import time
+
+        from diagnostic_msgs.msg import DiagnosticArray
+
+        self._clock = time.monotonic
+        self.node = node
+        self.name = node.get_fully_qualified_name().lstrip("/")
+        self.hardware_id = hardware_id
+        self.min_interval = min_interval
+        self.pub = node.create_publisher(DiagnosticArray, "/diagnostics", STREAM_PUB)
+        self.level, self.message, self.values = self.OK, "starting", None
+        self._sent = None            # (level, message) last published
+        self._sent_at = -1e9
+        node.create_timer(period, self.publish)
+
+    def update(self, level: int, message: str, values=None) -> None:
+        self.level, self.message = level, message
+        if values is not None:
+            self.values = values
+        if (level, message) != self._sent and self._clock() - self._sent_at >= self.min_interval:
+            self.publish()
+
+    def publish(self) -> None:
+        from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+
+        status = DiagnosticStatus(level=bytes([self.level]), name=self.name, message=self.message,
+                                  hardware_id=self.hardware_id)
+        try:
+            values = self.values() if callable(self.values) else (self.values or {})
+        except Exception as exc:  # noqa: BLE001 - a status must never take the node down
+            values = {"values_error": f"{type(exc).__name__}: {exc}"}
+        status.values = [KeyValue(key=str(k), value=_kv_text(v)) for k, v in values.items()]
+        msg = DiagnosticArray(status=[status])
+        msg.header.stamp = self.node.get_clock().now().to_msg()
+        self.pub.publish(msg)
+        self._sent, self._sent_at = (self.level, self.message), self._clock()
+
+
+def _kv_text(v) -> str:
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    return str(v)
 
 
 class Throttle:

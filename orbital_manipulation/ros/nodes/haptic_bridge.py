@@ -21,6 +21,10 @@ Publishes:
 Force feedback inputs (100 Hz): /controller/status (String JSON: "held"), /controller/margins
 (Float64MultiArray) with /controller/margin_names (latched), and the measured tip above.
 
+Live parameters: ``scale``, ``max_speed`` and ``cutoff_hz`` take effect while running
+(``ros2 param set``; checked by the schema, a new scale re-anchors without a jump); every other
+parameter is read-only.
+
 The maths is orbital_manipulation.devices.haptic.HapticBridge (clutch without a jump, scaling, rotation,
 tremor low-pass, speed limit, clamp to the ball |x - c| <= r - clamp_margin, silent/bad input
 -> hold). A real Geomagic Touch driver connects by remapping its topics onto /touch/measured_cp
@@ -37,10 +41,13 @@ from sensor_msgs.msg import Joy
 from std_msgs.msg import Float64MultiArray, String
 
 from orbital_manipulation.devices.haptic import ForceFeedback, ForceParams, HapticBridge, HapticParams
-from orbital_manipulation.ros.nodes.common import LATCHED, STREAM_PUB, STREAM_SUB, OMNode, main_for, pose_from_msg, pose_msg, stamp_ns
+from orbital_manipulation.ros.nodes.common import LATCHED, STREAM_PUB, STREAM_SUB, Diagnostics, OMNode, main_for, pose_from_msg, pose_msg, stamp_ns
 
 
 class HapticBridgeNode(OMNode):
+    #: take effect while running (``ros2 param set /haptic_bridge scale 0.2``), checked by the schema
+    LIVE = HapticBridge.LIVE
+
     def __init__(self):
         super().__init__("haptic_bridge")
         p = self.params
@@ -59,11 +66,20 @@ class HapticBridgeNode(OMNode):
         self._init_force(p, eye)
         self._watchdog_period = 1.0 / p["watchdog_rate_hz"]
         self.create_timer(self._watchdog_period, self.watchdog)
+        self.diagnostics = Diagnostics(self, hardware_id="haptic device bridge")
         self.set_status("waiting")
         self.get_logger().info(
             f"scale {p['scale']}, rotation rpy {p['rotation_rpy_deg']} deg, low-pass {p['cutoff_hz']} Hz, "
             f"speed limit {1e3 * p['max_speed']:.1f} mm/s, clamp radius "
             f"{1e3 * (eye['radius'] - p['clamp_margin']):.1f} mm, timeout {1e3 * p['timeout']:.0f} ms")
+
+    def diagnostic_values(self) -> dict:
+        c = self.core
+        return {"device state": c.status, "clutch": c.clutch, "rejected samples": c.rejected,
+                "scale": c.p.scale, "max speed (mm/s)": 1e3 * c.p.max_speed, "cutoff (Hz)": c.p.cutoff_hz}
+
+    def apply_live(self, name: str, value) -> None:
+        self.core.set_live(**{name: value})
 
     def now(self) -> float:
         return self.get_clock().now().nanoseconds * 1e-9
@@ -81,6 +97,9 @@ class HapticBridgeNode(OMNode):
                     self.get_logger().info(m)
 
     def set_status(self, state: str) -> None:
+        # /diagnostics: a silent device or rejected samples (the needle holds) are WARN
+        self.diagnostics.update(Diagnostics.WARN if state in ("silent", "rejected") else Diagnostics.OK,
+                                f"device {state}", self.diagnostic_values)
         if state != self._status:
             self._status = state
             msg = String()

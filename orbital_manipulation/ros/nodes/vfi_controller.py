@@ -82,8 +82,8 @@ from std_srvs.srv import SetBool, Trigger
 from orbital_manipulation.core.cell import Cell
 from orbital_manipulation.core.control_loop import MAX_STEP_PERIOD, ControlLoop, margin_names  # noqa: F401
 from orbital_manipulation.core.controller import StartupError
-from orbital_manipulation.ros.nodes.common import (EXIT_STARTUP, LATCHED, STREAM_PUB, STREAM_SUB, OMNode, joint_positions,
-                     joint_state_msg, log_at, main_for, pose_from_msg, stamp_ns)
+from orbital_manipulation.ros.nodes.common import (EXIT_STARTUP, LATCHED, STREAM_PUB, STREAM_SUB, Diagnostics, OMNode,
+                     joint_positions, joint_state_msg, log_at, main_for, pose_from_msg, stamp_ns)
 
 __all__ = ["VFIController", "margin_names", "main"]
 
@@ -119,6 +119,7 @@ class VFIController(OMNode):
         self.pub_names = self.create_publisher(String, "controller/margin_names", LATCHED)
         self.pub_mode = self.create_publisher(String, "controller/mode", LATCHED)
         self.pub_rcm = self.create_publisher(PoseArray, "controller/rcm", STREAM_PUB)
+        self.diagnostics = Diagnostics(self)
         self.pub_registration = self.create_publisher(JointState, "controller/registration", LATCHED)
         if p["publish_description"]:
             self.pub_description = self.create_publisher(String, "robot_description", LATCHED)
@@ -239,6 +240,7 @@ class VFIController(OMNode):
         ``OVERRUN_LOG_PERIOD`` s, the recovery after them not at all);
         publish status/margins/rcm at publish_rate_hz and on every change."""
         key = t.key
+        self.diagnostics.update(diagnostic_level(t.ok, key, t.status), t.status, self.diagnostic_values)
         changed = key != self._last_key
         if changed:
             was, self._last_key = self._last_key, key
@@ -280,6 +282,32 @@ class VFIController(OMNode):
                 pose.orientation.w = 1.0
                 pa.poses.append(pose)
             self.pub_rcm.publish(pa)
+
+    def diagnostic_values(self) -> dict:
+        """/diagnostics key-values (evaluated at the diagnostics rate only)."""
+        from orbital_manipulation.core.units import format_margin
+
+        loop = self.loop
+        out = {"mode": loop.mode, "rate (Hz)": loop.rate(), "steps": loop.steps,
+               "hold reason": loop.hold_reason or "", "longest step (us)": 1e6 * loop.max_step_time}
+        res = loop.last_result
+        if res is not None:
+            out["solve time (us)"] = 1e6 * res.solve_time
+            if res.margins:
+                name, m = min(res.margins.items(), key=lambda kv: kv[1])
+                out["worst margin constraint"] = name
+                out["worst margin"] = format_margin(name, m)
+        return out
+
+
+def diagnostic_level(ok: bool, key, status: str) -> int:
+    """OK while solving (and before the arms appear); WARN while holding (a request, stale joint
+    states, a rejected input); ERROR when the solver or the core failed (the arms hold)."""
+    if ok or key in ("waiting", "finishing"):
+        return Diagnostics.OK
+    if status.startswith(("solver:", "controller error")):
+        return Diagnostics.ERROR
+    return Diagnostics.WARN
 
 
 def _time_msg(ns: int):

@@ -1,7 +1,8 @@
 """`orbital_manipulation report BAG_DIR --out DIR`: the plots a researcher looks at first.
 
-Reads a rosbag2 bag of the node graph with ``rosbags`` (``rosbags.highlevel.AnyReader``; the
-parameter file the recorder stores next to it, ``params.yaml``, rebuilds the cell) and writes
+Reads a rosbag2 bag of the node graph through the bag layer (``ros/bag.py``: every series on
+one time base, header stamps; the parameter file the recorder stores next to it,
+``params.yaml``, rebuilds the cell) and writes
 
 * ``trajectories.png``  needle tip vs its target (/needle_arm/servo_cp) and the light-guide tip,
   per axis over time, in the image plane, and the tracking error;
@@ -13,7 +14,7 @@ parameter file the recorder stores next to it, ``params.yaml``, rebuilds the cel
   rotation angle and tilt (/eye/measured_cp when recorded, else Kabsch on the RCMs);
 * ``timing.png``        the QP solve time (/controller/status) and the control period (stamps
   of /<arm>/servo_jp; else /<arm>/measured_js);
-* ``summary.md``        the numbers.
+* ``summary.md``        the numbers, and when and why a node left OK (``/diagnostics``).
 
 The analysis itself (:func:`analyse`) takes plain arrays (times, joint states, modes, targets),
 so it also runs on a simulation.
@@ -31,31 +32,17 @@ import numpy as np
 
 from orbital_manipulation.core.controller import Controller
 from orbital_manipulation.core.eye import eye_rotation, orbital_distance, rotation_angle, tilt_angle
+from orbital_manipulation.core.geometry import matrix_from_quat
+from orbital_manipulation.core.units import ROUND_OFF, format_margin, margin_unit, si_unit
 
 ARMS = ("needle_arm", "light_guide_arm")
-
-
-def quat_to_matrix(x, y, z, w) -> np.ndarray:
-    """Rotation matrix of a unit quaternion (x, y, z, w)."""
-    n = math.sqrt(x * x + y * y + z * z + w * w) or 1.0
-    x, y, z, w = x / n, y / n, z / n, w / n
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
-
-
-def _stamp(msg, fallback_ns):
-    st = getattr(getattr(msg, "header", None), "stamp", None)
-    if st is None:
-        return int(fallback_ns)
-    ns = int(st.sec) * 1_000_000_000 + int(st.nanosec)
-    return ns if ns > 0 else int(fallback_ns)
 
 
 # ---------------------------------------------------------------- reading
 @dataclass
 class BagData:
-    """What the report needs from a bag; times in s since the first joint sample."""
+    """What the report needs from a bag; every time in s since ``t0_ns`` (the bag layer's
+    ``time_origin``: the first joint-state header stamp)."""
 
     path: str
     cell: object
@@ -75,65 +62,53 @@ class BagData:
     margins: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
     command_times: dict = field(default_factory=dict)                       # arm -> (K,) s
     topics: dict = field(default_factory=dict)                              # topic -> (type, count)
+    duration_s: float = 0.0               # first to last joint-state stamp
+    diagnostics: list = field(default_factory=list)   # (t s, status name, level, message) changes
 
 
 def read_bag(path) -> BagData:
-    """Joint samples (paired by header stamp, ordered by the cell's joint names), modes and the
-    parameters via ``safety_check.read_bag``; targets, eye, controller status/margins and
-    command stamps from the other topics when present."""
-    from orbital_manipulation.core import safety_check
-    from orbital_manipulation.ros.bag import bag_topics
-    from orbital_manipulation.ros.bag import read_bag as read_all
+    """Joint samples (``ros.bag.read_joint_samples``), targets, eye, controller status/margins
+    and command stamps, every series on the bag layer's one time base (header stamps, seconds
+    since ``ros.bag.time_origin``: the first joint-state stamp)."""
+    from orbital_manipulation.ros import bag as B
 
     path = Path(path)
-    # (cell, params, times, q, modes, ...): later items (e.g. velocities) are not needed here
-    cell, params, times, q, modes = safety_check.read_bag(path)[:5]
-    topics = bag_topics(path)
-    wanted = ["/needle_arm/servo_cp", "/eye/measured_cp", "/controller/status", "/controller/margins",
-              "/controller/margin_names", "/needle_arm/servo_jp", "/light_guide_arm/servo_jp",
-              "/needle_arm/measured_js", "/light_guide_arm/measured_js"]
-    raw = read_all(path, [t for t in wanted if t in topics])
-    js = raw["/needle_arm/measured_js"]
-    first = min(_stamp(m, t) for m, t in zip(js.messages, js.times))
-    # safety_check's times are relative to the first paired needle sample
-    t0_ns = first
-    rel = lambda ns: (np.asarray(ns, dtype=np.int64) - t0_ns) * 1e-9  # noqa: E731
-    # Topics without a header (controller/status, controller/margins) only have the recorder's
-    # receive time, which lags the header stamps when the recorder falls behind: map receive
-    # time -> stamp time through the needle joint states (recorded in arrival order).
-    js_recv = np.asarray(js.times, dtype=np.int64)
-    js_stamp = np.array([_stamp(m, t) for m, t in zip(js.messages, js.times)], dtype=np.int64)
-    order = np.argsort(js_recv, kind="stable")
-    js_recv, js_stamp = js_recv[order], np.maximum.accumulate(js_stamp[order])
-    recv_rel = lambda ns: rel(np.interp(np.asarray(ns, float), js_recv.astype(float),  # noqa: E731
-                                        js_stamp.astype(float)).astype(np.int64)) if len(js_recv) > 1 else rel(ns)
-    data = BagData(str(path), cell, params, np.asarray(times, float), np.asarray(q, float), list(modes), t0_ns,
-                   topics=topics)
+    topics = B.bag_topics(path)
+    wanted = {*B.SAMPLE_TOPICS, "/needle_arm/servo_cp", "/eye/measured_cp", "/controller/status",
+              "/controller/margins", "/controller/margin_names", B.DIAGNOSTICS_TOPIC}
+    raw = B.read_bag(path, [t for t in wanted if t in topics])
+    js = B.read_joint_samples(path, data=raw)
+    t0_ns = B.time_origin(raw)
+
+    def rel(topic):
+        return B.seconds(raw[topic].stamps, t0_ns)
+
+    data = BagData(str(path), js.cell, js.params, js.times(t0_ns), np.asarray(js.q, float), list(js.modes), t0_ns,
+                   topics=topics, duration_s=B.joint_state_span(raw))
     if "/needle_arm/servo_cp" in raw:
         d = raw["/needle_arm/servo_cp"]
-        data.target_times = rel([_stamp(m, t) for m, t in zip(d.messages, d.times)])
-        data.targets = np.array([[m.pose.position.x, m.pose.position.y, m.pose.position.z] for m in d.messages])
+        data.target_times = rel("/needle_arm/servo_cp")
+        data.targets = np.array([B.position(m) for m in d.messages]).reshape(-1, 3)
     if "/eye/measured_cp" in raw:
         d = raw["/eye/measured_cp"]
-        data.eye_times = rel([_stamp(m, t) for m, t in zip(d.messages, d.times)])
-        data.eye_R = [quat_to_matrix(m.pose.orientation.x, m.pose.orientation.y, m.pose.orientation.z,
-                                     m.pose.orientation.w) for m in d.messages]
+        data.eye_times = rel("/eye/measured_cp")
+        data.eye_R = [matrix_from_quat(B.quaternion(m)) for m in d.messages]
     if "/controller/status" in raw:
-        d = raw["/controller/status"]
-        data.status_times = recv_rel(d.times)
-        data.status = [json.loads(m.data) for m in d.messages]
+        data.status_times = rel("/controller/status")
+        data.status = B.json_messages(raw["/controller/status"])
     if "/controller/margins" in raw and "/controller/margin_names" in raw:
         names = json.loads(raw["/controller/margin_names"].messages[-1].data)
         d = raw["/controller/margins"]
-        rows = [list(m.data) for m in d.messages if len(m.data) == len(names)]
-        if rows:
+        keep = [k for k, m in enumerate(d.messages) if len(m.data) == len(names)]
+        if keep:
             data.margin_names = names
-            data.margin_times = recv_rel([t for m, t in zip(d.messages, d.times) if len(m.data) == len(names)])
-            data.margins = np.array(rows, float)
+            data.margin_times = rel("/controller/margins")[keep]
+            data.margins = np.array([list(d.messages[k].data) for k in keep], float)
+    if B.DIAGNOSTICS_TOPIC in raw:
+        data.diagnostics = B.diagnostic_events(raw[B.DIAGNOSTICS_TOPIC], t0_ns)
     for arm in ARMS:
         topic = f"/{arm}/servo_jp" if f"/{arm}/servo_jp" in raw else f"/{arm}/measured_js"
-        d = raw[topic]
-        data.command_times[arm] = np.sort(rel([_stamp(m, t) for m, t in zip(d.messages, d.times)]))
+        data.command_times[arm] = np.sort(rel(topic))
     return data
 
 
@@ -234,6 +209,7 @@ def plot_trajectories(a, path):
         if a["light_guide_task"] == "hold":
             ax.axhline(1e3 * a["light_guide_hold"][i], color="tab:green", ls=":", label="light-guide hold target")
         ax.set_title(f"{lab} (world, mm)")
+        ax.set_ylabel(f"{lab} (mm)")
         ax.set_xlabel("t (s)")
         ax.grid(alpha=0.3)
         c = ax
@@ -244,6 +220,8 @@ def plot_trajectories(a, path):
         ax.plot(1e3 * a["target"][:, 0], 1e3 * a["target"][:, 1], "--", label="target")
     ax.plot(1e3 * a["light_guide_tip"][:, 0], 1e3 * a["light_guide_tip"][:, 1], label="light-guide tip")
     ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x (mm, world)")
+    ax.set_ylabel("y (mm, world)")
     ax.set_title("image plane (world x-y, mm)")
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
@@ -251,11 +229,13 @@ def plot_trajectories(a, path):
     if "tracking_error" in a:
         ax.plot(t, 1e3 * a["tracking_error"])
     ax.set_title("needle tracking error |tip - target| (mm)")
+    ax.set_ylabel("mm")
     ax.set_xlabel("t (s)")
     ax.grid(alpha=0.3)
     ax = axes[1, 2]
     ax.plot(t, 1e3 * np.linalg.norm(a["needle_tip"] - a["light_guide_tip"], axis=1))
     ax.set_title("needle tip to light-guide tip (mm)")
+    ax.set_ylabel("mm")
     ax.set_xlabel("t (s)")
     ax.grid(alpha=0.3)
     fig.tight_layout()
@@ -274,14 +254,15 @@ def plot_margins(a, data, path):
     rows = max(1, math.ceil(len(names) / cols))
     fig, axes = plt.subplots(rows, cols, figsize=(3.4 * cols, 2.3 * rows), squeeze=False)
     for ax, n in zip(axes.flat, names):
-        scale, unit = (1.0, "rad") if n.startswith("C_i") and not n.endswith("forward") else (1e3, "mm")
+        scale, unit = margin_unit(n)
         if n in a["margins"]:
             ax.plot(a["times"], scale * a["margins"][n], lw=1, label="recomputed")
         if n in rec:
             ax.plot(rec[n][0], scale * rec[n][1], lw=0.8, ls="--", label="/controller/margins")
         ax.axhline(0.0, color="red", lw=1, label="safe boundary")
         ax.set_title(n, fontsize=8)
-        ax.set_ylabel(unit, fontsize=7)
+        ax.set_ylabel(f"margin ({unit})", fontsize=7)
+        ax.set_xlabel("t (s)", fontsize=7)
         ax.tick_params(labelsize=7)
         ax.grid(alpha=0.3)
     for ax in list(axes.flat)[len(names):]:
@@ -302,7 +283,7 @@ def plot_orbital(a, data, path):
     ax.plot(t, 1e6 * a["D_OM"], label=r"$D_{OM}=|p_1-p_2|^2$")
     ax.plot(t, 1e6 * (a["D_OM_init"] + a["D_safe"]), "r--", lw=1, label=r"band $D_{OM,init}\pm D_{safe}$")
     ax.plot(t, 1e6 * (a["D_OM_init"] - a["D_safe"]), "r--", lw=1)
-    ax.set_ylabel("mm$^2$")
+    ax.set_ylabel(r"$D_{OM}$ (mm$^2$)")
     ax.set_xlabel("t (s)")
     ax.set_title("orbital-manipulation distance (binding in orbital mode)")
     ax.legend(fontsize=8)
@@ -313,7 +294,7 @@ def plot_orbital(a, data, path):
     if data is not None and data.eye_R:
         ax.plot(data.eye_times, [math.degrees(rotation_angle(R)) for R in data.eye_R], "--", lw=0.8,
                 label="eye angle (/eye/measured_cp)")
-    ax.set_ylabel("deg")
+    ax.set_ylabel("angle (deg)")
     ax.set_xlabel("t (s)")
     ax.set_title("eye rotation")
     ax.legend(fontsize=8)
@@ -332,7 +313,7 @@ def plot_timing(data, path):
         ax.plot([x[0] for x in st], [x[1] for x in st], ".", ms=2)
     else:
         ax.text(0.5, 0.5, "no /controller/status solve times in this bag", ha="center", transform=ax.transAxes)
-    ax.set_ylabel("us")
+    ax.set_ylabel("solve time (us)")
     ax.set_xlabel("t (s)")
     ax.set_title("QP solve time (/controller/status)")
     ax.grid(alpha=0.3)
@@ -341,7 +322,7 @@ def plot_timing(data, path):
         if len(tt) > 1:
             ax.plot(tt[1:], 1e3 * np.diff(tt), ".", ms=2, label=arm)
     ax.axhline(1e3 / data.params["rate_hz"], color="red", lw=1, label="T (rate_hz)")
-    ax.set_ylabel("ms")
+    ax.set_ylabel("period (ms)")
     ax.set_xlabel("t (s)")
     ax.set_yscale("log")
     ax.set_title("control period (stamps of servo_jp)")
@@ -360,20 +341,22 @@ def _pct(v, p):
 
 
 def summary(a, data) -> dict:
-    s = {"bag": data.path, "duration_s": float(data.times[-1] - data.times[0]) if len(data.times) else 0.0,
+    s = {"bag": data.path, "duration_s": float(data.duration_s),
          "joint_samples": int(len(data.times)), "modes": sorted(set(data.modes)),
          "topics": {k: v[1] for k, v in data.topics.items()}}
     if "tracking_error" in a:
         e = 1e3 * a["tracking_error"]
         s["tracking_error_mm"] = {"median": _pct(e, 50), "p95": _pct(e, 95), "max": float(np.nanmax(e))}
     s["worst_margin_recomputed"] = {n: float(np.nanmin(v)) for n, v in a["margins"].items() if np.any(np.isfinite(v))}
+    s["worst_margin_unit"] = {n: si_unit(n) for n in s["worst_margin_recomputed"]}
     if len(data.margin_names):
         s["worst_margin_recorded"] = {n: float(np.nanmin(data.margins[:, j])) for j, n in enumerate(data.margin_names)
                                       if np.any(np.isfinite(data.margins[:, j]))}
+        s["worst_margin_unit"].update({n: si_unit(n) for n in s["worst_margin_recorded"]})
     orb = np.array([m == "orbital" for m in a["modes"]])
     if orb.any():
-        dev = (a["D_OM"] - a["D_OM_init"])[orb]
-        s["D_OM_deviation_over_D_safe"] = {"min": float(dev.min() / a["D_safe"]), "max": float(dev.max() / a["D_safe"])}
+        dev = 1e6 * (a["D_OM"] - a["D_OM_init"])[orb]
+        s["D_OM_deviation_mm2"] = {"min": float(dev.min()), "max": float(dev.max()), "D_safe": 1e6 * a["D_safe"]}
     s["eye_angle_deg"] = {"max": float(np.degrees(a["eye_angle"].max()))}
     s["eye_tilt_deg"] = {"max": float(np.degrees(a["eye_tilt"].max()))}
     solve = [x["solve_time_us"] for x in data.status if "solve_time_us" in x]
@@ -389,6 +372,12 @@ def summary(a, data) -> dict:
             per[arm] = {"median": _pct(d, 50), "p99": _pct(d, 99), "max": float(d.max()),
                         "rate_hz": float((len(tt) - 1) / (tt[-1] - tt[0])) if tt[-1] > tt[0] else math.nan}
     s["control_period_ms"] = per
+    s["diagnostics"] = [{"t_s": t, "node": name, "level": level, "message": message}
+                        for t, name, level, message in data.diagnostics]
+    s["units"] = {"duration_s": "s", "tracking_error_mm": "mm", "worst_margin_recomputed": "worst_margin_unit (SI)",
+                  "worst_margin_recorded": "worst_margin_unit (SI)", "D_OM_deviation_mm2": "mm^2",
+                  "eye_angle_deg": "deg", "eye_tilt_deg": "deg", "solve_time_us": "us", "control_period_ms": "ms",
+                  "rate_hz": "Hz", "diagnostics": "t in s since the first joint state"}
     return s
 
 
@@ -399,9 +388,10 @@ def summary_markdown(s: dict) -> str:
         e = s["tracking_error_mm"]
         L.append(f"- needle tracking error: median {e['median']:.3f} mm, p95 {e['p95']:.3f} mm, max {e['max']:.3f} mm")
     L.append(f"- eye rotation: max angle {s['eye_angle_deg']['max']:.2f} deg, max tilt {s['eye_tilt_deg']['max']:.2f} deg")
-    if "D_OM_deviation_over_D_safe" in s:
-        d = s["D_OM_deviation_over_D_safe"]
-        L.append(f"- D_OM - D_OM,init in [{d['min']:.3f}, {d['max']:.3f}] x D_safe (band: [-1, 1])")
+    if "D_OM_deviation_mm2" in s:
+        d = s["D_OM_deviation_mm2"]
+        L.append(f"- D_OM - D_OM,init in [{d['min']:.4f}, {d['max']:.4f}] mm^2 "
+                 f"(band: +-D_safe = +-{d['D_safe']:.4f} mm^2)")
     if "solve_time_us" in s:
         t = s["solve_time_us"]
         L.append(f"- QP solve time: median {t['median']:.0f} us, p99 {t['p99']:.0f} us, max {t['max']:.0f} us")
@@ -409,15 +399,25 @@ def summary_markdown(s: dict) -> str:
         L.append(f"- control period ({arm}): median {p['median']:.3f} ms, p99 {p['p99']:.3f} ms, "
                  f"max {p['max']:.2f} ms ({p['rate_hz']:.0f} Hz)")
     L.append(f"- controller status messages: {s['status_messages']}, not ok: {s['status_not_ok']}")
-    L += ["", "## Worst margin per constraint (m; rad for C_i; >= 0 holds)", "",
+    L += ["", "## Worst margin per constraint (>= 0 holds)", "",
           "| constraint | recomputed from joint states | recorded /controller/margins |", "|---|---|---|"]
     rec = s.get("worst_margin_recorded", {})
     for n in sorted(set(s["worst_margin_recomputed"]) | set(rec),
                     key=lambda n: s["worst_margin_recomputed"].get(n, rec.get(n, 0))):
         a = s["worst_margin_recomputed"].get(n)
         b = rec.get(n)
-        f = lambda v: "" if v is None else (f"**{v:.4g}** VIOLATED" if v < 0 else f"{v:.4g}")  # noqa: E731
+        f = lambda v: "" if v is None else (f"**{format_margin(n, v)}**" if v < -ROUND_OFF  # noqa: E731
+                                            else format_margin(n, v))
         L.append(f"| {n} | {f(a)} | {f(b)} |")
+    L += ["", "## Diagnostics: when and why a node left OK (/diagnostics)", ""]
+    events = s.get("diagnostics", [])
+    if not events:
+        L.append("no /diagnostics in this bag" if "/diagnostics" not in s["topics"] else "every node stayed OK")
+    else:
+        L += ["| t (s) | node | level | message |", "|---|---|---|---|"]
+        L += [f"| {e['t_s']:.3f} | {e['node']} | {e['level']} | {e['message']} |" for e in events[:200]]
+        if len(events) > 200:
+            L.append(f"| ... | {len(events) - 200} more in summary.json | | |")
     L += ["", "## Topics", "", "| topic | messages |", "|---|---|"]
     L += [f"| {k} | {v} |" for k, v in sorted(s["topics"].items())]
     L += ["", "Figures: trajectories.png, margins.png, orbital.png, timing.png", ""]
@@ -447,10 +447,14 @@ def make_report(bag, out, max_samples=4000) -> dict:
 def add_arguments(p):
     p.add_argument("bag", metavar="BAG_DIR", help="rosbag2 folder recorded by the node graph (with params.yaml)")
     p.add_argument("--out", help="output folder for the PNGs and summary.md (required unless --view)")
-    p.add_argument("--max-samples", type=int, default=4000, help="joint samples evaluated at most (default 4000)")
+    from orbital_manipulation.core.config import Num, cli_number
+
+    p.add_argument("--max-samples", type=cli_number(Num(integer=True, min=2, max=10**7)), default=4000,
+                   help="joint samples evaluated at most (default 4000)")
     p.add_argument("--view", action="store_true",
                    help="replay the bag in the browser view (tools.view_scene) with a time slider instead")
-    p.add_argument("--port", type=int, default=8080, help="--view: port on 127.0.0.1 (default 8080)")
+    p.add_argument("--port", type=cli_number(Num(integer=True, min=1, max=65535)), default=8080,
+                   help="--view: port on 127.0.0.1 (default 8080)")
 
 
 def main(args) -> int:
@@ -474,6 +478,6 @@ def main(args) -> int:
     worst = s["worst_margin_recomputed"]
     name = min(worst, key=worst.get) if worst else None
     print(f"bag {args.bag}: {s['duration_s']:.2f} s, modes {s['modes']}, max eye angle {s['eye_angle_deg']['max']:.2f} deg"
-          + (f", tightest {name} {worst[name]:.4g}" if name else ""))
+          + (f", tightest {name} {format_margin(name, worst[name])}" if name else ""))
     print(f"wrote {', '.join(FIGURES)} and summary.md to {args.out}")
     return 0
