@@ -48,3 +48,18 @@ def params(cell_and_params):
 @pytest.fixture
 def rng():
     return np.random.default_rng(20230529)
+
+
+#: the ROS-free tests of the core, the devices and the contract: no rclpy, no processes, no
+#: closed-loop studies (``pytest -m core``, the fast subset; colcon test runs it in CI)
+CORE_MODULES = {
+    "test_geometry", "test_kinematics", "test_eye", "test_constraints", "test_compiled_stack", "test_config",
+    "test_controller", "test_step_check", "test_step_budget", "test_safety_check", "test_control_loop",
+    "test_patterns", "test_haptic", "test_units", "test_interfaces",
+}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if item.module.__name__.rsplit(".", 1)[-1] in CORE_MODULES:
+            item.add_marker(pytest.mark.core)

@@ -202,7 +202,9 @@ def test_view_in_headless_chromium(tmp_path, cell):
         assert n_changed >= 200, f"only {n_changed} pixels changed in a second"
         near_needle = changed & dilate(blue, 6)
         assert near_needle.sum() >= 0.8 * n_changed, (int(near_needle.sum()), n_changed)
-        lg_only = green & ~dilate(blue, 6)
+        # the light-guide arm stood still: its pixels (less a 2-pixel rim, where software WebGL's
+        # anti-aliasing flickers from frame to frame, and less where the needle arm passed) did not change
+        lg_only = green & ~dilate(~green, 2) & ~dilate(blue, 6)
         assert (changed & lg_only).sum() <= 0.01 * max(lg_only.sum(), 1), "the light-guide arm changed"
         # the controls call the controller's services (asynchronously) and show the reply
         from selenium.webdriver.common.by import By
