@@ -52,6 +52,8 @@
       joint_limit_gain: 1.0          # eta_j of C_j (joint limits, written into the QP box)
       light_guide_task: damp         # damp: t2d = t2 (constraints move it); hold: keep its initial tip
       rcm_velocity_cost: 0.0         # extension: extra cost on RCM velocity (0 = the paper)
+      step_check: true               # discrete-time step check (core/step_check.py); false only to study
+                                     # the VFIs' discrete-time leak (campaign's injected violation), never on a robot
       constraints:
         rcm: {safe_distance: 0.0005, gain: 0.01}          # C_R (fixed mode)
         retina: {margin: 0.001, gain: 1.0}                # C_r: |t2| <= r - margin

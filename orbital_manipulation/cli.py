@@ -1,4 +1,4 @@
-"""`orbital_manipulation` command line: launch | simulate | study | report | bench.
+"""`orbital_manipulation` command line: launch | simulate | study | report | bench | campaign.
 
 Each subcommand lives in its own module exposing ``add_arguments(parser)`` and ``main(args)``,
 imported only when that subcommand runs (so ``simulate`` never loads rclpy).
@@ -17,6 +17,7 @@ SUBCOMMANDS = {
     "study": ("orbital_manipulation.tools.studies.cli", "reproduce the paper's studies (manipulability, fov)"),
     "report": ("orbital_manipulation.tools.studies.bag_report", "plots and a summary from an experiment bag"),
     "bench": ("orbital_manipulation.tools.bench", "benchmark the control step and the node graph"),
+    "campaign": ("orbital_manipulation.tools.campaign", "randomized safety sessions at scale on Dask, with a report"),
 }
 
 

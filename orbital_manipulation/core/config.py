@@ -148,6 +148,7 @@ SHARED = {
         "joint_limit_gain": GAIN,
         "light_guide_task": Str(choices=("damp", "hold")),
         "rcm_velocity_cost": NONNEG,
+        "step_check": Bool(),
         "constraints": {
             "rcm": CONSTRAINT_GAIN_DISTANCE,
             "retina": {"margin": DISTANCE, "gain": GAIN},

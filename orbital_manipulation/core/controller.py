@@ -11,6 +11,7 @@ velocity and a reason: the arms hold still.
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from dataclasses import dataclass, field
@@ -143,6 +144,17 @@ def rotation_planes(rcms, radius, height_fraction):
     return {"C_rot1": (n1, 0.0), "C_rot2": (np.array([0.0, 0.0, 1.0]), height_fraction * radius)}
 
 
+_WARNED = []
+
+
+def _warn_step_check_off():
+    if not _WARNED:
+        _WARNED.append(True)
+        logging.getLogger(__name__).warning(
+            "controller.step_check is false: steps are not checked on the exact kinematics, "
+            "constraints can leak at the sampling period (for studies only, never on a robot)")
+
+
 class Controller:
     """The two-arm VFI controller of the paper; ``step(q, target)`` -> joint velocities.
 
@@ -159,6 +171,10 @@ class Controller:
         self.joint_gain = params["joint_limit_gain"]
         self.period = 1.0 / params["rate_hz"]
         self.rcm_cost = params["rcm_velocity_cost"]
+        # off only to study the discrete-time leak of the VFIs (a campaign's injected fault)
+        self.step_check = params.get("step_check", True)
+        if not self.step_check:
+            _warn_step_check_off()
         self.registration = Registration()
         self.stacks = {m: build_stack(cell, m, params, self.registration) for m in MODES}
         self._qps = {}
@@ -312,7 +328,7 @@ class Controller:
         if qp.solver.results.info.status == _INFEASIBLE:
             qdot, status, iters = qp.retry_infeasible()
         self._spent = {"kinematics": 0.0, "constraints": 0.0}     # in the step check (next_state, stack_margins)
-        if status == "solved":   # discrete-time step check (step_check.py): no boundary crossed
+        if status == "solved" and self.step_check:   # discrete-time step check (step_check.py): no boundary crossed
             qdot, crossed, next_state, _ = check_step(
                 self, q, qdot, rows.stack_margins(), lambda scale: qp.resolve(q, scale),
                 lambda qdot_tried, state_next: qp.correct(qdot_tried, state_next, self.period))
@@ -614,3 +630,14 @@ class _StackQP:
                 return None, "QP returned non-finite velocities", iters
             return None, f"QP solution violates its constraints by {viol:.2e}", iters
         return x.copy(), "solved", iters
+
+
+def margin_names(controller: Controller) -> list[str]:
+    """Union of every mode's constraint names, in stack order (fixed first, then orbital): the
+    order of /controller/margins."""
+    names = []
+    for mode in MODES:
+        for c in controller.stacks[mode]:
+            if c.name not in names:
+                names.append(c.name)
+    return names

@@ -1,8 +1,19 @@
-"""`orbital_manipulation simulate`: the closed-loop core on the embedded default, without ROS."""
+"""`orbital_manipulation simulate`: the closed-loop core on the embedded default, without ROS.
+
+Without ``--seed``: the needle tip follows a horizontal circle. With ``--seed S``: the
+randomized operator session S of a campaign (``devices.sessions``; replays one campaign row
+exactly: give the campaign's ``--mode``, ``--duration`` and ``--config``), judged by the
+independent safety check. ``--bag DIR`` writes the run as a rosbag2 bag of the node graph's
+topics (``tools.sim_bag``) that ``orbital_manipulation report DIR`` and ``check_bag`` read.
+Exit status: 0 no constraint crossed, 1 one was, 2 bad arguments or configuration.
+"""
 
 from __future__ import annotations
 
+import argparse
 import json
+import math
+import sys
 
 import numpy as np
 
@@ -11,20 +22,60 @@ from orbital_manipulation.core.controller import Controller
 from orbital_manipulation.core.simulation import circle, simulate
 
 
+def positive_float(text):
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(v) or v <= 0:
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text!r}")
+    return v
+
+
+def seed_value(text):
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {v}")
+    return v
+
+
 def add_arguments(p):
     p.add_argument("--config", help="complete parameter file (default: the embedded config/default.yaml)")
-    p.add_argument("--mode", choices=("orbital", "fixed"), default=None)
-    p.add_argument("--duration", type=float, default=4.0, help="simulated seconds (default 4)")
-    p.add_argument("--radius-mm", type=float, default=3.0, help="radius of the needle-tip circle")
+    p.add_argument("--mode", choices=("orbital", "fixed"), default=None,
+                   help="(starting) mode (default: controller.mode of the configuration)")
+    p.add_argument("--duration", type=positive_float, default=None,
+                   help="simulated seconds (default 4; with --seed the campaign's default, 2)")
+    p.add_argument("--radius-mm", type=positive_float, default=3.0, help="radius of the needle-tip circle")
+    p.add_argument("--seed", type=seed_value, default=None,
+                   help="replay the randomized operator session of this campaign seed instead of the circle")
+    p.add_argument("--bag", metavar="DIR", help="write the run as a rosbag2 bag here (must not exist)")
     p.add_argument("--json", help="write the summary here")
 
 
 def main(args) -> int:
-    cell, params = load_cell(args.config)
+    from pathlib import Path
+
+    from orbital_manipulation.core.config import ConfigError
+
+    if args.bag and Path(args.bag).exists():
+        print(f"simulate: --bag {args.bag} exists (a bag is never overwritten); choose another folder",
+              file=sys.stderr)
+        return 2
+    try:
+        cell, params = load_cell(args.config)
+    except (ConfigError, FileNotFoundError) as exc:
+        print(f"simulate: {exc}", file=sys.stderr)
+        return 2
+    if args.seed is not None:
+        return _session(args, cell, params)
+    duration = 4.0 if args.duration is None else args.duration
     ctl = Controller(cell, params, mode=args.mode)
     start = cell.state(cell.q0).arms[0].t + cell.center
-    target = circle(start - np.array([args.radius_mm * 1e-3, 0, 0]), args.radius_mm * 1e-3, args.duration)
-    traj = simulate(ctl, target, args.duration)
+    target = circle(start - np.array([args.radius_mm * 1e-3, 0, 0]), args.radius_mm * 1e-3, duration)
+    traj = simulate(ctl, target, duration)
     err = np.linalg.norm(traj.needle_tip[1:] - traj.target, axis=1)
     worst = traj.worst_margins()
     summary = {
@@ -38,7 +89,56 @@ def main(args) -> int:
           f"max eye angle {summary['max_eye_angle_deg']:.2f} deg")
     name, value = min(worst.items(), key=lambda kv: kv[1])
     print(f"tightest constraint: {name} margin {1e3 * value:.4f} (mm or mrad)")
+    if args.bag:
+        from orbital_manipulation.tools.sim_bag import session_parameter_text, write_run_bag
+
+        steps = len(traj.status)
+        qdot = np.diff(traj.q, axis=0) / ctl.period
+        margins = [{k: float(v[i]) for k, v in traj.margins.items()} for i in range(steps)]
+        write_run_bag(args.bag, cell, ctl, session_parameter_text(_text(args.config), ctl.mode,
+                                                                   params["light_guide_task"]),
+                      traj.q, qdot, traj.mode, traj.status, traj.target, margins, [(0, ctl.mode)])
+        print(f"wrote bag {args.bag}")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(summary, f, indent=2)
     return 0 if min(worst.values()) >= -1e-6 else 1
+
+
+def _text(path):
+    if path is None:
+        return None
+    with open(path) as f:
+        return f.read()
+
+
+def _session(args, cell, params) -> int:
+    """Replay one campaign session (``--seed``), check it independently, optionally bag it."""
+    from orbital_manipulation.devices import sessions
+
+    duration = sessions.DEFAULT_DURATION if args.duration is None else args.duration
+    session = sessions.random_session(args.seed, args.mode or params["mode"], duration)
+    run = sessions.run_session(session, cell, params)
+    report = sessions.check_run(run, cell, params)
+    worst = sessions.worst_by_constraint(report)
+    print(f"session seed {session.seed}, mode {session.mode}, {duration:g} s: {len(session.segments)} segments, "
+          f"switch {'none' if session.switch_at is None else f'at {session.switch_at:.3f} s'}, light guide "
+          f"{session.light_guide_task}; {run.steps} steps, {run.held_steps} held")
+    print(report.summary())
+    if args.bag:
+        from orbital_manipulation.tools.sim_bag import session_parameter_text, write_run_bag
+
+        regs = [(0, session.mode)]
+        if run.switch_step is not None:
+            regs.append((run.switch_step, run.modes[run.switch_step]))
+        ctl = Controller(cell, sessions.session_params(params, session), mode=session.mode)
+        write_run_bag(args.bag, cell, ctl, session_parameter_text(_text(args.config), session.mode,
+                                                                   session.light_guide_task),
+                      run.q, run.qdot, run.modes, run.status, run.targets, run.margins, regs,
+                      device=run.device, clutch=run.clutch)
+        print(f"wrote bag {args.bag} (orbital_manipulation report {args.bag} --out DIR)")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"session": session.to_dict(), "steps": run.steps, "held_steps": run.held_steps,
+                       "violations": [vars(v) for v in report.violations], "worst": worst}, f, indent=2)
+    return 0 if report.ok else 1

@@ -66,22 +66,12 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
 from std_srvs.srv import SetBool, Trigger
 
 from orbital_manipulation.core.cell import Cell
-from orbital_manipulation.core.controller import MODES, Controller, StartupError
+from orbital_manipulation.core.controller import Controller, StartupError, margin_names
 from orbital_manipulation.ros.nodes.common import (EXIT_STARTUP, LATCHED, STREAM_PUB, STREAM_SUB, OMNode, joint_positions,
                      joint_state_msg, log_at, main_for, pose_from_msg, stamp_ns)
 
 
 MAX_STEP_PERIOD = 0.01   # s: the longest step integrated at once (= the arms' default command_timeout)
-
-
-def margin_names(controller: Controller) -> list[str]:
-    """Union of every mode's constraint names, in stack order (fixed first, then orbital)."""
-    names = []
-    for mode in MODES:
-        for c in controller.stacks[mode]:
-            if c.name not in names:
-                names.append(c.name)
-    return names
 
 
 class VFIController(OMNode):

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from orbital_manipulation.tools import distributed
+
 
 def add_arguments(p):
     sub = p.add_subparsers(dest="study", metavar="STUDY")
@@ -12,9 +14,9 @@ def add_arguments(p):
     g = m.add_mutually_exclusive_group()
     g.add_argument("--targets", type=int, help="run only N targets spread over the disc (default: all 149)")
     g.add_argument("--quick", action="store_true", help="7 targets spread over the disc")
-    m.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
     m.add_argument("--max-time", type=float, default=4.0, help="simulated seconds per positioning at most (default 4)")
     m.add_argument("--reached-tol-mm", type=float, default=0.1, help="tip error counted as reached (default 0.1 mm)")
+    distributed.add_arguments(m, "one per core; 1: in this process")
     f = sub.add_parser("fov", help="paper Fig. 8: fundus area seen through the pupil, fixed vs orbital")
     f.add_argument("--out", required=True, help="output folder (fov.json, fov.png)")
     f.add_argument("--config", help="complete parameter file (default: the embedded config/default.yaml)")
@@ -26,7 +28,15 @@ def add_arguments(p):
     f.add_argument("--line-spacing-mm", type=float, default=None, help="raster line spacing (default 2.5 mm, quick 3)")
 
 
+    distributed.add_arguments(f, "one per core, at most 2 (one per mode); 1: in this process")
+
+
 def main(args) -> int:
+    try:
+        distributed.check_arguments(args)
+    except ValueError as exc:
+        print(f"study: {exc}")
+        return 2
     if args.study == "manipulability":
         from orbital_manipulation.tools.studies import manipulability
 

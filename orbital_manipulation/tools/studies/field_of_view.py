@@ -50,6 +50,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from orbital_manipulation.core.eye import eye_rotation
+from orbital_manipulation.tools import distributed
 
 
 # ---------------------------------------------------------------- the microscope
@@ -362,19 +363,19 @@ def plot(microscope, grid, masks, runs, path, title_suffix=""):
     plt.close(fig)
 
 
-def run_simulated(config=None, half_mm=5.0, spacing_mm=2.5, speed=5e-3, grid_mm=0.1, workers=2, progress=print):
-    """Both modes of the scripted raster (2 processes when ``workers > 1``), scored on the grid."""
+def run_simulated(config=None, half_mm=5.0, spacing_mm=2.5, speed=5e-3, grid_mm=0.1, workers=None, progress=print,
+                  scheduler=None):
+    """Both modes of the scripted raster (on Dask: ``tools.distributed``, in this process when
+    ``workers == 1``), scored on the grid."""
     from orbital_manipulation.core.cell import load_cell
 
     cell, _ = load_cell(config)
     tasks = [(config, m, half_mm, spacing_mm, speed) for m in ("fixed", "orbital")]
     t0 = time.perf_counter()
-    if workers > 1:
-        import multiprocessing as mp
-
-        ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
-        with ctx.Pool(2) as pool:
-            results = pool.map(_simulate_mode_task, tasks)
+    if scheduler or (workers or distributed.default_workers()) > 1:
+        with distributed.cluster(workers=workers and min(workers, len(tasks)), scheduler=scheduler) as client:
+            done = dict(distributed.run_unordered(client, _simulate_mode_task, tasks))
+        results = [done[t] for t in tasks]
     else:
         results = [_simulate_mode_task(t) for t in tasks]
     runs = {r["mode"]: r for r in results}
@@ -448,7 +449,8 @@ def main(args) -> int:
         spacing = args.line_spacing_mm if getattr(args, "line_spacing_mm", None) else spacing
         print(f"field-of-view study: raster +-{half} mm, lines {spacing} mm apart, {args.speed_mm_s} mm/s, "
               f"both modes in parallel", flush=True)
-        microscope, grid, masks, runs, out = run_simulated(args.config, half, spacing, args.speed_mm_s * 1e-3, grid_mm)
+        microscope, grid, masks, runs, out = run_simulated(args.config, half, spacing, args.speed_mm_s * 1e-3, grid_mm,
+                                                           workers=args.workers, scheduler=args.scheduler)
         suffix = ""
     with open(os.path.join(args.out, "fov.json"), "w") as f:
         json.dump(out, f, indent=2)

@@ -34,6 +34,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from orbital_manipulation.core.controller import Controller
+from orbital_manipulation.tools import distributed
 
 CSV_COLUMNS = ("target_id", "mode", "i_mm", "j_mm", "x_mm", "y_mm", "z_mm", "reached", "tip_error_mm",
                "eye_angle_deg", "eye_tilt_deg", "w", "w_nullspace", "w_nullspace_lg_still", "w_without", "w_with",
@@ -255,6 +256,16 @@ def _run_task(task):
     return res, time.perf_counter() - t0
 
 
+def _run_dask_task(job):
+    """A Dask worker: one positioning (the cell loaded once per worker and parameter file)."""
+    config, options, task = job
+    key = (config, repr(sorted(options.items())))
+    if _WORKER.get("key") != key:
+        _init_worker(config, options)
+        _WORKER["key"] = key
+    return _run_task(task)
+
+
 def select_targets(n_total: int, count: int | None) -> list[int]:
     """``count`` target ids spread over the disc (all when None)."""
     if count is None or count >= n_total:
@@ -262,8 +273,8 @@ def select_targets(n_total: int, count: int | None) -> list[int]:
     return sorted({int(round(x)) for x in np.linspace(0, n_total - 1, count)})
 
 
-def run_study(config=None, target_ids=None, modes=("fixed", "orbital"), workers=2, options=None,
-              progress=print):
+def run_study(config=None, target_ids=None, modes=("fixed", "orbital"), workers=None, options=None,
+              progress=print, scheduler=None):
     """Every (target, mode) positioning; returns (list of Positioning sorted by mode then id, wall s)."""
     from orbital_manipulation.core.cell import load_cell
 
@@ -274,12 +285,10 @@ def run_study(config=None, target_ids=None, modes=("fixed", "orbital"), workers=
     options = dict(options or {})
     t0 = time.perf_counter()
     results = []
-    if workers > 1 and len(tasks) > 1:
-        import multiprocessing as mp
-
-        ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
-        with ctx.Pool(workers, initializer=_init_worker, initargs=(config, options)) as pool:
-            for res, dt in pool.imap_unordered(_run_task, tasks):
+    if (scheduler or (workers or distributed.default_workers()) > 1) and len(tasks) > 1:
+        with distributed.cluster(workers=workers, scheduler=scheduler) as client:
+            jobs = [(config, options, task) for task in tasks]
+            for _, (res, dt) in distributed.run_unordered(client, _run_dask_task, jobs):
                 results.append(res)
                 _report(progress, res, dt, len(results), len(tasks), t0)
     else:
@@ -454,9 +463,10 @@ def main(args) -> int:
     count = args.targets if args.targets is not None else (7 if args.quick else None)
     ids = select_targets(n_total, count)
     options = {"max_time": args.max_time, "reached_tol": args.reached_tol_mm * 1e-3}
-    print(f"manipulability study: {len(ids)} targets x 2 modes, {args.workers} worker process(es), "
+    where = args.scheduler or f"{args.workers or distributed.default_workers()} local Dask worker process(es)"
+    print(f"manipulability study: {len(ids)} targets x 2 modes on {where}, "
           f"at most {args.max_time:.1f} s simulated per positioning", flush=True)
-    results, wall = run_study(args.config, ids, workers=args.workers, options=options)
+    results, wall = run_study(args.config, ids, workers=args.workers, options=options, scheduler=args.scheduler)
     summary = summarize(results, wall, cell, options)
     write_csv(results, os.path.join(args.out, "manipulability.csv"))
     with open(os.path.join(args.out, "manipulability.json"), "w") as f:

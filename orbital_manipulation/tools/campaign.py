@@ -1,0 +1,371 @@
+"""`orbital_manipulation campaign`: thousands of randomized operator sessions on Dask, and a report.
+
+    orbital_manipulation campaign --sessions 1000 --out campaigns/c1 [--modes orbital,fixed]
+        [--seed 0] [--duration 2] [--config FILE] [--workers N | --scheduler tcp://HOST:8786]
+
+Session i of the campaign has seed ``S + i`` (``--seed S``) and mode ``modes[seed % len(modes)]``;
+each one is the seeded randomized operator session of ``devices.sessions`` (speeds, jumps,
+clutching, silent or NaN device input, pushes beyond the eye wall, mode switches) run in closed
+loop on the core and judged by the independent ``core.safety_check``. Sessions run on a Dask
+cluster (``tools.distributed``: a local one by default, one worker process per core, on
+127.0.0.1 without a dashboard), stream back as they finish and are appended at once to
+``DIR/sessions.csv`` (one row per session: seed, mode, duration, steps, held steps, violations,
+the worst margin of every constraint in SI units: m, rad for C_i and C_j, rad/s for velocity).
+Run the same command again after an interruption: the seeds already in the table are skipped
+(``DIR/campaign.json`` records the duration and the parameter file; a different one is refused).
+
+At the end (also after an interruption) the report is written from the whole table:
+``DIR/summary.json``, ``DIR/report.md`` (sessions, simulated hours, violations, worst margin per
+constraint with the seed that produced it, and for every violating session the command that
+replays it and writes its bag) and ``DIR/margins.png`` (histograms of the worst margins).
+Exit status: 0 no violation, 1 violations (or sessions that failed to run), 2 bad arguments.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import hashlib
+import json
+import math
+import os
+import shlex
+import sys
+import time
+from pathlib import Path
+
+from orbital_manipulation.tools import distributed
+
+TABLE = "sessions.csv"
+META = "campaign.json"
+CONFIG_COPY = "config.yaml"
+BASE_COLUMNS = ["seed", "mode", "duration_s", "switch_at_s", "light_guide_task", "segments", "steps",
+                "held_steps", "violations", "violated", "error", "wall_s"]
+#: columns that are not a pure function of (seed, mode, duration, parameter file)
+NONDETERMINISTIC = ("wall_s",)
+WORST = "worst."
+PROGRESS_EVERY_S = 2.0
+
+
+# ---------------------------------------------------------------- arguments
+def _duration(text):
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from None
+    if not math.isfinite(v) or v <= 0:
+        raise argparse.ArgumentTypeError(f"must be a finite number of seconds > 0, got {text!r}")
+    return v
+
+
+def _seed(text):
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {v}")
+    return v
+
+
+def _modes(text):
+    modes = [m.strip() for m in text.split(",") if m.strip()]
+    bad = [m for m in modes if m not in ("orbital", "fixed")]
+    if not modes or bad or len(set(modes)) != len(modes):
+        raise argparse.ArgumentTypeError(f"expected a comma-separated list of orbital and/or fixed, got {text!r}")
+    return modes
+
+
+def add_arguments(p):
+    p.add_argument("--sessions", type=distributed.positive_int, required=True, help="number of sessions (>= 1)")
+    p.add_argument("--out", required=True, help="campaign folder (table, report, histograms); rerun to resume")
+    p.add_argument("--modes", type=_modes, default=["orbital", "fixed"],
+                   help="starting modes, comma-separated (default orbital,fixed; seed s runs modes[s %% len])")
+    p.add_argument("--seed", type=_seed, default=0, help="first seed (default 0): sessions are seeds S..S+N-1")
+    p.add_argument("--duration", type=_duration, default=2.0, help="simulated seconds per session (default 2)")
+    p.add_argument("--config", help="complete parameter file (default: the embedded config/default.yaml)")
+    distributed.add_arguments(p)
+
+
+# ---------------------------------------------------------------- one session (on a worker)
+def run_one(task) -> dict:
+    """Worker side: judge the session ``(seed, mode, duration, config_text)``; a row dict."""
+    from orbital_manipulation.devices import sessions
+
+    seed, mode, duration, text = task
+    t0 = time.perf_counter()
+    cell, params = distributed.load_cell_from_text(text)
+    session = sessions.random_session(seed, mode, duration)
+    try:
+        row = sessions.judge(session, cell, params)
+        row["error"] = ""
+    except Exception as exc:        # a session that cannot run (e.g. StartupError) is a finding, not a crash
+        row = {"seed": seed, "mode": mode, "duration_s": duration, "switch_at_s": session.switch_at,
+               "light_guide_task": session.light_guide_task, "segments": len(session.segments),
+               "steps": 0, "held_steps": 0, "violations": 0, "violated": "", "worst": {},
+               "error": f"{type(exc).__name__}: {exc}"}
+    row["wall_s"] = time.perf_counter() - t0
+    return row
+
+
+# ---------------------------------------------------------------- the table
+def columns_for(cell, params) -> list:
+    from orbital_manipulation.devices.sessions import constraint_names
+
+    return BASE_COLUMNS + [WORST + n for n in constraint_names(cell, params)]
+
+
+def flatten(row: dict, columns: list) -> dict:
+    out = {c: row.get(c, "") for c in BASE_COLUMNS}
+    for name, v in row.get("worst", {}).items():
+        if WORST + name in columns:
+            out[WORST + name] = repr(float(v))
+    for c in ("switch_at_s",):
+        out[c] = "" if out[c] is None else repr(float(out[c]))
+    for c in ("duration_s", "wall_s"):
+        out[c] = repr(float(out[c]))
+    return out
+
+
+def read_table(path: Path):
+    """(header, rows as dicts) of a campaign table; a torn last line (interrupted write) is dropped
+    and the file rewritten without it."""
+    if not path.is_file():
+        return None, []
+    text = path.read_text()
+    lines = text.splitlines(keepends=True)
+    if not lines:
+        return None, []
+    torn = not lines[-1].endswith("\n")
+    header = next(csv.reader([lines[0]]))
+    rows, good = [], [lines[0]]
+    for line in lines[1:]:
+        if torn and line is lines[-1]:
+            break
+        fields = next(csv.reader([line]))
+        if len(fields) != len(header):
+            continue
+        rows.append(dict(zip(header, fields)))
+        good.append(line)
+    if len(good) != len(lines):
+        path.write_text("".join(good))
+    return header, rows
+
+
+def parse_row(r: dict) -> dict:
+    """A table row with numbers as numbers (worst margins float, nan when empty)."""
+    out = dict(r)
+    for k in ("seed", "segments", "steps", "held_steps", "violations"):
+        out[k] = int(r[k])
+    for k in ("duration_s", "wall_s"):
+        out[k] = float(r[k])
+    out["switch_at_s"] = float(r["switch_at_s"]) if r["switch_at_s"] else None
+    out["worst"] = {k[len(WORST):]: float(v) for k, v in r.items() if k.startswith(WORST) and v != ""}
+    return out
+
+
+def load_rows(out_dir) -> list:
+    """The campaign table of ``out_dir`` as parsed rows."""
+    _, rows = read_table(Path(out_dir) / TABLE)
+    return [parse_row(r) for r in rows]
+
+
+# ---------------------------------------------------------------- main
+def main(args) -> int:
+    from orbital_manipulation.core.cell import load_cell
+
+    try:
+        distributed.check_arguments(args)
+        text = distributed.config_text(args.config)
+        cell, params = load_cell(args.config)
+    except (ValueError, OSError) as exc:       # ConfigError is a ValueError
+        print(f"campaign: {exc}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    meta = {"duration_s": args.duration, "config": str(Path(args.config).resolve()) if args.config else None,
+            "config_sha256": hashlib.sha256((text or "").encode()).hexdigest() if text else None}
+    meta_path = out / META
+    if meta_path.is_file():
+        old = json.loads(meta_path.read_text())
+        for key in ("duration_s", "config_sha256"):
+            if old.get(key) != meta[key]:
+                print(f"campaign: {out} holds a campaign with {key} = {old.get(key)!r}, this one has "
+                      f"{meta[key]!r}; use another --out (rows of different campaigns are never mixed)",
+                      file=sys.stderr)
+                return 2
+    else:
+        meta_path.write_text(json.dumps(meta, indent=2) + "\n")
+    if text is not None:
+        (out / CONFIG_COPY).write_text(text)
+    columns = columns_for(cell, params)
+    table = out / TABLE
+    header, rows = read_table(table)
+    if header is not None and header != columns:
+        print(f"campaign: {table} has other columns than this version writes; use another --out", file=sys.stderr)
+        return 2
+    done = {(int(r["seed"]), r["mode"]) for r in rows}
+    seeds = range(args.seed, args.seed + args.sessions)
+    todo = [(s, args.modes[s % len(args.modes)]) for s in seeds]
+    todo = [t for t in todo if t not in done]
+    skipped = args.sessions - len(todo)
+    print(f"campaign {out}: {args.sessions} sessions of {args.duration:g} s (seeds {args.seed}..{args.seed + args.sessions - 1}, "
+          f"modes {','.join(args.modes)})" + (f", {skipped} already in {TABLE}: resuming" if skipped else ""), flush=True)
+    run = {"interrupted": False}
+    if todo:
+        run = _run(args, out, table, columns, header is None, todo, text)
+    summary = write_report(out, load_rows(out), config=str(out.resolve() / CONFIG_COPY) if text is not None else None,
+                           run=run)
+    print(f"{summary['sessions']} sessions, {summary['simulated_hours']:.3f} h simulated, "
+          f"{summary['violating_sessions']} with a violation, {len(summary['errors'])} failed to run; "
+          f"wrote {out}/summary.json, report.md, margins.png", flush=True)
+    if run.get("interrupted"):
+        print("interrupted: run the same command again to resume", flush=True)
+        return 130
+    return 0 if summary["violating_sessions"] == 0 and not summary["errors"] else 1
+
+
+def _run(args, out, table, columns, new_table, todo, text) -> dict:
+    from orbital_manipulation.devices.sessions import margin_unit
+
+    tasks = [(s, m, args.duration, text) for s, m in todo]
+    t_start = time.perf_counter()
+    load0 = os.getloadavg()
+    info = {"interrupted": False, "sessions_run": 0, "load_start": load0}
+    with open(table, "a", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=columns)
+        if new_table:
+            writer.writeheader()
+            fh.flush()
+        try:
+            with distributed.cluster(args) as client:
+                info["cluster"] = distributed.describe(client)
+                t0 = time.perf_counter()
+                info["cluster_start_s"] = t0 - t_start
+                print(f"Dask: {info['cluster']} ({info['cluster_start_s']:.1f} s to start)", flush=True)
+                last, done, violations = t0, 0, 0
+                worst = (math.inf, None, None)
+                for _, row in distributed.run_unordered(client, run_one, tasks):
+                    writer.writerow(flatten(row, columns))
+                    fh.flush()
+                    done += 1
+                    violations += row["violations"] > 0
+                    for name, v in row["worst"].items():
+                        if margin_unit(name) == "m" and v < worst[0]:
+                            worst = (v, name, row["seed"])
+                    now = time.perf_counter()
+                    if now - last >= PROGRESS_EVERY_S or done == len(tasks):
+                        last = now
+                        rate = done / (now - t0)
+                        eta = (len(tasks) - done) / rate if rate > 0 else math.inf
+                        w = f"{worst[1]} {1e3 * worst[0]:.4f} mm (seed {worst[2]})" if worst[1] else "-"
+                        print(f"[{done:6d}/{len(tasks)}] {rate:6.2f} sessions/s, ETA {eta:5.0f} s, "
+                              f"violations {violations}, worst distance margin so far {w}", flush=True)
+                info["sessions_run"] = done
+                info["wall_s"] = time.perf_counter() - t0
+                info["sessions_per_s"] = done / info["wall_s"] if info["wall_s"] > 0 else None
+        except KeyboardInterrupt:
+            info["interrupted"] = True
+    info["load_end"] = os.getloadavg()
+    return info
+
+
+# ---------------------------------------------------------------- report
+def replay_command(row: dict, out_dir, config: str | None) -> str:
+    bag = Path(out_dir).resolve() / "replay" / f"seed_{row['seed']}_{row['mode']}"
+    cmd = ["orbital_manipulation", "simulate", "--seed", str(row["seed"]), "--mode", row["mode"],
+           "--duration", repr(float(row["duration_s"]))]
+    if config:
+        cmd += ["--config", str(config)]
+    return shlex.join(cmd + ["--bag", str(bag)])
+
+
+def summarize(rows: list, out_dir=".", config: str | None = None) -> dict:
+    from orbital_manipulation.devices.sessions import margin_unit
+
+    worst = {}
+    for r in rows:
+        for name, v in r["worst"].items():
+            if name not in worst or v < worst[name]["margin"]:
+                worst[name] = {"margin": v, "unit": margin_unit(name), "seed": r["seed"], "mode": r["mode"]}
+    bad = [r for r in rows if r["violations"] > 0]
+    return {
+        "sessions": len(rows),
+        "sessions_per_mode": {m: sum(r["mode"] == m for r in rows) for m in sorted({r["mode"] for r in rows})},
+        "simulated_hours": sum(r["duration_s"] for r in rows if not r["error"]) / 3600.0,
+        "steps": sum(r["steps"] for r in rows), "held_steps": sum(r["held_steps"] for r in rows),
+        "violating_sessions": len(bad),
+        "violations": [{"seed": r["seed"], "mode": r["mode"], "constraints": r["violated"].split(";"),
+                        "replay": replay_command(r, out_dir, config)} for r in sorted(bad, key=lambda r: r["seed"])],
+        "errors": [{"seed": r["seed"], "mode": r["mode"], "error": r["error"]} for r in rows if r["error"]],
+        "worst": dict(sorted(worst.items(), key=lambda kv: kv[0])),
+        "session_wall_s": {"total": sum(r["wall_s"] for r in rows),
+                           "mean": (sum(r["wall_s"] for r in rows) / len(rows)) if rows else None},
+    }
+
+
+def _scale(unit):
+    return {"m": (1e3, "mm"), "rad": (1e3, "mrad"), "rad/s": (1e3, "mrad/s")}[unit]
+
+
+def write_report(out_dir, rows, config=None, run=None) -> dict:
+    out_dir = Path(out_dir)
+    s = summarize(rows, out_dir, config)
+    if run:
+        s["last_run"] = run
+    (out_dir / "summary.json").write_text(json.dumps(s, indent=2, default=str) + "\n")
+    lines = [f"# Campaign {out_dir.name}", "",
+             f"- sessions: {s['sessions']} ({', '.join(f'{m} {n}' for m, n in s['sessions_per_mode'].items())}), "
+             f"{s['simulated_hours']:.4f} h simulated, {s['steps']} control steps, {s['held_steps']} held",
+             f"- sessions with a violation (independent check): **{s['violating_sessions']}**",
+             f"- sessions that failed to run: {len(s['errors'])}"]
+    if run and run.get("sessions_per_s"):
+        lines.append(f"- last run: {run['sessions_run']} sessions in {run['wall_s']:.1f} s = "
+                     f"{run['sessions_per_s']:.2f} sessions/s on {run.get('cluster')}, load average "
+                     f"{run['load_start'][0]:.2f} -> {run['load_end'][0]:.2f}")
+    lines += ["", "## Worst margin per constraint", "", "| constraint | worst margin | seed | mode |", "|---|---|---|---|"]
+    for name, w in s["worst"].items():
+        k, u = _scale(w["unit"])
+        lines.append(f"| {name} | {k * w['margin']:.6g} {u} | {w['seed']} | {w['mode']} |")
+    if s["violations"]:
+        lines += ["", "## Violations: replay each session (writes its bag; then `orbital_manipulation report BAG --out DIR`)", ""]
+        for v in s["violations"]:
+            lines += [f"- seed {v['seed']} ({v['mode']}): {', '.join(v['constraints'])}", "", f"      {v['replay']}", ""]
+    if s["errors"]:
+        lines += ["", "## Sessions that failed to run", ""] + [f"- seed {e['seed']} ({e['mode']}): {e['error']}"
+                                                              for e in s["errors"]]
+    (out_dir / "report.md").write_text("\n".join(lines) + "\n")
+    if rows:
+        plot_histograms(rows, out_dir / "margins.png")
+    return s
+
+
+def plot_histograms(rows, path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from orbital_manipulation.devices.sessions import margin_unit
+
+    names = sorted({n for r in rows for n in r["worst"]})
+    ncol = 5
+    nrow = max(1, math.ceil(len(names) / ncol))
+    fig, axes = plt.subplots(nrow, ncol, figsize=(3.2 * ncol, 2.5 * nrow), squeeze=False)
+    for ax in axes.flat[len(names):]:
+        ax.set_visible(False)
+    for ax, name in zip(axes.flat, names):
+        k, u = _scale(margin_unit(name))
+        v = k * np.array([r["worst"][name] for r in rows if name in r["worst"]])
+        ax.hist(v, bins=30, color="tab:blue")
+        ax.axvline(0.0, color="red", lw=1)
+        ax.set_title(name, fontsize=8)
+        ax.set_xlabel(f"worst margin per session ({u})", fontsize=7)
+        ax.set_ylabel("sessions", fontsize=7)
+        ax.tick_params(labelsize=6)
+    fig.suptitle(f"worst margin per session, {len(rows)} sessions (red: the constraint's boundary, < 0 violates)",
+                 fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
