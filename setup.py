@@ -20,6 +20,7 @@ requires = [
     "proxsuite>=0.6",
     "rosbags>=0.10",
     "matplotlib>=3.7",
+    "dask[distributed]>=2024.1",   # campaign and studies fan out on a Dask cluster (tools/distributed.py)
 ]
 if not os.environ.get("ROS_DISTRO"):
     requires += [

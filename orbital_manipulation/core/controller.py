@@ -17,7 +17,6 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-import proxsuite
 
 from orbital_manipulation.core.constraints import (SAFE, VFI, ForwardConeConstraint, IlluminationConstraint, OrbitalDistance,
                           OrbitalTrocarConstraint, RCMConstraint, Registration, RetinaConstraint,
@@ -25,7 +24,10 @@ from orbital_manipulation.core.constraints import (SAFE, VFI, ForwardConeConstra
                           microscope_constraint, robots_constraint)
 from orbital_manipulation.core.cell import ARM_BLOCK
 from orbital_manipulation.core.eye import EyeModel, orbital_distance
+from orbital_manipulation.core.qp_solver import import_proxsuite
 from orbital_manipulation.core.step_check import check_step
+
+proxsuite = import_proxsuite()     # the build OM_PROXSUITE_BUILD names (default: ProxSuite's own choice)
 
 MODES = ("fixed", "orbital")
 # ProxSuite numerics besides MATH.md section 2 (measured on closed-loop runs, both modes):

@@ -40,11 +40,12 @@ TABLE = "sessions.csv"
 META = "campaign.json"
 CONFIG_COPY = "config.yaml"
 BASE_COLUMNS = ["seed", "mode", "duration_s", "switch_at_s", "light_guide_task", "segments", "steps",
-                "held_steps", "violations", "violated", "error", "wall_s"]
+                "held_steps", "violations", "violated", "error", "proxsuite", "wall_s"]
 #: columns that are not a pure function of (seed, mode, duration, parameter file)
 NONDETERMINISTIC = ("wall_s",)
 WORST = "worst."
 PROGRESS_EVERY_S = 2.0
+REPRODUCIBLE_BUILD = "portable"     # ProxSuite build of every session (core/qp_solver.py)
 
 
 # ---------------------------------------------------------------- arguments
@@ -90,9 +91,12 @@ def add_arguments(p):
 # ---------------------------------------------------------------- one session (on a worker)
 def run_one(task) -> dict:
     """Worker side: judge the session ``(seed, mode, duration, config_text)``; a row dict."""
-    from orbital_manipulation.devices import sessions
+    from orbital_manipulation.core.qp_solver import import_proxsuite, loaded_build
 
     seed, mode, duration, text = task
+    import_proxsuite(REPRODUCIBLE_BUILD)    # before the controller is imported: bit-reproducible solves
+    from orbital_manipulation.devices import sessions
+
     t0 = time.perf_counter()
     cell, params = distributed.load_cell_from_text(text)
     session = sessions.random_session(seed, mode, duration)
@@ -105,6 +109,7 @@ def run_one(task) -> dict:
                "steps": 0, "held_steps": 0, "violations": 0, "violated": "", "worst": {},
                "error": f"{type(exc).__name__}: {exc}"}
     row["wall_s"] = time.perf_counter() - t0
+    row["proxsuite"] = loaded_build()
     return row
 
 

@@ -18,8 +18,6 @@ import sys
 import numpy as np
 
 from orbital_manipulation.core.cell import load_cell
-from orbital_manipulation.core.controller import Controller
-from orbital_manipulation.core.simulation import circle, simulate
 
 
 def positive_float(text):
@@ -71,6 +69,9 @@ def main(args) -> int:
         return 2
     if args.seed is not None:
         return _session(args, cell, params)
+    from orbital_manipulation.core.controller import Controller
+    from orbital_manipulation.core.simulation import circle, simulate
+
     duration = 4.0 if args.duration is None else args.duration
     ctl = Controller(cell, params, mode=args.mode)
     start = cell.state(cell.q0).arms[0].t + cell.center
@@ -114,6 +115,14 @@ def _text(path):
 
 def _session(args, cell, params) -> int:
     """Replay one campaign session (``--seed``), check it independently, optionally bag it."""
+    from orbital_manipulation.core.qp_solver import import_proxsuite
+    from orbital_manipulation.tools.campaign import REPRODUCIBLE_BUILD
+
+    try:        # the campaign's ProxSuite build: the same numbers as its row, to the last bit
+        import_proxsuite(REPRODUCIBLE_BUILD)
+    except RuntimeError as exc:
+        print(f"simulate: warning: {exc}; the replay may differ from the campaign row by round-off", file=sys.stderr)
+    from orbital_manipulation.core.controller import Controller
     from orbital_manipulation.devices import sessions
 
     duration = sessions.DEFAULT_DURATION if args.duration is None else args.duration
