@@ -35,6 +35,7 @@ import time
 from pathlib import Path
 
 from orbital_manipulation.tools import distributed
+from orbital_manipulation.tools.arguments import non_negative_int, positive_float, positive_int
 
 TABLE = "sessions.csv"
 META = "campaign.json"
@@ -49,26 +50,6 @@ REPRODUCIBLE_BUILD = "portable"     # ProxSuite build of every session (core/qp_
 
 
 # ---------------------------------------------------------------- arguments
-def _duration(text):
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from None
-    if not math.isfinite(v) or v <= 0:
-        raise argparse.ArgumentTypeError(f"must be a finite number of seconds > 0, got {text!r}")
-    return v
-
-
-def _seed(text):
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {text!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {v}")
-    return v
-
-
 def _modes(text):
     modes = [m.strip() for m in text.split(",") if m.strip()]
     bad = [m for m in modes if m not in ("orbital", "fixed")]
@@ -78,14 +59,18 @@ def _modes(text):
 
 
 def add_arguments(p):
-    p.add_argument("--sessions", type=distributed.positive_int, required=True, help="number of sessions (>= 1)")
+    p.add_argument("--sessions", type=positive_int, required=True, help="number of sessions (>= 1)")
     p.add_argument("--out", required=True, help="campaign folder (table, report, histograms); rerun to resume")
     p.add_argument("--modes", type=_modes, default=["orbital", "fixed"],
                    help="starting modes, comma-separated (default orbital,fixed; seed s runs modes[s %% len])")
-    p.add_argument("--seed", type=_seed, default=0, help="first seed (default 0): sessions are seeds S..S+N-1")
-    p.add_argument("--duration", type=_duration, default=2.0, help="simulated seconds per session (default 2)")
+    p.add_argument("--seed", type=non_negative_int, default=0, help="first seed (default 0): sessions are seeds S..S+N-1")
+    p.add_argument("--duration", type=positive_float, default=2.0, help="simulated seconds per session (default 2)")
     p.add_argument("--config", help="complete parameter file (default: the embedded config/default.yaml)")
     distributed.add_arguments(p)
+    p.add_argument("--scaling", action="store_true",
+                   help="measure instead: run the sessions on 1 worker, then on --workers (default: one per core), "
+                        "into DIR/scaling_w1 and DIR/scaling_wN; print sessions/s, the ratio, and whether every row "
+                        "is identical")
 
 
 # ---------------------------------------------------------------- one session (on a worker)
@@ -186,6 +171,8 @@ def main(args) -> int:
     except (ValueError, OSError) as exc:       # ConfigError is a ValueError
         print(f"campaign: {exc}", file=sys.stderr)
         return 2
+    if args.scaling:
+        return scaling(args)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     meta = {"duration_s": args.duration, "config": str(Path(args.config).resolve()) if args.config else None,
@@ -374,3 +361,40 @@ def plot_histograms(rows, path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
+
+
+# ---------------------------------------------------------------- scaling
+def scaling(args) -> int:
+    """The same sessions on 1 worker and on N: sessions/s of each (cluster start excluded), the
+    ratio, identical rows; ``DIR/scaling.json``."""
+    import copy
+
+    if args.scheduler:
+        print("campaign: --scaling compares local clusters; it does not take --scheduler", file=sys.stderr)
+        return 2
+    n = args.workers or distributed.default_workers()
+    out = Path(args.out)
+    result = {"sessions": args.sessions, "duration_s": args.duration, "runs": {}}
+    tables = {}
+    for w in sorted({1, n}):
+        sub = copy.copy(args)
+        sub.scaling, sub.workers, sub.out = False, w, str(out / f"scaling_w{w}")
+        if (out / f"scaling_w{w}" / TABLE).exists():
+            print(f"campaign: {sub.out} exists; --scaling needs fresh folders", file=sys.stderr)
+            return 2
+        rc = main(sub)
+        if rc not in (0, 1):
+            return rc
+        s = json.loads((Path(sub.out) / "summary.json").read_text())
+        result["runs"][w] = {k: s["last_run"][k] for k in ("sessions_per_s", "wall_s", "load_start", "load_end",
+                                                            "cluster")}
+        tables[w] = {(r["seed"], r["mode"]): {k: v for k, v in r.items() if k not in NONDETERMINISTIC}
+                     for r in read_table(Path(sub.out) / TABLE)[1]}
+    rates = {w: r["sessions_per_s"] for w, r in result["runs"].items()}
+    result["speedup"] = rates[n] / rates[1] if n != 1 else 1.0
+    result["identical_rows"] = all(t == tables[1] for t in tables.values())
+    (out / "scaling.json").write_text(json.dumps(result, indent=2) + "\n")
+    print(f"scaling: 1 worker {rates[1]:.3f} sessions/s, {n} workers {rates[n]:.3f} sessions/s: "
+          f"x{result['speedup']:.2f}; rows identical: {result['identical_rows']} (load average "
+          f"{result['runs'][1]['load_start'][0]:.2f} at the start, {result['runs'][n]['load_end'][0]:.2f} at the end)")
+    return 0 if result["identical_rows"] else 1

@@ -27,6 +27,8 @@ import os
 import re
 import tempfile
 
+from orbital_manipulation.tools.arguments import positive_int
+
 _SCHEDULER = re.compile(r"^(tcp|tls|inproc|ws|wss)://[^\s/]+(:\d+)?$")
 _CACHE: dict = {}
 
@@ -37,19 +39,6 @@ def default_workers() -> int:
         return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:          # not Linux
         return max(1, os.cpu_count() or 1)
-
-
-def positive_int(text: str) -> int:
-    """argparse type: an integer >= 1 (clear message otherwise)."""
-    import argparse
-
-    try:
-        v = int(text)
-    except (TypeError, ValueError):
-        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
-    return v
 
 
 def scheduler_address(text: str) -> str:

@@ -10,34 +10,13 @@ Exit status: 0 no constraint crossed, 1 one was, 2 bad arguments or configuratio
 
 from __future__ import annotations
 
-import argparse
 import json
-import math
 import sys
 
 import numpy as np
 
 from orbital_manipulation.core.cell import load_cell
-
-
-def positive_float(text):
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not math.isfinite(v) or v <= 0:
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text!r}")
-    return v
-
-
-def seed_value(text):
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {text!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {v}")
-    return v
+from orbital_manipulation.tools.arguments import non_negative_int, positive_float
 
 
 def add_arguments(p):
@@ -47,7 +26,7 @@ def add_arguments(p):
     p.add_argument("--duration", type=positive_float, default=None,
                    help="simulated seconds (default 4; with --seed the campaign's default, 2)")
     p.add_argument("--radius-mm", type=positive_float, default=3.0, help="radius of the needle-tip circle")
-    p.add_argument("--seed", type=seed_value, default=None,
+    p.add_argument("--seed", type=non_negative_int, default=None,
                    help="replay the randomized operator session of this campaign seed instead of the circle")
     p.add_argument("--bag", metavar="DIR", help="write the run as a rosbag2 bag here (must not exist)")
     p.add_argument("--json", help="write the summary here")
