@@ -144,7 +144,7 @@ def test_an_injected_violation_is_found_reported_and_replayed_into_a_bag(tmp_pat
 # ------------------------------------------------------------------ resume
 def test_an_interrupted_campaign_resumes_where_it_stopped(tmp_path):
     out = tmp_path / "c"
-    cmd = [PY, "-m", "orbital_manipulation.cli", "campaign", "--sessions", "16", "--duration", "1", "--out", str(out),
+    cmd = [PY, "-m", "orbital_manipulation.cli", "campaign", "--sessions", "16", "--duration", "0.5", "--out", str(out),
            "--workers", "1"]
     proc = subprocess.Popen(cmd, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     table = out / campaign.TABLE
@@ -165,8 +165,8 @@ def test_an_interrupted_campaign_resumes_where_it_stopped(tmp_path):
     first = _rows(out)
     assert 2 <= len(first) < 16
     with open(table, "a") as f:                 # a row torn by a crash mid-write
-        f.write("99,orbital,1.0,")
-    rc = cli_main(["campaign", "--sessions", "16", "--duration", "1", "--out", str(out), "--workers", "2"])
+        f.write("99,orbital,0.5,")
+    rc = cli_main(["campaign", "--sessions", "16", "--duration", "0.5", "--out", str(out), "--workers", "2"])
     assert rc == 0
     final = _rows(out)
     keys = [(r["seed"], r["mode"]) for r in final]
@@ -174,7 +174,7 @@ def test_an_interrupted_campaign_resumes_where_it_stopped(tmp_path):
     assert {int(s) for s, _ in keys} == set(range(16))
     assert final[:len(first)] == first            # what was done is kept, not run again
     # another duration is another campaign: refused, the table untouched
-    assert cli_main(["campaign", "--sessions", "16", "--duration", "2", "--out", str(out)]) == 2
+    assert cli_main(["campaign", "--sessions", "16", "--duration", "1", "--out", str(out)]) == 2
     assert _rows(out) == final
 
 

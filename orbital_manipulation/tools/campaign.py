@@ -250,7 +250,7 @@ def _run(args, out, table, columns, new_table, todo, text) -> dict:
                         last = now
                         rate = done / (now - t0)
                         eta = (len(tasks) - done) / rate if rate > 0 else math.inf
-                        w = f"{worst[1]} {1e3 * worst[0]:.4f} mm (seed {worst[2]})" if worst[1] else "-"
+                        w = f"{worst[1]} {1e3 * worst[0]:.4g} mm (seed {worst[2]})" if worst[1] else "-"
                         print(f"[{done:6d}/{len(tasks)}] {rate:6.2f} sessions/s, ETA {eta:5.0f} s, "
                               f"violations {violations}, worst distance margin so far {w}", flush=True)
                 info["sessions_run"] = done
@@ -339,6 +339,7 @@ def plot_histograms(rows, path) -> None:
     import matplotlib.pyplot as plt
     import numpy as np
 
+    from orbital_manipulation.core.safety_check import TOLERANCE
     from orbital_manipulation.devices.sessions import margin_unit
 
     names = sorted({n for r in rows for n in r["worst"]})
@@ -350,15 +351,19 @@ def plot_histograms(rows, path) -> None:
     for ax, name in zip(axes.flat, names):
         k, u = _scale(margin_unit(name))
         v = k * np.array([r["worst"][name] for r in rows if name in r["worst"]])
-        ax.hist(v, bins=30, color="tab:blue")
-        ax.axvline(0.0, color="red", lw=1)
+        lo, hi = float(v.min()), float(v.max())
+        ax.hist(v, bins=30, range=(lo, hi) if hi > lo else None, color="tab:blue")
+        if lo <= 0.0 or lo < 0.25 * (hi - lo):      # the boundary (0) near the data: draw it
+            ax.axvline(0.0, color="red", lw=1)
+        ax.text(0.02, 0.95, f"min {lo:.4g} {u}", transform=ax.transAxes, fontsize=6, va="top",
+                color="red" if lo < -k * TOLERANCE else "black")     # a violation: below -1e-6 SI
         ax.set_title(name, fontsize=8)
         ax.set_xlabel(f"worst margin per session ({u})", fontsize=7)
         ax.set_ylabel("sessions", fontsize=7)
         ax.tick_params(labelsize=6)
-    fig.suptitle(f"worst margin per session, {len(rows)} sessions (red: the constraint's boundary, < 0 violates)",
-                 fontsize=10)
-    fig.tight_layout()
+    fig.suptitle(f"worst margin per session, {len(rows)} sessions (red line: the constraint's boundary, "
+                 "margin < 0 violates)", fontsize=10)
+    fig.tight_layout(rect=(0, 0, 1, 0.97))
     fig.savefig(path, dpi=90)
     plt.close(fig)
 
