@@ -230,3 +230,14 @@ def test_simulate_never_overwrites_a_bag(tmp_path, capsys):
     (tmp_path / "bag").mkdir()
     assert cli_main(["simulate", "--seed", "1", "--duration", "0.1", "--bag", str(tmp_path / "bag")]) == 2
     assert "exists" in capsys.readouterr().err
+
+
+def test_an_unreachable_scheduler_is_a_clear_error(tmp_path, capsys):
+    import socket
+
+    with socket.socket() as s:          # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    rc = cli_main(["campaign", "--sessions", "1", "--out", str(tmp_path / "c"), "--scheduler", f"tcp://127.0.0.1:{port}"])
+    assert rc == 2
+    assert f"cannot connect to the Dask scheduler at tcp://127.0.0.1:{port}" in capsys.readouterr().err

@@ -205,7 +205,11 @@ def main(args) -> int:
           f"modes {','.join(args.modes)})" + (f", {skipped} already in {TABLE}: resuming" if skipped else ""), flush=True)
     run = {"interrupted": False}
     if todo:
-        run = _run(args, out, table, columns, header is None, todo, text)
+        try:
+            run = _run(args, out, table, columns, header is None, todo, text)
+        except ConnectionError as exc:
+            print(f"campaign: {exc}", file=sys.stderr)
+            return 2
     summary = write_report(out, load_rows(out), config=str(out.resolve() / CONFIG_COPY) if text is not None else None,
                            run=run)
     print(f"{summary['sessions']} sessions, {summary['simulated_hours']:.3f} h simulated, "

@@ -2,7 +2,8 @@
 
 By default an in-process ``LocalCluster``: one single-threaded worker *process* per core
 (``--workers N`` to choose), scheduler and workers listening on 127.0.0.1 only, no dashboard
-(nothing is served off this machine). ``--scheduler tcp://HOST:8786`` connects to an existing
+(nothing is served off this machine; the scheduler's small HTTP server - health and metrics
+routes, no dashboard - listens on 127.0.0.1 too). ``--scheduler tcp://HOST:8786`` connects to an existing
 cluster instead, e.g. on this machine::
 
     dask scheduler --host 127.0.0.1 --port 8786 --dashboard-address 127.0.0.1:8787
@@ -12,6 +13,7 @@ cluster instead, e.g. on this machine::
 Tasks carry everything they need (the parameter file as text, not a path), so workers on
 other machines work too. Results come back as they finish (``as_completed``).
 
+A scheduler that cannot be reached raises ``ConnectionError`` naming it.
 ``add_arguments(parser)`` adds ``--workers`` / ``--scheduler``; ``check_arguments(args)``
 validates them (``ValueError`` with the option's name); ``cluster(args)`` is a context manager
 yielding a connected ``Client``; ``run_unordered(client, fn, items)`` yields
@@ -81,7 +83,11 @@ def cluster(args=None, workers: int | None = None, scheduler: str | None = None,
                      "distributed.worker", "distributed.http.proxy"):
             logging.getLogger(name).setLevel(logging.WARNING)
     if scheduler:
-        with Client(scheduler, timeout="20s") as client:
+        try:
+            client = Client(scheduler, timeout="10s")
+        except (OSError, TimeoutError) as exc:
+            raise ConnectionError(f"cannot connect to the Dask scheduler at {scheduler}: {exc}") from exc
+        with client:
             yield client
         return
     n = workers or default_workers()

@@ -37,10 +37,14 @@ def main(args) -> int:
     except ValueError as exc:
         print(f"study: {exc}")
         return 2
-    if args.study == "manipulability":
-        from orbital_manipulation.tools.studies import manipulability
+    try:
+        if args.study == "manipulability":
+            from orbital_manipulation.tools.studies import manipulability
 
-        return manipulability.main(args)
-    from orbital_manipulation.tools.studies import field_of_view
+            return manipulability.main(args)
+        from orbital_manipulation.tools.studies import field_of_view
 
-    return field_of_view.main(args)
+        return field_of_view.main(args)
+    except ConnectionError as exc:       # --scheduler unreachable
+        print(f"study: {exc}")
+        return 2
