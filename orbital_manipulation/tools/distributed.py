@@ -28,6 +28,7 @@ import hashlib
 import os
 import re
 import tempfile
+import warnings
 
 from orbital_manipulation.tools.arguments import positive_int
 
@@ -82,6 +83,8 @@ def cluster(args=None, workers: int | None = None, scheduler: str | None = None,
         for name in ("distributed", "distributed.scheduler", "distributed.nanny", "distributed.core",
                      "distributed.worker", "distributed.http.proxy"):
             logging.getLogger(name).setLevel(logging.WARNING)
+        # at close on a loaded machine: "Worker process still alive after 4.0 seconds, killing"
+        logging.getLogger("distributed.nanny").setLevel(logging.ERROR)
     if scheduler:
         try:
             client = Client(scheduler, timeout="10s")
@@ -91,9 +94,12 @@ def cluster(args=None, workers: int | None = None, scheduler: str | None = None,
             yield client
         return
     n = workers or default_workers()
-    with LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
-                      scheduler_port=0, dashboard_address=None, worker_dashboard_address=None,
-                      silence_logs=logging.WARNING if quiet else False) as lc, Client(lc) as client:
+    with warnings.catch_warnings():   # another cluster holds 8787: Dask moves its HTTP server (health) to a free port
+        warnings.filterwarnings("ignore", message="Port 8787 is already in use", category=UserWarning)
+        lc = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
+                          scheduler_port=0, dashboard_address=None, worker_dashboard_address=None,
+                          silence_logs=logging.WARNING if quiet else False)
+    with lc, Client(lc) as client:
         yield client
 
 
