@@ -98,6 +98,16 @@ def run_one(task) -> dict:
     return row
 
 
+def warm_up(text) -> str:
+    """Worker side, once: ProxSuite's reproducible build, the controller and the cell loaded."""
+    from orbital_manipulation.core.qp_solver import import_proxsuite, loaded_build
+
+    import_proxsuite(REPRODUCIBLE_BUILD)
+    import orbital_manipulation.devices.sessions  # noqa: F401
+    distributed.load_cell_from_text(text)
+    return loaded_build()
+
+
 # ---------------------------------------------------------------- the table
 def columns_for(cell, params) -> list:
     from orbital_manipulation.devices.sessions import constraint_names
@@ -236,9 +246,12 @@ def _run(args, out, table, columns, new_table, todo, text) -> dict:
         try:
             with distributed.cluster(args) as client:
                 info["cluster"] = distributed.describe(client)
+                t1 = time.perf_counter()
+                client.run(warm_up, text)       # imports and the cell on every worker, outside the rate
                 t0 = time.perf_counter()
-                info["cluster_start_s"] = t0 - t_start
-                print(f"Dask: {info['cluster']} ({info['cluster_start_s']:.1f} s to start)", flush=True)
+                info["cluster_start_s"], info["warm_up_s"] = t1 - t_start, t0 - t1
+                print(f"Dask: {info['cluster']} ({info['cluster_start_s']:.1f} s to start, "
+                      f"{info['warm_up_s']:.1f} s to load the cell on the workers)", flush=True)
                 last, done, violations = t0, 0, 0
                 worst = (math.inf, None, None)
                 for _, row in distributed.run_unordered(client, run_one, tasks):
