@@ -22,6 +22,7 @@ requires = [
     "rosbags>=0.10",
     "matplotlib>=3.7",
     "numba>=0.59",         # the compiled constraint stack (docs/compiled_stack.md)
+    "dask[distributed]>=2024.1",   # campaign and studies fan out on a Dask cluster (tools/distributed.py)
 ]
 if not os.environ.get("ROS_DISTRO"):
     requires += [

@@ -45,7 +45,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from orbital_manipulation.core.controller import MODES, Controller, StartupError
+from orbital_manipulation.core.controller import MODES, Controller, StartupError, margin_names  # noqa: F401 (re-exported)
 
 MAX_STEP_PERIOD = 0.01     # s: the longest step integrated at once (= the arms' default command_timeout)
 SETPOINT_TOL = 1e-9        # rad: an arm "at its set-point"
@@ -76,16 +76,6 @@ class Tick:
     registration_stamp_ns: int | None = None   # when it registered: before this tick's command
     waited: bool = False            # a lockstep wait (no status change to report)
     traceback: str | None = None    # the controller raised: where
-
-
-def margin_names(controller: Controller) -> list[str]:
-    """Union of every mode's constraint names, in stack order (fixed first, then orbital)."""
-    names = []
-    for mode in MODES:
-        for c in controller.stacks[mode]:
-            if c.name not in names:
-                names.append(c.name)
-    return names
 
 
 class ControlLoop:

@@ -11,12 +11,12 @@ velocity and a reason: the arms hold still.
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
-import proxsuite
 
 from orbital_manipulation.core.cell import ARM_BLOCK
 from orbital_manipulation.core.compiled import kernel, refresh_stale_caches
@@ -27,7 +27,10 @@ from orbital_manipulation.core.constraints import (CompiledStack, ForwardConeCon
                                                    TipDistanceConstraint, TrocarConstraint, microscope_constraint,
                                                    robots_constraint)
 from orbital_manipulation.core.eye import EyeModel, orbital_distance
+from orbital_manipulation.core.qp_solver import import_proxsuite
 from orbital_manipulation.core.step_check import OVERRUN, StepBudget, check_step, first_crossing
+
+proxsuite = import_proxsuite()     # the build OM_PROXSUITE_BUILD names (default: ProxSuite's own choice)
 
 MODES = ("fixed", "orbital")
 # ProxSuite numerics besides MATH.md section 2 (measured on closed-loop runs, both modes):
@@ -272,6 +275,17 @@ def rotation_planes(rcms, radius, height_fraction):
     return {"C_rot1": (n1, 0.0), "C_rot2": (np.array([0.0, 0.0, 1.0]), height_fraction * radius)}
 
 
+_WARNED = []
+
+
+def _warn_step_check_off():
+    if not _WARNED:
+        _WARNED.append(True)
+        logging.getLogger(__name__).warning(
+            "controller.step_check is false: steps are not checked on the exact kinematics, "
+            "constraints can leak at the sampling period (for studies only, never on a robot)")
+
+
 class Controller:
     """The two-arm VFI controller of the paper; ``step(q, target)`` -> joint velocities.
 
@@ -295,6 +309,10 @@ class Controller:
         self.budget = params["step_budget"]
         self.budget_time = self.budget["time_fraction"] / params["rate_hz"]   # a fraction of the nominal T
         self.stats = StepStats()
+        # off only to study the discrete-time leak of the VFIs (a campaign's injected fault)
+        self.step_check = params.get("step_check", True)
+        if not self.step_check:
+            _warn_step_check_off()
         self.registration = Registration()
         self.stacks = {m: build_stack(cell, m, params, self.registration) for m in MODES}
         self._qps = {}
@@ -443,7 +461,7 @@ class Controller:
                     qp.fresh = True    # the main QP's warm start is its failed iterate: start the next one cold
         self._spent = {"kinematics": 0.0, "constraints": 0.0}     # in the step check (next_state, stack_margins)
         resolves = 0
-        if status == "solved":   # discrete-time step check (step_check.py): no boundary crossed
+        if status == "solved" and self.step_check:   # discrete-time step check (step_check.py): no boundary crossed
             qdot, crossed, next_state, resolves = check_step(
                 self, q, qdot, rows.stack_margins(), lambda scale: qp.resolve(q, scale, budget),
                 lambda qdot_tried, state_next: qp.correct(qdot_tried, state_next, self.period, budget), budget)
@@ -679,3 +697,14 @@ class _StackQP:
                 return None, "QP returned non-finite velocities", iters
             return None, f"QP solution violates its constraints by {viol:.2e}", iters
         return x.copy(), "solved", iters
+
+
+def margin_names(controller: Controller) -> list[str]:
+    """Union of every mode's constraint names, in stack order (fixed first, then orbital): the
+    order of /controller/margins."""
+    names = []
+    for mode in MODES:
+        for c in controller.stacks[mode]:
+            if c.name not in names:
+                names.append(c.name)
+    return names

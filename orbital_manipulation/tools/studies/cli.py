@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from orbital_manipulation.tools import distributed
+
 
 def add_arguments(p):
     from orbital_manipulation.core.config import Num, cli_number
@@ -18,7 +20,6 @@ def add_arguments(p):
     g = m.add_mutually_exclusive_group()
     g.add_argument("--targets", type=count, help="run only N targets spread over the disc (default: all 149)")
     g.add_argument("--quick", action="store_true", help="7 targets spread over the disc")
-    m.add_argument("--workers", type=count, default=2, help="worker processes (default 2)")
     m.add_argument("--max-time", type=seconds, default=10.0,
                    help="simulated seconds per positioning at most (default 10)")
     m.add_argument("--approach", choices=("path", "step"), default="path",
@@ -32,6 +33,7 @@ def add_arguments(p):
     m.add_argument("--stop-tol-mm", type=mm, default=0.05,
                    help="a run ends when the tip is this close to its target (default 0.05 mm, half the reached "
                         "tolerance: the last part of an approach to the retina closes at most exponentially)")
+    distributed.add_arguments(m, "one per core; 1: in this process")
     f = sub.add_parser("fov", help="paper Fig. 8: fundus area seen through the pupil, fixed vs orbital")
     f.add_argument("--out", required=True, help="output folder (fov.json, fov.png)")
     f.add_argument("--config", help="a (partial) ROS 2 parameter file layered over config/default.yaml")
@@ -43,11 +45,23 @@ def add_arguments(p):
     f.add_argument("--line-spacing-mm", type=mm, default=None, help="raster line spacing (default 2.5 mm, quick 3)")
 
 
+    distributed.add_arguments(f, "one per core, at most 2 (one per mode); 1: in this process")
+
+
 def main(args) -> int:
-    if args.study == "manipulability":
-        from orbital_manipulation.tools.studies import manipulability
+    try:
+        distributed.check_arguments(args)
+    except ValueError as exc:
+        print(f"study: {exc}")
+        return 2
+    try:
+        if args.study == "manipulability":
+            from orbital_manipulation.tools.studies import manipulability
 
-        return manipulability.main(args)
-    from orbital_manipulation.tools.studies import field_of_view
+            return manipulability.main(args)
+        from orbital_manipulation.tools.studies import field_of_view
 
-    return field_of_view.main(args)
+        return field_of_view.main(args)
+    except ConnectionError as exc:       # --scheduler unreachable
+        print(f"study: {exc}")
+        return 2
