@@ -68,7 +68,8 @@
         orbital_trocar: {safe_distance: 0.005, gain: 1.0} # C'_tr (orbital mode)
       qp: {eps_abs: 1.0e-9, max_iter: 1000, rho: 1.0e-7}   # ProxSuite: tolerance, iterations, proximal rho
       step_budget:                   # bounded step time (docs/reach.md): the retry and the step check's re-solves
-        max_iter: 400                # ProxSuite iterations of all of a step's extra solves together (per solve at most 100)
+        max_iter: 4000               # ProxSuite iterations of all of a step's extra solves together (a retry at most
+                                     # 100, a re-solve 300): the step check's whole sequence fits (13 re-solves)
         time_fraction: 0.5           # ... and the wall time of the step before an extra solve may start, times T;
                                      # beyond either the arms hold ("step overrun"). Time only where the caller
                                      # gives the controller a clock (the nodes); offline runs count iterations only

@@ -55,6 +55,7 @@ _SOLVED = (proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED,
 _INFEASIBLE = proxsuite.proxqp.QPSolverOutput.PROXQP_PRIMAL_INFEASIBLE
 _MAX_ITER = proxsuite.proxqp.QPSolverOutput.PROXQP_MAX_ITER_REACHED
 RETRY_MAX_ITER = 100     # the spurious cases converge in ~30 iterations
+RESOLVE_MAX_ITER = 300   # one re-solve of the step check (measured up to 204 iterations)
 # - ProxSuite 0.8 also ends some feasible problems of this cell at MAX_ITER_REACHED (issue 12:
 #   orbital targets (-1, -5) and (-2, -5) mm, primal residual 1.4e-9 against eps_abs 1e-9 although
 #   qdot = 0 is strictly feasible). After the hold the next step met the same problem in a fresh
@@ -345,7 +346,7 @@ class Controller:
                 return self._hold("rejected light-guide target (expected 3 finite values)", mode)
         clock = time.perf_counter
         t0 = clock()
-        budget = StepBudget(self.budget["max_iter"], RETRY_MAX_ITER, self.clock,
+        budget = StepBudget(self.budget["max_iter"], RESOLVE_MAX_ITER, self.clock,
                             None if self.clock is None else self.clock() + self.budget_time)
         cached, self._next_state = self._next_state, None
         try:
@@ -618,11 +619,12 @@ class _StackQP:
         self._solve_within(budget)
         return self.result()[0]
 
-    def _solve_within(self, budget, solver=None):
-        """One extra solve of this step (retry, re-solve) capped at ``budget.cap()`` iterations."""
+    def _solve_within(self, budget, solver=None, limit=None):
+        """One extra solve of this step (retry, re-solve) capped at ``budget.cap()`` iterations
+        (and at ``limit``)."""
         solver = solver or self.solver
         s = solver.settings
-        s.max_iter = max(budget.cap(), 1)
+        s.max_iter = max(min(budget.cap(), limit or budget.cap()), 1)
         try:
             solver.solve()
         finally:
@@ -686,7 +688,7 @@ class _StackQP:
         s = self.solver.settings
         s.primal_infeasibility_solving = True
         try:
-            self._solve_within(budget)
+            self._solve_within(budget, limit=RETRY_MAX_ITER)
         finally:
             s.primal_infeasibility_solving = False
         return self.result()
@@ -704,7 +706,7 @@ class _StackQP:
         s.verbose = False
         qp.init(self.H, self.g, None, None, self.W, self.lower, self.w, self.lb, self.ub,
                 compute_preconditioner=True)
-        self._solve_within(budget, qp)
+        self._solve_within(budget, qp, limit=RETRY_MAX_ITER)
         return self.result(qp)
 
     def result(self, solver=None):
