@@ -63,3 +63,28 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if item.module.__name__.rsplit(".", 1)[-1] in CORE_MODULES:
             item.add_marker(pytest.mark.core)
+
+
+_DOMAINS_TAKEN = []
+
+
+@pytest.fixture(scope="module")
+def own_ros_domain():
+    """A DDS domain of this module's own, for modules that SIGKILL node processes.
+
+    Fast DDS's shared-memory transport (which rmw_fastrtps adds itself in LOCALHOST discovery)
+    keeps a lock per port in /dev/shm; a process killed while it holds one leaves it held, and the
+    next participant of the same domain that takes the dead one's participant index (so its
+    port) spins forever in its constructor (seen here: a node hung in rcl_node_init after the
+    control host was killed). In a domain of its own, what a kill leaves behind cannot reach the
+    rest of the suite. The processes and probes the module starts afterwards inherit it.
+    """
+    session = int(os.environ["ROS_DOMAIN_ID"])
+    _DOMAINS_TAKEN.append(session)
+    domain = (session + 17 * len(_DOMAINS_TAKEN)) % 100 + 1
+    while domain in _DOMAINS_TAKEN:
+        domain = domain % 100 + 1
+    _DOMAINS_TAKEN.append(domain)
+    os.environ["ROS_DOMAIN_ID"] = str(domain)
+    yield domain
+    os.environ["ROS_DOMAIN_ID"] = str(session)

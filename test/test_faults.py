@@ -32,6 +32,12 @@ ARMS = ("needle_arm", "light_guide_arm")
 TIMES: dict[str, float] = {}
 
 
+@pytest.fixture(scope="module", autouse=True)
+def _own_domain(own_ros_domain):
+    """This module SIGKILLs node processes: it runs in a DDS domain of its own (conftest.own_ros_domain)."""
+    return own_ros_domain
+
+
 @pytest.fixture(scope="module")
 def logs(tmp_path_factory):
     return tmp_path_factory.mktemp("fault_logs")

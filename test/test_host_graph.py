@@ -25,6 +25,12 @@ def process(name, logs, base, extra=None, label=None):
     return NodeProcess(name, logs, *files, label=label, base=base)
 
 
+@pytest.fixture(scope="module", autouse=True)
+def _own_domain(own_ros_domain):
+    """This module SIGKILLs node processes: it runs in a DDS domain of its own (conftest.own_ros_domain)."""
+    return own_ros_domain
+
+
 @pytest.fixture(scope="module")
 def graph(logs, base):
     rec = {"/**/recorder": {"bag_path": str(logs / "bag_host"), "topics": [], "config_path": str(base)}}
