@@ -45,7 +45,7 @@
         robot_points: [joint3, joint5, flange]
     controller:
       mode: orbital                  # orbital | fixed (conventional fixed RCMs)
-      rate_hz: 1000.0                # T = 1 ms (MATH.md section 2: VFIs leak at 4 ms)
+      rate_hz: 1000.0                # T = 1 ms (docs/math.md section 2: VFIs leak at 4 ms)
       beta: 0.99                     # priority of the needle task (paper eq. 4)
       eta: 140.0                     # task gain
       damping: 0.001                 # lambda, joint-velocity damping

@@ -68,20 +68,22 @@ def pytest_collection_modifyitems(config, items):
 _DOMAINS_TAKEN = []
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="module", autouse=True)
 def own_ros_domain():
-    """A DDS domain of this module's own, for modules that SIGKILL node processes.
+    """A DDS domain of each test module's own (many of them SIGKILL node processes).
 
     Fast DDS's shared-memory transport (which rmw_fastrtps adds itself in LOCALHOST discovery)
     keeps a lock per port in /dev/shm; a process killed while it holds one leaves it held, and the
     next participant of the same domain that takes the dead one's participant index (so its
     port) spins forever in its constructor (seen here: a node hung in rcl_node_init after the
     control host was killed). In a domain of its own, what a kill leaves behind cannot reach the
-    rest of the suite. The processes and probes the module starts afterwards inherit it.
+    rest of the suite (a starved scripted device, silent for 12 s, was seen as well). The
+    processes and probes the module starts inherit it; every module gets another one.
     """
     session = int(os.environ["ROS_DOMAIN_ID"])
-    _DOMAINS_TAKEN.append(session)
-    domain = (session + 17 * len(_DOMAINS_TAKEN)) % 100 + 1
+    if session not in _DOMAINS_TAKEN:
+        _DOMAINS_TAKEN.append(session)
+    domain = (session + 7 * len(_DOMAINS_TAKEN)) % 100 + 1
     while domain in _DOMAINS_TAKEN:
         domain = domain % 100 + 1
     _DOMAINS_TAKEN.append(domain)

@@ -1,4 +1,4 @@
-"""Bad input to real node processes (issue 4): each is rejected with a log line naming it, and
+"""Bad input to real node processes: each is rejected with a log line naming it, and
 the node holds still instead of acting on it or crashing.
 
 * haptic_bridge: device pose NaN/Inf, a 1 m jump, a stale stamp, a silent device -> the

@@ -127,7 +127,7 @@ def test_fov_from_the_bag(recorded, tmp_path, cell):
     assert (out / "fov.png").stat().st_size > 20000
 
 
-# ---------------------------------------------------------------- one time base (issue 13)
+# ---------------------------------------------------------------- one time base
 def _graph_shaped_bag(path, cell, params, traj, every, hold_s=2.0):
     """A bag shaped like the node graph's, written with the recorder's writer (``BagWriter``):
     the arms stand still for ``hold_s`` (their joint states recorded from t0), then the

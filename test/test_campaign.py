@@ -1,4 +1,4 @@
-"""Safety campaigns on a real Dask cluster (issue 15): reproducible per seed whatever the
+"""Safety campaigns on a real Dask cluster: reproducible per seed whatever the
 scheduler and the number of workers, an injected violation found, reported and replayed into a
 bag the independent check and `report` read, an interrupted campaign resumed, CLI values checked."""
 
@@ -19,7 +19,7 @@ import pytest
 import yaml
 
 from orbital_manipulation.cli import main as cli_main
-from orbital_manipulation.core import safety_check as sc
+from orbital_manipulation.ros.bag import check_bag
 from orbital_manipulation.core.config import default_config_path
 from orbital_manipulation.devices import sessions
 from orbital_manipulation.tools import campaign
@@ -131,7 +131,7 @@ def test_an_injected_violation_is_found_reported_and_replayed_into_a_bag(tmp_pat
     assert "VIOLATION C_R.light_guide_arm" in proc.stdout
     bag = Path(cmd[cmd.index("--bag") + 1])
     assert (bag / "metadata.yaml").is_file() and (bag / "params.yaml").is_file()
-    rep = sc.check_bag(bag)
+    rep = check_bag(bag)
     found = {x.constraint: x.worst_margin for x in rep.violations}
     assert set(found) == set(row["violated"].split(";"))
     for name, margin in found.items():          # the same session, to round-off

@@ -1,4 +1,4 @@
-"""What a new user types wrong on the command line or in a parameter file (issue 13): every
+"""What a new user types wrong on the command line or in a parameter file: every
 numeric option of every subcommand refuses negative, zero-where-meaningless and non-finite
 values with a message naming the option and exit code 2, before anything starts (no node, no
 bag); unknown keys get the closest valid one; ``simulate --config`` takes a partial file."""

@@ -58,7 +58,7 @@ def test_startup_check_passes_at_the_default_cell(cell, params, mode):
         assert c.evaluate(st).w >= 0.0, c.name
     ctl.check_start(cell.q0)
     n1, o1 = ctl.registration.planes["C_rot1"]
-    for p in (a.p for a in st.arms):   # MATH.md: RCMs 2.9 mm / 2.5 mm on the positive side of the planes
+    for p in (a.p for a in st.arms):   # docs/math.md: RCMs 2.9 mm / 2.5 mm on the positive side of the planes
         assert n1 @ p - o1 > 0.0028
         assert p[2] - cell.radius / 2 > 0.0024
 

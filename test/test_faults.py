@@ -1,4 +1,4 @@
-"""Faults injected into real node processes (issue 4): stall, kill, restart, stop the recorder.
+"""Faults injected into real node processes: stall, kill, restart, stop the recorder.
 
 One robot graph per module (two arm interfaces, the controller, a recorder), driven by a
 probe that publishes a moving needle target. Each fault is injected while the arms move;
@@ -30,12 +30,6 @@ from orbital_manipulation.ros.nodes.common import STREAM_PUB, pose_msg, position
 
 ARMS = ("needle_arm", "light_guide_arm")
 TIMES: dict[str, float] = {}
-
-
-@pytest.fixture(scope="module", autouse=True)
-def _own_domain(own_ros_domain):
-    """This module SIGKILLs node processes: it runs in a DDS domain of its own (conftest.own_ros_domain)."""
-    return own_ros_domain
 
 
 @pytest.fixture(scope="module")

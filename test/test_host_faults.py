@@ -1,4 +1,4 @@
-"""Faults in the composed layout (issue 10): the control host (ros/control_host.py) holding the
+"""Faults in the composed layout: the control host (ros/control_host.py) holding the
 controller and both arm interfaces in one loop thread.
 
 Part 1, the host in this test process (real rclpy nodes over real DDS, a Probe in its own

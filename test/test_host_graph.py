@@ -1,4 +1,4 @@
-"""The composed layout as real processes (issue 10): the control host (ros/control_host.py) with
+"""The composed layout as real processes: the control host (ros/control_host.py) with
 the recorder, the eye model, the haptic bridge and the scripted device. Each peer killed
 (SIGKILL) must leave the loop running (its cycle count in /controller/status keeps growing and it
 keeps tracking); the host killed leaves the recorder with a complete bag that passes the safety
@@ -23,12 +23,6 @@ from test_host_faults import base, drive_until, logs, make_probe, status, tracki
 def process(name, logs, base, extra=None, label=None):
     files = [write_params(logs / f"{label or name}.yaml", extra)] if extra else []
     return NodeProcess(name, logs, *files, label=label, base=base)
-
-
-@pytest.fixture(scope="module", autouse=True)
-def _own_domain(own_ros_domain):
-    """This module SIGKILLs node processes: it runs in a DDS domain of its own (conftest.own_ros_domain)."""
-    return own_ros_domain
 
 
 @pytest.fixture(scope="module")

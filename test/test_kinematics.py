@@ -1,4 +1,4 @@
-"""Per-arm kinematics (MATH.md section 1): the URDF against the VS050 DH table, J_t and J_l
+"""Per-arm kinematics (docs/math.md section 1): the URDF against the VS050 DH table, J_t and J_l
 against central finite differences, the IK helper, and another arm (UR3) through configuration.
 """
 

@@ -1,4 +1,4 @@
-"""Randomized closed-loop sessions (issue 4): random operator motions never break a constraint.
+"""Randomized closed-loop sessions: random operator motions never break a constraint.
 
 Each hypothesis example is one seeded session of SESSION_SECONDS from the package's generator
 ``orbital_manipulation.devices.sessions`` (the one ``orbital_manipulation campaign`` runs at

@@ -1,4 +1,4 @@
-"""Secure by default (issue 4): localhost-only discovery, no node opens a network port of its own.
+"""Secure by default: localhost-only discovery, no node opens a network port of its own.
 
 One launcher run (the whole graph: recorder, two arm interfaces, controller, eye model, haptic
 bridge, scripted device) is started with ``ROS_AUTOMATIC_DISCOVERY_RANGE`` *removed* from its

@@ -1,4 +1,4 @@
-"""The paper's studies (issue 3): the 149 targets, a reduced manipulability run and a reduced
+"""The paper's studies: the 149 targets, a reduced manipulability run and a reduced
 field-of-view run through the real controller, and the microscope model against its analytic cap."""
 
 import csv

@@ -1,4 +1,4 @@
-"""One unit per quantity, named (issue 13): margins print with their own unit, and a margin
+"""One unit per quantity, named: margins print with their own unit, and a margin
 within round-off below zero does not print as -0.0000 (which reads like a crossing)."""
 
 import re

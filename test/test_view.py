@@ -1,4 +1,4 @@
-"""The browser view (issue 14): the viewer node over real DDS, the page in a real headless chromium.
+"""The browser view: the viewer node over real DDS, the page in a real headless chromium.
 
 The test process publishes what the graph would (the latched cell URDF on /robot_description,
 both arms' joint states, the eye pose and angle, controller/status) with the needle arm turning

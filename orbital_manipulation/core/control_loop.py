@@ -1,4 +1,4 @@
-"""ControlLoop: what the controller does between two control steps, ROS-free (issue 10).
+"""ControlLoop: what the controller does between two control steps, ROS-free.
 
 One plain object, driven by whoever owns the clock: the composed control host's loop thread
 (``ros/control_host.py``: backends read -> ``tick`` -> backends commanded, every period T), the
@@ -141,7 +141,7 @@ class ControlLoop:
             reason = "positions are not finite"
         else:
             out = np.flatnonzero((q < self.cell.lower[sl] - 1e-9) | (q > self.cell.upper[sl] + 1e-9))
-            if out.size:      # never act on a configuration outside the joint limits (issue 4)
+            if out.size:      # never act on a configuration outside the joint limits
                 j = int(out[0])
                 reason = (f"{self.names[i][j]} = {q[j]:.4f} rad outside its joint limits "
                           f"[{self.cell.lower[sl][j]:.4f}, {self.cell.upper[sl][j]:.4f}]")

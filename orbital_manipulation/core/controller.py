@@ -4,7 +4,7 @@
     s.t.      W qdot <= w,   lb <= qdot <= ub
     f_ti = |J_ti qdot_i + eta (t_i - t_i,d)|^2,  f_lambdai = lambda |qdot_i|^2
 
-The box holds both the joint velocity limits and C_j (joint limits as a VFI), MATH.md sec. 2.
+The box holds both the joint velocity limits and C_j (joint limits as a VFI), docs/math.md sec. 2.
 Every VFI row is normalised by |W_k|. A failed or infeasible solve, or bad input, returns zero
 velocity and a reason: the arms hold still.
 """
@@ -33,7 +33,7 @@ from orbital_manipulation.core.step_check import OVERRUN, StepBudget, check_step
 proxsuite = import_proxsuite()     # the build OM_PROXSUITE_BUILD names (default: ProxSuite's own choice)
 
 MODES = ("fixed", "orbital")
-# ProxSuite numerics besides MATH.md section 2 (measured on closed-loop runs, both modes):
+# ProxSuite numerics besides docs/math.md section 2 (measured on closed-loop runs, both modes):
 # - no ProxSuite equilibration (compute_preconditioner=False): the rows are normalised here, and
 #   an equilibration computed once at init freezes the scaling of the first problem, whose C_R
 #   rows are exactly zero (insertion points registered at the current RCMs): in fixed mode the
@@ -127,7 +127,7 @@ class StepStats:
 
 @kernel
 def joint_limit_box_into(q, limits, scale, gain, lb, ub_neg_lb):
-    """C_j in the QP box (MATH.md sec. 2), joint velocity limits times ``scale``:
+    """C_j in the QP box (docs/math.md sec. 2), joint velocity limits times ``scale``:
     lb = max(-qdot_max, eta_j (q_min - q)), ub = min(qdot_max, eta_j (q_max - q)), lb <= ub, with
     ``limits`` = (q_min, q_max, qdot_max); writes lb and [ub, -lb] (the box rows of the solution check)."""
     n = q.shape[0]
@@ -173,7 +173,7 @@ def max_violation(A, x, b):
 
 @kernel
 def objective_into(G, x, target, t2d, hold, rcm_cost, consts, index, out):
-    """H, g of 1/2 x'Hx + g'x for paper eq. 4 from the tip rows of G (MATH.md sec. 2):
+    """H, g of 1/2 x'Hx + g'x for paper eq. 4 from the tip rows of G (docs/math.md sec. 2):
     with A = diag(sqrt w) [J_t1; J_t2] (w = beta x3, 1 - beta x3; full-width, zero-padded):
     H = 2 (A'A + blkdiag(beta lambda I, (1 - beta) lambda I)) [+ 2 c_rcm (J_p1'J_p1 + J_p2'J_p2)],
     g = A' (2 eta sqrt(w) e), e = [t_1 - t_1d; t_2 - t_2d] (t_1d ``target`` in the world; the
@@ -206,7 +206,7 @@ def objective_into(G, x, target, t2d, hold, rcm_cost, consts, index, out):
 
 
 def build_stack(cell, mode: str, params: dict, registration: Registration):
-    """The paper's constraint stack of a mode (MATH.md section 5, last paragraph)."""
+    """The paper's constraint stack of a mode (docs/math.md section 5, last paragraph)."""
     c = params["constraints"]
     names = cell.names
     stack = []
@@ -242,7 +242,7 @@ def build_stack(cell, mode: str, params: dict, registration: Registration):
 
 
 def eye_wall_constraint(radius, margin, gain) -> RetinaConstraint:
-    """C_w (extension of the paper's stacks, MATH.md sec. 5, docs/reach.md): the needle tip stays in
+    """C_w (extension of the paper's stacks, docs/math.md sec. 5, docs/reach.md): the needle tip stays in
     the eye, |t_1|^2 <= (r - m_w)^2 (safe zone): the form of C_r on the needle arm. m_w = 0 by
     default (fundus targets lie on the retina: the needle must be able to touch it)."""
     if not margin < radius:
@@ -263,7 +263,7 @@ def robots_plane_normal(cell, arm: int) -> np.ndarray:
 
 def rotation_planes(rcms, radius, height_fraction):
     """pi_rot1: vertical plane through c containing the initial chord, normal to the RCMs' side;
-    pi_rot2: horizontal plane ``height_fraction * r`` above c, normal up (MATH.md section 4)."""
+    pi_rot2: horizontal plane ``height_fraction * r`` above c, normal up (docs/math.md section 4)."""
     p1, p2 = rcms
     chord = p1 - p2
     n1 = np.cross(chord, [0.0, 0.0, 1.0])
@@ -450,7 +450,7 @@ class Controller:
         qp.solver.solve()
         t4 = clock()
         qdot, status, iters = qp.result()
-        # ---- the retry of a failed solve (issue 12), within the step budget
+        # ---- the retry of a failed solve, within the step budget
         retries, failure = 0, qp.solver.results.info.status
         if failure in (_INFEASIBLE, _MAX_ITER):
             if not budget.available():
@@ -571,7 +571,7 @@ class _StackQP:
         self.settings = ctl.params["qp"]
 
     def rows(self, state):
-        """Every VFI row at ``state`` (MATH.md section 2): W_k = +-J_d_k / |J_d_k|, w_k = eta_k
+        """Every VFI row at ``state`` (docs/math.md section 2): W_k = +-J_d_k / |J_d_k|, w_k = eta_k
         error_k / |J_d_k|; safe-zone rows keep +J_d, restricted ones -J_d."""
         memo = self.memo
         if memo is not None and memo.state is state:

@@ -1,4 +1,4 @@
-"""Discrete-time step check of the controller (issue 4): a commanded step never crosses a constraint.
+"""Discrete-time step check of the controller: a commanded step never crosses a constraint.
 
 The vector-field inequalities are continuous-time conditions on the first-order rate of each
 distance. Integrated at T = 1 ms they hold in ordinary motion, but not when the operator

@@ -1,4 +1,4 @@
-"""One display unit per quantity (issue 13): every printed line, file and plot names it.
+"""One display unit per quantity: every printed line, file and plot names it.
 
 Margins are computed in SI (``>= 0`` holds): metres for distances (``D_OM.*``: metres of the
 RCM distance |p_1 - p_2|, the square root of D_OM), radians for the illumination cone ``C_i``
@@ -9,7 +9,7 @@ shown as
     angle margins      mrad        (C_i, C_j.*)
     velocity margins   mrad/s      (velocity.*)
 
-D_OM itself (|p_1 - p_2|^2, MATH.md section 4) and its band D_OM,init +- D_safe are shown in
+D_OM itself (|p_1 - p_2|^2, docs/math.md section 4) and its band D_OM,init +- D_safe are shown in
 mm^2; eye rotation angle and tilt in degrees; times in s, periods in ms, solve times in us.
 """
 

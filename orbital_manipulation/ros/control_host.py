@@ -1,4 +1,4 @@
-"""control_host: the composed layout's real-time control host, the ros2_control way (issue 10).
+"""control_host: the composed layout's real-time control host, the ros2_control way.
 
     ros2 run orbital_manipulation control_host --ros-args --params-file config/default.yaml
 
@@ -32,7 +32,7 @@ What is published, and at which rate (the contract topics stay; what is decimate
     /controller/servo_jp       JointState, both arms (12 joints), every command of the loop (full
                                rate; position empty for a hold): the record of what was commanded
     /controller/measured_js    JointState, both arms, as read by the loop every cycle (full rate)
-        (these two are what the safety replay, ``core/safety_check.py`` ``check_bag``, reads:
+        (these two are what the safety replay, ``ros/bag.py`` ``check_bag``, reads:
         every coordinated step, both halves in one message; ``record_full_rate: false`` turns
         them off)
     /<arm>/measured_js         decimated to arm_interface ``rate_hz`` (default 100 Hz)

@@ -43,7 +43,7 @@ NODE_SCHEMAS: dict[str, dict] = {
     },
     "recorder": {
         "bag_path": Str(),                     # "" -> bags/om_<UTC date-time> in the working directory
-        "topics": StrList(),                   # [] -> every contracted topic (bagging.CONTRACT_TOPICS)
+        "topics": StrList(),                   # [] -> every contracted topic (interfaces.CONTRACT_TOPICS)
         "config_path": Str(),                  # file copied into the bag as params.yaml ("" -> own parameters)
     },
     # desired needle tip from the haptic device (orbital_manipulation.devices.haptic, node haptic_bridge)

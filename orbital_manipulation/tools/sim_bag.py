@@ -3,7 +3,7 @@
 ``write_run_bag`` serialises a run of the core (``simulate``, a campaign session) with the
 Jazzy typestore and writes it with ``ros.bag.BagWriter`` (rosbag2 version 9, MCAP, the merged
 parameter file as ``params.yaml``), on the same topics and message types the recorder stores,
-so ``orbital_manipulation report`` and ``core.safety_check.check_bag`` read it like a graph bag:
+so ``orbital_manipulation report`` and ``ros.bag.check_bag`` read it like a graph bag:
 
 * ``/<arm>/measured_js`` (JointState, every step: q[k] stamped k T, the velocity executed),
 * ``/<arm>/servo_jp`` (JointState: position = q + T qdot, velocity = qdot, stamped (k + 1) T,

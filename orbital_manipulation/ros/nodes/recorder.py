@@ -4,10 +4,10 @@
         -p bag_path:=bags/run1 -p config_path:=/path/to/merged.yaml
 
 Subscribes with ``raw=True`` to every topic of ``topics`` ([] = every contracted topic,
-``bagging.CONTRACT_TOPICS``) from the start: the CDR bytes go into the bag unchanged, stamped
+``interfaces.CONTRACT_TOPICS``) from the start: the CDR bytes go into the bag unchanged, stamped
 with the receive time (as rosbag2 does). Known topics get their type from the contract; any
 other listed topic is subscribed as soon as a publisher shows its type. Latched topics
-(``bagging.LATCHED_TOPICS``: /robot_description, /controller/margin_names, /controller/mode,
+(``interfaces.LATCHED_TOPICS``: /robot_description, /controller/margin_names, /controller/mode,
 /<arm>/status) are subscribed transient local so the bag holds them even if published before
 the recorder started. ``config_path`` (the merged parameter file the launcher gives every node)
 is copied into the bag folder as ``params.yaml``; with "" the recorder stores its own
