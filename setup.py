@@ -23,6 +23,7 @@ requires = [
     "matplotlib>=3.7",
     "numba>=0.59",         # the compiled constraint stack (docs/compiled_stack.md)
     "dask[distributed]>=2024.1",   # campaign and studies fan out on a Dask cluster (tools/distributed.py)
+    "viser>=1.0",          # the browser view (ros/nodes/viewer.py, tools/view_scene.py)
 ]
 if not os.environ.get("ROS_DISTRO"):
     requires += [
@@ -48,7 +49,7 @@ setup(
     ],
     install_requires=requires,
     extras_require={"test": ["pytest>=7", "hypothesis>=6", "example-robot-data>=4", "colcon-common-extensions",
-                             "psutil>=5"]},
+                             "psutil>=5", "selenium>=4"]},   # selenium drives Debian's chromium (test_view)
     python_requires=">=3.11",
     zip_safe=False,
     maintainer="orbital_manipulation developers",
