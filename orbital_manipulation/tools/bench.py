@@ -82,9 +82,14 @@ def add_arguments(parser) -> None:
     parser.add_argument("--no-scaling", action="store_true", help="skip the rows / DOF scaling runs")
     parser.add_argument("--layout", choices=("composed", "distributed", "both"), default="both",
                         help="graph layouts to run (default both)")
-    parser.add_argument("--rates", default="250,1000", metavar="HZ,HZ",
+    rate = cli_number(Num(gt=0.0, max=10000.0), " (Hz)")
+
+    def rates(text: str) -> list:
+        return [rate(r) for r in text.split(",") if r.strip()] or [rate("")]
+
+    parser.add_argument("--rates", type=rates, default=[250.0, 1000.0], metavar="HZ,HZ",
                         help="graph control rates (default 250,1000)")
-    parser.add_argument("--fifo", type=int, default=None, metavar="PRIORITY",
+    parser.add_argument("--fifo", type=cli_number(Num(integer=True, min=0, max=99)), default=None, metavar="PRIORITY",
                         help="SCHED_FIFO priority of the composed host's loop thread (default: the configuration's, "
                              "50; 0 = normal scheduling)")
     parser.add_argument("--normal", action="store_true",
@@ -546,7 +551,7 @@ def graph_bench(rate_hz: float, seconds: float, workdir: Path | None = None, lay
 
 def graph_runs(args) -> list[tuple[str, float, dict]]:
     """(variant, rate, graph_bench keyword arguments) of the runs the options ask for."""
-    rates = [float(r) for r in str(args.rates).split(",") if r.strip()]
+    rates = list(args.rates)
     layouts = ("composed", "distributed") if args.layout == "both" else (args.layout,)
     fifo = {"fifo": args.fifo} if args.fifo is not None else {}
     runs = [(layout, rate, {"layout": layout, **(fifo if layout == "composed" else {})})
