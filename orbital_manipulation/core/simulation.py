@@ -80,31 +80,29 @@ def simulate(controller: Controller, target: Callable, duration: float, q0=None,
     margins: dict[str, list] = {}
     status, modes = [], []
     eye = controller.eye
-    for k in range(steps):
-        if events and k in events:
-            events[k](controller, q)
-        tgt = target(k * T, eye)
-        res = controller.step(q, tgt)
-        st = res.state if res.state is not None else cell.state(q)
+
+    def record(k, q, st):
+        """Sample k: q, both tips, the RCMs and the eye rotation they give."""
         Q[k] = q
         for i in range(2):
             tips[k, i] = st.arms[i].t + cell.center
             rcm[k, i] = st.arms[i].p
         eye.update([st.arms[0].p, st.arms[1].p], orbital=controller.mode == "orbital")
         angle[k], tilt[k] = eye.angle, eye.tilt
+
+    for k in range(steps):
+        if events and k in events:
+            events[k](controller, q)
+        tgt = target(k * T, eye)
+        res = controller.step(q, tgt)
+        record(k, q, res.state if res.state is not None else cell.state(q))
         targets[k] = tgt
         for name, m in res.margins.items():
             margins.setdefault(name, []).append(m)
         status.append(res.status)
         modes.append(res.mode)
         q = q + T * res.qdot
-    st = cell.state(q)
-    Q[steps] = q
-    for i in range(2):
-        tips[steps, i] = st.arms[i].t + cell.center
-        rcm[steps, i] = st.arms[i].p
-    eye.update([st.arms[0].p, st.arms[1].p], orbital=controller.mode == "orbital")
-    angle[steps], tilt[steps] = eye.angle, eye.tilt
+    record(steps, q, cell.state(q))
     return Trajectory(time=np.arange(steps + 1) * T, q=Q, needle_tip=tips[:, 0], light_guide_tip=tips[:, 1],
                       target=targets, rcm=rcm, eye_angle=angle, eye_tilt=tilt,
                       margins={k: np.asarray(v) for k, v in margins.items()}, status=status, mode=modes)
