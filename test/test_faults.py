@@ -209,7 +209,7 @@ def _check_recorded(probe, cell, params, since_ns, start_q):
 
 def test_a_target_outside_the_eye_stops_the_needle_at_the_wall_without_a_violation(probe, graph, cell, params):
     """A target 5 cm below the eye centre: the needle eye wall C_w (docs/math.md sec. 5) stops the
-    tip at the retina (or the step check holds it there); no constraint is crossed."""
+    tip at the retina, or another constraint stops it on the way; no constraint is crossed."""
     params = dict(params, mode="fixed")
     driver = probe.driver
     drive_until(probe, driver, lambda: moving(probe), 30, "motion")
@@ -224,8 +224,13 @@ def test_a_target_outside_the_eye_stops_the_needle_at_the_wall_without_a_violati
         probe.pub.publish(pose_msg(start + s * (far - start)))
         tip = position_from_msg(probe.msgs["/needle_arm/measured_cp"][-1]) - cell.center
         at_wall = np.linalg.norm(tip) > cell.radius - 0.5e-3
-        return s >= 1.0 and (at_wall or "held: the step would cross" in (status(probe).get("held") or ""))
-    probe.spin_until(push, 60, "the needle stopped at the eye wall on its way to a target outside the eye")
+        st = status(probe)
+        worst = st.get("worst") or [None, None]
+        # stopped at a boundary: the eye wall, or another constraint on the way (the light guide
+        # may not follow, C_t / C_i binding), or the step check holding the step
+        bound = worst[1] is not None and worst[1] < 5e-5
+        return s >= 1.0 and (at_wall or bound or "held: the step would cross" in (st.get("held") or ""))
+    probe.spin_until(push, 60, "the needle stopped at a boundary on its way to a target outside the eye")
     probe.spin_until(lambda: all(stamp_ns(probe.msgs[f"/{a}/measured_js"][-1].header.stamp) > since + 10**9
                                  for a in ARMS), 30, "the joint states of the push received")
     last = {a: (stamp_ns(probe.msgs[f"/{a}/measured_js"][-1].header.stamp) - since) * 1e-9 for a in ARMS}
