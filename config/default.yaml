@@ -69,7 +69,12 @@
         orbital: {safe_squared_distance: 2.5e-7, gain: 0.1}   # D_OM band, D_safe = (0.5 mm)^2
         rotation: {gain: 1.0, height_fraction: 0.5, min_start_margin: 0.001}  # C_rot1, C_rot2
         orbital_trocar: {safe_distance: 0.005, gain: 1.0} # C'_tr (orbital mode)
-      qp: {eps_abs: 1.0e-9, max_iter: 1000, rho: 1.0e-7}   # ProxSuite: tolerance, iterations, proximal rho
+      qp:                            # ProxSuite, the main solve (docs/reach.md section 3)
+        eps_abs: 1.0e-9              # tolerance
+        rho: 1.0e-7                  # proximal rho
+        max_iter: 12                 # outer (ALM) iterations ...
+        max_iter_in: 15              # ... and inner (Newton) iterations of each: the main solve's bounded cost;
+                                     # beyond it the solve is retried cold within the step budget
       step_budget:                   # bounded step time (docs/reach.md): the retry and the step check's re-solves
         max_iter: 4000               # ProxSuite iterations of all of a step's extra solves together (a retry at most
                                      # 100, a re-solve 300): the step check's whole sequence fits (13 re-solves)

@@ -43,8 +43,12 @@ def test_rows_and_margins_equal_the_previous_implementation(cell, params, mode):
 @pytest.mark.parametrize("mode, duration", [("fixed", 1.5), ("orbital", 0.6)])
 def test_closed_loop_reproduces_the_previous_trajectory(cell, params, mode, duration):
     """On the paper's stacks (the needle eye wall C_w off, as in the recorded implementation:
-    with it the needle's approach to the wall is rate-limited and the trajectory differs)."""
+    with it the needle's approach to the wall is rate-limited and the trajectory differs), and
+    with the solver settings the reference was recorded with (no inner/outer iteration cap on the
+    main solve: a capped solve that is retried lands on another point of the light guide's flat
+    cost directions, within the tolerance but not within 1e-9 rad of the recorded one)."""
     params["constraints"]["eye_wall"]["enabled"] = False
+    params["qp"].update(max_iter=1000, max_iter_in=1500)
     ctl = Controller(cell, params, mode=mode)
     tip = cell.state(cell.q0).arms[0].t + cell.center
     run = simulate(ctl, circle(tip + [0.0, 0.0, -0.001], 0.002, 1.0), duration)

@@ -649,6 +649,7 @@ class _StackQP:
             s.eps_primal_inf = 1e-15
             s.eps_dual_inf = 1e-15
             s.max_iter = int(self.settings["max_iter"])
+            s.max_iter_in = int(self.settings["max_iter_in"])
             s.default_rho = self.settings["rho"]
             s.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
             s.verbose = False
@@ -669,15 +670,17 @@ class _StackQP:
         return self.result()
 
     def retry_cold(self, budget):
-        """Solve this step's QP again, once, in a fresh ProxSuite QP with ProxSuite's defaults:
-        proximal rho 1e-6, its preconditioner, no warm start (see the note at ``_MAX_ITER``).
+        """Solve this step's QP again, once, in a fresh ProxSuite QP with ProxSuite's defaults
+        (proximal rho 1e-6, its preconditioner) started from the equality-constrained initial
+        guess instead of the failed warm start (see the note at ``_MAX_ITER``).
         (qdot, status, iterations) as ``result``: the solution is checked against this step's
         rows and box like every other."""
         qp = proxsuite.proxqp.dense.QP(self.cell.n, 0, self.m, True)
         s = qp.settings
         s.eps_abs, s.eps_rel = self.settings["eps_abs"], 0.0
         s.eps_primal_inf = s.eps_dual_inf = 1e-15
-        s.initial_guess = proxsuite.proxqp.InitialGuess.NO_INITIAL_GUESS
+        s.max_iter_in = int(self.settings["max_iter_in"])
+        s.initial_guess = proxsuite.proxqp.InitialGuess.EQUALITY_CONSTRAINED_INITIAL_GUESS
         s.verbose = False
         qp.init(self.H, self.g, None, None, self.W, self.lower, self.w, self.lb, self.ub,
                 compute_preconditioner=True)
