@@ -17,7 +17,7 @@ import pytest
 
 from orbital_manipulation.core import safety_check as sc
 from orbital_manipulation.core.config import ConfigError, SHARED, validate
-from orbital_manipulation.core.controller import RETRY_MAX_ITER, Controller
+from orbital_manipulation.core.controller import RETRY_GUESSES, RETRY_MAX_ITER, Controller
 from orbital_manipulation.core.simulation import constant, simulate
 from orbital_manipulation.core.step_check import OVERRUN, StepBudget
 
@@ -224,3 +224,47 @@ def test_an_eye_wall_margin_beyond_the_radius_is_refused(cell, params):
     with pytest.raises(ConfigError) as exc:
         Controller(cell, with_params(params, **{"constraints.eye_wall.margin": cell.radius}))
     assert exc.value.key == "controller.constraints.eye_wall.margin"
+
+
+def test_a_step_whose_retries_all_failed_begins_the_next_retry_with_the_other_starting_point(cell, params):
+    """A held step leaves q where it was, so the next step meets the same problem: its retry
+    begins with the next of RETRY_GUESSES, even when the step's budget lets only one retry run
+    (a clock past its deadline after the first)."""
+    ctl = Controller(cell, with_params(params, **{"qp.max_iter": 1}), mode="orbital")
+    target = needle_tip(cell, cell.q0) + np.array([0.001, 0.0, 0.0])
+    assert ctl.step(cell.q0, target).ok
+    qp = ctl._bind("orbital", cell.state(cell.q0))
+    qp.update(*ctl._objective(qp, cell.state(cell.q0), target, None), qp.rows(cell.state(cell.q0)), *qp.box(cell.q0))
+    qp.tol = -1.0                                   # no solution can pass the check: every retry fails
+    tried = []
+    solve_within = qp._solve_within
+    qp._solve_within = lambda budget, solver=None, limit=None: (
+        tried.append(solver.settings.initial_guess), solve_within(budget, solver, limit))
+    start = 0
+    for _ in range(4):
+        # the first attempt may start (none is asked), the second may not: the clock is past the deadline
+        budget = StepBudget(4000, RETRY_MAX_ITER, lambda: 2.0, 1.0)
+        (qdot, status, _), start = qp.retry_cold(budget, start)
+        assert qdot is None and status != "solved"
+    assert tried == [RETRY_GUESSES[0], RETRY_GUESSES[1], RETRY_GUESSES[0], RETRY_GUESSES[1]]
+    # with the budget for both, both are tried in order; a solution that passes ends the sequence
+    tried.clear()
+    (qdot, status, _), start = qp.retry_cold(StepBudget(4000, RETRY_MAX_ITER), 1)
+    assert tried == [RETRY_GUESSES[1], RETRY_GUESSES[0]] and status != "solved" and start == 0
+    qp.tol = 1e-6
+    tried.clear()
+    (qdot, status, _), start = qp.retry_cold(StepBudget(4000, RETRY_MAX_ITER), 1)
+    assert status == "solved" and start == 0 and len(tried) >= 1
+
+
+def test_the_study_target_that_held_for_good_with_one_retry_starting_point_is_reached(cell, params):
+    """Orbital target (+1, -4) mm of the manipulability study: with the main solve capped and a
+    retry from the equality-constrained guess only, both failed at the same state step after step
+    and the arms held for good (1000 held steps, 1.2 mm short). The retry's second starting point
+    ends that: the needle reaches the target."""
+    from orbital_manipulation.tools.studies.manipulability import fundus_targets, position, study_params
+
+    ij, points = fundus_targets(cell.radius)
+    k = [n for n, x in enumerate(ij) if tuple(x) == (1, -4)][0]
+    r = position(cell, study_params(params), "orbital", points[k], target_id=k, ij=(1, -4))
+    assert r.reached and r.stop == "reached", (r.stop, r.tip_error_mm, r.binding)

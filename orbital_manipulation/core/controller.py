@@ -60,6 +60,9 @@ _SOLVED = (proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED,
 _INFEASIBLE = proxsuite.proxqp.QPSolverOutput.PROXQP_PRIMAL_INFEASIBLE
 _MAX_ITER = proxsuite.proxqp.QPSolverOutput.PROXQP_MAX_ITER_REACHED
 RETRY_MAX_ITER = 100     # the spurious cases converge in ~30 iterations
+#: the cold retry's starting points, tried in this order (``_StackQP.retry_cold``)
+RETRY_GUESSES = (proxsuite.proxqp.InitialGuess.EQUALITY_CONSTRAINED_INITIAL_GUESS,
+                 proxsuite.proxqp.InitialGuess.NO_INITIAL_GUESS)
 RESOLVE_MAX_ITER = 300   # one re-solve of the step check (measured up to 204 iterations)
 # - ProxSuite 0.8 also ends some feasible problems of this cell at MAX_ITER_REACHED (issue 12:
 #   orbital targets (-1, -5) and (-2, -5) mm, primal residual 1.4e-9 against eps_abs 1e-9 although
@@ -317,6 +320,7 @@ class Controller:
         self.registration = Registration()
         self.stacks = {m: build_stack(cell, m, params, self.registration) for m in MODES}
         self._qps = {}
+        self._retry_start = 0         # RETRY_GUESSES index the next cold retry begins with
         self._spent = {"kinematics": 0.0, "constraints": 0.0}
         self._next_state = None           # (q + T qdot, its CellState) from the last step check
         self._mode = mode or params["mode"]
@@ -457,7 +461,10 @@ class Controller:
                 status = f"{OVERRUN}: {budget.overrun}"
             else:
                 retries = 1
-                qdot, status, _ = qp.retry_infeasible(budget) if failure == _INFEASIBLE else qp.retry_cold(budget)
+                if failure == _INFEASIBLE:
+                    qdot, status, _ = qp.retry_infeasible(budget)
+                else:
+                    (qdot, status, _), self._retry_start = qp.retry_cold(budget, self._retry_start)
                 if status == "solved" and failure == _MAX_ITER:
                     qp.fresh = True    # the main QP's warm start is its failed iterate: start the next one cold
         self._spent = {"kinematics": 0.0, "constraints": 0.0}     # in the step check (next_state, stack_margins)
@@ -669,23 +676,39 @@ class _StackQP:
             s.primal_infeasibility_solving = False
         return self.result()
 
-    def retry_cold(self, budget):
-        """Solve this step's QP again, once, in a fresh ProxSuite QP with ProxSuite's defaults
-        (proximal rho 1e-6, its preconditioner) started from the equality-constrained initial
-        guess instead of the failed warm start (see the note at ``_MAX_ITER``).
-        (qdot, status, iterations) as ``result``: the solution is checked against this step's
-        rows and box like every other."""
-        qp = proxsuite.proxqp.dense.QP(self.cell.n, 0, self.m, True)
-        s = qp.settings
-        s.eps_abs, s.eps_rel = self.settings["eps_abs"], 0.0
-        s.eps_primal_inf = s.eps_dual_inf = 1e-15
-        s.max_iter_in = int(self.settings["max_iter_in"])
-        s.initial_guess = proxsuite.proxqp.InitialGuess.EQUALITY_CONSTRAINED_INITIAL_GUESS
-        s.verbose = False
-        qp.init(self.H, self.g, None, None, self.W, self.lower, self.w, self.lb, self.ub,
-                compute_preconditioner=True)
-        self._solve_within(budget, qp, limit=RETRY_MAX_ITER)
-        return self.result(qp)
+    def retry_cold(self, budget, start: int = 0):
+        """Solve this step's QP again in a fresh ProxSuite QP with ProxSuite's defaults (proximal
+        rho 1e-6, its preconditioner) instead of the failed warm start (see the note at
+        ``_MAX_ITER``): first from the equality-constrained initial guess (the hard problems of a
+        perturbed state: 16-36 iterations), then, if that one fails too and the budget allows,
+        from no initial guess (a state of the manipulability study where the first one failed
+        again and again while the arms held at the same q). ``start``: the index in
+        ``RETRY_GUESSES`` to begin with. Returns ((qdot, status, iterations) as ``result``, the
+        start for the next failed step): a solution is checked against this step's rows and box
+        like every other."""
+        out = None
+        # a step held because every retry failed leaves q where it was, so the next step meets the
+        # same problem: it starts with the next starting point (in real time the step's time
+        # budget may allow only one retry per step)
+        n = len(RETRY_GUESSES)
+        for k in range(n):
+            guess = RETRY_GUESSES[(start + k) % n]
+            if out is not None and not budget.available():
+                break
+            qp = proxsuite.proxqp.dense.QP(self.cell.n, 0, self.m, True)
+            s = qp.settings
+            s.eps_abs, s.eps_rel = self.settings["eps_abs"], 0.0
+            s.eps_primal_inf = s.eps_dual_inf = 1e-15
+            s.max_iter_in = int(self.settings["max_iter_in"])
+            s.initial_guess = guess
+            s.verbose = False
+            qp.init(self.H, self.g, None, None, self.W, self.lower, self.w, self.lb, self.ub,
+                    compute_preconditioner=True)
+            self._solve_within(budget, qp, limit=RETRY_MAX_ITER)
+            out = self.result(qp)
+            if out[1] == "solved":
+                return out, 0
+        return out, (start + 1) % n
 
     def result(self, solver=None):
         """(qdot, status, iterations); checks the solution against W qdot <= w and the box."""
