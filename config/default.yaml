@@ -112,6 +112,9 @@
     cpu_affinity: []                 # CPUs for the loop thread, e.g. [1]; [] = any
     publish_queue: 1000              # cycles the publisher thread may lag behind before records are dropped
     record_full_rate: true           # /controller/servo_jp and /controller/measured_js every cycle (the replay's record)
+    record_batch: 10                 # ... as trajectory_msgs/JointTrajectory, one point per cycle, this many per message
+    hosted_bridge: true              # the haptic_bridge node runs in this process and hands its target to the loop
+                                     # (false: a bridge elsewhere publishes /needle_arm/servo_cp, which the host reads)
 /**/eye_model:
   ros__parameters:
     rate_hz: 30.0

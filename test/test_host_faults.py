@@ -19,16 +19,18 @@ import json
 import sys
 import threading
 import time
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import yaml
 from geometry_msgs.msg import PoseStamped
-from sensor_msgs.msg import JointState
+from trajectory_msgs.msg import JointTrajectory
 from std_msgs.msg import String
 
 from node_helpers import DEFAULT, Probe
 from test_faults import Driver  # the slow 2 mm circle on /needle_arm/servo_cp
+from orbital_manipulation.ros.bag import joint_points
 from orbital_manipulation.ros.nodes.common import STREAM_PUB, stamp_ns
 
 RATE = 250.0
@@ -48,6 +50,9 @@ def base(logs):
     data["/**"]["ros__parameters"]["controller"]["rate_hz"] = RATE
     # normal scheduling: part 1 runs the host inside the test process (its threads would be FIFO)
     data["/**/control_host"]["ros__parameters"]["sched_priority"] = 0
+    # the host without its own haptic bridge: these tests (and a bridge process in
+    # test_host_graph) drive it on /needle_arm/servo_cp, the external-bridge configuration
+    data["/**/control_host"]["ros__parameters"]["hosted_bridge"] = False
     path = logs / "host.yaml"
     path.write_text(yaml.safe_dump(data, sort_keys=False))
     return path
@@ -55,7 +60,7 @@ def base(logs):
 
 def make_probe(name):
     p = Probe(name)
-    p.record(JointState, "/controller/servo_jp")
+    p.record(JointTrajectory, "/controller/servo_jp")
     p.record(String, "/controller/status")
     for a in ARMS:
         p.latched(String, f"/{a}/status")
@@ -78,8 +83,17 @@ def drive_until(probe, cond, timeout, what):
     probe.spin_until(step, timeout, what)
 
 
+def commands(probe):
+    """Every command of the host's full-rate record, in order: its JointTrajectory batches
+    unpacked into one (stamp_ns, name, position, velocity) per command."""
+    return [SimpleNamespace(stamp_ns=t, name=list(names), position=list(pos), velocity=list(vel))
+            for t, names, pos, vel in joint_points(SimpleNamespace(
+                stamps=[stamp_ns(m.header.stamp) for m in probe.msgs["/controller/servo_jp"]],
+                messages=probe.msgs["/controller/servo_jp"]))]
+
+
 def commands_after(probe, t_ns):
-    return [m for m in probe.msgs["/controller/servo_jp"] if stamp_ns(m.header.stamp) > t_ns]
+    return [m for m in commands(probe) if m.stamp_ns > t_ns]
 
 
 def tracking(probe, since_ns=0):
@@ -136,7 +150,7 @@ def first_command_after(probe, t_ns, what):
 
 def test_the_host_tracks_and_records_both_arms_every_cycle(host, probe):
     drive_until(probe, lambda: tracking(probe), 60, "the host tracking the target")
-    m = probe.msgs["/controller/servo_jp"][-1]
+    m = commands(probe)[-1]
     assert list(m.name) == list(host.cell.joint_names) and len(m.position) == 12 and len(m.velocity) == 12
     st = status(probe)
     assert st["layout"] == "composed" and st["max_step_us"] > 0 and st["cycles"] > 0
@@ -192,9 +206,9 @@ def test_a_backend_read_failure_holds_both_arms_that_cycle_naming_the_arm(host, 
         assert "b-CAP link lost" in status(probe)["held"]
         drive_until(probe, lambda: "backend read failed" in json.loads(probe.msgs["/needle_arm/status"][-1].data)
                     ["reason"], 20, "/needle_arm/status naming the fault")
-        k = len(probe.msgs["/controller/servo_jp"])
-        drive_until(probe, lambda: len(probe.msgs["/controller/servo_jp"]) > k + 10, 20, "commands while failing")
-        assert all(len(m.position) == 0 for m in probe.msgs["/controller/servo_jp"][k:])
+        k = len(commands(probe))
+        drive_until(probe, lambda: len(commands(probe)) > k + 10, 20, "commands while failing")
+        assert all(len(m.position) == 0 for m in commands(probe)[k:])
     finally:
         fault["on"] = False
         backend.read = real

@@ -81,7 +81,7 @@ def test_the_host_killed_leaves_a_complete_bag_that_passes_the_safety_replay(gra
     def recorded():
         for m in gprobe.msgs["/recorder/status"]:
             st = json.loads(m.data)
-            if st.get("bag") == str(logs / "bag_kill") and st["topics"].get("/controller/servo_jp", 0) > 200:
+            if st.get("bag") == str(logs / "bag_kill") and st["topics"].get("/controller/servo_jp", 0) > 20:   # batches of record_batch commands
                 return True
         return False
 

@@ -142,6 +142,29 @@ def header_ns(msg) -> int | None:
     return ns if ns > 0 else None
 
 
+def joint_points(d: "TopicData | None") -> list:
+    """Every joint sample of a topic as ``(stamp_ns, names, position, velocity)``: one per
+    sensor_msgs/JointState, one per point of the control host's trajectory_msgs/JointTrajectory
+    batches (its full-rate record: the header stamp plus each point's ``time_from_start``)."""
+    out = []
+    if d is None:
+        return out
+    for st, msg in zip(d.stamps, d.messages):
+        points = getattr(msg, "points", None)
+        if points is None:
+            out.append((int(st), msg.name, msg.position, msg.velocity))
+            continue
+        t0 = stamp_ns(msg.header.stamp)
+        for p in points:
+            out.append((t0 + stamp_ns(p.time_from_start), msg.joint_names, p.positions, p.velocities))
+    return out
+
+
+def sample_stamps(d: "TopicData | None") -> np.ndarray:
+    """The sorted stamps (ns) of every joint sample of a topic (``joint_points``)."""
+    return np.sort(np.array([p[0] for p in joint_points(d)], dtype=np.int64))
+
+
 @dataclass
 class TopicData:
     """One topic of a bag: its messages in log order, with two clocks.
@@ -343,11 +366,10 @@ def read_joint_samples(path: str | Path, cell=None, data: dict | None = None) ->
         data = read_bag(path, [t for t in SAMPLE_TOPICS if t in bag_topics(path)])
     joints = [list(cell.joint_names[s]) for s in cell.slices]
 
-    def ordered(msg, names, field_name):
-        values = getattr(msg, field_name)
-        if len(values) != len(msg.name):
+    def ordered(msg_names, values, names):
+        if len(values) != len(msg_names):
             return None
-        pos = dict(zip(msg.name, values))
+        pos = dict(zip(msg_names, values))
         return np.array([pos[n] for n in names]) if all(n in pos for n in names) else None
 
     # the composed host's full-rate record (both arms in one message per cycle and per command)
@@ -358,13 +380,12 @@ def read_joint_samples(path: str | Path, cell=None, data: dict | None = None) ->
     command_topics = (PACKED_COMMAND_TOPIC,) * 2 if packed else COMMAND_TOPICS
     arrays = []
     for i, topic in enumerate(joint_topics):
-        d = data.get(topic)
         ts, qs, vs = [], [], []
-        for st, msg in zip(d.stamps if d else (), d.messages if d else ()):
-            q = ordered(msg, joints[i], "position")
+        for st, names, position, velocity in joint_points(data.get(topic)):
+            q = ordered(names, position, joints[i])
             if q is None:
                 continue
-            v = ordered(msg, joints[i], "velocity")
+            v = ordered(names, velocity, joints[i])
             ts.append(st)
             qs.append(q)
             vs.append(np.full(len(q), np.nan) if v is None else v)
@@ -376,17 +397,16 @@ def read_joint_samples(path: str | Path, cell=None, data: dict | None = None) ->
         arrays.append((ts, qs, np.where(np.isnan(vs), finite_difference_velocities(ts, qs), vs)))
     commands = ({}, {})
     for i, topic in enumerate(command_topics):
-        d = data.get(topic)
-        for st, msg in zip(d.stamps if d else (), d.messages if d else ()):
-            q = ordered(msg, joints[i], "position")
-            if q is None or len(msg.position) == 0:
+        for st, names, position, velocity in joint_points(data.get(topic)):
+            q = ordered(names, position, joints[i])
+            if q is None or len(position) == 0:
                 continue                    # a hold (stop where you are), not a planned step
-            v = ordered(msg, joints[i], "velocity")
+            v = ordered(names, velocity, joints[i])
             commands[i][int(st)] = (q, np.full(len(q), np.nan) if v is None else v)
     registrations = []
     d = data.get(REGISTRATION_TOPIC)
     for st, msg in zip(d.stamps if d else (), d.messages if d else ()):
-        q = ordered(msg, list(cell.joint_names), "position")
+        q = ordered(msg.name, msg.position, list(cell.joint_names))
         if q is not None:
             registrations.append((int(st), q, str(msg.header.frame_id)))
     registrations.sort(key=lambda r: r[0])

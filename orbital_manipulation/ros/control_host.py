@@ -29,9 +29,10 @@ Threads:
                 ``/needle_arm/servo_cp``.
 
 What is published, and at which rate (the contract topics stay; what is decimated is said here):
-    /controller/servo_jp       JointState, both arms (12 joints), every command of the loop (full
-                               rate; position empty for a hold): the record of what was commanded
-    /controller/measured_js    JointState, both arms, as read by the loop every cycle (full rate)
+    /controller/servo_jp       JointTrajectory, both arms (12 joints), one point per command of the
+                               loop (full rate; positions empty for a hold), ``record_batch``
+                               points per message: the record of what was commanded
+    /controller/measured_js    JointTrajectory, both arms, one point per cycle as read by the loop
         (these two are what the safety replay, ``ros/bag.py`` ``check_bag``, reads:
         every coordinated step, both halves in one message; ``record_full_rate: false`` turns
         them off)
@@ -64,18 +65,63 @@ import threading
 import time
 
 import numpy as np
-from sensor_msgs.msg import JointState
+from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from orbital_manipulation.core.config import ConfigError
 from orbital_manipulation.core.controller import StartupError
 from orbital_manipulation.ros.interfaces import ARMS, PACKED_COMMAND_TOPIC, PACKED_JOINT_TOPIC, qos_profile
 from orbital_manipulation.ros.nodes.arm_interface import ArmInterface
-from orbital_manipulation.ros.nodes.common import EXIT_STARTUP, OMNode, joint_state_msg, run_node
+from orbital_manipulation.ros.nodes.common import EXIT_STARTUP, OMNode, float_array, joint_state_msg, run_node, set_stamp
 from orbital_manipulation.ros.nodes.vfi_controller import VFIController, _time_msg
 
 #: Python's GIL hand-over interval while the host runs (default 5 ms): a loop thread waking at its
 #: deadline waits at most this long for the publisher or executor thread to let go of the GIL
 GIL_SWITCH_INTERVAL = 2e-4
+#: s: a full-rate batch is published at the latest this long after its first sample
+BATCH_MAX_AGE = 0.05
+#: cycles over which the status reports the loop thread's CPU time per cycle (median, p99)
+CPU_WINDOW = 1000
+
+
+class RecordBatch:
+    """The host's full-rate record of one stream in ``trajectory_msgs/JointTrajectory`` batches:
+    ``joint_names`` both arms' joints, one point per cycle (``positions``, ``velocities``; a hold
+    has no positions), ``header.stamp`` the first sample's stamp and each point's
+    ``time_from_start`` its own stamp minus that one (ns exact). One message per ``size`` cycles
+    instead of one per cycle: a publish is the expensive part of the publisher thread (and of the
+    recorder's), and the batches keep every sample (``ros/bag.py`` ``joint_messages`` unpacks
+    them)."""
+
+    def __init__(self, publisher, names, size: int):
+        self.publisher, self.names, self.size = publisher, list(names), int(size)
+        self.samples: list = []
+        self.started = 0.0          # monotonic time the first sample of the batch was added
+
+    def add(self, stamp_ns: int, position, velocity) -> None:
+        if not self.samples:
+            self.started = time.monotonic()
+        self.samples.append((int(stamp_ns), position, velocity))
+        if len(self.samples) >= self.size:
+            self.publish()
+
+    def full(self) -> bool:
+        return len(self.samples) >= self.size
+
+    def publish(self) -> None:
+        samples, self.samples = self.samples, []
+        msg = JointTrajectory()
+        msg.joint_names = self.names
+        t0 = samples[0][0]
+        set_stamp(msg.header.stamp, t0)
+        points = []
+        for stamp, pos, vel in samples:
+            pt = JointTrajectoryPoint()
+            pt.positions = float_array(pos)
+            pt.velocities = float_array(vel)
+            pt.time_from_start.sec, pt.time_from_start.nanosec = divmod(stamp - t0, 1_000_000_000)
+            points.append(pt)
+        msg.points = points
+        self.publisher.publish(msg)
 
 
 def apply_realtime(priority: int, cpus: list[int]) -> list[str]:
@@ -116,9 +162,18 @@ class ControlHost:
         self.exit_code = None
         self.host = HostNode()
         hp = self.host.params
-        self.controller = VFIController(hosted=True)
+        self.hosted_bridge = bool(hp["hosted_bridge"])
+        self.controller = VFIController(hosted=True, subscribe_target=not self.hosted_bridge)
         self.arms = [ArmInterface(namespace=f"/{a}", hosted=True) for a in ARMS]
         self.ros_nodes = (self.host, self.controller, *self.arms)
+        if self.hosted_bridge:
+            # the haptic bridge's device callbacks run in this process's executor thread (as the
+            # servo_cp callback did) and hand each target to the loop: device -> arm command is
+            # one topic hop (the device's), not three
+            from orbital_manipulation.ros.nodes.haptic_bridge import HapticBridgeNode
+
+            self.bridge = HapticBridgeNode(target_sink=self.controller.loop.set_target)
+            self.ros_nodes += (self.bridge,)
         for k, (node, a) in enumerate(zip(self.arms, self.controller.cell.names)):
             if node.arm_name != a:
                 raise ConfigError("arm", f"/{a}/arm_interface has arm: {node.arm_name} (expected {a})")
@@ -134,16 +189,18 @@ class ControlHost:
         self.missed_periods = 0
         self.max_late = 0.0                 # s: the latest a cycle started after its deadline
         self.cycles = 0
+        self.cycle_cpu = np.zeros(CPU_WINDOW)   # s: CPU time of the last CPU_WINDOW cycles (loop thread)
         self.realtime = "normal"
         self.fault = [None, None]           # why arm i's backend failed this cycle (read / command)
         self.arm_state = [("holding", "no command yet")] * 2
         self._stop = threading.Event()
         self._zero = [np.zeros(len(n)) for n in self.loop.names]
         if self.record_full_rate:
-            self.pub_packed_cmd = self.controller.create_publisher(JointState, PACKED_COMMAND_TOPIC.lstrip("/"),
-                                                                   qos_profile("packed_pub"))
-            self.pub_packed_js = self.controller.create_publisher(JointState, PACKED_JOINT_TOPIC.lstrip("/"),
-                                                                  qos_profile("packed_pub"))
+            self.record_batch = int(hp["record_batch"])
+            self.batches = [RecordBatch(self.controller.create_publisher(JointTrajectory, topic.lstrip("/"),
+                                                                         qos_profile("packed_pub")),
+                                        self.cell.joint_names, self.record_batch)
+                            for topic in (PACKED_JOINT_TOPIC, PACKED_COMMAND_TOPIC)]
         # per-arm decimation state (publisher thread)
         self._last_js = [0.0, 0.0]
         self._last_cp = [0.0, 0.0]
@@ -198,7 +255,9 @@ class ControlHost:
                 self.missed_periods += int(late / T)
                 deadline = now
             try:
+                c0 = time.thread_time()
                 self.cycle(now, now - last)
+                self.cycle_cpu[self.cycles % CPU_WINDOW] = time.thread_time() - c0
             except StartupError as exc:
                 self.log.error(f"start-up check failed at the measured joint states: {exc}")
                 self.exit_code = EXIT_STARTUP
@@ -288,11 +347,13 @@ class ControlHost:
             apply_realtime(self.priority - 1, [])     # refused: the loop thread says so once
         while not self._stop.is_set() or not self.queue.empty():
             try:
-                item = self.queue.get(timeout=0.1)
+                item = self.queue.get(timeout=BATCH_MAX_AGE)
             except queue.Empty:
+                self._flush_batches(time.monotonic() - BATCH_MAX_AGE)   # the loop waits: what is batched goes out
                 continue
             try:
                 self.publish(*item)
+                self._flush_batches(item[0] - BATCH_MAX_AGE)
             except Exception as exc:  # noqa: BLE001 - e.g. the context shut down under us
                 if self._stop.is_set():
                     return
@@ -302,31 +363,42 @@ class ControlHost:
 
                     self.log.error("publishing failed:\n" + traceback.format_exc())
 
+    def _flush_batches(self, older_than: float | None = None) -> None:
+        """Publish the full-rate batches that are full, or (``older_than``, monotonic s) whose
+        first sample is older than that; None: every non-empty batch."""
+        if not self.record_full_rate:
+            return
+        for b in self.batches:
+            if b.samples and (older_than is None or b.full() or b.started < older_than):
+                b.publish()
+
     def host_status(self) -> dict:
+        n = min(self.cycles, CPU_WINDOW)
+        cpu = np.percentile(self.cycle_cpu[:n], (50, 99)) * 1e6 if n else (0.0, 0.0)
         return {"layout": "composed", "scheduling": self.realtime, "cycles": self.cycles,
                 "missed_periods": self.missed_periods, "max_late_us": round(1e6 * self.max_late, 1),
-                "publish_dropped": self.dropped}
+                "publish_dropped": self.dropped,
+                "cycle_cpu_us": [round(float(cpu[0]), 1), round(float(cpu[1]), 1)]}
+
+    def status(self, t) -> dict:
+        st = self.loop.status(t)
+        st.update(self.host_status())
+        return st
 
     def publish(self, now, read_stamp, q_read, v_read, ticks, changes) -> None:
         ctl = self.controller
-        names = self.cell.joint_names
         if self.record_full_rate and q_read[0] is not None and q_read[1] is not None:
-            vel = [] if v_read[0] is None or v_read[1] is None else np.concatenate(v_read)
-            self.pub_packed_js.publish(joint_state_msg(names, np.concatenate(q_read), vel,
-                                                       stamp=_time_msg(read_stamp)))
+            self.batches[0].add(read_stamp, np.concatenate(q_read),
+                                () if v_read[0] is None or v_read[1] is None else np.concatenate(v_read))
         for t in ticks:
-            status = None
-            if not t.waited:
-                status = self.loop.status(t)
-                status.update(self.host_status())
-            ctl.handle_tick(t, status, publish_command=False)
+            # the status dict is built only when the controller publishes one (a change, or due)
+            ctl.handle_tick(t, None if t.waited else (lambda t=t: self.status(t)), publish_command=False)
             cmd = t.command
             if cmd is None:
                 continue
-            stamp = _time_msg(cmd.stamp_ns)
             if self.record_full_rate:
-                pos = [] if cmd.q_des is None else np.concatenate(cmd.q_des)
-                self.pub_packed_cmd.publish(joint_state_msg(names, pos, np.concatenate(cmd.qdot), stamp=stamp))
+                self.batches[1].add(cmd.stamp_ns, () if cmd.q_des is None else np.concatenate(cmd.q_des),
+                                    np.concatenate(cmd.qdot))
             kind = "hold" if cmd.q_des is None else "step"
             if kind != self._last_kind or now - self._last_servo >= self.arms[0].period:
                 self._last_kind, self._last_servo = kind, now
@@ -355,6 +427,10 @@ class ControlHost:
         self._hold_backends()
         if self.pub_thread.is_alive():
             self.pub_thread.join(timeout=2.0)
+        try:
+            self._flush_batches()           # the last partial batches of the record
+        except Exception:  # noqa: BLE001 - the context may be shutting down already
+            pass
         for n in self.ros_nodes:
             n.cleanup()
 

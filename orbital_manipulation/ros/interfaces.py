@@ -78,11 +78,14 @@ TOPICS: tuple[Topic, ...] = (
           "at start and every mode switch"),
     Topic("/controller/rcm", "geometry_msgs/msg/PoseArray", "stream", "vfi_controller",
           "vfi_controller.publish_rate_hz"),
-    # the composed host's full-rate record of the loop (both arms in one message, one stamp):
-    Topic("/controller/servo_jp", "sensor_msgs/msg/JointState", "stream", "control_host",
-          "composed only: every command of the loop (control rate), both arms' set-points and velocities"),
-    Topic("/controller/measured_js", "sensor_msgs/msg/JointState", "stream", "control_host",
-          "composed only: both arms' joint states as read by the loop, every cycle (control rate)"),
+    # the composed host's full-rate record of the loop (both arms in one point, one stamp per
+    # point; control_host.record_batch points per message):
+    Topic("/controller/servo_jp", "trajectory_msgs/msg/JointTrajectory", "stream", "control_host",
+          "composed only: one point per command of the loop (control rate), both arms' set-points and "
+          "velocities, record_batch points per message"),
+    Topic("/controller/measured_js", "trajectory_msgs/msg/JointTrajectory", "stream", "control_host",
+          "composed only: one point per cycle (control rate), both arms' joint states as read by the loop, "
+          "record_batch points per message"),
     Topic("/robot_description", "std_msgs/msg/String", "latched", "vfi_controller", "once"),
     Topic("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray", "stream", "every node",
           "1 Hz and at once on a change of level or message (at most 10 Hz)"),
@@ -136,7 +139,9 @@ class NodeEntry:
 
 ARM_NODES = tuple(NodeEntry(f"{a}/arm_interface", "arm_interface", "arm_interface", f"/{a}") for a in ARMS)
 CONTROLLER_NODE = NodeEntry("vfi_controller", "vfi_controller", "vfi_controller")
-#: the rclpy nodes the control host holds (in one process)
+BRIDGE_NODE = NodeEntry("haptic_bridge", "haptic_bridge", "haptic_bridge")
+#: the rclpy nodes the control host holds (in one process); with ``control_host.hosted_bridge``
+#: (default) also the haptic bridge, whose target then reaches the loop without a topic hop
 HOSTED_NODES = (CONTROLLER_NODE,) + ARM_NODES
 
 
@@ -144,19 +149,23 @@ HOSTED_NODES = (CONTROLLER_NODE,) + ARM_NODES
 VIEWER_NODE = NodeEntry("viewer", "viewer", "viewer")
 
 
-def layout_nodes(layout: str = "composed", input_mode: str = "scripted", view: bool = False) -> list[tuple[NodeEntry, tuple]]:
+def layout_nodes(layout: str = "composed", input_mode: str = "scripted", view: bool = False,
+                 hosted_bridge: bool = True) -> list[tuple[NodeEntry, tuple]]:
     """The processes of a layout in start order (the recorder first, so it records from the
     start), each with the rclpy nodes it holds: ``[(process, (node, ...)), ...]``; ``view`` adds
-    the viewer last."""
+    the viewer last; ``hosted_bridge`` (composed only: ``control_host.hosted_bridge``) puts the
+    haptic bridge into the control host instead of a process of its own."""
     if layout not in LAYOUTS:
         raise ValueError(f"unknown layout {layout!r} (expected one of {LAYOUTS})")
     out = [(NodeEntry("recorder", "recorder", "recorder"), ())]
+    bridge_hosted = layout == "composed" and hosted_bridge
     if layout == "composed":
-        out.append((NodeEntry("control_host", HOST, HOST), HOSTED_NODES))
+        out.append((NodeEntry("control_host", HOST, HOST), HOSTED_NODES + ((BRIDGE_NODE,) if bridge_hosted else ())))
     else:
         out += [(n, ()) for n in ARM_NODES + (CONTROLLER_NODE,)]
-    out += [(NodeEntry("eye_model", "eye_model", "eye_model"), ()),
-            (NodeEntry("haptic_bridge", "haptic_bridge", "haptic_bridge"), ())]
+    out.append((NodeEntry("eye_model", "eye_model", "eye_model"), ()))
+    if not bridge_hosted:
+        out.append((BRIDGE_NODE, ()))
     if input_mode == "scripted":
         out.append((NodeEntry("touch_device", "touch_device", "touch_device"), ()))
     if view:

@@ -80,13 +80,23 @@ class NodeSpec:
         return args
 
 
-def graph_nodes(input_mode: str = "scripted", layout: str = "composed", view: bool = False) -> list[NodeSpec]:
+def graph_nodes(input_mode: str = "scripted", layout: str = "composed", view: bool = False,
+                hosted_bridge: bool = True) -> list[NodeSpec]:
     """The processes in start order (the recorder first, so it records from the start); ``view``
-    adds the browser view (the viewer node, last)."""
+    adds the browser view (the viewer node, last); ``hosted_bridge``: the control host holds the
+    haptic bridge (composed layout)."""
     from orbital_manipulation.ros.interfaces import layout_nodes
 
     return [NodeSpec(p.label, p.executable, p.name, p.namespace, hosted)
-            for p, hosted in layout_nodes(layout, input_mode, view)]
+            for p, hosted in layout_nodes(layout, input_mode, view, hosted_bridge)]
+
+
+def hosted_bridge(data: dict) -> bool:
+    """``control_host.hosted_bridge`` of a merged parameter file (the schema's default: True)."""
+    from orbital_manipulation.core.config import node_parameters
+    from orbital_manipulation.ros.interfaces import HOST
+
+    return bool(node_parameters(data, HOST, "").get("hosted_bridge", True))
 
 
 def node_specs(specs: list[NodeSpec]) -> list[NodeSpec]:
@@ -150,7 +160,8 @@ def build_config(args, bag: Path, params_path: Path) -> dict:
     over["/**/recorder"] = {"ros__parameters": {"bag_path": str(bag), "config_path": str(params_path)}}
     data = deep_merge(data, over)
     check_shared_section(data)
-    for spec in node_specs(graph_nodes(args.input, getattr(args, "layout", "composed"), getattr(args, "view", False))):
+    for spec in node_specs(graph_nodes(args.input, getattr(args, "layout", "composed"), getattr(args, "view", False),
+                                       hosted_bridge(data))):
         if spec.name not in NODE_SCHEMAS:
             continue
         try:
@@ -576,7 +587,7 @@ def summarize_bag(path, safety: bool = True) -> Summary:
     topics = B.bag_topics(path)
     s.topics = {t: v[0] for t, v in topics.items()}
     wanted = {"/needle_arm/servo_cp", "/touch/measured_cp", "/needle_arm/measured_cp", "/eye/measured_cp",
-              "/eye/angle", "/eye/tilt", B.DIAGNOSTICS_TOPIC, *B.SAMPLE_TOPICS}
+              "/eye/angle", "/eye/tilt", "/controller/status", B.DIAGNOSTICS_TOPIC, *B.SAMPLE_TOPICS}
     data = B.read_bag(path, [t for t in wanted if t in topics])
     s.duration = B.joint_state_span(data)
     if B.DIAGNOSTICS_TOPIC in data:
@@ -587,7 +598,7 @@ def summarize_bag(path, safety: bool = True) -> Summary:
     # the control host records every command on the packed topic (the per-arm one is decimated)
     s.command_topic = B.PACKED_COMMAND_TOPIC if len(data.get(B.PACKED_COMMAND_TOPIC, empty)) else "/needle_arm/servo_jp"
     servo = data.get(s.command_topic, empty)
-    sent = np.sort(servo.stamps)                  # when the controller sent each command
+    sent = B.sample_stamps(servo)                 # when the controller sent each command
     if len(sent) > 1:
         span = (sent[-1] - sent[0]) * 1e-9
         s.control_rate = (len(sent) - 1) / span if span > 0 else 0.0
@@ -624,10 +635,17 @@ def summarize_bag(path, safety: bool = True) -> Summary:
         from_device = np.array([int(x) in touch_stamps for x in tc])
         if from_device.any():
             bridge = (tl - tc)[from_device] * 1e-6
-            servo_recv = np.sort(np.asarray(servo.times, dtype=np.int64))
-            j = np.searchsorted(servo_recv, tl[from_device], side="left")
-            good = j < len(servo_recv)
-            cmd = (servo_recv[j[good]] - tc[from_device][good]) * 1e-6
+            # device sample -> first arm command planned with it: the controller's own pairs
+            # (status target_uses, one clock); without them, the recorder's receive times
+            uses = [u for st in B.json_messages(data.get("/controller/status", empty)) if isinstance(st, dict)
+                    for u in st.get("target_uses", ())]
+            if uses:
+                cmd = np.array([(c - t) * 1e-6 for t, c in uses if int(t) in touch_stamps])
+            else:
+                servo_recv = np.sort(np.asarray(servo.times, dtype=np.int64))
+                j = np.searchsorted(servo_recv, tl[from_device], side="left")
+                good = j < len(servo_recv)
+                cmd = (servo_recv[j[good]] - tc[from_device][good]) * 1e-6
             s.latency_ms = {"bridge_median": float(np.median(bridge)), "bridge_p99": float(np.percentile(bridge, 99)),
                             "command_median": float(np.median(cmd)) if cmd.size else math.nan,
                             "command_p99": float(np.percentile(cmd, 99)) if cmd.size else math.nan,
@@ -676,7 +694,7 @@ def main(args) -> int:
 
     shared = data["/**"]["ros__parameters"]["controller"]
     layout = getattr(args, "layout", "composed")
-    specs = graph_nodes(args.input, layout, getattr(args, "view", False))
+    specs = graph_nodes(args.input, layout, getattr(args, "view", False), hosted_bridge(data))
     print(f"orbital_manipulation launch: {layout} layout, mode {shared['mode']}, {shared['rate_hz']:.0f} Hz, "
           f"input {args.input}"
           + (f" (pattern {data['/**/touch_device']['ros__parameters']['pattern']})" if args.input == "scripted" else "")

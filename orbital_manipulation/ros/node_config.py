@@ -36,6 +36,8 @@ NODE_SCHEMAS: dict[str, dict] = {
         "cpu_affinity": NumList(min=0.0),      # CPUs the loop thread may run on; [] = any
         "publish_queue": Num(integer=True, min=8, max=100000),   # cycles the publisher thread may lag behind
         "record_full_rate": Bool(),            # /controller/servo_jp + /controller/measured_js every cycle
+        "record_batch": Num(integer=True, min=1, max=1000),   # cycles per full-rate record message
+        "hosted_bridge": Bool(),               # the haptic bridge in the host (its target without a topic hop)
     },
     "eye_model": {
         "rate_hz": RATE,                       # /eye/measured_cp, /eye/angle, /eye/markers

@@ -392,7 +392,7 @@ def bag_figures(bag: Path, rate_hz: float, window=None) -> dict:
     start-up, the controller's first solves and the shutdown are left out)."""
     from orbital_manipulation.core.cell import Cell
     from orbital_manipulation.core.config import SHARED, node_parameters, read_parameter_file, validate
-    from orbital_manipulation.ros.bag import read_bag
+    from orbital_manipulation.ros.bag import read_bag, sample_stamps
     from orbital_manipulation.ros.interfaces import PACKED_COMMAND_TOPIC
 
     topics = [PACKED_COMMAND_TOPIC, "/needle_arm/servo_jp", "/needle_arm/measured_cp", "/light_guide_arm/measured_cp",
@@ -402,7 +402,7 @@ def bag_figures(bag: Path, rate_hz: float, window=None) -> dict:
         else "/needle_arm/servo_jp"
     out = {"command_topic": cmd_topic}
     # the period: send stamps of every command (the recorder's receive times add its own scheduling)
-    times = np.sort(np.array([_stamp_ns(m) for m in data[cmd_topic].messages], dtype=np.int64)) \
+    times = sample_stamps(data[cmd_topic]) \
         if cmd_topic in data else np.zeros(0, np.int64)
     lo, hi = window if window and None not in window else (-1, 2 ** 62)
     times = times[(times >= lo) & (times <= hi)]

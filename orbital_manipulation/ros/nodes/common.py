@@ -40,6 +40,8 @@ Conversions
 
 from __future__ import annotations
 
+import array
+
 import os
 import signal
 import sys
@@ -418,10 +420,21 @@ def joint_state_msg(names, position, velocity=None, stamp=None, frame_id: str = 
     if stamp is not None:
         msg.header.stamp = stamp
     msg.name = list(names)
-    msg.position = [float(v) for v in position]
+    msg.position = float_array(position)
     if velocity is not None:
-        msg.velocity = [float(v) for v in velocity]
+        msg.velocity = float_array(velocity)
     return msg
+
+
+def set_stamp(stamp, ns: int) -> None:
+    """Write ``ns`` (nanoseconds) into a builtin_interfaces/Time in place."""
+    stamp.sec, stamp.nanosec = divmod(int(ns), 1_000_000_000)
+
+
+def float_array(values) -> array.array:
+    """``values`` as array('d'): what a message's float64[] field takes without checking every
+    element in Python (the generated setters' fast path)."""
+    return array.array("d", np.ascontiguousarray(values, dtype=float).tobytes())
 
 
 def joint_positions(msg, names) -> np.ndarray:

@@ -48,8 +48,12 @@ class HapticBridgeNode(OMNode):
     #: take effect while running (``ros2 param set /haptic_bridge scale 0.2``), checked by the schema
     LIVE = HapticBridge.LIVE
 
-    def __init__(self):
+    def __init__(self, target_sink=None):
+        """``target_sink(p, stamp_ns)``: in the control host (``control_host.hosted_bridge``),
+        each target also goes straight to the control loop (the host's controller then reads no
+        ``servo_cp``); returns why it was refused, or None."""
         super().__init__("haptic_bridge")
+        self.target_sink = target_sink
         p = self.params
         eye = p["cell"]["eye"]
         self.core = HapticBridge(HapticParams.from_config(p, eye["center"], eye["radius"]))
@@ -194,6 +198,10 @@ class HapticBridgeNode(OMNode):
             return
         stamp = stamp if stamp is not None else self.get_clock().now().to_msg()
         self._last_pub = time.monotonic()
+        if self.target_sink is not None:
+            reason = self.target_sink(out.target, stamp_ns(stamp))
+            if reason:
+                self.log([f"rejected target: {reason}"])
         self.pub.publish(pose_msg(out.target, self._rot, stamp=stamp, frame_id=self.frame_id))
 
 

@@ -91,7 +91,10 @@ OVERRUN_LOG_PERIOD = 10.0   # s: step overruns are logged as one summary line at
 
 
 class VFIController(OMNode):
-    def __init__(self, hosted: bool = False):
+    def __init__(self, hosted: bool = False, subscribe_target: bool = True):
+        """``hosted``: in the control host (its loop thread ticks the loop and reads the arms);
+        ``subscribe_target``: read the needle target from ``servo_cp`` (False when the host's own
+        haptic bridge hands it over)."""
         super().__init__("vfi_controller")
         p = self.params
         self.hosted = hosted
@@ -128,7 +131,8 @@ class VFIController(OMNode):
             for i, a in enumerate(self.cell.names):
                 self.create_subscription(JointState, f"{a}/measured_js",
                                          lambda msg, i=i: self.on_joint_state(i, msg), STREAM_SUB)
-        self.create_subscription(PoseStamped, f"{self.cell.names[0]}/servo_cp", self.on_target, STREAM_SUB)
+        if subscribe_target:    # the host's own haptic bridge hands its targets to the loop directly
+            self.create_subscription(PoseStamped, f"{self.cell.names[0]}/servo_cp", self.on_target, STREAM_SUB)
         self.create_service(SetBool, "controller/set_orbital", self.on_set_orbital)
         self.create_service(Trigger, "controller/hold", self.on_hold)
         self.create_service(Trigger, "controller/resume", self.on_resume)
@@ -235,13 +239,19 @@ class VFIController(OMNode):
         msg.header.frame_id = mode
         self.pub_registration.publish(msg)
 
-    def report(self, t, st: dict) -> None:
+    def report(self, t, st) -> None:
         """Log on change (one-cycle ``step overrun`` holds as a summary line at most every
         ``OVERRUN_LOG_PERIOD`` s, the recovery after them not at all);
-        publish status/margins/rcm at publish_rate_hz and on every change."""
+        publish status/margins/rcm at publish_rate_hz and on every change. ``st``: the status dict,
+        or a function that builds it (the host calls it only on a change or when one is due)."""
         key = t.key
         self.diagnostics.update(diagnostic_level(t.ok, key, t.status), t.status, self.diagnostic_values)
         changed = key != self._last_key
+        now = time.monotonic()
+        if not changed and now - self._last_publish < self.publish_period:
+            return
+        if callable(st):
+            st = st()
         if changed:
             was, self._last_key = self._last_key, key
             if key == "overrun":
@@ -259,9 +269,6 @@ class VFIController(OMNode):
                 self.get_logger().info(f"tracking ({st['mode']} mode)")
             else:
                 log_at(self.get_logger(), "info" if t.ok or key == "waiting" else "warn", t.status)
-        now = time.monotonic()
-        if not changed and now - self._last_publish < self.publish_period:
-            return
         self._last_publish = now
         st["target_uses"] = self.loop.take_target_uses()
         self.pub_status.publish(String(data=json.dumps(st)))
