@@ -6,8 +6,12 @@ This module imports no rclpy at import time (``bag.py`` and the tools read it RO
 ``qos_profile(kind)`` builds the rclpy ``QoSProfile`` of a kind on demand.
 
 Names are CRTK-style (as dVRK): arm ``needle_arm`` (R1), ``light_guide_arm`` (R2), haptic
-device ``touch``. Topic names below are absolute; the nodes use the relative form (a node
-started in a namespace then publishes under it).
+device ``touch``. Topic and service names below are absolute and written only here: a node
+takes every name it publishes, subscribes, serves or calls through ``absolute(name)``,
+``relative(name)`` (the robot-side nodes: a node started in a namespace then publishes under
+it) or ``arm_relative(leaf)`` (the arm interface, started in ``/<arm>``), which refuse a name
+that is not in the contract; ``test/test_interfaces.py`` checks every such call of the nodes
+without starting one.
 """
 
 from __future__ import annotations
@@ -88,7 +92,14 @@ TOPICS: tuple[Topic, ...] = (
           "1 Hz and at once on a change of level or message (at most 10 Hz)"),
 )
 
-BY_NAME = {t.name: t for t in TOPICS}
+#: topics of the graph that the recorder does not record: its own progress (it would record
+#: itself); published all the same, so named here like every other topic
+UNRECORDED_TOPICS: tuple[Topic, ...] = (
+    Topic("/recorder/status", "std_msgs/msg/String", "latched", "recorder",
+          "every second: JSON {bag, messages, topics: {topic: messages written}}"),
+)
+
+BY_NAME = {t.name: t for t in TOPICS + UNRECORDED_TOPICS}
 
 #: topic -> message type (what the recorder records by default)
 CONTRACT_TOPICS: dict[str, str] = {t.name: t.type for t in TOPICS}
@@ -100,6 +111,57 @@ PACKED_COMMAND_TOPIC = "/controller/servo_jp"
 #: topics that run at the control rate in the distributed layout (subscribers beware)
 CONTROL_RATE_TOPICS = tuple(f"/{a}/{t}" for a in ARMS for t in ("measured_js", "servo_jp")) + (
     PACKED_JOINT_TOPIC, PACKED_COMMAND_TOPIC)
+
+
+
+@dataclass(frozen=True)
+class Service:
+    name: str           # absolute name
+    type: str           # ROS 2 service type, pkg/srv/Name
+    server: str         # the node that serves it
+    meaning: str
+
+
+#: every service of the contract (the viewer and scripts call them)
+SERVICES: tuple[Service, ...] = (
+    Service("/controller/set_orbital", "std_srvs/srv/SetBool", "vfi_controller",
+            "true = orbital manipulation, false = fixed RCMs; applied at the next lockstep boundary"),
+    Service("/controller/hold", "std_srvs/srv/Trigger", "vfi_controller", "hold still until resumed"),
+    Service("/controller/resume", "std_srvs/srv/Trigger", "vfi_controller", "release a hold"),
+)
+
+
+# ------------------------------------------------------------------ names as the nodes use them
+#: every name a node may publish, subscribe, serve or call (absolute)
+NAMES = frozenset(BY_NAME) | {s.name for s in SERVICES}
+
+
+def absolute(name: str) -> str:
+    """``name`` itself, once checked against the contract (a topic or service of ``TOPICS``,
+    ``UNRECORDED_TOPICS`` or ``SERVICES``); a name that is not there raises ``ValueError``
+    naming it. For the nodes that publish at a fixed place whatever their namespace
+    (``haptic_bridge``, ``touch_device``, ``/diagnostics``) and for the launcher's monitor."""
+    if name not in NAMES:
+        raise ValueError(f"{name!r} is not a topic or service of the contract (ros/interfaces.py: "
+                         "TOPICS, UNRECORDED_TOPICS, SERVICES): add it there first")
+    return name
+
+
+def relative(name: str) -> str:
+    """The relative form of a contract name: ``relative("/controller/status")`` is
+    ``controller/status``, so a node started in a namespace publishes under it (what the
+    robot-side nodes do); checked like ``absolute``."""
+    return absolute(name)[1:]
+
+
+def arm_relative(leaf: str) -> str:
+    """The name of a per-arm topic relative to the arm's namespace, as an ``arm_interface``
+    started in ``/<arm>`` uses it: ``arm_relative("measured_js")`` is ``measured_js`` once
+    ``/<arm>/measured_js`` is checked for every arm of ``ARMS``."""
+    for a in ARMS:
+        absolute(f"/{a}/{leaf}")
+    return leaf
+
 
 # ------------------------------------------------------------------ QoS
 #: kind -> (depth, reliable, transient_local)

@@ -61,6 +61,7 @@ import numpy as np
 import yaml
 
 from orbital_manipulation.core.units import format_margin
+from orbital_manipulation.ros.interfaces import absolute
 
 EXIT_OK, EXIT_NODE, EXIT_CONFIG, EXIT_SAFETY = 0, 1, 2, 4
 
@@ -296,6 +297,12 @@ def stop_children(children: list[Child], timeout: float = 8.0) -> dict:
 
 
 # ------------------------------------------------------------------ the monitor node
+#: the control-rate streams the monitor takes only the first message of, and that the recorder
+#: must subscribe before the other nodes start
+FIRST_ONLY = (absolute("/needle_arm/measured_js"), absolute("/light_guide_arm/measured_js"),
+              absolute("/needle_arm/servo_jp"))
+
+
 class Monitor:
     """A small rclpy node in the launcher: connection conditions and live progress."""
 
@@ -330,7 +337,7 @@ class Monitor:
                 self._once[topic] = s
 
         # high-rate streams: only their first message (the monitor must not load the machine)
-        for topic in ("/needle_arm/measured_js", "/light_guide_arm/measured_js", "/needle_arm/servo_jp"):
+        for topic in FIRST_ONLY:
             sub(JointState, topic, once=True, raw=True)
         # live latency: device sample stamp -> its servo_cp arriving here (the bridge stamps
         # servo_cp with the device sample's stamp); the controller uses it at its next tick
@@ -355,12 +362,12 @@ class Monitor:
             self.last["/needle_arm/servo_cp"] = msg
 
         self.measuring = False
-        self.node.create_subscription(PoseStamped, "/touch/measured_cp", on_touch, STREAM_SUB)
-        self.node.create_subscription(PoseStamped, "/needle_arm/servo_cp", on_target, STREAM_SUB)
-        sub(PoseStamped, "/needle_arm/measured_cp", keep=True)
-        sub(PoseStamped, "/eye/measured_cp", keep=True)
-        sub(String, "/controller/status", keep=True)
-        sub(String, "/haptic/status", LATCHED, keep=True)
+        self.node.create_subscription(PoseStamped, absolute("/touch/measured_cp"), on_touch, STREAM_SUB)
+        self.node.create_subscription(PoseStamped, absolute("/needle_arm/servo_cp"), on_target, STREAM_SUB)
+        sub(PoseStamped, absolute("/needle_arm/measured_cp"), keep=True)
+        sub(PoseStamped, absolute("/eye/measured_cp"), keep=True)
+        sub(String, absolute("/controller/status"), keep=True)
+        sub(String, absolute("/haptic/status"), LATCHED, keep=True)
         from rclpy.executors import SingleThreadedExecutor
 
         self.executor = SingleThreadedExecutor()
@@ -408,7 +415,7 @@ class Monitor:
     def recorder_ready(self) -> bool:
         """The recorder subscribes to both arms' joint states and the needle commands."""
         return all("recorder" in {i.node_name for i in self.node.get_subscriptions_info_by_topic(t)}
-                   for t in ("/needle_arm/measured_js", "/light_guide_arm/measured_js", "/needle_arm/servo_jp"))
+                   for t in FIRST_ONLY)
 
     def device_present(self) -> bool:
         return self.node.count_publishers("/touch/measured_cp") > 0

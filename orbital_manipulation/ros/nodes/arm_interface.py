@@ -39,6 +39,7 @@ from std_msgs.msg import String
 from orbital_manipulation.core.cell import Cell
 from orbital_manipulation.core.config import ConfigError
 from orbital_manipulation.devices.arm_backend import make_backend
+from orbital_manipulation.ros.interfaces import arm_relative
 from orbital_manipulation.ros.nodes.common import LATCHED, STREAM_PUB, Diagnostics, OMNode, joint_state_msg, log_at, main_for, pose_msg
 
 
@@ -73,9 +74,9 @@ class ArmInterface(OMNode):
                                     upper=self.cell.upper[sl], velocity_limit=self.cell.velocity_limit[sl],
                                     command_timeout=p["command_timeout"])
         self.max_dt = max(p["command_timeout"], 2.0 * self.period)
-        self.pub_js = self.create_publisher(JointState, "measured_js", STREAM_PUB)
-        self.pub_cp = self.create_publisher(PoseStamped, "measured_cp", STREAM_PUB)
-        self.pub_status = self.create_publisher(String, "status", LATCHED)
+        self.pub_js = self.create_publisher(JointState, arm_relative("measured_js"), STREAM_PUB)
+        self.pub_cp = self.create_publisher(PoseStamped, arm_relative("measured_cp"), STREAM_PUB)
+        self.pub_status = self.create_publisher(String, arm_relative("status"), LATCHED)
         self.cp_period = 1.0 / p["cp_rate_hz"]
         self._rejected = None
         self._state = None
@@ -83,7 +84,7 @@ class ArmInterface(OMNode):
         self._last = time.monotonic()
         if not hosted:
             # reliable: a dropped command would let the other arm make its half of a coordinated step alone
-            self.create_subscription(JointState, "servo_jp", self.on_servo_jp, STREAM_PUB)
+            self.create_subscription(JointState, arm_relative("servo_jp"), self.on_servo_jp, STREAM_PUB)
             self.create_timer(self.period, self.tick)
             self.create_timer(self.cp_period, self.publish_cp)
         self.diagnostics = Diagnostics(self, hardware_id=f"{self.arm_name} ({p['backend']} backend)")

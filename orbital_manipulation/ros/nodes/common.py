@@ -51,7 +51,7 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 
 from orbital_manipulation.core.config import ConfigError, from_ros_overrides, validate_node
-from orbital_manipulation.ros.interfaces import qos_profile
+from orbital_manipulation.ros.interfaces import absolute, qos_profile
 # quaternions: one home, core/geometry.py; stamps: one home, ros/bag.py (the bag layer)
 from orbital_manipulation.core.geometry import matrix_from_quat, quat_from_matrix  # noqa: F401
 from orbital_manipulation.ros.bag import stamp_ns  # noqa: F401
@@ -482,7 +482,7 @@ class Diagnostics:
         self.name = node.get_fully_qualified_name().lstrip("/")
         self.hardware_id = hardware_id
         self.min_interval = min_interval
-        self.pub = node.create_publisher(DiagnosticArray, "/diagnostics", STREAM_PUB)
+        self.pub = node.create_publisher(DiagnosticArray, absolute("/diagnostics"), STREAM_PUB)
         self.level, self.message, self.values = self.OK, "starting", None
         self._sent = None            # (level, message) last published
         self._sent_at = -1e9

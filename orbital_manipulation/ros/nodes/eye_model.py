@@ -34,6 +34,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 from orbital_manipulation.core.cell import Cell
 from orbital_manipulation.core.eye import EyeModel, view_region
+from orbital_manipulation.ros.interfaces import relative
 from orbital_manipulation.ros.nodes.common import LATCHED, STREAM_PUB, STREAM_SUB, Diagnostics, OMNode, joint_positions, main_for, pose_msg, quat_from_matrix
 
 
@@ -57,14 +58,14 @@ class EyeModelNode(OMNode):
         self.names = [list(self.cell.joint_names[s]) for s in self.cell.slices]
         self.q = [None, None]
         self.eye = None
-        self.pub_cp = self.create_publisher(PoseStamped, "eye/measured_cp", STREAM_PUB)
-        self.pub_angle = self.create_publisher(Float64, "eye/angle", STREAM_PUB)
-        self.pub_tilt = self.create_publisher(Float64, "eye/tilt", STREAM_PUB)
-        self.pub_markers = self.create_publisher(MarkerArray, "eye/markers", STREAM_PUB)
+        self.pub_cp = self.create_publisher(PoseStamped, relative("/eye/measured_cp"), STREAM_PUB)
+        self.pub_angle = self.create_publisher(Float64, relative("/eye/angle"), STREAM_PUB)
+        self.pub_tilt = self.create_publisher(Float64, relative("/eye/tilt"), STREAM_PUB)
+        self.pub_markers = self.create_publisher(MarkerArray, relative("/eye/markers"), STREAM_PUB)
         for i, a in enumerate(self.cell.names):
-            self.create_subscription(JointState, f"{a}/measured_js", lambda m, i=i: self.on_js(i, m), STREAM_SUB)
-        self.create_subscription(String, "controller/mode", self.on_mode, LATCHED)
-        self.create_subscription(JointState, "controller/registration", self.on_registration, LATCHED)
+            self.create_subscription(JointState, relative(f"/{a}/measured_js"), lambda m, i=i: self.on_js(i, m), STREAM_SUB)
+        self.create_subscription(String, relative("/controller/mode"), self.on_mode, LATCHED)
+        self.create_subscription(JointState, relative("/controller/registration"), self.on_registration, LATCHED)
         self.registered_at = None
         self.diagnostics = Diagnostics(self, hardware_id="eye model")
         self.diagnostics.update(Diagnostics.WARN, "waiting for controller/registration", self.diagnostic_values)

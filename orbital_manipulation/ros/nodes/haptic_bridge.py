@@ -41,6 +41,7 @@ from sensor_msgs.msg import Joy
 from std_msgs.msg import Float64MultiArray, String
 
 from orbital_manipulation.devices.haptic import ForceFeedback, ForceParams, HapticBridge, HapticParams
+from orbital_manipulation.ros.interfaces import absolute
 from orbital_manipulation.ros.nodes.common import LATCHED, STREAM_PUB, STREAM_SUB, Diagnostics, OMNode, main_for, pose_from_msg, pose_msg, stamp_ns
 
 
@@ -57,11 +58,11 @@ class HapticBridgeNode(OMNode):
         self._rot = None                     # the needle's measured orientation
         self._last_log = {}
         self._status = None
-        self.pub = self.create_publisher(PoseStamped, "/needle_arm/servo_cp", STREAM_PUB)
-        self.pub_status = self.create_publisher(String, "/haptic/status", LATCHED)
-        self.create_subscription(PoseStamped, "/touch/measured_cp", self.on_device, STREAM_SUB)
-        self.create_subscription(Joy, "/touch/buttons", self.on_buttons, STREAM_SUB)
-        self.create_subscription(PoseStamped, "/needle_arm/measured_cp", self.on_tip, STREAM_SUB)
+        self.pub = self.create_publisher(PoseStamped, absolute("/needle_arm/servo_cp"), STREAM_PUB)
+        self.pub_status = self.create_publisher(String, absolute("/haptic/status"), LATCHED)
+        self.create_subscription(PoseStamped, absolute("/touch/measured_cp"), self.on_device, STREAM_SUB)
+        self.create_subscription(Joy, absolute("/touch/buttons"), self.on_buttons, STREAM_SUB)
+        self.create_subscription(PoseStamped, absolute("/needle_arm/measured_cp"), self.on_tip, STREAM_SUB)
         self._last_pub = -1e9
         self._init_force(p, eye)
         self._watchdog_period = 1.0 / p["watchdog_rate_hz"]
@@ -139,10 +140,10 @@ class HapticBridgeNode(OMNode):
         self.force = ForceFeedback(ForceParams.from_config(p["force"]), eye["center"], eye["radius"] - p["clamp_margin"])
         self.force_frame = "touch_base"            # until a device sample names its frame
         self._margin_names = None
-        self.pub_force = self.create_publisher(WrenchStamped, "/touch/servo_cf", STREAM_PUB)
-        self.create_subscription(String, "/controller/status", self.on_controller_status, STREAM_SUB)
-        self.create_subscription(Float64MultiArray, "/controller/margins", self.on_margins, STREAM_SUB)
-        self.create_subscription(String, "/controller/margin_names", self.on_margin_names, LATCHED)
+        self.pub_force = self.create_publisher(WrenchStamped, absolute("/touch/servo_cf"), STREAM_PUB)
+        self.create_subscription(String, absolute("/controller/status"), self.on_controller_status, STREAM_SUB)
+        self.create_subscription(Float64MultiArray, absolute("/controller/margins"), self.on_margins, STREAM_SUB)
+        self.create_subscription(String, absolute("/controller/margin_names"), self.on_margin_names, LATCHED)
 
     def on_controller_status(self, msg: String) -> None:
         try:

@@ -28,6 +28,7 @@ from std_msgs.msg import String
 
 from orbital_manipulation.ros.bag import CONTRACT_TOPICS, LATCHED_TOPICS, BagWriter, bag_bytes, default_bag_path, ros_type_name
 from orbital_manipulation.core.config import ConfigError
+from orbital_manipulation.ros.interfaces import relative
 from orbital_manipulation.ros.nodes.common import LATCHED, RECORD, Diagnostics, OMNode, main_for
 
 
@@ -66,7 +67,7 @@ class Recorder(OMNode):
                 self._unknown.append(topic)
         if self._unknown:
             self.create_timer(0.5, self.discover)
-        self.pub_status = self.create_publisher(String, "recorder/status", LATCHED)
+        self.pub_status = self.create_publisher(String, relative("/recorder/status"), LATCHED)
         self.create_timer(1.0, self.publish_status)
         self.diagnostics = Diagnostics(self, hardware_id="rosbag2 recorder")
         self.diagnostics.update(Diagnostics.OK, "recording", lambda: {

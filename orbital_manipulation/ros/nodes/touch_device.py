@@ -19,6 +19,7 @@ from sensor_msgs.msg import Joy
 
 from orbital_manipulation.core.config import ConfigError
 from orbital_manipulation.devices.patterns import PatternError, make_pattern
+from orbital_manipulation.ros.interfaces import absolute
 from orbital_manipulation.ros.nodes.common import STREAM_PUB, Diagnostics, OMNode, main_for
 
 
@@ -35,8 +36,8 @@ class TouchDevice(OMNode):
         self.wait = p["wait_for_subscriber"]
         self.t0 = None
         self.clutch = False
-        self.pub = self.create_publisher(PoseStamped, "/touch/measured_cp", STREAM_PUB)
-        self.pub_buttons = self.create_publisher(Joy, "/touch/buttons", STREAM_PUB)
+        self.pub = self.create_publisher(PoseStamped, absolute("/touch/measured_cp"), STREAM_PUB)
+        self.pub_buttons = self.create_publisher(Joy, absolute("/touch/buttons"), STREAM_PUB)
         self.create_timer(1.0 / p["rate_hz"], self.tick)
         self.create_timer(1.0 / p["buttons_rate_hz"], self.publish_buttons)
         self.diagnostics = Diagnostics(self, hardware_id="scripted haptic device")

@@ -82,6 +82,7 @@ from std_srvs.srv import SetBool, Trigger
 from orbital_manipulation.core.cell import Cell
 from orbital_manipulation.core.control_loop import MAX_STEP_PERIOD, ControlLoop, margin_names  # noqa: F401
 from orbital_manipulation.core.controller import StartupError
+from orbital_manipulation.ros.interfaces import relative
 from orbital_manipulation.ros.nodes.common import (EXIT_STARTUP, LATCHED, STREAM_PUB, STREAM_SUB, Diagnostics, OMNode,
                      joint_positions, joint_state_msg, log_at, main_for, pose_from_msg, stamp_ns)
 
@@ -113,25 +114,25 @@ class VFIController(OMNode):
         self._overrun_logged, self._overruns_logged = -OVERRUN_LOG_PERIOD, 0
         self._last_publish = 0.0
 
-        self.pub_servo = [self.create_publisher(JointState, f"{a}/servo_jp", STREAM_PUB) for a in self.cell.names]
-        self.pub_status = self.create_publisher(String, "controller/status", STREAM_PUB)
-        self.pub_margins = self.create_publisher(Float64MultiArray, "controller/margins", STREAM_PUB)
-        self.pub_names = self.create_publisher(String, "controller/margin_names", LATCHED)
-        self.pub_mode = self.create_publisher(String, "controller/mode", LATCHED)
-        self.pub_rcm = self.create_publisher(PoseArray, "controller/rcm", STREAM_PUB)
+        self.pub_servo = [self.create_publisher(JointState, relative(f"/{a}/servo_jp"), STREAM_PUB) for a in self.cell.names]
+        self.pub_status = self.create_publisher(String, relative("/controller/status"), STREAM_PUB)
+        self.pub_margins = self.create_publisher(Float64MultiArray, relative("/controller/margins"), STREAM_PUB)
+        self.pub_names = self.create_publisher(String, relative("/controller/margin_names"), LATCHED)
+        self.pub_mode = self.create_publisher(String, relative("/controller/mode"), LATCHED)
+        self.pub_rcm = self.create_publisher(PoseArray, relative("/controller/rcm"), STREAM_PUB)
         self.diagnostics = Diagnostics(self)
-        self.pub_registration = self.create_publisher(JointState, "controller/registration", LATCHED)
+        self.pub_registration = self.create_publisher(JointState, relative("/controller/registration"), LATCHED)
         if p["publish_description"]:
-            self.pub_description = self.create_publisher(String, "robot_description", LATCHED)
+            self.pub_description = self.create_publisher(String, relative("/robot_description"), LATCHED)
             self.pub_description.publish(String(data=self.cell.urdf()))
         if not hosted:      # the host reads the arm backends itself
             for i, a in enumerate(self.cell.names):
-                self.create_subscription(JointState, f"{a}/measured_js",
+                self.create_subscription(JointState, relative(f"/{a}/measured_js"),
                                          lambda msg, i=i: self.on_joint_state(i, msg), STREAM_SUB)
-        self.create_subscription(PoseStamped, f"{self.cell.names[0]}/servo_cp", self.on_target, STREAM_SUB)
-        self.create_service(SetBool, "controller/set_orbital", self.on_set_orbital)
-        self.create_service(Trigger, "controller/hold", self.on_hold)
-        self.create_service(Trigger, "controller/resume", self.on_resume)
+        self.create_subscription(PoseStamped, relative("/needle_arm/servo_cp"), self.on_target, STREAM_SUB)
+        self.create_service(SetBool, relative("/controller/set_orbital"), self.on_set_orbital)
+        self.create_service(Trigger, relative("/controller/hold"), self.on_hold)
+        self.create_service(Trigger, relative("/controller/resume"), self.on_resume)
         if not hosted:
             self.create_timer(self.period, self.tick)
         self.get_logger().info(f"VFI controller: {self.cparams['mode']} mode at {self.cparams['rate_hz']:.0f} Hz"

@@ -38,6 +38,7 @@ from std_msgs.msg import Float64, String
 from std_srvs.srv import SetBool, Trigger
 
 from orbital_manipulation.core.cell import Cell
+from orbital_manipulation.ros.interfaces import relative
 from orbital_manipulation.ros.nodes.common import LATCHED, STREAM_SUB, OMNode, main_for, matrix_from_quat
 
 LATEST_RAW = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT, history=HistoryPolicy.KEEP_LAST)
@@ -57,9 +58,9 @@ class ViewerNode(OMNode):
         self._names = {}
         self._dirty = True
         self.srv_clients = {
-            "set_orbital": self.create_client(SetBool, "controller/set_orbital"),
-            "hold": self.create_client(Trigger, "controller/hold"),
-            "resume": self.create_client(Trigger, "controller/resume"),
+            "set_orbital": self.create_client(SetBool, relative("/controller/set_orbital")),
+            "hold": self.create_client(Trigger, relative("/controller/hold")),
+            "resume": self.create_client(Trigger, relative("/controller/resume")),
         }
         self.view = CellView(self.cell, p["controller"], self.cell.urdf(), host=HOST, port=int(p["port"]),
                              controls={"set_orbital": lambda on: self.call("set_orbital", on),
