@@ -44,26 +44,3 @@ def test_bench_quick_json_has_the_documented_keys(tmp_path):
     assert data["graph"] == {}
     assert data["machine"]["cores"] >= 1
 
-
-def test_the_timed_fast_rows_equal_each_constraints_own_evaluation(cell, params, rng):
-    """What the benchmark times is the same QP: the step's compiled stack rows (``_StackQP.rows``,
-    into its preallocated buffers) equal every VFI's own kernel evaluation, normalised, margins included."""
-    import numpy as np
-
-    from orbital_manipulation.core.controller import Controller
-
-    for mode in ("fixed", "orbital"):
-        ctl = Controller(cell, params, mode=mode)
-        for _ in range(5):
-            state = cell.state(cell.q0 + rng.normal(scale=0.003, size=cell.n))
-            qp = ctl._bind(mode, state)
-            rows = qp.rows(state)
-            m = rows.margin_dict()
-            assert list(m) == [c.name for c in ctl.stack]
-            for k, c in enumerate(ctl.stack):
-                ev = c.evaluate(state)
-                norm = np.linalg.norm(ev.W)
-                assert np.allclose(rows.W[k], ev.W / norm, rtol=0, atol=1e-12)
-                assert np.isclose(rows.w[k], ev.w / norm, rtol=1e-10, atol=1e-15)
-                assert abs(m[c.name] - ev.margin) <= 1e-14
-            assert np.array_equal(ctl.stack_margins(state), list(m.values()))

@@ -98,6 +98,34 @@ def test_the_fused_evaluation_equals_each_vfis_own_evaluation(cell, params, rng)
                 assert rows.margins[k] == ev.margin
 
 
+def test_the_steps_own_rows_equal_each_vfis_own_evaluation(cell, params, rng):
+    """What the control step loads into its QP (and the benchmark times) is the same stack: the
+    step's rows (``Controller.step_rows``: into the QP's preallocated buffers, alternating with
+    the step check's) equal every VFI's own kernel evaluation, normalised, margins included, and
+    so do the margins of a step and of the step check (``stack_margins``), between steps too."""
+    for mode in ("fixed", "orbital"):
+        ctl = Controller(cell, params, mode=mode)
+        target = cell.state(cell.q0).arms[0].t + cell.center
+        for _ in range(5):
+            q = cell.q0 + rng.normal(scale=0.003, size=cell.n)
+            state = cell.state(q)
+            rows = ctl.step_rows(state)
+            m = rows.margin_dict()
+            assert list(m) == [c.name for c in ctl.stack]
+            for k, c in enumerate(ctl.stack):
+                ev = c.evaluate(state)
+                norm = np.linalg.norm(ev.W)
+                assert np.allclose(rows.W[k], ev.W / norm, rtol=0, atol=1e-12)
+                assert np.isclose(rows.w[k], ev.w / norm, rtol=1e-10, atol=1e-15)
+                assert abs(m[c.name] - ev.margin) <= 1e-14
+            assert np.array_equal(ctl.stack_margins(state), list(m.values()))
+            res = ctl.step(q, target)             # a step in between: its buffers, its step check
+            assert res.ok, res.status
+            assert list(res.margins) == list(m)
+            for c in ctl.stack:
+                assert abs(res.margins[c.name] - c.evaluate(res.state).margin) <= 1e-14
+
+
 def test_reads_change_no_state_and_parameters_follow_the_registration(cell, params):
     """Evaluating twice gives the same numbers and leaves every constraint as it was; a new
     registration (set_mode) or a changed safe value is packed again before the next evaluation."""

@@ -515,12 +515,18 @@ class Controller:
         finally:
             self._spent["kinematics"] += time.perf_counter() - t0
 
+    def step_rows(self, state):
+        """The active stack's rows at ``state`` as ``step`` evaluates them: through the QP's
+        preallocated buffers (``_StackQP.rows``), kept for the next step. The arrays are reused by
+        the next evaluation (copy what you keep); ``evaluate`` gives new ones."""
+        return self._bind(self._mode, state).rows(state)
+
     def stack_margins(self, state) -> np.ndarray:
         """Margins of the active stack at ``state`` in stack order (what the discrete-time step
         check compares); the rows evaluated on the way are kept for the next step."""
         t0 = time.perf_counter()
         try:
-            return self._bind(self._mode, state).rows(state).stack_margins()
+            return self.step_rows(state).stack_margins()
         finally:
             self._spent["constraints"] += time.perf_counter() - t0
 
