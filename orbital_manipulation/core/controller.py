@@ -64,7 +64,7 @@ RETRY_MAX_ITER = 100     # the spurious cases converge in ~30 iterations
 RETRY_GUESSES = (proxsuite.proxqp.InitialGuess.EQUALITY_CONSTRAINED_INITIAL_GUESS,
                  proxsuite.proxqp.InitialGuess.NO_INITIAL_GUESS)
 RESOLVE_MAX_ITER = 300   # one re-solve of the step check (measured up to 204 iterations)
-# - ProxSuite 0.8 also ends some feasible problems of this cell at MAX_ITER_REACHED (issue 12:
+# - ProxSuite 0.8 also ends some feasible problems of this cell at MAX_ITER_REACHED (docs/reach.md sec. 2:
 #   orbital targets (-1, -5) and (-2, -5) mm, primal residual 1.4e-9 against eps_abs 1e-9 although
 #   qdot = 0 is strictly feasible). After the hold the next step met the same problem in a fresh
 #   QP with the same settings and failed again, for good. Such a solve is retried once cold in a
@@ -103,7 +103,7 @@ class StepResult:
 
 @dataclass
 class StepStats:
-    """Counters over a controller's steps for the status and the bench (issue 10.4, 12.2)."""
+    """Counters over a controller's steps for the status and the bench (docs/reach.md sec. 2 and 3)."""
 
     steps: int = 0
     retries: int = 0                 # failed solves retried (MAX_ITER_REACHED, spurious PRIMAL_INFEASIBLE)
