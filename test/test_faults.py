@@ -62,6 +62,7 @@ def probe():
     p.record(String, "/controller/status")
     p.latched(String, "/recorder/status")
     p.pub = p.node.create_publisher(PoseStamped, "/needle_arm/servo_cp", STREAM_PUB)
+    p.driver = Driver(p)
     yield p
     p.close()
     if TIMES:
@@ -168,7 +169,7 @@ def test_recorder_sigterm_leaves_a_complete_bag_that_passes_the_safety_check(pro
 
     from orbital_manipulation.ros.bag import check_bag
 
-    driver = probe.driver = Driver(probe)
+    driver = probe.driver
     wait_tracking(probe, driver)
     start = len(probe.msgs["/needle_arm/servo_jp"])
     drive_until(probe, driver, lambda: len(probe.msgs["/needle_arm/servo_jp"]) - start > 400, 60,
@@ -207,10 +208,11 @@ def _check_recorded(probe, cell, params, since_ns, start_q):
                                start_q=start_q)
 
 
-def test_a_target_outside_the_eye_stops_the_needle_at_the_wall_without_a_violation(probe, graph, cell, params):
-    """A target 5 cm below the eye centre: the needle eye wall C_w (docs/math.md sec. 5) stops the
-    tip at the retina, or another constraint stops it on the way; no constraint is crossed."""
-    params = dict(params, mode="fixed")
+@pytest.fixture(scope="module")
+def pushed_outside(probe, graph, cell_and_params):
+    """Pushes the needle towards a target 5 cm below the eye centre until it stopped at a
+    boundary, once per module; returns the push's start (system clock, ns)."""
+    cell = cell_and_params[0]
     driver = probe.driver
     drive_until(probe, driver, lambda: moving(probe), 30, "motion")
     since = time.time_ns()
@@ -233,6 +235,14 @@ def test_a_target_outside_the_eye_stops_the_needle_at_the_wall_without_a_violati
     probe.spin_until(push, 60, "the needle stopped at a boundary on its way to a target outside the eye")
     probe.spin_until(lambda: all(stamp_ns(probe.msgs[f"/{a}/measured_js"][-1].header.stamp) > since + 10**9
                                  for a in ARMS), 30, "the joint states of the push received")
+    return since
+
+
+def test_a_target_outside_the_eye_stops_the_needle_at_the_wall_without_a_violation(probe, pushed_outside, cell, params):
+    """A target 5 cm below the eye centre: the needle eye wall C_w (docs/math.md sec. 5) stops the
+    tip at the retina, or another constraint stops it on the way; no constraint is crossed."""
+    params = dict(params, mode="fixed")
+    since = pushed_outside
     last = {a: (stamp_ns(probe.msgs[f"/{a}/measured_js"][-1].header.stamp) - since) * 1e-9 for a in ARMS}
     report = _check_recorded(probe, cell, params, since, cell.q0)
     assert report.samples > 5, (report.samples, last)     # executed steps of the push (most are held)
@@ -241,7 +251,7 @@ def test_a_target_outside_the_eye_stops_the_needle_at_the_wall_without_a_violati
     assert np.linalg.norm(tip) < cell.radius
 
 
-def test_tracking_resumes_after_a_target_outside_the_eye(probe, graph):
+def test_tracking_resumes_after_a_target_outside_the_eye(probe, pushed_outside):
     since = time.time_ns()
     drive_until(probe, probe.driver, lambda: status(probe).get("ok") and moving(probe, since=since),
                 60, "tracking the circle again")
@@ -302,7 +312,12 @@ def test_stalled_controller_arms_stop_on_command_timeout_and_resume(probe, graph
     assert report.ok, report.summary()
 
 
-def test_killed_controller_arms_stop_and_a_restarted_one_resumes_without_a_jump(probe, graph, logs, base, cell):
+@pytest.fixture(scope="module")
+def restarted_controller(probe, graph, logs, base):
+    """SIGKILL of the controller while the arms move, then a new controller, once per module.
+    Waits until both arms stood still after the kill and the new controller tracks; returns
+    the restart's instant (system clock, ns), the times to standstill (s) per arm and the new
+    controller's status once it tracked."""
     driver = probe.driver
     drive_until(probe, driver, lambda: moving(probe), 30, "motion")
     t_sig = time.time_ns()
@@ -317,15 +332,18 @@ def test_killed_controller_arms_stop_and_a_restarted_one_resumes_without_a_jump(
     graph["controller"] = NodeProcess("vfi_controller", logs, label="vfi_controller_2", base=base)
     drive_until(probe, driver, lambda: status(probe).get("ok") and moving(probe, since=t_restart), 60,
                 "the restarted controller tracking")
-    RESTART["controller"] = t_restart
+    return {"t_restart": t_restart, "stops": stops, "status": status(probe)}
 
 
-RESTART = {}
+def test_killed_controller_arms_stop_and_a_restarted_one_resumes_without_a_jump(restarted_controller):
+    # the fixture waited for each of these (a timeout fails it, naming what did not happen)
+    stops = restarted_controller["stops"]
+    assert set(stops) == set(ARMS) and all(t >= 0 for t in stops.values()), stops   # both stood still
+    assert restarted_controller["status"].get("ok"), restarted_controller["status"]  # the new one solves
 
 
-def test_the_restarted_controller_commands_continue_from_the_measured_position(probe, cell):
-    assert "controller" in RESTART, "the restart test did not run"
-    _assert_commands_continue_from_measured(probe, cell, RESTART["controller"])
+def test_the_restarted_controller_commands_continue_from_the_measured_position(probe, cell, restarted_controller):
+    _assert_commands_continue_from_measured(probe, cell, restarted_controller["t_restart"])
 
 
 def _assert_commands_continue_from_measured(probe, cell, since_ns):
