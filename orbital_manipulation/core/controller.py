@@ -64,7 +64,7 @@ RETRY_MAX_ITER = 100     # the spurious cases converge in ~30 iterations
 RETRY_GUESSES = (proxsuite.proxqp.InitialGuess.EQUALITY_CONSTRAINED_INITIAL_GUESS,
                  proxsuite.proxqp.InitialGuess.NO_INITIAL_GUESS)
 RESOLVE_MAX_ITER = 300   # one re-solve of the step check (measured up to 204 iterations)
-# - ProxSuite 0.8 also ends some feasible problems of this cell at MAX_ITER_REACHED (issue 12:
+# - ProxSuite 0.8 also ends some feasible problems of this cell at MAX_ITER_REACHED (docs/reach.md sec. 2:
 #   orbital targets (-1, -5) and (-2, -5) mm, primal residual 1.4e-9 against eps_abs 1e-9 although
 #   qdot = 0 is strictly feasible). After the hold the next step met the same problem in a fresh
 #   QP with the same settings and failed again, for good. Such a solve is retried once cold in a
@@ -103,7 +103,7 @@ class StepResult:
 
 @dataclass
 class StepStats:
-    """Counters over a controller's steps for the status and the bench (issue 10.4, 12.2)."""
+    """Counters over a controller's steps for the status and the bench (docs/reach.md sec. 2 and 3)."""
 
     steps: int = 0
     retries: int = 0                 # failed solves retried (MAX_ITER_REACHED, spurious PRIMAL_INFEASIBLE)
@@ -515,12 +515,18 @@ class Controller:
         finally:
             self._spent["kinematics"] += time.perf_counter() - t0
 
+    def step_rows(self, state):
+        """The active stack's rows at ``state`` as ``step`` evaluates them: through the QP's
+        preallocated buffers (``_StackQP.rows``), kept for the next step. The arrays are reused by
+        the next evaluation (copy what you keep); ``evaluate`` gives new ones."""
+        return self._bind(self._mode, state).rows(state)
+
     def stack_margins(self, state) -> np.ndarray:
         """Margins of the active stack at ``state`` in stack order (what the discrete-time step
         check compares); the rows evaluated on the way are kept for the next step."""
         t0 = time.perf_counter()
         try:
-            return self._bind(self._mode, state).rows(state).stack_margins()
+            return self.step_rows(state).stack_margins()
         finally:
             self._spent["constraints"] += time.perf_counter() - t0
 
