@@ -69,7 +69,7 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from orbital_manipulation.core.config import ConfigError
 from orbital_manipulation.core.controller import StartupError
-from orbital_manipulation.ros.interfaces import ARMS, PACKED_COMMAND_TOPIC, PACKED_JOINT_TOPIC, qos_profile
+from orbital_manipulation.ros.interfaces import ARMS, PACKED_COMMAND_TOPIC, PACKED_JOINT_TOPIC, qos_profile, relative
 from orbital_manipulation.ros.nodes.arm_interface import ArmInterface
 from orbital_manipulation.ros.nodes.common import EXIT_STARTUP, OMNode, float_array, joint_state_msg, run_node, set_stamp
 from orbital_manipulation.ros.nodes.vfi_controller import VFIController, _time_msg
@@ -197,7 +197,7 @@ class ControlHost:
         self._zero = [np.zeros(len(n)) for n in self.loop.names]
         if self.record_full_rate:
             self.record_batch = int(hp["record_batch"])
-            self.batches = [RecordBatch(self.controller.create_publisher(JointTrajectory, topic.lstrip("/"),
+            self.batches = [RecordBatch(self.controller.create_publisher(JointTrajectory, relative(topic),
                                                                          qos_profile("packed_pub")),
                                         self.cell.joint_names, self.record_batch)
                             for topic in (PACKED_JOINT_TOPIC, PACKED_COMMAND_TOPIC)]
