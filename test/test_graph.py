@@ -396,3 +396,17 @@ def test_launcher_refuses_a_bad_config_before_starting_anything(bad_params, tmp_
     assert proc.returncode == 2
     assert "parameter 'max_speed'" in proc.stderr and "haptic_bridge" in proc.stderr, proc.stderr
     assert not (tmp_path / "b").exists()
+
+
+def test_the_haptic_bridge_gets_its_force_inputs_in_the_default_layout(orbital):
+    """The default (composed) layout hosts the haptic bridge in the control host, which feeds it
+    the measured tip, the controller status and the margins in-process instead of topics: its
+    /diagnostics say the force is computed from live inputs while the device is engaged (a
+    missing feed reads "no needle tip", "no controller status", "... stale")."""
+    m = read(orbital["bag"], ["/diagnostics"])
+    reasons = [kv.value for _, msg in m["/diagnostics"] for st in msg.status if "haptic_bridge" in st.name
+               for kv in st.values if kv.key == "force"]
+    assert reasons, "no haptic_bridge diagnostics in the bag"
+    assert "live" in reasons, sorted(set(reasons))
+    assert not any(r.startswith(("no needle tip", "no controller", "needle tip stale", "controller status stale",
+                                 "controller margins stale")) for r in reasons[len(reasons) // 2:]), sorted(set(reasons))

@@ -173,6 +173,7 @@ class ControlHost:
             from orbital_manipulation.ros.nodes.haptic_bridge import HapticBridgeNode
 
             self.bridge = HapticBridgeNode(target_sink=self.controller.loop.set_target)
+            self.controller.report_sink = self.bridge.feed_controller
             self.ros_nodes += (self.bridge,)
         for k, (node, a) in enumerate(zip(self.arms, self.controller.cell.names)):
             if node.arm_name != a:
@@ -414,7 +415,9 @@ class ControlHost:
                 arm.pub_js.publish(joint_state_msg(arm.names, q, v_read[i], stamp=stamp))
             if now - self._last_cp[i] >= arm.cp_period:
                 self._last_cp[i] = now
-                arm.publish_cp(q, stamp or _time_msg(read_stamp))
+                p, R = arm.publish_cp(q, stamp or _time_msg(read_stamp))
+                if i == 0 and self.hosted_bridge:
+                    self.bridge.feed_tip(p, R)      # what /needle_arm/measured_cp carries
         for i, state in changes:
             self.arms[i].set_state(*state)
 

@@ -177,9 +177,11 @@ class ArmInterface(OMNode):
             return "holding", "no command yet"
         return "holding", "command timeout"
 
-    def publish_cp(self, q=None, stamp=None) -> None:
+    def publish_cp(self, q=None, stamp=None):
+        """measured_cp at ``q`` (default: the backend's); returns the tip pose (p, R)."""
         p, R = self.arm.tip_pose(self.backend.read() if q is None else q)
         self.pub_cp.publish(pose_msg(p, R, stamp=stamp or self.get_clock().now().to_msg()))
+        return p, R
 
 
 main = main_for(ArmInterface, "arm_interface")

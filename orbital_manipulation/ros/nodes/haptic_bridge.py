@@ -34,7 +34,10 @@ and /touch/buttons (``-r /phantom/pose:=/touch/measured_cp`` style, or in the dr
 from __future__ import annotations
 
 import json
+import threading
 import time
+
+import numpy as np
 
 from geometry_msgs.msg import PoseStamped, WrenchStamped
 from sensor_msgs.msg import Joy
@@ -52,9 +55,14 @@ class HapticBridgeNode(OMNode):
     def __init__(self, target_sink=None):
         """``target_sink(p, stamp_ns)``: in the control host (``control_host.hosted_bridge``),
         each target also goes straight to the control loop (the host's controller then reads no
-        ``servo_cp``); returns why it was refused, or None."""
+        ``servo_cp``); returns why it was refused, or None. The host then also feeds the measured
+        tip, the controller status and the margins in-process (``feed_tip``, ``feed_controller``)
+        instead of this node subscribing to them: three 100 Hz topics fewer for its executor."""
         super().__init__("haptic_bridge")
         self.target_sink = target_sink
+        self.hosted = target_sink is not None
+        # the host's publisher thread feeds while the executor thread runs the device callbacks
+        self._lock = threading.Lock()
         p = self.params
         eye = p["cell"]["eye"]
         self.core = HapticBridge(HapticParams.from_config(p, eye["center"], eye["radius"]))
@@ -66,7 +74,8 @@ class HapticBridgeNode(OMNode):
         self.pub_status = self.create_publisher(String, absolute("/haptic/status"), LATCHED)
         self.create_subscription(PoseStamped, absolute("/touch/measured_cp"), self.on_device, STREAM_SUB)
         self.create_subscription(Joy, absolute("/touch/buttons"), self.on_buttons, STREAM_SUB)
-        self.create_subscription(PoseStamped, absolute("/needle_arm/measured_cp"), self.on_tip, STREAM_SUB)
+        if not self.hosted:
+            self.create_subscription(PoseStamped, absolute("/needle_arm/measured_cp"), self.on_tip, STREAM_SUB)
         self._last_pub = -1e9
         self._init_force(p, eye)
         self._watchdog_period = 1.0 / p["watchdog_rate_hz"]
@@ -80,8 +89,12 @@ class HapticBridgeNode(OMNode):
 
     def diagnostic_values(self) -> dict:
         c = self.core
+        f = self.force
         return {"device state": c.status, "clutch": c.clutch, "rejected samples": c.rejected,
-                "scale": c.p.scale, "max speed (mm/s)": 1e3 * c.p.max_speed, "cutoff (Hz)": c.p.cutoff_hz}
+                "scale": c.p.scale, "max speed (mm/s)": 1e3 * c.p.max_speed, "cutoff (Hz)": c.p.cutoff_hz,
+                # why the force is zero ("no needle tip", "controller status stale", ...), or "live"
+                "force": f.reason or "live", "force (N)": float(np.linalg.norm(f.force)),
+                "force binding": f.binding or ""}
 
     def apply_live(self, name: str, value) -> None:
         self.core.set_live(**{name: value})
@@ -117,27 +130,34 @@ class HapticBridgeNode(OMNode):
             p, R = pose_from_msg(msg)
         except ValueError as exc:
             return self.log([f"rejected needle measured tip: {exc}"])
-        reason = self.core.set_tip(p)
-        if reason:
-            return self.log([reason])
-        self._rot = R
-        self.force.set_tip(p, self.now())
+        self.feed_tip(p, R)
+
+    def feed_tip(self, p, R) -> None:
+        """The needle's measured tip (world) and orientation: the clutch anchor, the force's tip."""
+        with self._lock:
+            reason = self.core.set_tip(p)
+            if reason:
+                return self.log([reason])
+            self._rot = R
+            self.force.set_tip(p, self.now())
 
     def on_buttons(self, msg: Joy) -> None:
-        self.log(self.core.set_buttons(list(msg.buttons), self.now()))
-        self.set_status(self.core.status)
-        if not self.core.clutch:
-            self.publish_force(lambda t: self.force.zero("clutch released"))
+        with self._lock:
+            self.log(self.core.set_buttons(list(msg.buttons), self.now()))
+            self.set_status(self.core.status)
+            if not self.core.clutch:
+                self.publish_force(lambda t: self.force.zero("clutch released"))
 
     def on_device(self, msg: PoseStamped) -> None:
         p = msg.pose.position
         stamp = stamp_ns(msg.header.stamp) * 1e-9
-        out = self.core.device([p.x, p.y, p.z], self.now(), stamp or None)
-        self.log(out.messages)
-        self.publish(out, msg.header.stamp if stamp else None)
-        if msg.header.frame_id:
-            self.force_frame = msg.header.frame_id
-        self.publish_force(lambda t: self.force.update(self.core.hand, out.engaged, t))
+        with self._lock:
+            out = self.core.device([p.x, p.y, p.z], self.now(), stamp or None)
+            self.log(out.messages)
+            self.publish(out, msg.header.stamp if stamp else None)
+            if msg.header.frame_id:
+                self.force_frame = msg.header.frame_id
+            self.publish_force(lambda t: self.force.update(self.core.hand, out.engaged, t))
 
     # ------------------------------------------------------------ force feedback (/touch/servo_cf)
     def _init_force(self, p, eye) -> None:
@@ -145,9 +165,10 @@ class HapticBridgeNode(OMNode):
         self.force_frame = "touch_base"            # until a device sample names its frame
         self._margin_names = None
         self.pub_force = self.create_publisher(WrenchStamped, absolute("/touch/servo_cf"), STREAM_PUB)
-        self.create_subscription(String, absolute("/controller/status"), self.on_controller_status, STREAM_SUB)
-        self.create_subscription(Float64MultiArray, absolute("/controller/margins"), self.on_margins, STREAM_SUB)
-        self.create_subscription(String, absolute("/controller/margin_names"), self.on_margin_names, LATCHED)
+        if not self.hosted:
+            self.create_subscription(String, absolute("/controller/status"), self.on_controller_status, STREAM_SUB)
+            self.create_subscription(Float64MultiArray, absolute("/controller/margins"), self.on_margins, STREAM_SUB)
+            self.create_subscription(String, absolute("/controller/margin_names"), self.on_margin_names, LATCHED)
 
     def on_controller_status(self, msg: String) -> None:
         try:
@@ -156,9 +177,17 @@ class HapticBridgeNode(OMNode):
             st = None
         if not isinstance(st, dict):
             return self.log(["rejected controller/status: not a JSON object"])
-        self.force.set_status(st, self.now())
-        if st.get("held") and self.force.force.any():
-            self.publish_force(lambda t: self.force.zero(f"controller holding: {st['held']}"))
+        self.feed_controller(st, None)
+
+    def feed_controller(self, st: dict, margins: dict | None) -> None:
+        """The controller's status (``held``) and, if given, its margins by name: the force's inputs."""
+        with self._lock:
+            now = self.now()
+            self.force.set_status(st, now)
+            if margins is not None:
+                self.force.set_margins(margins, now)
+            if st.get("held") and self.force.force.any():
+                self.publish_force(lambda t: self.force.zero(f"controller holding: {st['held']}"))
 
     def on_margin_names(self, msg: String) -> None:
         try:
@@ -171,7 +200,8 @@ class HapticBridgeNode(OMNode):
     def on_margins(self, msg: Float64MultiArray) -> None:
         if self._margin_names is None or len(msg.data) != len(self._margin_names):
             return
-        self.force.set_margins(dict(zip(self._margin_names, (float(v) for v in msg.data))), self.now())
+        with self._lock:
+            self.force.set_margins(dict(zip(self._margin_names, (float(v) for v in msg.data))), self.now())
 
     def publish_force(self, compute) -> None:
         """Publish ``compute(t)`` (the world force at time t), stamped t, in the device frame."""
@@ -184,6 +214,10 @@ class HapticBridgeNode(OMNode):
         self.pub_force.publish(msg)
 
     def watchdog(self) -> None:
+        with self._lock:
+            self._watchdog()
+
+    def _watchdog(self) -> None:
         out = self.core.check(self.now())
         self.log(out.messages)
         if not out.engaged or self.force.reason:       # silent device / stale inputs: keep the zero coming

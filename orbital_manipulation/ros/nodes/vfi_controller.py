@@ -116,6 +116,9 @@ class VFIController(OMNode):
         self._before_overrun = None
         self._overrun_logged, self._overruns_logged = -OVERRUN_LOG_PERIOD, 0
         self._last_publish = 0.0
+        #: called with (status dict, margins by name or None) after each status published: the
+        #: control host feeds its own haptic bridge's force feedback in-process
+        self.report_sink = None
 
         self.pub_servo = [self.create_publisher(JointState, relative(f"/{a}/servo_jp"), STREAM_PUB) for a in self.cell.names]
         self.pub_status = self.create_publisher(String, relative("/controller/status"), STREAM_PUB)
@@ -274,12 +277,16 @@ class VFIController(OMNode):
         st["target_uses"] = self.loop.take_target_uses()
         self.pub_status.publish(String(data=json.dumps(st)))
         res = self.loop.last_result
+        margins = None
         if res is not None and res.margins and self.margin_names:
+            margins = {n: float(res.margins.get(n, math.nan)) for n in self.margin_names}
             msg = Float64MultiArray()
             msg.layout.dim = [MultiArrayDimension(label="constraint", size=len(self.margin_names),
                                                   stride=len(self.margin_names))]
-            msg.data = [float(res.margins.get(n, math.nan)) for n in self.margin_names]
+            msg.data = list(margins.values())
             self.pub_margins.publish(msg)
+        if self.report_sink is not None:
+            self.report_sink(st, margins)
         if res is not None and res.state is not None:
             pa = PoseArray()
             pa.header.frame_id = "world"
