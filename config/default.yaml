@@ -109,7 +109,10 @@
   ros__parameters:
     sched_priority: 50               # SCHED_FIFO priority of the loop thread (1-99; needs root or CAP_SYS_NICE, else
                                      # one warning and normal scheduling, as ros2_control's controller manager); 0 = normal
-    cpu_affinity: []                 # CPUs for the loop thread, e.g. [1]; [] = any
+    cpu_affinity: [1]                # CPUs for the loop thread ([] = any); the host's other threads avoid them. A CPU
+                                     # the machine does not have: one warning, any CPU
+    cpu_dma_latency_us: 0            # PM QoS (/dev/cpu_dma_latency) while the host runs: 0 keeps idle CPUs out of
+                                     # sleep states, so the loop wakes on a warm core (-1: leave the OS alone)
     publish_queue: 1000              # cycles the publisher thread may lag behind before records are dropped
     record_full_rate: true           # /controller/servo_jp and /controller/measured_js every cycle (the replay's record)
     record_batch: 10                 # ... as trajectory_msgs/JointTrajectory, one point per cycle, this many per message

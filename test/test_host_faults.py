@@ -50,6 +50,8 @@ def base(logs):
     data["/**"]["ros__parameters"]["controller"]["rate_hz"] = RATE
     # normal scheduling: part 1 runs the host inside the test process (its threads would be FIFO)
     data["/**/control_host"]["ros__parameters"]["sched_priority"] = 0
+    data["/**/control_host"]["ros__parameters"]["cpu_affinity"] = []         # nor pinned threads in it
+    data["/**/control_host"]["ros__parameters"]["cpu_dma_latency_us"] = -1
     # the host without its own haptic bridge: these tests (and a bridge process in
     # test_host_graph) drive it on /needle_arm/servo_cp, the external-bridge configuration
     data["/**/control_host"]["ros__parameters"]["hosted_bridge"] = False

@@ -124,6 +124,26 @@ class RecordBatch:
         self.publisher.publish(msg)
 
 
+def request_cpu_latency(us: int, log=None):
+    """Hold a PM QoS CPU latency request of ``us`` microseconds (``/dev/cpu_dma_latency``, as
+    cyclictest does) while the returned file stays open; -1: none. Measured on this kind of VM: a
+    1 kHz loop that sleeps between cycles wakes on a cold core and its cycle costs 1.65x the CPU of
+    the same cycle run back to back; with the loop on its own CPU and a 0 us request the cost is
+    that of the back-to-back cycle (docs/control_host.md). Refused (no root): one warning, None."""
+    if us < 0:
+        return None
+    import struct
+
+    try:
+        f = open("/dev/cpu_dma_latency", "wb", buffering=0)
+        f.write(struct.pack("i", us))
+        return f
+    except OSError as exc:
+        if log is not None:
+            log.warning(f"CPU latency request of {us} us refused ({exc}); idle CPUs may sleep between cycles")
+        return None
+
+
 def apply_realtime(priority: int, cpus: list[int]) -> list[str]:
     """SCHED_FIFO ``priority`` (0: leave the scheduling alone) and CPU affinity ``cpus`` ([]: any)
     for the calling thread. Returns the warnings (what the OS refused; normal scheduling then)."""
@@ -219,6 +239,15 @@ class ControlHost:
             self.start()
 
     def start(self) -> None:
+        self._dma = request_cpu_latency(int(self.host.params["cpu_dma_latency_us"]), self.log)
+        if self.cpus:
+            # the host's other threads (this one, the publisher, rclpy's) stay off the loop's CPUs
+            others = set(range(os.cpu_count() or 1)) - set(self.cpus)
+            if others:
+                try:
+                    os.sched_setaffinity(0, others)
+                except OSError:
+                    pass
         sys.setswitchinterval(GIL_SWITCH_INTERVAL)
         gc.collect()
         gc.freeze()          # what start-up allocated is never scanned again by the collector
@@ -430,6 +459,8 @@ class ControlHost:
         self._hold_backends()
         if self.pub_thread.is_alive():
             self.pub_thread.join(timeout=2.0)
+        if getattr(self, "_dma", None) is not None:
+            self._dma.close()             # ends the CPU latency request
         try:
             self._flush_batches()           # the last partial batches of the record
         except Exception:  # noqa: BLE001 - the context may be shutting down already
