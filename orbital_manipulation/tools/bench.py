@@ -497,7 +497,13 @@ def graph_bench(rate_hz: float, seconds: float, workdir: Path | None = None, lay
     proc = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT)
     first, last, t_first, t_last = {}, {}, None, None
     t_start = time.monotonic()
-    expected = 6 if layout == "composed" else 7
+    # the processes the launcher starts (the launcher itself is not a node): the default
+    # configuration's layout (the composed host holds the haptic bridge unless configured otherwise)
+    from orbital_manipulation.core.config import merge_files
+    from orbital_manipulation.ros.interfaces import layout_nodes
+    from orbital_manipulation.ros.launcher import hosted_bridge
+
+    expected = len(layout_nodes(layout, "scripted", False, hosted_bridge(merge_files(None)))) + 1
     try:
         while proc.poll() is None:
             time.sleep(0.25)   # a sampling interval of the /proc monitor, not synchronisation
