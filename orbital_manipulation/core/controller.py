@@ -479,8 +479,12 @@ class Controller:
                 status = f"held: the step would cross {crossed}"
             elif next_state is not None:
                 self._next_state = (q + self.period * qdot, next_state)
-        if status != "solved":
-            self._qps.pop(mode, None)  # cold start next time
+        if status != "solved" and not status.startswith(OVERRUN):
+            # a failed solve: its iterate is no warm start, the next step's QP starts cold (a new
+            # ProxSuite object; the compiled stack and its buffers are kept: rebuilding them cost
+            # ~0.3 ms, in real time right after a hold). A step held because its budget ran out
+            # had a solved main QP: the next one starts warm from it.
+            qp.fresh = True
         t5 = clock()
         self.stats.record(t5 - t0, retries, retries and status == "solved", budget,
                           status.startswith(OVERRUN))

@@ -520,9 +520,9 @@ class Summary:
                          "(needle tip vs servo_cp)")
         if self.latency_ms:
             lat = self.latency_ms
-            lines.append(f"  latency (bag)  device -> servo_cp median {lat['bridge_median']:.2f} ms, p99 {lat['bridge_p99']:.2f} ms; "
-                         f"device -> arm command median {lat['command_median']:.2f} ms, p99 {lat['command_p99']:.2f} ms "
-                         "(recorder receive times)")
+            lines.append(f"  latency (bag)  device -> servo_cp median {lat['bridge_median']:.2f} ms, p99 {lat['bridge_p99']:.2f} ms "
+                         f"(recorder receive times); device -> arm command median {lat['command_median']:.2f} ms, "
+                         f"p99 {lat['command_p99']:.2f} ms ({lat.get('command_source', 'recorder receive times')})")
         if self.live_latency_ms:
             lat = self.live_latency_ms
             lines.append(f"  latency (live) device sample -> its servo_cp at a subscriber median {lat['median']:.2f} ms, "
@@ -646,6 +646,7 @@ def summarize_bag(path, safety: bool = True) -> Summary:
             # (status target_uses, one clock); without them, the recorder's receive times
             uses = [u for st in B.json_messages(data.get("/controller/status", empty)) if isinstance(st, dict)
                     for u in st.get("target_uses", ())]
+            source = "the controller's stamps" if uses else "recorder receive times"
             if uses:
                 cmd = np.array([(c - t) * 1e-6 for t, c in uses if int(t) in touch_stamps])
             else:
@@ -656,7 +657,7 @@ def summarize_bag(path, safety: bool = True) -> Summary:
             s.latency_ms = {"bridge_median": float(np.median(bridge)), "bridge_p99": float(np.percentile(bridge, 99)),
                             "command_median": float(np.median(cmd)) if cmd.size else math.nan,
                             "command_p99": float(np.percentile(cmd, 99)) if cmd.size else math.nan,
-                            "samples": int(from_device.sum())}
+                            "samples": int(from_device.sum()), "command_source": source}
     if safety:
         try:
             report = B.check_bag(path, samples=B.read_joint_samples(path, data=data))
