@@ -143,8 +143,12 @@ def test_an_injected_violation_is_found_reported_and_replayed_into_a_bag(tmp_pat
 
 # ------------------------------------------------------------------ resume
 def test_an_interrupted_campaign_resumes_where_it_stopped(tmp_path):
+    """Interrupted after its first rows, a campaign keeps them and says how to resume; the same
+    campaign resumed (with more sessions) runs only the missing ones. The interrupted run asks
+    for far more sessions (~1 min of work) than can finish between seeing its second row and
+    the signal (a 16-session run once finished in that window on a fast machine)."""
     out = tmp_path / "c"
-    cmd = [PY, "-m", "orbital_manipulation.cli", "campaign", "--sessions", "16", "--duration", "0.5", "--out", str(out),
+    cmd = [PY, "-m", "orbital_manipulation.cli", "campaign", "--sessions", "400", "--duration", "0.5", "--out", str(out),
            "--workers", "1"]
     proc = subprocess.Popen(cmd, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     table = out / campaign.TABLE
@@ -163,18 +167,19 @@ def test_an_interrupted_campaign_resumes_where_it_stopped(tmp_path):
     assert proc.returncode == 130, output
     assert "run the same command again to resume" in output
     first = _rows(out)
-    assert 2 <= len(first) < 16
+    assert 2 <= len(first) < 400
+    n = max(int(r["seed"]) for r in first) + 9          # the resumed campaign: what was done plus 8 more
     with open(table, "a") as f:                 # a row torn by a crash mid-write
-        f.write("99,orbital,0.5,")
-    rc = cli_main(["campaign", "--sessions", "16", "--duration", "0.5", "--out", str(out), "--workers", "2"])
+        f.write("999,orbital,0.5,")
+    rc = cli_main(["campaign", "--sessions", str(n), "--duration", "0.5", "--out", str(out), "--workers", "2"])
     assert rc == 0
     final = _rows(out)
     keys = [(r["seed"], r["mode"]) for r in final]
-    assert len(keys) == len(set(keys)) == 16
-    assert {int(s) for s, _ in keys} == set(range(16))
+    assert len(keys) == len(set(keys)) == n
+    assert {int(s) for s, _ in keys} == set(range(n))
     assert final[:len(first)] == first            # what was done is kept, not run again
     # another duration is another campaign: refused, the table untouched
-    assert cli_main(["campaign", "--sessions", "16", "--duration", "1", "--out", str(out)]) == 2
+    assert cli_main(["campaign", "--sessions", str(n), "--duration", "1", "--out", str(out)]) == 2
     assert _rows(out) == final
 
 
