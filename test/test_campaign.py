@@ -146,11 +146,14 @@ def test_an_interrupted_campaign_resumes_where_it_stopped(tmp_path):
     """Interrupted after its first rows, a campaign keeps them and says how to resume; the same
     campaign resumed (with more sessions) runs only the missing ones. The interrupted run asks
     for far more sessions (~1 min of work) than can finish between seeing its second row and
-    the signal (a 16-session run once finished in that window on a fast machine)."""
+    the signal."""
     out = tmp_path / "c"
     cmd = [PY, "-m", "orbital_manipulation.cli", "campaign", "--sessions", "400", "--duration", "0.5", "--out", str(out),
            "--workers", "1"]
-    proc = subprocess.Popen(cmd, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    # started with SIGINT ignored, as a non-interactive shell starts a background job (CI): the
+    # campaign must still stop on it (it once ran all its sessions there)
+    proc = subprocess.Popen(cmd, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
     table = out / campaign.TABLE
     deadline = time.monotonic() + 240
     try:

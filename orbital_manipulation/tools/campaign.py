@@ -30,6 +30,7 @@ import json
 import math
 import os
 import shlex
+import signal
 import sys
 import time
 from pathlib import Path
@@ -232,9 +233,24 @@ def main(args) -> int:
 
 
 def _run(args, out, table, columns, new_table, todo, text) -> dict:
+    tasks = [(s, m, args.duration, text) for s, m in todo]
+    # SIGINT (Ctrl-C, or `kill -INT` from a supervisor) interrupts the campaign and keeps its rows,
+    # also when it was started in the background by a non-interactive shell, which leaves SIGINT
+    # ignored (as the launcher does)
+    try:
+        old_int = signal.signal(signal.SIGINT, signal.default_int_handler)
+    except ValueError:                  # not the main thread: leave the handler alone
+        old_int = None
+    try:
+        return _run_tasks(args, out, table, columns, new_table, tasks, text)
+    finally:
+        if old_int is not None:
+            signal.signal(signal.SIGINT, old_int)
+
+
+def _run_tasks(args, out, table, columns, new_table, tasks, text) -> dict:
     from orbital_manipulation.devices.sessions import margin_unit
 
-    tasks = [(s, m, args.duration, text) for s, m in todo]
     t_start = time.perf_counter()
     load0 = os.getloadavg()
     info = {"interrupted": False, "sessions_run": 0, "load_start": load0}
