@@ -75,8 +75,10 @@ from orbital_manipulation.ros.nodes.common import EXIT_STARTUP, OMNode, float_ar
 from orbital_manipulation.ros.nodes.vfi_controller import VFIController, _time_msg
 
 #: Python's GIL hand-over interval while the host runs (default 5 ms): a loop thread waking at its
-#: deadline waits at most this long for the publisher or executor thread to let go of the GIL
-GIL_SWITCH_INTERVAL = 2e-4
+#: deadline waits at most this long for the publisher or executor thread to let go of the GIL.
+#: 1 ms measured best of 50 us, 0.2, 1, 2 and 5 ms (docs/control_host.md): shorter intervals
+#: also make the loop thread hand the GIL over more often while it computes
+GIL_SWITCH_INTERVAL = 1e-3
 #: s: a full-rate batch is published at the latest this long after its first sample
 BATCH_MAX_AGE = 0.05
 #: cycles over which the status reports the loop thread's CPU time per cycle (median, p99)
