@@ -91,7 +91,7 @@ class RecordBatch:
     has no positions), ``header.stamp`` the first sample's stamp and each point's
     ``time_from_start`` its own stamp minus that one (ns exact). One message per ``size`` cycles
     instead of one per cycle: a publish is the expensive part of the publisher thread (and of the
-    recorder's), and the batches keep every sample (``ros/bag.py`` ``joint_messages`` unpacks
+    recorder's), and the batches keep every sample (``ros/bag.py`` ``joint_points`` unpacks
     them)."""
 
     def __init__(self, publisher, names, size: int):
@@ -105,9 +105,6 @@ class RecordBatch:
         self.samples.append((int(stamp_ns), position, velocity))
         if len(self.samples) >= self.size:
             self.publish()
-
-    def full(self) -> bool:
-        return len(self.samples) >= self.size
 
     def publish(self) -> None:
         samples, self.samples = self.samples, []
@@ -219,10 +216,9 @@ class ControlHost:
         self._stop = threading.Event()
         self._zero = [np.zeros(len(n)) for n in self.loop.names]
         if self.record_full_rate:
-            self.record_batch = int(hp["record_batch"])
             self.batches = [RecordBatch(self.controller.create_publisher(JointTrajectory, relative(topic),
                                                                          qos_profile("packed_pub")),
-                                        self.cell.joint_names, self.record_batch)
+                                        self.cell.joint_names, int(hp["record_batch"]))
                             for topic in (PACKED_JOINT_TOPIC, PACKED_COMMAND_TOPIC)]
         # per-arm decimation state (publisher thread)
         self._last_js = [0.0, 0.0]
@@ -396,17 +392,20 @@ class ControlHost:
                     self.log.error("publishing failed:\n" + traceback.format_exc())
 
     def _flush_batches(self, older_than: float | None = None) -> None:
-        """Publish the full-rate batches that are full, or (``older_than``, monotonic s) whose
-        first sample is older than that; None: every non-empty batch."""
+        """Publish the partial full-rate batches whose first sample is older than ``older_than``
+        (monotonic s; a full one went out when it filled); None: every non-empty batch."""
         if not self.record_full_rate:
             return
         for b in self.batches:
-            if b.samples and (older_than is None or b.full() or b.started < older_than):
+            if b.samples and (older_than is None or b.started < older_than):
                 b.publish()
 
     def host_status(self) -> dict:
         n = min(self.cycles, CPU_WINDOW)
-        cpu = np.percentile(self.cycle_cpu[:n], (50, 99)) * 1e6 if n else (0.0, 0.0)
+        cpu = (0.0, 0.0)
+        if n:     # one sort, not np.percentile (~15x its cost: 64 vs 4 us, in the publisher thread)
+            s = np.sort(self.cycle_cpu[:n])
+            cpu = (1e6 * s[n // 2], 1e6 * s[min(n - 1, int(0.99 * n))])
         return {"layout": "composed", "scheduling": self.realtime, "cycles": self.cycles,
                 "missed_periods": self.missed_periods, "max_late_us": round(1e6 * self.max_late, 1),
                 "publish_dropped": self.dropped,
