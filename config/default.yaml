@@ -113,6 +113,8 @@
                                      # the machine does not have: one warning, any CPU
     cpu_dma_latency_us: 0            # PM QoS (/dev/cpu_dma_latency) while the host runs: 0 keeps idle CPUs out of
                                      # sleep states, so the loop wakes on a warm core (-1: leave the OS alone)
+    gil_reserve_us: 200.0            # the loop thread takes the GIL this long before each deadline and keeps it
+                                     # to the cycle's end: it starts on time whatever the host's other threads do (0: off)
     publish_queue: 1000              # cycles the publisher thread may lag behind before records are dropped
     record_full_rate: true           # /controller/servo_jp and /controller/measured_js every cycle (the replay's record)
     record_batch: 10                 # ... as trajectory_msgs/JointTrajectory, one point per cycle, this many per message
@@ -162,6 +164,8 @@
     clutch_schedule: [0.5, 1.0e+9]    # s: [t_on, t_off, ...], clutch held in between
     frame_id: touch_base
     wait_for_subscriber: true
+    sched_priority: 40               # SCHED_FIFO priority of its sampling thread, as a real device driver's servo
+                                     # thread (needs root or CAP_SYS_NICE, else one warning); 0 = normal scheduling
     circle: {radius: 0.03, period: 8.0}            # 30 mm device circle -> 3 mm needle circle
     raster: {width: 0.06, height: 0.06, spacing: 0.01, speed: 0.02, center_offset: [-0.03, 0.0, 0.0]}
     csv: {file: "", loop: true}      # t,x,y,z[,qx,qy,qz,qw][,clutch] in s and m

@@ -39,16 +39,37 @@ is measured with ``timer`` (``time.perf_counter``; injectable for tests).
 
 from __future__ import annotations
 
+import math
 import time
 import traceback
 from dataclasses import dataclass
 
 import numpy as np
 
+from orbital_manipulation.core.compiled import kernel
 from orbital_manipulation.core.controller import MODES, Controller, StartupError, margin_names  # noqa: F401 (re-exported)
 
 MAX_STEP_PERIOD = 0.01     # s: the longest step integrated at once (= the arms' default command_timeout)
 SETPOINT_TOL = 1e-9        # rad: an arm "at its set-point"
+LIMIT_TOL = 1e-9           # rad: a joint state this far outside a joint limit is still accepted
+
+
+@kernel
+def first_outside(q, lower, upper):
+    """Index of the first entry of ``q`` below ``lower`` or above ``upper`` (-1: none)."""
+    for j in range(q.shape[0]):
+        if q[j] < lower[j] or q[j] > upper[j]:
+            return j
+    return -1
+
+
+@kernel
+def off_setpoint(q, q_des, tol):
+    """max |q - q_des| >= tol (an arm not at its set-point)."""
+    for j in range(q.shape[0]):
+        if abs(q[j] - q_des[j]) >= tol:
+            return True
+    return False
 OVERRUN_STATUS = "step overrun"
 
 
@@ -96,6 +117,7 @@ class ControlLoop:
         self.timer = timer
         self.stamp_clock = stamp_clock     # stamps a command when it is issued (after the step)
         self.names = [list(cell.joint_names[s]) for s in cell.slices]
+        self._limits = [(cell.lower[s] - LIMIT_TOL, cell.upper[s] + LIMIT_TOL) for s in cell.slices]
         self.controller: Controller | None = None
         self.q = [None, None]
         self.q_time = [None, None]
@@ -133,18 +155,17 @@ class ControlLoop:
         ``stamp_ns``, received at ``now``. Returns None, or why they were refused (then the arms
         hold until this arm's next good joint state)."""
         q = np.asarray(q, float)
-        sl = self.cell.slices[i]
         reason = None
         if q.shape != (len(self.names[i]),):
             reason = f"expected {len(self.names[i])} positions, got {q.size}"
-        elif not np.all(np.isfinite(q)):
+        elif not math.isfinite(q.sum()):     # NaN and inf propagate into the sum
             reason = "positions are not finite"
         else:
-            out = np.flatnonzero((q < self.cell.lower[sl] - 1e-9) | (q > self.cell.upper[sl] + 1e-9))
-            if out.size:      # never act on a configuration outside the joint limits
-                j = int(out[0])
+            lower, upper = self._limits[i]
+            j = first_outside(q, lower, upper)
+            if j >= 0:      # never act on a configuration outside the joint limits
                 reason = (f"{self.names[i][j]} = {q[j]:.4f} rad outside its joint limits "
-                          f"[{self.cell.lower[sl][j]:.4f}, {self.cell.upper[sl][j]:.4f}]")
+                          f"[{lower[j] + LIMIT_TOL:.4f}, {upper[j] - LIMIT_TOL:.4f}]")
         if reason is not None:
             self.reject_state(i, reason)
             return reason
@@ -213,7 +234,7 @@ class ControlLoop:
             return True
         if min(self.q_stamp) < self.sent_ns:
             return False
-        return self.sent_q is None or all(np.max(np.abs(q - qd)) < SETPOINT_TOL for q, qd in zip(self.q, self.sent_q))
+        return self.sent_q is None or not any(off_setpoint(q, qd, SETPOINT_TOL) for q, qd in zip(self.q, self.sent_q))
 
     def ready(self, now: float) -> bool:
         """A step may be planned now (event-driven callers: both arms made the last one, at most every T)."""

@@ -17,11 +17,66 @@ then stands still until the next command. So every executed step is exactly the 
 planned (position = q + T qdot), both arms' halves of a coordinated step complete in full,
 and a controller slower than its nominal rate makes the arms slower, never further than
 planned. A velocity without position is integrated at the node's rate until the timeout.
+
+Both moves (``step``, and the set-point move of ``command``) are one compiled kernel each
+(``core/compiled.py``): the control host calls them twice per cycle in its 1 kHz loop, where
+the ~20 small numpy calls they replace cost ~100 us per cycle on a 2-core VM.
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+
+from orbital_manipulation.core.compiled import kernel
+
+
+@kernel
+def integrate(q, v, lower, upper, velocity_limit, dt):
+    """One tick of the sim arm: ``v`` scaled down to the velocity limits (direction kept), q + dt v
+    clamped to [lower, upper]. Returns (new q, the velocity applied, limited)."""
+    n = q.shape[0]
+    ratio = 0.0
+    for j in range(n):
+        r = abs(v[j]) / velocity_limit[j]
+        if r > ratio:
+            ratio = r
+    limited = ratio > 1.0 + 1e-6
+    q_new, qdot = np.empty(n), np.empty(n)
+    for j in range(n):
+        vj = v[j] / ratio if ratio > 1.0 else v[j]
+        x = q[j] + vj * dt
+        c = min(max(x, lower[j]), upper[j])
+        if c != x:
+            limited = True
+        q_new[j] = c
+        qdot[j] = (c - q[j]) / dt
+    return q_new, qdot, limited
+
+
+@kernel
+def move_towards(q, q_des, lower, upper, velocity_limit, horizon):
+    """q moved to ``q_des`` as far as the velocity limits allow in ``horizon`` (direction kept),
+    clamped to [lower, upper]. Returns (new q, limited)."""
+    n = q.shape[0]
+    ratio = 0.0
+    for j in range(n):
+        r = abs(q_des[j] - q[j]) / (velocity_limit[j] * horizon)
+        if r > ratio:
+            ratio = r
+    limited = ratio > 1.0 + 1e-9
+    q_new = np.empty(n)
+    for j in range(n):
+        e = q_des[j] - q[j]
+        if ratio > 1.0:
+            e = e / ratio
+        x = q[j] + e
+        c = min(max(x, lower[j]), upper[j])
+        if c != x:
+            limited = True
+        q_new[j] = c
+    return q_new, limited
 
 
 class Backend:
@@ -59,7 +114,7 @@ class Backend:
             a = np.asarray(v, float)
             if a.shape != (self.n,):
                 return f"{label} has {a.size} values, expected {self.n}"
-            if not np.all(np.isfinite(a)):
+            if not math.isfinite(a.sum()):       # NaN and inf propagate into the sum
                 return f"{label} is not finite"
             out.append(a)
         if out[0] is None and out[1] is None:
@@ -81,6 +136,7 @@ class SimBackend(Backend):
                 raise ValueError(f"{name} has {a.size} values, expected {self.n}")
         self.command_timeout = float(command_timeout)
         self.qdot = np.zeros(self.n)       # the velocity applied in the last step
+        self._zero = np.zeros(self.n)       # (never written: the kernels return new arrays)
         self._cmd_q = None
         self._cmd_qdot = None
         self._age = np.inf                 # time since the last accepted command
@@ -106,18 +162,12 @@ class SimBackend(Backend):
 
     def _towards(self, q_des, horizon: float) -> None:
         """Move to ``q_des`` as far as the velocity limits allow in ``horizon`` (direction kept)."""
-        e = q_des - self.q
-        ratio = np.max(np.abs(e) / (self.velocity_limit * horizon)) if e.size else 0.0
-        if ratio > 1.0:
-            e = e / ratio
-        q = np.clip(self.q + e, self.lower, self.upper)
-        self.limited = bool(ratio > 1.0 + 1e-9 or np.any(q != self.q + e))
-        self.q = q
+        self.q, self.limited = move_towards(self.q, q_des, self.lower, self.upper, self.velocity_limit, horizon)
 
     def desired_velocity(self, dt: float) -> np.ndarray:
         """The velocity of this tick: towards the set-point (if any), else the commanded one."""
         if self.holding:
-            return np.zeros(self.n)
+            return self._zero
         if self._cmd_q is not None:
             return (self._cmd_q - self.q) / dt
         return self._cmd_qdot
@@ -125,18 +175,8 @@ class SimBackend(Backend):
     def step(self, dt: float) -> None:
         if not dt > 0.0:
             return
-        v = self.desired_velocity(dt)
-        self.limited = False
-        ratio = np.max(np.abs(v) / self.velocity_limit) if v.size else 0.0
-        if ratio > 1.0:
-            v = v / ratio
-            self.limited = ratio > 1.0 + 1e-6
-        q = self.q + v * dt
-        clamped = np.clip(q, self.lower, self.upper)
-        if np.any(clamped != q):
-            self.limited = True
-        self.qdot = (clamped - self.q) / dt
-        self.q = clamped
+        self.q, self.qdot, self.limited = integrate(self.q, self.desired_velocity(dt), self.lower, self.upper,
+                                                    self.velocity_limit, dt)
         self._age += dt
 
 

@@ -25,8 +25,17 @@ Threads:
     publisher   takes each cycle's record from a bounded queue (``publish_queue`` cycles; when
                 full the newest record is dropped and counted, ``publish_dropped`` in the status:
                 the loop never waits for it) and publishes the topic contract through the nodes.
-    main        rclpy's executor: services (controller/set_orbital, hold, resume) and
-                ``/needle_arm/servo_cp``.
+    main        rclpy's executor: services (controller/set_orbital, hold, resume), the hosted
+                haptic bridge's device callbacks (or ``/needle_arm/servo_cp``).
+
+The GIL. The three threads share one interpreter lock, and a loop thread that wakes at its
+deadline while another thread holds the lock waits for it; that wait, not the OS, was most of
+the loop's lateness (docs/control_host.md). So the loop **reserves the GIL**: it wakes
+``gil_reserve_us`` before its deadline, takes the lock (waiting, if it must, for the holder's
+current piece of work, inside the reserve), and sleeps out the rest of the reserve holding it
+(``sleep_holding_gil``); the cycle then starts on time and runs to its end without a hand-over.
+The publisher works in the loop's slack: it starts a record only when at least
+``PUBLISH_SLOT`` remains before the reserve begins, and otherwise waits for the next cycle.
 
 What is published, and at which rate (the contract topics stay; what is decimated is said here):
     /controller/servo_jp       JointTrajectory, both arms (12 joints), one point per command of the
@@ -57,9 +66,10 @@ arm's driver must run its own watchdog (see docs/control_host.md).
 
 from __future__ import annotations
 
+import collections
+import ctypes
 import gc
 import os
-import queue
 import sys
 import threading
 import time
@@ -71,7 +81,8 @@ from orbital_manipulation.core.config import ConfigError
 from orbital_manipulation.core.controller import StartupError
 from orbital_manipulation.ros.interfaces import ARMS, PACKED_COMMAND_TOPIC, PACKED_JOINT_TOPIC, qos_profile, relative
 from orbital_manipulation.ros.nodes.arm_interface import ArmInterface
-from orbital_manipulation.ros.nodes.common import EXIT_STARTUP, OMNode, float_array, joint_state_msg, run_node, set_stamp
+from orbital_manipulation.ros.nodes.common import (EXIT_STARTUP, OMNode, apply_realtime, float_array, joint_state_msg,
+                                                   run_node, set_stamp)
 from orbital_manipulation.ros.nodes.vfi_controller import VFIController, _time_msg
 
 #: Python's GIL hand-over interval while the host runs (default 5 ms): a loop thread waking at its
@@ -83,6 +94,41 @@ GIL_SWITCH_INTERVAL = 1e-3
 BATCH_MAX_AGE = 0.05
 #: cycles over which the status reports the loop thread's CPU time per cycle (median, p99)
 CPU_WINDOW = 1000
+#: s: the publisher starts a record only this long or longer before the loop's GIL reserve
+#: begins (a record costs 20-150 us of publisher CPU; the reserve absorbs an overlong one)
+PUBLISH_SLOT = 150e-6
+
+
+class _Timespec(ctypes.Structure):
+    _fields_ = [("tv_sec", ctypes.c_long), ("tv_nsec", ctypes.c_long)]
+
+
+# ctypes.PyDLL, unlike CDLL, keeps the GIL during the call: the sleep that holds it
+_clock_nanosleep = ctypes.PyDLL(None).clock_nanosleep
+_clock_nanosleep.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.POINTER(_Timespec), ctypes.c_void_p]
+_TIMER_ABSTIME, _EINTR = 1, 4
+
+
+def threads() -> list[tuple[int, str]]:
+    """(thread id, name) of every thread of this process (Linux /proc; [] elsewhere)."""
+    out = []
+    try:
+        for tid in os.listdir("/proc/self/task"):
+            with open(f"/proc/self/task/{tid}/comm") as f:
+                out.append((int(tid), f.read().strip()))
+    except OSError:
+        pass
+    return out
+
+
+def sleep_holding_gil(until: float) -> None:
+    """Sleep until ``until`` (``time.monotonic()`` s, i.e. CLOCK_MONOTONIC) without releasing the
+    GIL: no other Python thread of the process runs meanwhile (``clock_nanosleep``, absolute).
+    Returns at once when ``until`` has passed."""
+    sec = int(until)
+    ts = _Timespec(sec, int((until - sec) * 1e9))
+    while _clock_nanosleep(time.CLOCK_MONOTONIC, _TIMER_ABSTIME, ctypes.byref(ts), None) == _EINTR:
+        pass
 
 
 class RecordBatch:
@@ -94,17 +140,25 @@ class RecordBatch:
     recorder's), and the batches keep every sample (``ros/bag.py`` ``joint_points`` unpacks
     them)."""
 
-    def __init__(self, publisher, names, size: int):
+    def __init__(self, publisher, names, size: int, first: int | None = None):
         self.publisher, self.names, self.size = publisher, list(names), int(size)
-        self.samples: list = []
+        self.samples: list = []     # (stamp ns, JointTrajectoryPoint): each point built as it comes
         self.started = 0.0          # monotonic time the first sample of the batch was added
+        self._limit = max(1, int(first)) if first else self.size   # the first batch may be shorter
 
-    def add(self, stamp_ns: int, position, velocity) -> None:
+    def add(self, stamp_ns: int, position, velocity) -> bool:
+        """Adds one sample; publishes the batch when it is full (then returns True)."""
         if not self.samples:
             self.started = time.monotonic()
-        self.samples.append((int(stamp_ns), position, velocity))
-        if len(self.samples) >= self.size:
+        pt = JointTrajectoryPoint()
+        pt.positions = float_array(position)
+        pt.velocities = float_array(velocity)
+        self.samples.append((int(stamp_ns), pt))
+        if len(self.samples) >= self._limit:
+            self._limit = self.size
             self.publish()
+            return True
+        return False
 
     def publish(self) -> None:
         samples, self.samples = self.samples, []
@@ -112,14 +166,9 @@ class RecordBatch:
         msg.joint_names = self.names
         t0 = samples[0][0]
         set_stamp(msg.header.stamp, t0)
-        points = []
-        for stamp, pos, vel in samples:
-            pt = JointTrajectoryPoint()
-            pt.positions = float_array(pos)
-            pt.velocities = float_array(vel)
+        for stamp, pt in samples:
             pt.time_from_start.sec, pt.time_from_start.nanosec = divmod(stamp - t0, 1_000_000_000)
-            points.append(pt)
-        msg.points = points
+        msg.points = [pt for _, pt in samples]
         self.publisher.publish(msg)
 
 
@@ -141,24 +190,6 @@ def request_cpu_latency(us: int, log=None):
         if log is not None:
             log.warning(f"CPU latency request of {us} us refused ({exc}); idle CPUs may sleep between cycles")
         return None
-
-
-def apply_realtime(priority: int, cpus: list[int]) -> list[str]:
-    """SCHED_FIFO ``priority`` (0: leave the scheduling alone) and CPU affinity ``cpus`` ([]: any)
-    for the calling thread. Returns the warnings (what the OS refused; normal scheduling then)."""
-    warnings = []
-    if cpus:
-        try:
-            os.sched_setaffinity(0, set(cpus))
-        except (OSError, ValueError) as exc:
-            warnings.append(f"CPU affinity {cpus} refused ({exc}); the loop runs on any CPU")
-    if priority > 0:
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-        except (OSError, AttributeError) as exc:
-            warnings.append(f"SCHED_FIFO priority {priority} refused ({exc}; it needs root or CAP_SYS_NICE); "
-                            "the loop runs with normal scheduling")
-    return warnings
 
 
 class HostNode(OMNode):
@@ -191,7 +222,7 @@ class ControlHost:
             # one topic hop (the device's), not three
             from orbital_manipulation.ros.nodes.haptic_bridge import HapticBridgeNode
 
-            self.bridge = HapticBridgeNode(target_sink=self.controller.loop.set_target)
+            self.bridge = HapticBridgeNode(target_sink=self.controller.loop.set_target, gate=self.wait_for_slack)
             self.controller.report_sink = self.bridge.feed_controller
             self.ros_nodes += (self.bridge,)
         for k, (node, a) in enumerate(zip(self.arms, self.controller.cell.names)):
@@ -204,7 +235,12 @@ class ControlHost:
         self.cpus = hp["cpu_affinity"]
         self.record_full_rate = bool(hp["record_full_rate"])
         self.log = self.host.get_logger()
-        self.queue: queue.Queue = queue.Queue(maxsize=int(hp["publish_queue"]))
+        # the records of the cycles for the publisher: deque.append/popleft are atomic, so the
+        # loop hands a record over without a lock or a notify (the publisher polls, see below)
+        self.records: collections.deque = collections.deque()
+        self.queue_size = int(hp["publish_queue"])
+        self.gil_reserve = 1e-6 * float(hp["gil_reserve_us"])
+        self.next_deadline = time.monotonic()   # the loop's next deadline (read by the publisher)
         self.dropped = 0
         self.missed_periods = 0
         self.max_late = 0.0                 # s: the latest a cycle started after its deadline
@@ -213,39 +249,48 @@ class ControlHost:
         self.realtime = "normal"
         self.fault = [None, None]           # why arm i's backend failed this cycle (read / command)
         self.arm_state = [("holding", "no command yet")] * 2
-        self._stop = threading.Event()
+        self._running = True                # False: the loop and then the publisher end
         self._zero = [np.zeros(len(n)) for n in self.loop.names]
         if self.record_full_rate:
+            # the command stream's first batch is half a batch: the two streams then fill (and
+            # publish, ~0.1 ms each) in different cycles
+            size = int(hp["record_batch"])
             self.batches = [RecordBatch(self.controller.create_publisher(JointTrajectory, relative(topic),
                                                                          qos_profile("packed_pub")),
-                                        self.cell.joint_names, int(hp["record_batch"]))
-                            for topic in (PACKED_JOINT_TOPIC, PACKED_COMMAND_TOPIC)]
+                                        self.cell.joint_names, size, first)
+                            for topic, first in ((PACKED_JOINT_TOPIC, None), (PACKED_COMMAND_TOPIC, size // 2))]
         # per-arm decimation state (publisher thread)
         self._last_js = [0.0, 0.0]
         self._last_cp = [0.0, 0.0]
         self._last_servo = 0.0
         self._last_kind = None
         self._pub_error = None
+        self._bridge_error = None
         self.loop_thread = threading.Thread(target=self._run_loop, name="om-control-loop", daemon=True)
         self.pub_thread = threading.Thread(target=self._run_publisher, name="om-publisher", daemon=True)
         self.log.info(f"control host: {1.0 / self.period:.0f} Hz loop thread, "
                       + (f"SCHED_FIFO {self.priority}" if self.priority else "normal scheduling")
                       + (f", CPUs {self.cpus}" if self.cpus else "")
-                      + f"; publisher queue {self.queue.maxsize} cycles"
+                      + f"; GIL reserve {1e6 * self.gil_reserve:.0f} us; publisher queue {self.queue_size} cycles"
                       + ("" if self.record_full_rate else "; full-rate record OFF"))
         if start:
             self.start()
 
     def start(self) -> None:
         self._dma = request_cpu_latency(int(self.host.params["cpu_dma_latency_us"]), self.log)
-        if self.cpus:
-            # the host's other threads (this one, the publisher, rclpy's) stay off the loop's CPUs
-            others = set(range(os.cpu_count() or 1)) - set(self.cpus)
-            if others:
-                try:
-                    os.sched_setaffinity(0, others)
-                except OSError:
-                    pass
+        # the host's other threads stay off the loop's CPUs: this one (rclpy's executor), the ones
+        # that exist already (Fast DDS's receive threads, made with the nodes) and, as they inherit
+        # from this thread, the publisher; with SCHED_FIFO, Fast DDS's threads run at priority - 2
+        # (the device samples they receive are on the latency path; measured: docs/control_host.md)
+        others = set(range(os.cpu_count() or 1)) - set(self.cpus) if self.cpus else set()
+        for tid, name in threads():
+            try:
+                if others:
+                    os.sched_setaffinity(tid, others)
+                if self.priority > 2 and name.startswith("dds."):
+                    os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(self.priority - 2))
+            except OSError:
+                pass          # refused: the loop thread warns about its own request
         sys.setswitchinterval(GIL_SWITCH_INTERVAL)
         gc.collect()
         gc.freeze()          # what start-up allocated is never scanned again by the collector
@@ -268,13 +313,17 @@ class ControlHost:
         except (OSError, AttributeError):
             pass
         T = self.period
+        reserve = self.gil_reserve
         deadline = time.monotonic()
         last = deadline
-        while not self._stop.is_set():
+        while self._running:
             deadline += T
-            delay = deadline - time.monotonic()
+            self.next_deadline = deadline
+            delay = deadline - reserve - time.monotonic()
             if delay > 0:
-                time.sleep(delay)
+                time.sleep(delay)          # releases the GIL
+            if reserve > 0:
+                sleep_holding_gil(deadline)   # the GIL is this thread's from here to the cycle's end
             now = time.monotonic()
             late = now - deadline
             if late > self.max_late:
@@ -300,8 +349,11 @@ class ControlHost:
             last = now
 
     def cycle(self, now: float, dt: float) -> None:
-        """One cycle: read both backends -> tick -> command both; the record to the publisher."""
+        """One cycle: read both backends (and the hosted bridge's device samples) -> tick ->
+        command both; the record to the publisher."""
         loop = self.loop
+        if self.hosted_bridge:
+            self._read_device()
         q_read, v_read = [None, None], [None, None]
         for i, arm in enumerate(self.arms):
             b = arm.backend
@@ -341,10 +393,23 @@ class ControlHost:
                 self.arm_state[i] = state
                 changes.append((i, state))
         self.cycles += 1
-        try:
-            self.queue.put_nowait((now, read_stamp, q_read, v_read, ticks, changes))
-        except queue.Full:
+        if len(self.records) < self.queue_size:
+            self.records.append((now, read_stamp, q_read, v_read, ticks, changes))
+        else:
             self.dropped += 1
+
+    def _read_device(self) -> None:
+        """The hosted haptic bridge's queued device samples -> the loop's target (this cycle's).
+        A bridge that raises is a bug: logged once per kind, the loop keeps the last target (and
+        the bridge's own watchdog holds the needle once its samples stop counting)."""
+        try:
+            self.bridge.process_device()
+        except Exception as exc:  # noqa: BLE001 - the loop must go on commanding (holding) the arms
+            if self._bridge_error != repr(exc):
+                self._bridge_error = repr(exc)
+                import traceback
+
+                self.log.error("haptic bridge failed on a device sample:\n" + traceback.format_exc())
 
     def _command(self, cmd):
         """Both backends get their half of ``cmd``; (arm, reason) of the first that fails, or None."""
@@ -371,25 +436,57 @@ class ControlHost:
 
     # ------------------------------------------------------------ the publisher thread
     def _run_publisher(self) -> None:
+        """Publishes the records in the loop's slack, one unit of work at a time (``publish_units``:
+        a message or two): a unit is started only when at least ``PUBLISH_SLOT`` remains before
+        the loop's GIL reserve; otherwise (and when there is no record) this thread sleeps to the
+        loop's next deadline, which it passes (waiting for the GIL) when the loop's cycle ends."""
         if self.priority > 1:
             apply_realtime(self.priority - 1, [])     # refused: the loop thread says so once
-        while not self._stop.is_set() or not self.queue.empty():
+        records = self.records
+        units = None          # the record being published: its remaining units
+        while self._running or records or units is not None:
+            if self._running:
+                live = self.loop_thread.is_alive()
+                wait = self.next_deadline - self.gil_reserve - time.monotonic()
+                if (units is None and not records) or (live and wait < PUBLISH_SLOT):
+                    if units is None:
+                        self._flush_batches(time.monotonic() - BATCH_MAX_AGE)   # a stalled loop: what is batched goes out
+                    time.sleep(self._to_next_deadline(wait) if live else BATCH_MAX_AGE)
+                    continue
             try:
-                item = self.queue.get(timeout=BATCH_MAX_AGE)
-            except queue.Empty:
-                self._flush_batches(time.monotonic() - BATCH_MAX_AGE)   # the loop waits: what is batched goes out
-                continue
-            try:
-                self.publish(*item)
-                self._flush_batches(item[0] - BATCH_MAX_AGE)
+                if units is None:
+                    item = records.popleft()
+                    units = self.publish_units(*item)
+                if next(units, None) is None:
+                    units = None
+                    self._flush_batches(item[0] - BATCH_MAX_AGE)
             except Exception as exc:  # noqa: BLE001 - e.g. the context shut down under us
-                if self._stop.is_set():
+                units = None
+                if not self._running:
                     return
                 if self._pub_error != repr(exc):
                     self._pub_error = repr(exc)
                     import traceback
 
                     self.log.error("publishing failed:\n" + traceback.format_exc())
+
+    def _to_next_deadline(self, wait: float) -> float:
+        """s to sleep for a thread that found only ``wait`` s before the loop's GIL reserve: to the
+        loop's next deadline (it then gets the GIL when the loop's cycle ends)."""
+        return min(max(wait + self.gil_reserve, 20e-6), BATCH_MAX_AGE)
+
+    def wait_for_slack(self, need: float = 2 * PUBLISH_SLOT) -> None:
+        """For the host's other threads (the hosted bridge's executor callbacks): returns when at
+        least ``need`` s remain before the loop's GIL reserve, or at the latest right after the
+        loop's next cycle (at once when the loop is not running)."""
+        seen = None
+        while self._running and self.loop_thread.is_alive():
+            deadline = self.next_deadline
+            wait = deadline - self.gil_reserve - time.monotonic()
+            if wait >= need or (seen is not None and deadline != seen):
+                return
+            seen = deadline
+            time.sleep(self._to_next_deadline(wait))
 
     def _flush_batches(self, older_than: float | None = None) -> None:
         """Publish the partial full-rate batches whose first sample is older than ``older_than``
@@ -417,23 +514,35 @@ class ControlHost:
         return st
 
     def publish(self, now, read_stamp, q_read, v_read, ticks, changes) -> None:
+        """Everything one cycle's record has to publish, at once."""
+        for _ in self.publish_units(now, read_stamp, q_read, v_read, ticks, changes):
+            pass
+
+    def publish_units(self, now, read_stamp, q_read, v_read, ticks, changes):
+        """``publish`` as a generator: it yields (True) after each unit of work that may take
+        tens of microseconds (a message published), so the publisher thread can stop between them
+        for the loop (``_run_publisher``)."""
         ctl = self.controller
         if self.record_full_rate and q_read[0] is not None and q_read[1] is not None:
-            self.batches[0].add(read_stamp, np.concatenate(q_read),
-                                () if v_read[0] is None or v_read[1] is None else np.concatenate(v_read))
+            if self.batches[0].add(read_stamp, np.concatenate(q_read),
+                                   () if v_read[0] is None or v_read[1] is None else np.concatenate(v_read)):
+                yield True
         for t in ticks:
             # the status dict is built only when the controller publishes one (a change, or due)
             ctl.handle_tick(t, None if t.waited else (lambda t=t: self.status(t)), publish_command=False)
+            yield True
             cmd = t.command
             if cmd is None:
                 continue
             if self.record_full_rate:
-                self.batches[1].add(cmd.stamp_ns, () if cmd.q_des is None else np.concatenate(cmd.q_des),
-                                    np.concatenate(cmd.qdot))
+                if self.batches[1].add(cmd.stamp_ns, () if cmd.q_des is None else np.concatenate(cmd.q_des),
+                                       np.concatenate(cmd.qdot)):
+                    yield True
             kind = "hold" if cmd.q_des is None else "step"
             if kind != self._last_kind or now - self._last_servo >= self.arms[0].period:
                 self._last_kind, self._last_servo = kind, now
                 ctl.publish_command(cmd)
+                yield True
         for i, arm in enumerate(self.arms):
             q = q_read[i]
             if q is None:
@@ -443,18 +552,22 @@ class ControlHost:
                 self._last_js[i] = now
                 stamp = _time_msg(read_stamp)
                 arm.pub_js.publish(joint_state_msg(arm.names, q, v_read[i], stamp=stamp))
+                yield True
             if now - self._last_cp[i] >= arm.cp_period:
                 self._last_cp[i] = now
                 p, R = arm.publish_cp(q, stamp or _time_msg(read_stamp))
                 if i == 0 and self.hosted_bridge:
                     self.bridge.feed_tip(p, R)      # what /needle_arm/measured_cp carries
+                yield True
+        if self.hosted_bridge and self.bridge.publish_processed():
+            yield True
         for i, state in changes:
             self.arms[i].set_state(*state)
 
     # ------------------------------------------------------------ shutdown
     def cleanup(self) -> None:
         """Stop the loop (the arms hold), let the publisher take what is queued, then stop it."""
-        self._stop.set()
+        self._running = False
         if self.loop_thread.is_alive():
             self.loop_thread.join(timeout=2.0)
         self._hold_backends()

@@ -35,6 +35,7 @@ NODE_SCHEMAS: dict[str, dict] = {
         "sched_priority": Num(integer=True, min=0, max=99),   # SCHED_FIFO priority of the loop thread; 0 = normal
         "cpu_affinity": NumList(min=0.0),      # CPUs the loop thread may run on; [] = any
         "cpu_dma_latency_us": Num(integer=True, min=-1, max=1000000),   # PM QoS request while running; -1 = none
+        "gil_reserve_us": Num(min=0.0, max=100000.0),   # the loop holds the GIL this long before each deadline; 0 = off
         "publish_queue": Num(integer=True, min=8, max=100000),   # cycles the publisher thread may lag behind
         "record_full_rate": Bool(),            # /controller/servo_jp + /controller/measured_js every cycle
         "record_batch": Num(integer=True, min=1, max=1000),   # cycles per full-rate record message
@@ -85,6 +86,7 @@ NODE_SCHEMAS: dict[str, dict] = {
         "clutch_schedule": NumList(min=0.0),    # [t_on, t_off, ...] s, clutch held in between
         "frame_id": Str(allow_empty=False),
         "wait_for_subscriber": Bool(),          # pattern clock starts when the bridge listens
+        "sched_priority": Num(integer=True, min=0, max=99),   # SCHED_FIFO priority of its thread (0 = normal)
         "circle": {"radius": Num(gt=0.0, max=1.0), "period": Num(gt=0.0, max=3600.0)},
         "raster": {"width": Num(gt=0.0, max=1.0), "height": Num(gt=0.0, max=1.0),
                    "spacing": Num(gt=0.0, max=1.0), "speed": Num(gt=0.0, max=1.0),

@@ -250,6 +250,24 @@ def log_at(logger, level: str, text: str) -> None:
 
 
 # ------------------------------------------------------------------ running a node
+def apply_realtime(priority: int, cpus: list[int]) -> list[str]:
+    """SCHED_FIFO ``priority`` (0: leave the scheduling alone) and CPU affinity ``cpus`` ([]: any)
+    for the calling thread. Returns the warnings (what the OS refused; normal scheduling then)."""
+    warnings = []
+    if cpus:
+        try:
+            os.sched_setaffinity(0, set(cpus))
+        except (OSError, ValueError) as exc:
+            warnings.append(f"CPU affinity {cpus} refused ({exc}); the loop runs on any CPU")
+    if priority > 0:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        except (OSError, AttributeError) as exc:
+            warnings.append(f"SCHED_FIFO priority {priority} refused ({exc}; it needs root or CAP_SYS_NICE); "
+                            "the loop runs with normal scheduling")
+    return warnings
+
+
 def run_node(node_factory, name: str, args=None, multithreaded: bool = False) -> int:
     """Start rclpy, build ``node_factory(args)``, spin until shutdown; return the exit code.
 

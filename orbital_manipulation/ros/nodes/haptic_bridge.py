@@ -33,6 +33,7 @@ and /touch/buttons (``-r /phantom/pose:=/touch/measured_cp`` style, or in the dr
 
 from __future__ import annotations
 
+import collections
 import json
 import threading
 import time
@@ -48,19 +49,32 @@ from orbital_manipulation.ros.interfaces import absolute
 from orbital_manipulation.ros.nodes.common import LATCHED, STREAM_PUB, STREAM_SUB, Diagnostics, OMNode, main_for, pose_from_msg, pose_msg, stamp_ns
 
 
+
+
 class HapticBridgeNode(OMNode):
     #: take effect while running (``ros2 param set /haptic_bridge scale 0.2``), checked by the schema
     LIVE = HapticBridge.LIVE
 
-    def __init__(self, target_sink=None):
+    def __init__(self, target_sink=None, gate=None):
         """``target_sink(p, stamp_ns)``: in the control host (``control_host.hosted_bridge``),
         each target also goes straight to the control loop (the host's controller then reads no
         ``servo_cp``); returns why it was refused, or None. The host then also feeds the measured
         tip, the controller status and the margins in-process (``feed_tip``, ``feed_controller``)
-        instead of this node subscribing to them: three 100 Hz topics fewer for its executor."""
+        instead of this node subscribing to them: three 100 Hz topics fewer for its executor.
+
+        Hosted, a device sample is not processed in the executor's callback: ``on_device`` only
+        queues it, the host's loop thread runs it through the bridge's maths at the start of its
+        next cycle (``process_device``: the target reaches the step of that cycle) and its
+        publisher thread publishes what it produced (``publish_processed``), as a ros2_control
+        controller manager reads its hardware interfaces in its loop. ``gate()``: called by the
+        executor's other callbacks (watchdog, buttons) before they work: the host returns when
+        its loop has the time to spare."""
         super().__init__("haptic_bridge")
         self.target_sink = target_sink
         self.hosted = target_sink is not None
+        self.gate = gate
+        self._pending: collections.deque = collections.deque()     # hosted: (position, stamp, frame_id)
+        self._processed: collections.deque = collections.deque()   # hosted: (output, stamp) to publish
         # the host's publisher thread feeds while the executor thread runs the device callbacks
         self._lock = threading.Lock()
         p = self.params
@@ -142,7 +156,10 @@ class HapticBridgeNode(OMNode):
             self.force.set_tip(p, self.now())
 
     def on_buttons(self, msg: Joy) -> None:
+        if self.gate is not None:
+            self.gate()
         with self._lock:
+            self._drain()
             self.log(self.core.set_buttons(list(msg.buttons), self.now()))
             self.set_status(self.core.status)
             if not self.core.clutch:
@@ -150,6 +167,9 @@ class HapticBridgeNode(OMNode):
 
     def on_device(self, msg: PoseStamped) -> None:
         p = msg.pose.position
+        if self.hosted:      # the host's loop processes it (process_device)
+            self._pending.append(([p.x, p.y, p.z], msg.header.stamp, msg.header.frame_id))
+            return
         stamp = stamp_ns(msg.header.stamp) * 1e-9
         with self._lock:
             out = self.core.device([p.x, p.y, p.z], self.now(), stamp or None)
@@ -158,6 +178,52 @@ class HapticBridgeNode(OMNode):
             if msg.header.frame_id:
                 self.force_frame = msg.header.frame_id
             self.publish_force(lambda t: self.force.update(self.core.hand, out.engaged, t))
+
+    def process_device(self) -> bool:
+        """(Hosted; the host's loop thread.) The device samples ``on_device`` queued, oldest
+        first, through the bridge's maths: each target goes to ``target_sink`` at once, what is to
+        be published waits for ``publish_processed``. Never blocks: when another thread holds the
+        bridge's lock the samples stay queued for the next call (returns False)."""
+        if not self._pending:
+            return True
+        if not self._lock.acquire(blocking=False):
+            return False
+        try:
+            self._drain()
+        finally:
+            self._lock.release()
+        return True
+
+    def _drain(self) -> None:
+        """The queued device samples through the maths (the caller holds the lock). The
+        executor's buttons and watchdog callbacks drain first too, so the bridge sees samples and
+        clutch changes in the order they arrived."""
+        while self._pending:
+            position, header_stamp, frame_id = self._pending.popleft()
+            stamp = stamp_ns(header_stamp) * 1e-9
+            out = self.core.device(position, self.now(), stamp or None)
+            stamp_msg = header_stamp if stamp else None
+            if out.target is not None:
+                self._last_pub = time.monotonic()
+                reason = self.target_sink(out.target, stamp_ns(stamp_msg) if stamp_msg is not None else None)
+                if reason:
+                    out.messages.append(f"rejected target: {reason}")
+            if frame_id:
+                self.force_frame = frame_id
+            self._processed.append((out, stamp_msg))
+
+    def publish_processed(self) -> bool:
+        """(Hosted; the host's publisher thread.) Publishes what ``process_device`` produced: the
+        log lines, servo_cp (for the record) and the force; returns whether there was any."""
+        if not self._processed:
+            return False
+        with self._lock:
+            while self._processed:
+                out, stamp = self._processed.popleft()
+                self.log(out.messages)
+                self.publish(out, stamp, to_sink=False)
+                self.publish_force(lambda t: self.force.update(self.core.hand, out.engaged, t))
+        return True
 
     # ------------------------------------------------------------ force feedback (/touch/servo_cf)
     def _init_force(self, p, eye) -> None:
@@ -214,7 +280,10 @@ class HapticBridgeNode(OMNode):
         self.pub_force.publish(msg)
 
     def watchdog(self) -> None:
+        if self.gate is not None:
+            self.gate()
         with self._lock:
+            self._drain()
             self._watchdog()
 
     def _watchdog(self) -> None:
@@ -227,13 +296,15 @@ class HapticBridgeNode(OMNode):
         else:
             self.set_status(out.status)
 
-    def publish(self, out, stamp) -> None:
+    def publish(self, out, stamp, to_sink: bool = True) -> None:
+        """The status, the target to ``target_sink`` (unless ``to_sink`` is False: it went there
+        already) and on servo_cp, stamped ``stamp`` (None: now)."""
         self.set_status(out.status if out.target is not None else "waiting")
         if out.target is None:
             return
         stamp = stamp if stamp is not None else self.get_clock().now().to_msg()
         self._last_pub = time.monotonic()
-        if self.target_sink is not None:
+        if self.target_sink is not None and to_sink:
             reason = self.target_sink(out.target, stamp_ns(stamp))
             if reason:
                 self.log([f"rejected target: {reason}"])

@@ -20,7 +20,7 @@ from sensor_msgs.msg import Joy
 from orbital_manipulation.core.config import ConfigError
 from orbital_manipulation.devices.patterns import PatternError, make_pattern
 from orbital_manipulation.ros.interfaces import absolute
-from orbital_manipulation.ros.nodes.common import STREAM_PUB, Diagnostics, OMNode, main_for
+from orbital_manipulation.ros.nodes.common import STREAM_PUB, Diagnostics, OMNode, apply_realtime, main_for
 
 
 class TouchDevice(OMNode):
@@ -45,6 +45,11 @@ class TouchDevice(OMNode):
                                 lambda: {"pattern": p["pattern"], "clutch": self.clutch,
                                          "t (s)": 0.0 if self.t0 is None
                                          else (self.get_clock().now().nanoseconds - self.t0) * 1e-9})
+        # the sampling thread (this one: the executor's timer) at real-time priority, as a real
+        # device's driver: a sample is stamped, then published; preempted between the two by the
+        # control host's threads, its latency grows (docs/control_host.md)
+        for w in apply_realtime(int(p["sched_priority"]), []):
+            self.get_logger().warning(w.replace("the loop", "the device"))
         self.get_logger().info(f"pattern {p['pattern']} at {p['rate_hz']:.0f} Hz, clutch schedule "
                                f"{p['clutch_schedule']}" + (", waiting for a subscriber" if self.wait else ""))
 
