@@ -81,11 +81,20 @@ def test_the_host_killed_leaves_a_complete_bag_that_passes_the_safety_replay(gra
     def recorded():
         for m in gprobe.msgs["/recorder/status"]:
             st = json.loads(m.data)
-            if st.get("bag") == str(logs / "bag_kill") and st["topics"].get("/controller/servo_jp", 0) > 20:   # batches of record_batch commands
+            # batches of record_batch cycles on both full-rate streams, and the registration the
+            # replay needs: discovery of the host's publishers completes one by one
+            counts = st.get("topics", {}) if st.get("bag") == str(logs / "bag_kill") else {}
+            if (counts.get("/controller/servo_jp", 0) > 20 and counts.get("/controller/measured_js", 0) > 20
+                    and counts.get("/controller/registration", 0) >= 1):
                 return True
         return False
 
-    drive_until(gprobe, recorded, 90, "the new recorder taking in the full-rate record")
+    try:
+        drive_until(gprobe, recorded, 90, "the new recorder taking in the full-rate record")
+    except AssertionError:
+        last = [json.loads(m.data) for m in gprobe.msgs["/recorder/status"]][-2:]
+        raise AssertionError(f"the new recorder did not take in both full-rate streams and the registration; "
+                             f"the last recorder statuses: {last}") from None
     graph["control_host"].proc.send_signal(signal.SIGKILL)
     graph["control_host"].proc.wait(10)
     assert rec.stop(signal.SIGINT) == 0, rec.output()

@@ -97,6 +97,9 @@ CPU_WINDOW = 1000
 #: s: the publisher starts a record only this long or longer before the loop's GIL reserve
 #: begins (a record costs 20-150 us of publisher CPU; the reserve absorbs an overlong one)
 PUBLISH_SLOT = 150e-6
+#: records: with this many waiting, the publisher works without waiting for the loop's slack (a
+#: slow machine leaves too little of it; the record must not be lost: the loop then waits instead)
+PUBLISH_BACKLOG = 20
 
 
 class _Timespec(ctypes.Structure):
@@ -222,7 +225,7 @@ class ControlHost:
             # one topic hop (the device's), not three
             from orbital_manipulation.ros.nodes.haptic_bridge import HapticBridgeNode
 
-            self.bridge = HapticBridgeNode(target_sink=self.controller.loop.set_target, gate=self.wait_for_slack)
+            self.bridge = HapticBridgeNode(target_sink=self.controller.loop.set_target)
             self.controller.report_sink = self.bridge.feed_controller
             self.ros_nodes += (self.bridge,)
         for k, (node, a) in enumerate(zip(self.arms, self.controller.cell.names)):
@@ -439,7 +442,8 @@ class ControlHost:
         """Publishes the records in the loop's slack, one unit of work at a time (``publish_units``:
         a message or two): a unit is started only when at least ``PUBLISH_SLOT`` remains before
         the loop's GIL reserve; otherwise (and when there is no record) this thread sleeps to the
-        loop's next deadline, which it passes (waiting for the GIL) when the loop's cycle ends."""
+        loop's next deadline, which it passes (waiting for the GIL) when the loop's cycle ends.
+        With ``PUBLISH_BACKLOG`` records waiting it works at once: the record comes first."""
         if self.priority > 1:
             apply_realtime(self.priority - 1, [])     # refused: the loop thread says so once
         records = self.records
@@ -448,7 +452,7 @@ class ControlHost:
             if self._running:
                 live = self.loop_thread.is_alive()
                 wait = self.next_deadline - self.gil_reserve - time.monotonic()
-                if (units is None and not records) or (live and wait < PUBLISH_SLOT):
+                if (units is None and not records) or (live and wait < PUBLISH_SLOT and len(records) < PUBLISH_BACKLOG):
                     if units is None:
                         self._flush_batches(time.monotonic() - BATCH_MAX_AGE)   # a stalled loop: what is batched goes out
                     time.sleep(self._to_next_deadline(wait) if live else BATCH_MAX_AGE)
@@ -474,19 +478,6 @@ class ControlHost:
         """s to sleep for a thread that found only ``wait`` s before the loop's GIL reserve: to the
         loop's next deadline (it then gets the GIL when the loop's cycle ends)."""
         return min(max(wait + self.gil_reserve, 20e-6), BATCH_MAX_AGE)
-
-    def wait_for_slack(self, need: float = 2 * PUBLISH_SLOT) -> None:
-        """For the host's other threads (the hosted bridge's executor callbacks): returns when at
-        least ``need`` s remain before the loop's GIL reserve, or at the latest right after the
-        loop's next cycle (at once when the loop is not running)."""
-        seen = None
-        while self._running and self.loop_thread.is_alive():
-            deadline = self.next_deadline
-            wait = deadline - self.gil_reserve - time.monotonic()
-            if wait >= need or (seen is not None and deadline != seen):
-                return
-            seen = deadline
-            time.sleep(self._to_next_deadline(wait))
 
     def _flush_batches(self, older_than: float | None = None) -> None:
         """Publish the partial full-rate batches whose first sample is older than ``older_than``

@@ -202,6 +202,9 @@ class NodeEntry:
 ARM_NODES = tuple(NodeEntry(f"{a}/arm_interface", "arm_interface", "arm_interface", f"/{a}") for a in ARMS)
 CONTROLLER_NODE = NodeEntry("vfi_controller", "vfi_controller", "vfi_controller")
 BRIDGE_NODE = NodeEntry("haptic_bridge", "haptic_bridge", "haptic_bridge")
+#: the hosted bridge's device input: the node holding its /touch/measured_cp subscription, which
+#: the host's loop reads (no executor spins it; nodes/haptic_bridge.py)
+BRIDGE_INPUT_NAME, BRIDGE_INPUT_NAMESPACE = "device_input", "/haptic_bridge"
 #: the rclpy nodes the control host holds (in one process); with ``control_host.hosted_bridge``
 #: (default) also the haptic bridge, whose target then reaches the loop without a topic hop
 HOSTED_NODES = (CONTROLLER_NODE,) + ARM_NODES

@@ -61,7 +61,7 @@ import numpy as np
 import yaml
 
 from orbital_manipulation.core.units import format_margin
-from orbital_manipulation.ros.interfaces import absolute
+from orbital_manipulation.ros.interfaces import BRIDGE_INPUT_NAME, BRIDGE_INPUT_NAMESPACE, absolute
 
 EXIT_OK, EXIT_NODE, EXIT_CONFIG, EXIT_SAFETY = 0, 1, 2, 4
 
@@ -418,8 +418,8 @@ class Monitor:
         subs = {i.node_name for i in self.node.get_subscriptions_info_by_topic("/needle_arm/servo_jp")}
         if "recorder" not in subs:
             out.append("recorder: not subscribed to /needle_arm/servo_jp")
-        subs = {i.node_name for i in self.node.get_subscriptions_info_by_topic("/touch/measured_cp")}
-        if "haptic_bridge" not in subs:
+        subs = {(i.node_namespace, i.node_name) for i in self.node.get_subscriptions_info_by_topic("/touch/measured_cp")}
+        if ("/", "haptic_bridge") not in subs and (BRIDGE_INPUT_NAMESPACE, BRIDGE_INPUT_NAME) not in subs:
             out.append("haptic_bridge: not subscribed to /touch/measured_cp")
         return out
 

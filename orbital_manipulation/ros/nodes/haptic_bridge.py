@@ -41,39 +41,37 @@ import time
 import numpy as np
 
 from geometry_msgs.msg import PoseStamped, WrenchStamped
+from rclpy.node import Node
 from sensor_msgs.msg import Joy
 from std_msgs.msg import Float64MultiArray, String
 
 from orbital_manipulation.devices.haptic import ForceFeedback, ForceParams, HapticBridge, HapticParams
-from orbital_manipulation.ros.interfaces import absolute
+from orbital_manipulation.ros.interfaces import BRIDGE_INPUT_NAME, BRIDGE_INPUT_NAMESPACE, absolute
 from orbital_manipulation.ros.nodes.common import LATCHED, STREAM_PUB, STREAM_SUB, Diagnostics, OMNode, main_for, pose_from_msg, pose_msg, stamp_ns
-
-
 
 
 class HapticBridgeNode(OMNode):
     #: take effect while running (``ros2 param set /haptic_bridge scale 0.2``), checked by the schema
     LIVE = HapticBridge.LIVE
 
-    def __init__(self, target_sink=None, gate=None):
+    def __init__(self, target_sink=None):
         """``target_sink(p, stamp_ns)``: in the control host (``control_host.hosted_bridge``),
         each target also goes straight to the control loop (the host's controller then reads no
         ``servo_cp``); returns why it was refused, or None. The host then also feeds the measured
         tip, the controller status and the margins in-process (``feed_tip``, ``feed_controller``)
         instead of this node subscribing to them: three 100 Hz topics fewer for its executor.
 
-        Hosted, a device sample is not processed in the executor's callback: ``on_device`` only
-        queues it, the host's loop thread runs it through the bridge's maths at the start of its
-        next cycle (``process_device``: the target reaches the step of that cycle) and its
-        publisher thread publishes what it produced (``publish_processed``), as a ros2_control
-        controller manager reads its hardware interfaces in its loop. ``gate()``: called by the
-        executor's other callbacks (watchdog, buttons) before they work: the host returns when
-        its loop has the time to spare."""
+        Hosted, the device samples do not go through the executor: the device topic is read by
+        the host's loop thread at the start of each cycle (``process_device``: the samples are
+        taken from the subscription and run through the bridge's maths, so the target reaches the
+        step of that cycle), and the host's publisher thread publishes what they produced
+        (``publish_processed``), as a ros2_control controller manager reads its hardware
+        interfaces in its loop. The subscription belongs to a node of its own,
+        ``/haptic_bridge/device_input``, which no executor spins (an executor would take the
+        samples first, through the GIL the loop needs)."""
         super().__init__("haptic_bridge")
         self.target_sink = target_sink
         self.hosted = target_sink is not None
-        self.gate = gate
-        self._pending: collections.deque = collections.deque()     # hosted: (position, stamp, frame_id)
         self._processed: collections.deque = collections.deque()   # hosted: (output, stamp) to publish
         # the host's publisher thread feeds while the executor thread runs the device callbacks
         self._lock = threading.Lock()
@@ -86,7 +84,14 @@ class HapticBridgeNode(OMNode):
         self._status = None
         self.pub = self.create_publisher(PoseStamped, absolute("/needle_arm/servo_cp"), STREAM_PUB)
         self.pub_status = self.create_publisher(String, absolute("/haptic/status"), LATCHED)
-        self.create_subscription(PoseStamped, absolute("/touch/measured_cp"), self.on_device, STREAM_SUB)
+        self._input = None
+        if self.hosted:     # read by the host's loop (process_device); no executor spins this node
+            self._input = Node(BRIDGE_INPUT_NAME, namespace=BRIDGE_INPUT_NAMESPACE, context=self.context,
+                               start_parameter_services=False)
+            self._device_sub = self._input.create_subscription(PoseStamped, absolute("/touch/measured_cp"),
+                                                               lambda msg: None, STREAM_SUB)
+        else:
+            self.create_subscription(PoseStamped, absolute("/touch/measured_cp"), self.on_device, STREAM_SUB)
         self.create_subscription(Joy, absolute("/touch/buttons"), self.on_buttons, STREAM_SUB)
         if not self.hosted:
             self.create_subscription(PoseStamped, absolute("/needle_arm/measured_cp"), self.on_tip, STREAM_SUB)
@@ -100,6 +105,10 @@ class HapticBridgeNode(OMNode):
             f"scale {p['scale']}, rotation rpy {p['rotation_rpy_deg']} deg, low-pass {p['cutoff_hz']} Hz, "
             f"speed limit {1e3 * p['max_speed']:.1f} mm/s, clamp radius "
             f"{1e3 * (eye['radius'] - p['clamp_margin']):.1f} mm, timeout {1e3 * p['timeout']:.0f} ms")
+
+    def cleanup(self) -> None:
+        if self._input is not None:
+            self._input.destroy_node()
 
     def diagnostic_values(self) -> dict:
         c = self.core
@@ -156,8 +165,6 @@ class HapticBridgeNode(OMNode):
             self.force.set_tip(p, self.now())
 
     def on_buttons(self, msg: Joy) -> None:
-        if self.gate is not None:
-            self.gate()
         with self._lock:
             self._drain()
             self.log(self.core.set_buttons(list(msg.buttons), self.now()))
@@ -167,9 +174,6 @@ class HapticBridgeNode(OMNode):
 
     def on_device(self, msg: PoseStamped) -> None:
         p = msg.pose.position
-        if self.hosted:      # the host's loop processes it (process_device)
-            self._pending.append(([p.x, p.y, p.z], msg.header.stamp, msg.header.frame_id))
-            return
         stamp = stamp_ns(msg.header.stamp) * 1e-9
         with self._lock:
             out = self.core.device([p.x, p.y, p.z], self.now(), stamp or None)
@@ -180,12 +184,10 @@ class HapticBridgeNode(OMNode):
             self.publish_force(lambda t: self.force.update(self.core.hand, out.engaged, t))
 
     def process_device(self) -> bool:
-        """(Hosted; the host's loop thread.) The device samples ``on_device`` queued, oldest
-        first, through the bridge's maths: each target goes to ``target_sink`` at once, what is to
-        be published waits for ``publish_processed``. Never blocks: when another thread holds the
-        bridge's lock the samples stay queued for the next call (returns False)."""
-        if not self._pending:
-            return True
+        """(Hosted; the host's loop thread.) The device samples that arrived, oldest first,
+        through the bridge's maths: each target goes to ``target_sink`` at once, what is to be
+        published waits for ``publish_processed``. Never blocks: when another thread holds the
+        bridge's lock the samples stay in the subscription for the next call (returns False)."""
         if not self._lock.acquire(blocking=False):
             return False
         try:
@@ -195,11 +197,20 @@ class HapticBridgeNode(OMNode):
         return True
 
     def _drain(self) -> None:
-        """The queued device samples through the maths (the caller holds the lock). The
-        executor's buttons and watchdog callbacks drain first too, so the bridge sees samples and
-        clutch changes in the order they arrived."""
-        while self._pending:
-            position, header_stamp, frame_id = self._pending.popleft()
+        """(Hosted.) The device samples waiting in the subscription through the maths (the caller
+        holds the lock). The executor's buttons and watchdog callbacks drain first too, so the
+        bridge sees samples and clutch changes in the order they arrived."""
+        if self._input is None:
+            return
+        handle = self._device_sub.handle
+        while True:
+            with handle:         # what rclpy's executors do to take a message
+                taken = handle.take_message(PoseStamped, False)
+            if taken is None:
+                return
+            msg = taken[0]
+            pos, header_stamp, frame_id = msg.pose.position, msg.header.stamp, msg.header.frame_id
+            position = [pos.x, pos.y, pos.z]
             stamp = stamp_ns(header_stamp) * 1e-9
             out = self.core.device(position, self.now(), stamp or None)
             stamp_msg = header_stamp if stamp else None
@@ -280,8 +291,6 @@ class HapticBridgeNode(OMNode):
         self.pub_force.publish(msg)
 
     def watchdog(self) -> None:
-        if self.gate is not None:
-            self.gate()
         with self._lock:
             self._drain()
             self._watchdog()
