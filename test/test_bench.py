@@ -44,3 +44,17 @@ def test_bench_quick_json_has_the_documented_keys(tmp_path):
     assert data["graph"] == {}
     assert data["machine"]["cores"] >= 1
 
+
+
+def test_machine_floor_measures_a_bare_loop_with_the_graph_figures():
+    """The bench's reference for the graph figures: a bare loop of the same period on the host's
+    loop CPUs and priority (no timing assertion: only that the figures are there and consistent)."""
+    from orbital_manipulation.tools.bench import machine_floor
+
+    f = machine_floor(1000.0, 1.0)
+    assert f["cycles"] > 100
+    assert 0.0 <= f["on_time_fraction"] <= 1.0
+    pm = f["period_ms"]
+    assert 0 < pm["median"] <= pm["p99"] <= pm["p999"] <= pm["max"]
+    assert 0 < f["achieved_rate_hz"] <= 1100.0
+    assert f["steal_ms"] is None or f["steal_ms"] >= 0

@@ -253,6 +253,8 @@ class ControlHost:
         self.fault = [None, None]           # why arm i's backend failed this cycle (read / command)
         self.arm_state = [("holding", "no command yet")] * 2
         self._running = True                # False: the loop and then the publisher end
+        self._cycle_end = threading.Lock()    # released by the loop at the end of each cycle
+        self._cycle_end.acquire()
         self._zero = [np.zeros(len(n)) for n in self.loop.names]
         if self.record_full_rate:
             # the command stream's first batch is half a batch: the two streams then fill (and
@@ -400,6 +402,8 @@ class ControlHost:
             self.records.append((now, read_stamp, q_read, v_read, ticks, changes))
         else:
             self.dropped += 1
+        if self._cycle_end.locked():
+            self._cycle_end.release()       # the publisher, if it waits, goes on (see _wait_for_cycle_end)
 
     def _read_device(self) -> None:
         """The hosted haptic bridge's queued device samples -> the loop's target (this cycle's).
@@ -441,8 +445,8 @@ class ControlHost:
     def _run_publisher(self) -> None:
         """Publishes the records in the loop's slack, one unit of work at a time (``publish_units``:
         a message or two): a unit is started only when at least ``PUBLISH_SLOT`` remains before
-        the loop's GIL reserve; otherwise (and when there is no record) this thread sleeps to the
-        loop's next deadline, which it passes (waiting for the GIL) when the loop's cycle ends.
+        the loop's GIL reserve; otherwise (and when there is no record) this thread waits for the
+        end of the loop's next cycle (``_wait_for_cycle_end``, on a lock, not on the GIL).
         With ``PUBLISH_BACKLOG`` records waiting it works at once: the record comes first."""
         if self.priority > 1:
             apply_realtime(self.priority - 1, [])     # refused: the loop thread says so once
@@ -455,7 +459,10 @@ class ControlHost:
                 if (units is None and not records) or (live and wait < PUBLISH_SLOT and len(records) < PUBLISH_BACKLOG):
                     if units is None:
                         self._flush_batches(time.monotonic() - BATCH_MAX_AGE)   # a stalled loop: what is batched goes out
-                    time.sleep(self._to_next_deadline(wait) if live else BATCH_MAX_AGE)
+                    if live:
+                        self._wait_for_cycle_end()
+                    else:
+                        time.sleep(BATCH_MAX_AGE)
                     continue
             try:
                 if units is None:
@@ -474,10 +481,13 @@ class ControlHost:
 
                     self.log.error("publishing failed:\n" + traceback.format_exc())
 
-    def _to_next_deadline(self, wait: float) -> float:
-        """s to sleep for a thread that found only ``wait`` s before the loop's GIL reserve: to the
-        loop's next deadline (it then gets the GIL when the loop's cycle ends)."""
-        return min(max(wait + self.gil_reserve, 20e-6), BATCH_MAX_AGE)
+    def _wait_for_cycle_end(self) -> None:
+        """Block (without the GIL) until the loop ends a cycle: ``_cycle_end`` is a lock the loop
+        releases at the end of each cycle and this acquire takes again (a release from an earlier
+        cycle lets it through at once; the caller then looks at the slack again). Waiting on the
+        GIL instead would hand this thread the GIL whenever the loop releases it mid-cycle: numpy
+        releases it in every BLAS call (``@``, ``dot``, ``linalg.norm``), even on 3-vectors."""
+        self._cycle_end.acquire(timeout=BATCH_MAX_AGE)
 
     def _flush_batches(self, older_than: float | None = None) -> None:
         """Publish the partial full-rate batches whose first sample is older than ``older_than``

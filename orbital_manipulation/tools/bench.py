@@ -42,6 +42,9 @@ commands, ``on_time_fraction`` (periods <= 1.5 T), ``latency_ms_median`` / ``lat
 from both arms' ``measured_cp`` poses: where each shaft crosses the eye sphere), ``max_step_us``
 (the longest Controller.step, from the status), ``cpu_percent`` (all nodes, % of one core) and
 CPU / RSS of every node (from /proc), with the load average before and after.
+``graph.floor.1000``: the machine's floor for those figures, measured in the same bench: a bare
+Python loop (no ROS) of the same period on the control host's loop CPUs and priority, with the
+hypervisor's steal time meanwhile (``machine_floor``).
 
 Timings are wall-clock on whatever else runs on the machine: the load average is recorded.
 """
@@ -461,6 +464,84 @@ class _Empty:
     messages = ()
 
 
+_FLOOR_LOOP = """
+import json, os, struct, sys, time
+rate, seconds, work, cpus, priority = float(sys.argv[1]), float(sys.argv[2]), float(sys.argv[3]), \\
+    json.loads(sys.argv[4]), int(sys.argv[5])
+try:
+    dma = open("/dev/cpu_dma_latency", "wb", buffering=0)
+    dma.write(struct.pack("i", 0))
+except OSError:
+    dma = None
+try:
+    if cpus:
+        os.sched_setaffinity(0, set(cpus))
+    if priority > 0:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+except OSError:
+    pass
+T, n = 1.0 / rate, int(seconds * rate)
+stamps = [0.0] * n
+deadline = time.monotonic()
+for k in range(n):
+    deadline += T
+    delay = deadline - time.monotonic()
+    if delay > 0:
+        time.sleep(delay)
+    now = time.monotonic()
+    if now - deadline > T:
+        deadline = now
+    end = now + work
+    while time.monotonic() < end:
+        pass
+    stamps[k] = time.monotonic()
+print(json.dumps(stamps))
+"""
+
+
+def steal_ticks() -> int:
+    """The machine's steal time so far (/proc/stat, USER_HZ ticks: time the hypervisor ran
+    something else while a vCPU wanted to run); -1 where unknown."""
+    try:
+        with open("/proc/stat") as f:
+            fields = f.readline().split()
+        return int(fields[8])
+    except (OSError, IndexError, ValueError):
+        return -1
+
+
+def machine_floor(rate_hz: float, seconds: float, work_us: float = 300.0) -> dict:
+    """What this machine gives any loop of the graph's period: a bare Python loop (no ROS, no
+    GIL contention) of period 1/rate on the control host's loop CPUs and SCHED_FIFO priority,
+    ``work_us`` of busy work per cycle, against absolute deadlines as the host's loop; its
+    commands' figures as the graph's (``period_ms``, ``on_time_fraction``, ``achieved_rate_hz``),
+    with the steal time the hypervisor took meanwhile. The graph's figures are then read against
+    this floor, measured in the same bench, minutes apart."""
+    from orbital_manipulation.core.config import default_config_path, node_parameters, read_parameter_file
+
+    host = node_parameters(read_parameter_file(default_config_path()), "control_host")
+    cpus = [int(c) for c in host.get("cpu_affinity", [])]
+    cpus = [c for c in cpus if c < (os.cpu_count() or 1)]
+    priority = int(host.get("sched_priority", 0))
+    steal0, load0 = steal_ticks(), os.getloadavg()[0]
+    proc = subprocess.run([sys.executable, "-c", _FLOOR_LOOP, str(rate_hz), str(seconds), str(work_us * 1e-6),
+                           json.dumps(cpus), str(priority)], capture_output=True, text=True, timeout=seconds * 3 + 60)
+    steal1 = steal_ticks()
+    if proc.returncode != 0:
+        raise RuntimeError(f"the floor loop failed: {proc.stderr.strip()[-300:]}")
+    stamps = np.array(json.loads(proc.stdout))
+    stamps = stamps[int(min(1.0, seconds / 10) * rate_hz):]          # the first second warms up
+    dt = np.diff(stamps)
+    T = 1.0 / rate_hz
+    return {"achieved_rate_hz": float(dt.size / (stamps[-1] - stamps[0])),
+            "on_time_fraction": float(np.mean(dt <= 1.5 * T)),
+            "period_ms": {"median": float(np.median(dt) * 1e3), "p99": float(np.percentile(dt, 99) * 1e3),
+                          "p999": float(np.percentile(dt, 99.9) * 1e3), "max": float(dt.max() * 1e3)},
+            "cycles": int(dt.size), "work_us": work_us, "cpus": cpus, "sched_priority": priority,
+            "steal_ms": None if steal0 < 0 else (steal1 - steal0) * 1e3 / os.sysconf("SC_CLK_TCK"),
+            "load_average": [load0, os.getloadavg()[0]]}
+
+
 def _busy_loops(n: int = 2) -> list:
     """``n`` busy loops of the bench's own (one per core), the load of the ``--loaded`` runs."""
     procs = []
@@ -604,6 +685,19 @@ def print_graph(variant, rate, g):
         print(f"         {label:32s} CPU {n['cpu_percent']:5.1f} %  RSS {n['rss_start_mb']:.1f} -> {n['rss_end_mb']:.1f} MB")
 
 
+def print_floor(f) -> None:
+    head = f"  {'machine floor':22s}  1000 Hz"
+    if "error" in f:
+        print(f"{head}: not run ({f['error']})")
+        return
+    pm = f["period_ms"]
+    steal = "unknown" if f["steal_ms"] is None else f"{f['steal_ms']:.0f} ms"
+    print(f"{head}: a bare Python loop, {f['work_us']:.0f} us of work per cycle, CPUs {f['cpus']}, FIFO "
+          f"{f['sched_priority']}: achieved {f['achieved_rate_hz']:.1f} Hz, on time {100 * f['on_time_fraction']:.2f} % "
+          f"(period p99 {pm['p99']:.2f} ms, p99.9 {pm['p999']:.2f} ms, max {pm['max']:.2f} ms); the hypervisor's "
+          f"steal time meanwhile {steal}; load {f['load_average'][0]:.2f} -> {f['load_average'][1]:.2f}")
+
+
 def run(args) -> dict:
     from orbital_manipulation.core.config import load_shared
 
@@ -667,6 +761,13 @@ def run(args) -> dict:
             if variant == "composed":                 # graph.<rate>: the default layout's figures
                 result["graph"][str(int(rate))] = g
             print_graph(variant, rate, g)
+        if any(rate == 1000.0 for _, rate, _ in graph_runs(args)):
+            try:
+                f = machine_floor(1000.0, seconds)
+            except Exception as exc:  # noqa: BLE001
+                f = {"error": f"{type(exc).__name__}: {exc}"}
+            result["graph"]["floor"] = {"1000": f}
+            print_floor(f)
     blas_env = {k: os.environ[k] for k in OPENBLAS_VARS if k in os.environ}
     if blas_env and not args.no_scaling:
         result["control_step_us_openblas_unset"] = openblas_unset_run(steps)
