@@ -34,7 +34,9 @@ def test_sleep_holding_gil_keeps_the_other_python_threads_out():
         before = counter[0]
         sleep_holding_gil(time.monotonic() + 0.02)
         held = counter[0] - before
-        time.sleep(0.02)                 # releases the GIL: the spinner runs again
+        deadline = time.monotonic() + 30.0
+        while counter[0] - before - held == 0 and time.monotonic() < deadline:
+            time.sleep(0.01)             # releases the GIL: the spinner runs again
         released = counter[0] - before - held
     finally:
         stop.set()

@@ -70,6 +70,8 @@ def off_setpoint(q, q_des, tol):
         if abs(q[j] - q_des[j]) >= tol:
             return True
     return False
+
+
 OVERRUN_STATUS = "step overrun"
 
 

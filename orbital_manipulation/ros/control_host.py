@@ -26,7 +26,8 @@ Threads:
                 full the newest record is dropped and counted, ``publish_dropped`` in the status:
                 the loop never waits for it) and publishes the topic contract through the nodes.
     main        rclpy's executor: services (controller/set_orbital, hold, resume), the hosted
-                haptic bridge's device callbacks (or ``/needle_arm/servo_cp``).
+                haptic bridge's buttons and watchdog (or ``/needle_arm/servo_cp``); the loop thread
+                itself takes the device samples (``HapticBridgeNode.process_device``).
 
 The GIL. The three threads share one interpreter lock, and a loop thread that wakes at its
 deadline while another thread holds the lock waits for it; that wait, not the OS, was most of
@@ -34,8 +35,9 @@ the loop's lateness (docs/control_host.md). So the loop **reserves the GIL**: it
 ``gil_reserve_us`` before its deadline, takes the lock (waiting, if it must, for the holder's
 current piece of work, inside the reserve), and sleeps out the rest of the reserve holding it
 (``sleep_holding_gil``); the cycle then starts on time and runs to its end without a hand-over.
-The publisher works in the loop's slack: it starts a record only when at least
-``PUBLISH_SLOT`` remains before the reserve begins, and otherwise waits for the next cycle.
+The publisher works in the loop's slack: it starts a unit of a record only when at least
+``PUBLISH_SLOT`` remains before the reserve begins, and otherwise waits (on a lock, not on the
+GIL) for the end of the loop's next cycle.
 
 What is published, and at which rate (the contract topics stay; what is decimated is said here):
     /controller/servo_jp       JointTrajectory, both arms (12 joints), one point per command of the
@@ -94,8 +96,8 @@ GIL_SWITCH_INTERVAL = 1e-3
 BATCH_MAX_AGE = 0.05
 #: cycles over which the status reports the loop thread's CPU time per cycle (median, p99)
 CPU_WINDOW = 1000
-#: s: the publisher starts a record only this long or longer before the loop's GIL reserve
-#: begins (a record costs 20-150 us of publisher CPU; the reserve absorbs an overlong one)
+#: s: the publisher starts a unit of a record (a message or two) only this long or longer before
+#: the loop's GIL reserve begins (a unit costs 20-150 us; the reserve absorbs an overlong one)
 PUBLISH_SLOT = 150e-6
 #: records: with this many waiting, the publisher works without waiting for the loop's slack (a
 #: slow machine leaves too little of it; the record must not be lost: the loop then waits instead)
@@ -220,9 +222,9 @@ class ControlHost:
         self.arms = [ArmInterface(namespace=f"/{a}", hosted=True) for a in ARMS]
         self.ros_nodes = (self.host, self.controller, *self.arms)
         if self.hosted_bridge:
-            # the haptic bridge's device callbacks run in this process's executor thread (as the
-            # servo_cp callback did) and hand each target to the loop: device -> arm command is
-            # one topic hop (the device's), not three
+            # the haptic bridge in this process: the loop thread takes its device samples and
+            # hands each target to the step (cycle -> _read_device): device -> arm command is one
+            # topic hop (the device's), not three
             from orbital_manipulation.ros.nodes.haptic_bridge import HapticBridgeNode
 
             self.bridge = HapticBridgeNode(target_sink=self.controller.loop.set_target)
@@ -239,7 +241,7 @@ class ControlHost:
         self.record_full_rate = bool(hp["record_full_rate"])
         self.log = self.host.get_logger()
         # the records of the cycles for the publisher: deque.append/popleft are atomic, so the
-        # loop hands a record over without a lock or a notify (the publisher polls, see below)
+        # loop hands a record over without a queue's lock and condition (see _run_publisher)
         self.records: collections.deque = collections.deque()
         self.queue_size = int(hp["publish_queue"])
         self.gil_reserve = 1e-6 * float(hp["gil_reserve_us"])
@@ -406,7 +408,7 @@ class ControlHost:
             self._cycle_end.release()       # the publisher, if it waits, goes on (see _wait_for_cycle_end)
 
     def _read_device(self) -> None:
-        """The hosted haptic bridge's queued device samples -> the loop's target (this cycle's).
+        """The hosted haptic bridge's waiting device samples -> the loop's target (this cycle's).
         A bridge that raises is a bug: logged once per kind, the loop keeps the last target (and
         the bridge's own watchdog holds the needle once its samples stop counting)."""
         try:

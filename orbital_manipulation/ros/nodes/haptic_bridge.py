@@ -73,7 +73,8 @@ class HapticBridgeNode(OMNode):
         self.target_sink = target_sink
         self.hosted = target_sink is not None
         self._processed: collections.deque = collections.deque()   # hosted: (output, stamp) to publish
-        # the host's publisher thread feeds while the executor thread runs the device callbacks
+        # hosted: the loop thread runs the device samples, the publisher thread feeds the tip and
+        # status and publishes, the executor thread runs the buttons and the watchdog
         self._lock = threading.Lock()
         p = self.params
         eye = p["cell"]["eye"]
@@ -173,15 +174,21 @@ class HapticBridgeNode(OMNode):
                 self.publish_force(lambda t: self.force.zero("clutch released"))
 
     def on_device(self, msg: PoseStamped) -> None:
+        with self._lock:
+            out, stamp = self._sample(msg)
+            self.log(out.messages)
+            self.publish(out, stamp)
+            self.publish_force(lambda t: self.force.update(self.core.hand, out.engaged, t))
+
+    def _sample(self, msg: PoseStamped):
+        """One device sample through the bridge's maths (the caller holds the lock): (output, the
+        sample's header stamp, or None when it is unstamped)."""
         p = msg.pose.position
         stamp = stamp_ns(msg.header.stamp) * 1e-9
-        with self._lock:
-            out = self.core.device([p.x, p.y, p.z], self.now(), stamp or None)
-            self.log(out.messages)
-            self.publish(out, msg.header.stamp if stamp else None)
-            if msg.header.frame_id:
-                self.force_frame = msg.header.frame_id
-            self.publish_force(lambda t: self.force.update(self.core.hand, out.engaged, t))
+        out = self.core.device([p.x, p.y, p.z], self.now(), stamp or None)
+        if msg.header.frame_id:
+            self.force_frame = msg.header.frame_id
+        return out, (msg.header.stamp if stamp else None)
 
     def process_device(self) -> bool:
         """(Hosted; the host's loop thread.) The device samples that arrived, oldest first,
@@ -208,20 +215,13 @@ class HapticBridgeNode(OMNode):
                 taken = handle.take_message(PoseStamped, False)
             if taken is None:
                 return
-            msg = taken[0]
-            pos, header_stamp, frame_id = msg.pose.position, msg.header.stamp, msg.header.frame_id
-            position = [pos.x, pos.y, pos.z]
-            stamp = stamp_ns(header_stamp) * 1e-9
-            out = self.core.device(position, self.now(), stamp or None)
-            stamp_msg = header_stamp if stamp else None
+            out, stamp = self._sample(taken[0])
             if out.target is not None:
                 self._last_pub = time.monotonic()
-                reason = self.target_sink(out.target, stamp_ns(stamp_msg) if stamp_msg is not None else None)
+                reason = self.target_sink(out.target, None if stamp is None else stamp_ns(stamp))
                 if reason:
                     out.messages.append(f"rejected target: {reason}")
-            if frame_id:
-                self.force_frame = frame_id
-            self._processed.append((out, stamp_msg))
+            self._processed.append((out, stamp))
 
     def publish_processed(self) -> bool:
         """(Hosted; the host's publisher thread.) Publishes what ``process_device`` produced: the
