@@ -164,6 +164,7 @@
     clutch_schedule: [0.5, 1.0e+9]    # s: [t_on, t_off, ...], clutch held in between
     frame_id: touch_base
     wait_for_subscriber: true
+    wait_for: {measured_cp: [], buttons: []}   # node names that must subscribe first (launch: its recorder, the bridge)
     sched_priority: 40               # SCHED_FIFO priority of its sampling thread, as a real device driver's servo
                                      # thread (needs root or CAP_SYS_NICE, else one warning); 0 = normal scheduling
     circle: {radius: 0.03, period: 8.0}            # 30 mm device circle -> 3 mm needle circle

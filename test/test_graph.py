@@ -278,6 +278,9 @@ def test_needle_follows_the_scripted_device(run_name, request):
         assert target_extent[k] >= 0.02 * followed[k], (target_extent, followed)
         assert tip_extent[k] >= 0.8 * target_extent[k], (tip_extent, target_extent)
     buttons = [(t, bool(msg.buttons[0])) for t, msg in m["/touch/buttons"]]
+    # the bag holds the pattern from its start (the device's clock waits for the recorder): the
+    # clutch released, then engaged at CLUTCH[0]
+    assert buttons and not buttons[0][1], "the bag misses the device's first samples: " + str(buttons[:3])
     edges = [t for (t, b), (_, prev) in zip(buttons[1:], buttons[:-1]) if b != prev]
     bounds = [t_dev[0]] + edges + [max(t_dev[-1], t_tip[-1]) + 1]
     stretches = 0

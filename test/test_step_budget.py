@@ -268,3 +268,88 @@ def test_the_study_target_that_held_for_good_with_one_retry_starting_point_is_re
     k = [n for n, x in enumerate(ij) if tuple(x) == (1, -4)][0]
     r = position(cell, study_params(params), "orbital", points[k], target_id=k, ij=(1, -4))
     assert r.reached and r.stop == "reached", (r.stop, r.tip_error_mm, r.binding)
+
+
+def test_a_solve_is_capped_at_the_time_left():
+    """With a measured iteration time, a solve may take only the iterations that fit before the
+    step's deadline (one capped re-solve took 5-8 ms on a 4 ms period before this cap)."""
+    now = [0.0]
+    b = StepBudget(max_iter=4000, per_solve=300, clock=lambda: now[0], deadline=1e-3)
+    assert b.cap() == 300                         # no iteration time measured yet
+    b.spend(50, 50 * 10e-6)                       # 10 us per iteration
+    assert b.iteration_time == pytest.approx(10e-6)
+    now[0] = 0.6e-3
+    assert b.cap() == 40                          # 0.4 ms left
+    now[0] = 0.99999e-3
+    assert b.cap() == 1 and b.available()         # still before the deadline: at least one
+    b.spend(5, 1.0)                               # under 10 iterations: no estimate from it
+    assert b.iteration_time == pytest.approx(10e-6)
+    b.spend(20, 20 * 20e-6)                       # a slower stretch of the machine: the mean follows
+    assert 10e-6 < b.iteration_time < 20e-6
+    assert StepBudget(100, 300, iteration_time=1.0).cap() == 100   # no deadline: no time cap
+
+
+def test_after_an_overrun_the_step_check_begins_at_the_next_stage(cell, params):
+    """check_step with a budget for one extra solve: from stage 0 it corrects, then overruns at
+    stage 0; begun at stage 2 it re-solves at once with the box shrunk twice."""
+    from orbital_manipulation.core import step_check
+
+    ctl = Controller(cell, params, mode="fixed")
+    q = cell.q0.copy()
+    margins = list(ctl.margins(cell.state(q)).values())
+    st = cell.state(q).arms[1]
+    J = st.J_t[:, cell.slices[1]]
+    v = np.zeros(cell.n)
+    speed = (cell.radius - 0.0005 - np.linalg.norm(st.t)) / ctl.period     # past C_r in one step
+    v[cell.slices[1]] = np.linalg.pinv(J) @ (st.t / np.linalg.norm(st.t) * speed)
+    calls = []
+
+    def one_solve():
+        b = StepBudget(1, 300)
+        return b
+
+    def resolve(scale):
+        calls.append(("resolve", scale))
+        budget.spend(1)
+        return v.copy()
+
+    def correct(qdot, state_next):
+        calls.append(("correct",))
+        budget.spend(1)
+        return v.copy()
+
+    budget = one_solve()
+    qdot, reason, _, _ = step_check.check_step(ctl, q, v, margins, resolve, correct, budget)
+    assert reason == OVERRUN and budget.stage == 0 and calls == [("correct",)] and not qdot.any()
+    calls.clear()
+    budget = one_solve()
+    qdot, reason, _, _ = step_check.check_step(ctl, q, v, margins, resolve, correct, budget, start=2)
+    assert reason == OVERRUN and budget.stage == 2
+    assert calls == [("resolve", pytest.approx(step_check.SHRINK ** 2))]
+
+
+def test_a_step_held_on_its_budget_passes_its_stage_to_the_next(cell, params, monkeypatch):
+    """The controller's side of the carry-over: a step check that overran at stage k makes the
+    next step begin at max(k, its own start + 1) (so consecutive overruns never repeat a stage
+    for good, and wrap after the last); a step that passes makes the next begin at 0."""
+    from orbital_manipulation.core import controller as controller_module
+    from orbital_manipulation.core import step_check
+
+    real, starts, script = step_check.check_step, [], iter([0, 0, 3, None, step_check.ATTEMPTS, step_check.ATTEMPTS, None])
+
+    def scripted(controller, q, qdot, margins, resolve, correct=None, budget=None, start=0):
+        starts.append(start)
+        stage = next(script)
+        if stage is None:
+            return real(controller, q, qdot, margins, resolve, correct, budget, start)
+        budget.stage = stage
+        return np.zeros_like(qdot), OVERRUN, None, 1
+
+    monkeypatch.setattr(controller_module, "check_step", scripted)
+    ctl = Controller(cell, params, mode="orbital")
+    target = needle_tip(cell, cell.q0) + np.array([0.0005, 0.0, 0.0])
+    statuses = [ctl.step(cell.q0, target).status for _ in range(7)]
+    assert [s.startswith(OVERRUN) for s in statuses] == [True, True, True, False, True, True, False]
+    # overran at 0 -> 1; at 0 again -> 2; at 3 -> 3; passed -> 0; at the last -> the last; there
+    # again -> wraps to 0
+    assert starts == [0, 1, 2, 3, 0, step_check.ATTEMPTS, 0], starts

@@ -25,7 +25,7 @@ CASES = [
 ]
 
 
-def _accept_everything(controller, q, qdot, margins, resolve, correct=None, budget=None):
+def _accept_everything(controller, q, qdot, margins, resolve, correct=None, budget=None, start=0):
     return qdot, None, None, 0
 
 

@@ -28,7 +28,7 @@ from orbital_manipulation.core.constraints import (CompiledStack, ForwardConeCon
                                                    robots_constraint)
 from orbital_manipulation.core.eye import EyeModel, orbital_distance
 from orbital_manipulation.core.qp_solver import import_proxsuite
-from orbital_manipulation.core.step_check import OVERRUN, StepBudget, check_step, first_crossing
+from orbital_manipulation.core.step_check import ATTEMPTS, OVERRUN, StepBudget, check_step, first_crossing
 
 proxsuite = import_proxsuite()     # the build OM_PROXSUITE_BUILD names (default: ProxSuite's own choice)
 
@@ -64,6 +64,11 @@ RETRY_MAX_ITER = 100     # the spurious cases converge in ~30 iterations
 RETRY_GUESSES = (proxsuite.proxqp.InitialGuess.EQUALITY_CONSTRAINED_INITIAL_GUESS,
                  proxsuite.proxqp.InitialGuess.NO_INITIAL_GUESS)
 RESOLVE_MAX_ITER = 300   # one re-solve of the step check (measured up to 204 iterations)
+#: one second-order correction of the step check. Replayed from three graph bags (2128 + 1300 +
+#: 2300 steps): the 81 corrections that solved took 4-5 iterations, the 87 that did not (a needle
+#: on the D_OM band's edge) ran to the cap (300+ iterations, 5 ms) before the shrunk box passed
+#: in ~20; a correction that has not converged by 40 will not
+CORRECT_MAX_ITER = 40
 # - ProxSuite 0.8 also ends some feasible problems of this cell at MAX_ITER_REACHED (docs/reach.md sec. 2:
 #   orbital targets (-1, -5) and (-2, -5) mm, primal residual 1.4e-9 against eps_abs 1e-9 although
 #   qdot = 0 is strictly feasible). After the hold the next step met the same problem in a fresh
@@ -321,6 +326,8 @@ class Controller:
         self.stacks = {m: build_stack(cell, m, params, self.registration) for m in MODES}
         self._qps = {}
         self._retry_start = 0         # RETRY_GUESSES index the next cold retry begins with
+        self._check_start = 0         # the step check's stage the next step begins with (after an overrun)
+        self._iteration_time = None   # s per ProxSuite iteration of the extra solves (caps them at the time left)
         self._spent = {"kinematics": 0.0, "constraints": 0.0}
         self._next_state = None           # (q + T qdot, its CellState) from the last step check
         self._mode = mode or params["mode"]
@@ -428,7 +435,7 @@ class Controller:
         clock = time.perf_counter
         t0 = clock()
         budget = StepBudget(self.budget["max_iter"], RESOLVE_MAX_ITER, self.clock,
-                            None if self.clock is None else self.clock() + self.budget_time)
+                            None if self.clock is None else self.clock() + self.budget_time, self._iteration_time)
         cached, self._next_state = self._next_state, None
         try:
             # the step check evaluated q + T qdot last step: reuse that state when q is exactly it
@@ -470,9 +477,16 @@ class Controller:
         self._spent = {"kinematics": 0.0, "constraints": 0.0}     # in the step check (next_state, stack_margins)
         resolves = 0
         if status == "solved" and self.step_check:   # discrete-time step check (step_check.py): no boundary crossed
+            start = self._check_start
             qdot, crossed, next_state, resolves = check_step(
                 self, q, qdot, rows.stack_margins(), lambda scale: qp.resolve(q, scale, budget),
-                lambda qdot_tried, state_next: qp.correct(qdot_tried, state_next, self.period, budget), budget)
+                lambda qdot_tried, state_next: qp.correct(qdot_tried, state_next, self.period, budget), budget,
+                start)
+            # held on its budget: the next step (at the same q) begins where this one ran out, and at
+            # least one stage later than this one began, so consecutive overruns cannot repeat the
+            # same stage forever (step_check.py)
+            self._check_start = 0 if crossed != OVERRUN else \
+                (max(budget.stage, start + 1) if start < ATTEMPTS else 0)
             if crossed == OVERRUN:
                 status = f"{OVERRUN}: {budget.overrun}"
             elif crossed is not None:
@@ -485,6 +499,7 @@ class Controller:
             # ~0.3 ms, in real time right after a hold). A step held because its budget ran out
             # had a solved main QP: the next one starts warm from it.
             qp.fresh = True
+        self._iteration_time = budget.iteration_time
         t5 = clock()
         self.stats.record(t5 - t0, retries, retries and status == "solved", budget,
                           status.startswith(OVERRUN))
@@ -616,12 +631,14 @@ class _StackQP:
         (and at ``limit``)."""
         solver = solver or self.solver
         s = solver.settings
-        s.max_iter = max(min(budget.cap(), limit or budget.cap()), 1)
+        cap = budget.cap()
+        s.max_iter = max(min(cap, limit or cap), 1)
+        t0 = budget.clock() if budget.clock is not None else None
         try:
             solver.solve()
         finally:
             s.max_iter = int(self.settings["max_iter"])
-        budget.spend(int(solver.results.info.iter))
+        budget.spend(int(solver.results.info.iter), None if t0 is None else budget.clock() - t0)
 
     def correct(self, qdot, state_next, period, budget):
         """Second-order correction (step_check): solve again with every row k that crossed its
@@ -648,7 +665,7 @@ class _StackQP:
         if not tightened:
             return None
         self.solver.update(u=bounds)
-        self._solve_within(budget)
+        self._solve_within(budget, limit=CORRECT_MAX_ITER)
         return self.result()[0]
 
     def update(self, H, g, rows, lb, ub):

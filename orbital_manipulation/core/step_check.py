@@ -36,8 +36,17 @@ Bounded step time (docs/reach.md sec. 3, ``StepBudget``): every extra solve of a
 retry of a failed solve, each correction and shrunk-box re-solve here) is capped in ProxSuite
 iterations; together they may spend at most ``step_budget.max_iter`` iterations and, when the
 controller has a clock, an extra solve may start only while the step is younger than
-``step_budget.time_fraction`` T. A step that needs another solve beyond that holds with the
-reason ``OVERRUN`` ("step overrun"): never a 15 ms chain of re-solves inside a 1 ms loop.
+``step_budget.time_fraction`` T, and no extra solve may run past that deadline: its iteration
+cap is also the time left over the measured time of one ProxSuite iteration (one capped
+re-solve of 300 iterations took 5-8 ms here, and a graph run at 250 Hz once had 16.8 ms steps).
+A step that needs another solve beyond that holds with the reason ``OVERRUN`` ("step overrun"):
+never a 15 ms chain of re-solves inside a 1 ms loop.
+
+A step held on its budget leaves q where it was, so the next step meets the same check: it
+begins at the stage where the last one ran out (``StepBudget.stage``; the stages: 0 the
+corrections, k = 1..ATTEMPTS the k-th shrunk box), at least one stage later after each
+consecutive overrun. Without that, a needle on the D_OM band's edge (margin 1e-10 m^2) held
+216 steps in a row at 250 Hz: every step spent its budget on the same corrections.
 """
 
 from __future__ import annotations
@@ -57,17 +66,23 @@ class StepBudget:
     """What one step may still spend on extra solves: ProxSuite iterations and wall time.
 
     ``max_iter``: iterations of all extra solves together; ``per_solve``: cap of one solve;
-    ``deadline``: ``clock()`` value after which no extra solve may start (None: no time limit).
-    Ask ``available()`` before each extra solve; the solver caps itself at ``cap()`` and reports
-    what it used with ``spend``. ``overrun`` says why the budget ran out (None while it lasts).
+    ``deadline``: ``clock()`` value after which no extra solve may start (None: no time limit);
+    ``iteration_time``: seconds of one ProxSuite iteration measured on earlier extra solves
+    (None: not yet known), which caps a solve at the time left. Ask ``available()`` before each
+    extra solve; the solver caps itself at ``cap()`` and reports what it used with ``spend``.
+    ``overrun`` says why the budget ran out (None while it lasts), ``stage`` at which stage of
+    the step check (``check_step``).
     """
 
-    __slots__ = ("left", "per_solve", "clock", "deadline", "spent", "overrun", "max_iter")
+    __slots__ = ("left", "per_solve", "clock", "deadline", "spent", "overrun", "max_iter", "iteration_time",
+                 "stage")
 
-    def __init__(self, max_iter: int, per_solve: int, clock=None, deadline=None):
+    def __init__(self, max_iter: int, per_solve: int, clock=None, deadline=None, iteration_time=None):
         self.max_iter = self.left = int(max_iter)
         self.per_solve, self.clock, self.deadline = int(per_solve), clock, deadline
         self.spent, self.overrun = 0, None
+        self.iteration_time = iteration_time
+        self.stage = 0
 
     def available(self) -> bool:
         if self.left <= 0:
@@ -79,11 +94,20 @@ class StepBudget:
         return False
 
     def cap(self) -> int:
-        return min(self.left, self.per_solve)
+        """Iterations the next solve may take: the budget's, one solve's, and the time left's."""
+        cap = min(self.left, self.per_solve)
+        if self.deadline is not None and self.iteration_time:
+            cap = min(cap, max(1, int((self.deadline - self.clock()) / self.iteration_time)))
+        return cap
 
-    def spend(self, iterations: int) -> None:
+    def spend(self, iterations: int, seconds: float | None = None) -> None:
+        """A solve took ``iterations`` (and ``seconds``: then, from 10 iterations on, it updates
+        ``iteration_time``, a running mean that follows the machine's speed)."""
         self.spent += iterations
         self.left -= iterations
+        if seconds is not None and iterations >= 10 and seconds > 0.0:
+            t = seconds / iterations
+            self.iteration_time = t if not self.iteration_time else 0.7 * self.iteration_time + 0.3 * t
 
 
 @kernel
@@ -119,7 +143,7 @@ def step_violation(controller, q_next, margins_now):
     return None, state
 
 
-def check_step(controller, q, qdot, margins_now, resolve, correct=None, budget=None):
+def check_step(controller, q, qdot, margins_now, resolve, correct=None, budget=None, start=0):
     """Accept ``qdot`` or find a smaller step that passes.
 
     Returns ``(qdot, reason, state_next, resolves)``.
@@ -129,9 +153,10 @@ def check_step(controller, q, qdot, margins_now, resolve, correct=None, budget=N
     ``reason`` is None when the returned step passed (the first
     one or a re-solved one: then ``qdot`` is the re-solved step), otherwise the constraint the
     step would cross, or ``OVERRUN`` when ``budget`` (a ``StepBudget``; None: unlimited) ran out
-    before a step passed, and ``qdot`` is zero (hold). ``state_next`` is the state at the accepted
-    ``q + T qdot`` (None when holding or when the kinematics failed); ``resolves`` counts the
-    extra QP solves.
+    before a step passed, and ``qdot`` is zero (hold); ``budget.stage`` then says at which stage.
+    ``start``: the stage to begin with (0: the corrections, k >= 1: the k-th shrunk box), after a
+    held step that overran. ``state_next`` is the state at the accepted ``q + T qdot`` (None when
+    holding or when the kinematics failed); ``resolves`` counts the extra QP solves.
     """
     T = controller.period
     reason, state = step_violation(controller, q + T * qdot, margins_now)
@@ -147,12 +172,15 @@ def check_step(controller, q, qdot, margins_now, resolve, correct=None, budget=N
         why, st = step_violation(controller, q + T * candidate, margins_now)
         return (candidate if why is None else None), st
 
-    def spent():
-        return budget is not None and not budget.available()
+    def spent(stage):
+        if budget is None or budget.available():
+            return False
+        budget.stage = stage
+        return True
 
     candidate, candidate_state = qdot, state
-    while correct is not None and candidate_state is not None and resolves < CORRECTIONS:
-        if spent():
+    while start == 0 and correct is not None and candidate_state is not None and resolves < CORRECTIONS:
+        if spent(0):
             return hold, OVERRUN, None, resolves
         candidate = correct(candidate, candidate_state)
         resolves += 1
@@ -161,18 +189,17 @@ def check_step(controller, q, qdot, margins_now, resolve, correct=None, budget=N
         accepted, candidate_state = passes(candidate)
         if accepted is not None:
             return accepted, None, candidate_state, resolves
-    scale = 1.0
-    for _ in range(ATTEMPTS):
-        if spent():
+    for stage in range(max(start, 1), ATTEMPTS + 1):
+        if spent(stage):
             return hold, OVERRUN, None, resolves
-        scale *= SHRINK
+        scale = SHRINK ** stage
         candidate = resolve(scale)
         resolves += 1
         accepted, candidate_state = passes(candidate)
         if accepted is not None:
             return accepted, None, candidate_state, resolves
         if candidate is not None and correct is not None and candidate_state is not None:
-            if spent():
+            if spent(stage):
                 return hold, OVERRUN, None, resolves
             candidate = correct(candidate, candidate_state)   # the smaller step, corrected
             resolves += 1

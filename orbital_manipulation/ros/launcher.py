@@ -154,8 +154,14 @@ def build_config(args, bag: Path, params_path: Path) -> dict:
         over["/**"]["ros__parameters"]["controller"]["mode"] = args.mode
     if args.rate_hz is not None:
         over["/**"]["ros__parameters"]["controller"]["rate_hz"] = float(args.rate_hz)
+    # the scripted device's clock starts once the recorder and the bridge listen: the bag holds the
+    # pattern from t = 0, and the bridge sees the first clutch engage
+    bridge_input = BRIDGE_INPUT_NAME if getattr(args, "layout", "composed") == "composed" and hosted_bridge(data) \
+        else "haptic_bridge"
+    over["/**/touch_device"] = {"ros__parameters": {"wait_for": {
+        "measured_cp": ["recorder", bridge_input], "buttons": ["recorder", "haptic_bridge"]}}}
     if args.pattern or args.csv:
-        over["/**/touch_device"] = {"ros__parameters": {"pattern": "csv" if args.csv else args.pattern}}
+        over["/**/touch_device"]["ros__parameters"]["pattern"] = "csv" if args.csv else args.pattern
     if args.csv:
         over["/**/touch_device"]["ros__parameters"]["csv"] = {"file": str(Path(args.csv).resolve())}
     over["/**/recorder"] = {"ros__parameters": {"bag_path": str(bag), "config_path": str(params_path)}}

@@ -86,6 +86,7 @@ NODE_SCHEMAS: dict[str, dict] = {
         "clutch_schedule": NumList(min=0.0),    # [t_on, t_off, ...] s, clutch held in between
         "frame_id": Str(allow_empty=False),
         "wait_for_subscriber": Bool(),          # pattern clock starts when the bridge listens
+        "wait_for": {"measured_cp": StrList(), "buttons": StrList()},   # ... and these nodes subscribe (launch: recorder, bridge)
         "sched_priority": Num(integer=True, min=0, max=99),   # SCHED_FIFO priority of its thread (0 = normal)
         "circle": {"radius": Num(gt=0.0, max=1.0), "period": Num(gt=0.0, max=3600.0)},
         "raster": {"width": Num(gt=0.0, max=1.0), "height": Num(gt=0.0, max=1.0),

@@ -9,7 +9,10 @@ Publishes:
 The motion is a named pattern of orbital_manipulation.devices.patterns (``pattern``: circle, raster,
 csv) with a clutch schedule. With ``wait_for_subscriber`` the pattern clock starts when the first
 subscriber of /touch/measured_cp has matched (the device sits at ``home``, clutch released, until
-then), so a run does not lose its first seconds to discovery.
+then), so a run does not lose its first seconds to discovery. ``wait_for.measured_cp`` and
+``wait_for.buttons`` name nodes that must subscribe to that topic first: ``launch`` names its
+recorder and the haptic bridge's, so the bag and the bridge see the pattern from t = 0 (on a loaded
+machine one subscriber matched 2.6 s after another, and a bag lost the first clutch engage).
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ class TouchDevice(OMNode):
         self.home = p["home"]
         self.frame_id = p["frame_id"]
         self.wait = p["wait_for_subscriber"]
+        self.wait_for = {"measured_cp": list(p["wait_for"]["measured_cp"]), "buttons": list(p["wait_for"]["buttons"])}
         self.t0 = None
         self.clutch = False
         self.pub = self.create_publisher(PoseStamped, absolute("/touch/measured_cp"), STREAM_PUB)
@@ -51,11 +55,12 @@ class TouchDevice(OMNode):
         for w in apply_realtime(int(p["sched_priority"]), []):
             self.get_logger().warning(w.replace("the loop", "the device"))
         self.get_logger().info(f"pattern {p['pattern']} at {p['rate_hz']:.0f} Hz, clutch schedule "
-                               f"{p['clutch_schedule']}" + (", waiting for a subscriber" if self.wait else ""))
+                               f"{p['clutch_schedule']}" + (", waiting for a subscriber" if self.wait else "")
+                               + "".join(f", {t} by {', '.join(n)}" for t, n in self.wait_for.items() if self.wait and n))
 
     def tick(self) -> None:
         now = self.get_clock().now()
-        if self.t0 is None and (not self.wait or self.pub.get_subscription_count() > 0):
+        if self.t0 is None and self.listened():
             self.t0 = now.nanoseconds
             self.get_logger().info("pattern clock started")
             self.diagnostics.update(Diagnostics.OK, "playing")
@@ -76,6 +81,22 @@ class TouchDevice(OMNode):
             self.publish_buttons()
             self.get_logger().info("clutch " + ("held" if clutch else "released"))
         self.pub.publish(msg)
+
+    def listened(self) -> bool:
+        """Whether the pattern clock may start: with ``wait_for_subscriber``, a subscriber of
+        /touch/measured_cp has matched, and each node named in ``wait_for`` subscribes to its topic
+        (discovered by name, and at least as many subscribers matched)."""
+        if not self.wait:
+            return True
+        if self.pub.get_subscription_count() == 0:
+            return False
+        for pub, names in ((self.pub, self.wait_for["measured_cp"]), (self.pub_buttons, self.wait_for["buttons"])):
+            if not names:
+                continue
+            present = {i.node_name for i in self.get_subscriptions_info_by_topic(pub.topic_name)}
+            if any(n not in present for n in names) or pub.get_subscription_count() < len(set(names)):
+                return False
+        return True
 
     def publish_buttons(self) -> None:
         msg = Joy()
