@@ -238,8 +238,8 @@ def test_a_step_whose_retries_all_failed_begins_the_next_retry_with_the_other_st
     qp.tol = -1.0                                   # no solution can pass the check: every retry fails
     tried = []
     solve_within = qp._solve_within
-    qp._solve_within = lambda budget, solver=None, limit=None: (
-        tried.append(solver.settings.initial_guess), solve_within(budget, solver, limit))
+    qp._solve_within = lambda budget, solver=None, limit=None, timed=True: (
+        tried.append(solver.settings.initial_guess), solve_within(budget, solver, limit, timed))
     start = 0
     for _ in range(4):
         # the first attempt may start (none is asked), the second may not: the clock is past the deadline
@@ -255,6 +255,12 @@ def test_a_step_whose_retries_all_failed_begins_the_next_retry_with_the_other_st
     tried.clear()
     (qdot, status, _), start = qp.retry_cold(StepBudget(4000, RETRY_MAX_ITER), 1)
     assert status == "solved" and start == 0 and len(tried) >= 1
+    # a budget whose time left allows one iteration (1 s per iteration, deadline 1 ns ahead): the
+    # retry still gets its iterations (capped at the time left, it failed where it solves)
+    short = StepBudget(4000, RETRY_MAX_ITER, clock=lambda: 0.0, deadline=1e-9, iteration_time=1.0)
+    assert short.cap() == 1
+    (qdot, status, _), start = qp.retry_cold(short, 1)
+    assert status == "solved" and short.spent > 1
 
 
 def test_the_study_target_that_held_for_good_with_one_retry_starting_point_is_reached(cell, params):
@@ -287,6 +293,7 @@ def test_a_solve_is_capped_at_the_time_left():
     b.spend(20, 20 * 20e-6)                       # a slower stretch of the machine: the mean follows
     assert 10e-6 < b.iteration_time < 20e-6
     assert StepBudget(100, 300, iteration_time=1.0).cap() == 100   # no deadline: no time cap
+    assert b.cap(timed=False) == 300                 # the retries: not capped at the time left
 
 
 def test_after_an_overrun_the_step_check_begins_at_the_next_stage(cell, params):

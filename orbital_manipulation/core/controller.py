@@ -626,12 +626,12 @@ class _StackQP:
         self._solve_within(budget)
         return self.result()[0]
 
-    def _solve_within(self, budget, solver=None, limit=None):
-        """One extra solve of this step (retry, re-solve) capped at ``budget.cap()`` iterations
-        (and at ``limit``)."""
+    def _solve_within(self, budget, solver=None, limit=None, timed=True):
+        """One extra solve of this step (retry, re-solve) capped at ``budget.cap(timed)``
+        iterations (and at ``limit``); the retries are not capped at the time left (step_check.py)."""
         solver = solver or self.solver
         s = solver.settings
-        cap = budget.cap()
+        cap = budget.cap(timed)
         s.max_iter = max(min(cap, limit or cap), 1)
         t0 = budget.clock() if budget.clock is not None else None
         try:
@@ -698,7 +698,7 @@ class _StackQP:
         s = self.solver.settings
         s.primal_infeasibility_solving = True
         try:
-            self._solve_within(budget, limit=RETRY_MAX_ITER)
+            self._solve_within(budget, limit=RETRY_MAX_ITER, timed=False)
         finally:
             s.primal_infeasibility_solving = False
         return self.result()
@@ -731,7 +731,7 @@ class _StackQP:
             s.verbose = False
             qp.init(self.H, self.g, None, None, self.W, self.lower, self.w, self.lb, self.ub,
                     compute_preconditioner=True)
-            self._solve_within(budget, qp, limit=RETRY_MAX_ITER)
+            self._solve_within(budget, qp, limit=RETRY_MAX_ITER, timed=False)
             out = self.result(qp)
             if out[1] == "solved":
                 return out, 0

@@ -39,6 +39,9 @@ controller has a clock, an extra solve may start only while the step is younger 
 ``step_budget.time_fraction`` T, and no extra solve may run past that deadline: its iteration
 cap is also the time left over the measured time of one ProxSuite iteration (one capped
 re-solve of 300 iterations took 5-8 ms here, and a graph run at 250 Hz once had 16.8 ms steps).
+Not the controller's retry of a failed main solve (at most 100 iterations; it needs 16-70): capped
+by the time left at 1 kHz it failed 61 times in a 30 s quick start, each a held step, where
+uncapped it solved every time.
 A step that needs another solve beyond that holds with the reason ``OVERRUN`` ("step overrun"):
 never a 15 ms chain of re-solves inside a 1 ms loop.
 
@@ -93,10 +96,11 @@ class StepBudget:
             return True
         return False
 
-    def cap(self) -> int:
-        """Iterations the next solve may take: the budget's, one solve's, and the time left's."""
+    def cap(self, timed: bool = True) -> int:
+        """Iterations the next solve may take: the budget's, one solve's, and (``timed``) the time
+        left's."""
         cap = min(self.left, self.per_solve)
-        if self.deadline is not None and self.iteration_time:
+        if timed and self.deadline is not None and self.iteration_time:
             cap = min(cap, max(1, int((self.deadline - self.clock()) / self.iteration_time)))
         return cap
 
