@@ -292,6 +292,9 @@ def test_a_solve_is_capped_at_the_time_left():
     assert b.iteration_time == pytest.approx(10e-6)
     b.spend(20, 20 * 20e-6)                       # a slower stretch of the machine: the mean follows
     assert 10e-6 < b.iteration_time < 20e-6
+    before = b.iteration_time
+    b.spend(120, 12 * 1e-3, outer=12)             # 12 outer iterations of 10 inner each: per outer
+    assert b.iteration_time == pytest.approx(0.7 * before + 0.3 * 1e-3)
     assert StepBudget(100, 300, iteration_time=1.0).cap() == 100   # no deadline: no time cap
     assert b.cap(timed=False) == 300                 # the retries: not capped at the time left
 

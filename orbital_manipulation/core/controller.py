@@ -638,7 +638,8 @@ class _StackQP:
             solver.solve()
         finally:
             s.max_iter = int(self.settings["max_iter"])
-        budget.spend(int(solver.results.info.iter), None if t0 is None else budget.clock() - t0)
+        info = solver.results.info
+        budget.spend(int(info.iter), None if t0 is None else budget.clock() - t0, int(info.iter_ext))
 
     def correct(self, qdot, state_next, period, budget):
         """Second-order correction (step_check): solve again with every row k that crossed its

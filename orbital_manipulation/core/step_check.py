@@ -104,13 +104,16 @@ class StepBudget:
             cap = min(cap, max(1, int((self.deadline - self.clock()) / self.iteration_time)))
         return cap
 
-    def spend(self, iterations: int, seconds: float | None = None) -> None:
-        """A solve took ``iterations`` (and ``seconds``: then, from 10 iterations on, it updates
-        ``iteration_time``, a running mean that follows the machine's speed)."""
+    def spend(self, iterations: int, seconds: float | None = None, outer: int | None = None) -> None:
+        """A solve took ``iterations`` (ProxSuite's ``info.iter``, inner iterations summed) and
+        ``seconds`` over ``outer`` outer iterations (``info.iter_ext``, what ``max_iter`` and so
+        ``cap`` count; default ``iterations``): from 10 of them on, it updates ``iteration_time``,
+        a running mean of the seconds per outer iteration that follows the machine's speed."""
         self.spent += iterations
         self.left -= iterations
-        if seconds is not None and iterations >= 10 and seconds > 0.0:
-            t = seconds / iterations
+        outer = iterations if outer is None else outer
+        if seconds is not None and outer >= 10 and seconds > 0.0:
+            t = seconds / outer
             self.iteration_time = t if not self.iteration_time else 0.7 * self.iteration_time + 0.3 * t
 
 
