@@ -303,20 +303,10 @@ def test_after_an_overrun_the_step_check_begins_at_the_next_stage(cell, params):
     """check_step with a budget for one extra solve: from stage 0 it corrects, then overruns at
     stage 0; begun at stage 2 it re-solves at once with the box shrunk twice."""
     from orbital_manipulation.core import step_check
+    from test_step_check import crossing_step
 
-    ctl = Controller(cell, params, mode="fixed")
-    q = cell.q0.copy()
-    margins = list(ctl.margins(cell.state(q)).values())
-    st = cell.state(q).arms[1]
-    J = st.J_t[:, cell.slices[1]]
-    v = np.zeros(cell.n)
-    speed = (cell.radius - 0.0005 - np.linalg.norm(st.t)) / ctl.period     # past C_r in one step
-    v[cell.slices[1]] = np.linalg.pinv(J) @ (st.t / np.linalg.norm(st.t) * speed)
+    ctl, q, margins, v = crossing_step(cell, params)     # past C_r in one step
     calls = []
-
-    def one_solve():
-        b = StepBudget(1, 300)
-        return b
 
     def resolve(scale):
         calls.append(("resolve", scale))
@@ -328,11 +318,11 @@ def test_after_an_overrun_the_step_check_begins_at_the_next_stage(cell, params):
         budget.spend(1)
         return v.copy()
 
-    budget = one_solve()
+    budget = StepBudget(1, 300)       # one extra solve
     qdot, reason, _, _ = step_check.check_step(ctl, q, v, margins, resolve, correct, budget)
     assert reason == OVERRUN and budget.stage == 0 and calls == [("correct",)] and not qdot.any()
     calls.clear()
-    budget = one_solve()
+    budget = StepBudget(1, 300)       # one extra solve
     qdot, reason, _, _ = step_check.check_step(ctl, q, v, margins, resolve, correct, budget, start=2)
     assert reason == OVERRUN and budget.stage == 2
     assert calls == [("resolve", pytest.approx(step_check.SHRINK ** 2))]

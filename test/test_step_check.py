@@ -90,18 +90,24 @@ def test_ordinary_motion_is_unchanged_by_the_step_check(cell, params, monkeypatc
         assert np.array_equal(kept.t, new.t) and np.array_equal(kept.p, new.p)
 
 
-def test_check_step_shrinks_the_box_then_holds(cell, params):
-    """A step that crosses is re-solved with the box shrunk by SHRINK each time, then held."""
+def crossing_step(cell, params):
+    """(fixed-mode controller, q0, its margins, v): v moves the light-guide tip radially to
+    0.5 mm from the eye wall in one step, past the C_r boundary (1 mm from the wall), still
+    inside the eye."""
     ctl = Controller(cell, params, mode="fixed")
     q = cell.q0.copy()
     margins = list(ctl.margins(cell.state(q)).values())
     st = cell.state(q).arms[1]
-    # a velocity that moves the light-guide tip radially to 0.5 mm from the eye wall in one
-    # step: past the C_r boundary (1 mm from the wall), still inside the eye
     J = st.J_t[:, cell.slices[1]]
     v = np.zeros(cell.n)
     speed = (cell.radius - 0.0005 - np.linalg.norm(st.t)) / ctl.period
     v[cell.slices[1]] = np.linalg.pinv(J) @ (st.t / np.linalg.norm(st.t) * speed)
+    return ctl, q, margins, v
+
+
+def test_check_step_shrinks_the_box_then_holds(cell, params):
+    """A step that crosses is re-solved with the box shrunk by SHRINK each time, then held."""
+    ctl, q, margins, v = crossing_step(cell, params)
     scales = []
     qdot, reason, state, resolves = step_check.check_step(ctl, q, v, margins,
                                                           lambda s: scales.append(s) or v * 1.0)

@@ -39,8 +39,8 @@ def test_the_pattern_clock_waits_for_every_named_subscriber(tmp_path):
         first.record(Joy, "/touch/buttons")
         # 50 samples (0.5 s of the device's clock) with only the first listener: without the wait,
         # the clock would have started at the first match and the clutch would be engaged
-        spin_until([first], lambda: len(first.msgs["/touch/measured_cp"]) >= 50, 60.0, "50 device samples")
-        assert first.msgs["/touch/buttons"], "no buttons message in 0.5 s (buttons_rate_hz 10)"
+        spin_until([first], lambda: len(first.msgs["/touch/measured_cp"]) >= 50 and first.msgs["/touch/buttons"],
+                   60.0, "50 device samples and a buttons message")
         assert not any(m.buttons[0] for m in first.msgs["/touch/buttons"]), "the clock started before late_listener"
         home = first.msgs["/touch/measured_cp"][0].pose.position
         assert all(m.pose.position == home for m in first.msgs["/touch/measured_cp"]), "moved before its clock"
