@@ -72,8 +72,8 @@
       qp:                            # ProxSuite, the main solve (docs/reach.md section 3)
         eps_abs: 1.0e-9              # tolerance
         rho: 1.0e-7                  # proximal rho
-        max_iter: 12                 # outer (ALM) iterations ...
-        max_iter_in: 15              # ... and inner (Newton) iterations of each: the main solve's bounded cost;
+        max_iter: 16                 # outer (ALM) iterations ...
+        max_iter_in: 10              # ... and inner (Newton) iterations of each: the main solve's bounded cost;
                                      # beyond it the solve is retried cold within the step budget
       step_budget:                   # bounded step time (docs/reach.md): the retry and the step check's re-solves
         max_iter: 4000               # ProxSuite iterations of all of a step's extra solves together (a retry at most
@@ -81,6 +81,10 @@
         time_fraction: 0.5           # ... and the wall time of the step before an extra solve may start, times T;
                                      # beyond either the arms hold ("step overrun"). Time only where the caller
                                      # gives the controller a clock (the nodes); offline runs count iterations only
+        retry_fraction: 1.5          # ... and the retry of a failed main solve: it may run until this long after the step
+                                     # began, times T (less than vfi_controller.step_deadline, beyond which a step is
+                                     # dropped); one not converged by then holds ("step overrun") and goes on in the
+                                     # next step from its own iterate (the arms held still at the same q)
 
 # ---------------------------------------------------------------- robot-side nodes
 /needle_arm/arm_interface:

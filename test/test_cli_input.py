@@ -66,3 +66,14 @@ def test_simulate_config_takes_a_partial_file_like_launch(tmp_path, capsys):
     bad = _write(tmp_path / "bad.yaml", "/**:\n  ros__parameters:\n    controller:\n      etaa: 1.0\n")
     assert cli_main(["simulate", "--config", str(bad), "--duration", "0.05"]) == 2
     assert "did you mean 'controller.eta'?" in capsys.readouterr().err
+
+
+def test_a_retry_deadline_past_the_step_deadline_is_refused_naming_the_key(tmp_path, capsys):
+    """controller.step_budget.retry_fraction (how long the retry of a failed solve may run) must be
+    below vfi_controller step_deadline (a longer step is dropped): refused before anything starts."""
+    cfg = _write(tmp_path / "retry.yaml", "/**:\n  ros__parameters:\n    controller:\n      step_budget:\n"
+                                          "        retry_fraction: 2.0\n")
+    assert cli_main(["launch", "--config", str(cfg), "--bag", str(tmp_path / "bag")]) == 2
+    err = capsys.readouterr().err
+    assert "'controller.step_budget.retry_fraction': must be below vfi_controller step_deadline (2.0 T)" in err, err
+    assert not (tmp_path / "bag").exists()

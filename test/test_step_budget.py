@@ -9,6 +9,7 @@
 """
 
 import copy
+import itertools
 from pathlib import Path
 
 import numpy as np
@@ -226,41 +227,77 @@ def test_an_eye_wall_margin_beyond_the_radius_is_refused(cell, params):
     assert exc.value.key == "controller.constraints.eye_wall.margin"
 
 
-def test_a_step_whose_retries_all_failed_begins_the_next_retry_with_the_other_starting_point(cell, params):
-    """A held step leaves q where it was, so the next step meets the same problem: its retry
-    begins with the next of RETRY_GUESSES, even when the step's budget lets only one retry run
-    (a clock past its deadline after the first)."""
+def failing_retry_setup(cell, params):
+    """A controller whose every main solve fails (qp.max_iter 1) after one good step at q0, with
+    its QP loaded for the next step there; (ctl, qp, target)."""
     ctl = Controller(cell, with_params(params, **{"qp.max_iter": 1}), mode="orbital")
     target = needle_tip(cell, cell.q0) + np.array([0.001, 0.0, 0.0])
     assert ctl.step(cell.q0, target).ok
     qp = ctl._bind("orbital", cell.state(cell.q0))
     qp.update(*ctl._objective(qp, cell.state(cell.q0), target, None), qp.rows(cell.state(cell.q0)), *qp.box(cell.q0))
+    return ctl, qp, target
+
+
+def test_a_step_whose_retries_all_failed_begins_the_next_retry_with_the_other_starting_point(cell, params):
+    """A held step leaves q where it was, so the next step meets the same problem: its retry
+    begins with the next of RETRY_GUESSES, even when the step's budget lets only one retry run
+    (a clock past the retry deadline after the first)."""
+    ctl, qp, _ = failing_retry_setup(cell, params)
     qp.tol = -1.0                                   # no solution can pass the check: every retry fails
     tried = []
-    solve_within = qp._solve_within
-    qp._solve_within = lambda budget, solver=None, limit=None, timed=True: (
-        tried.append(solver.settings.initial_guess), solve_within(budget, solver, limit, timed))
-    start = 0
+    make = qp.retry_solver
+    qp.retry_solver = lambda retry: (tried.append(RETRY_GUESSES[retry.guess]), make(retry))[1]
     for _ in range(4):
-        # the first attempt may start (none is asked), the second may not: the clock is past the deadline
-        budget = StepBudget(4000, RETRY_MAX_ITER, lambda: 2.0, 1.0)
-        (qdot, status, _), start = qp.retry_cold(budget, start)
-        assert qdot is None and status != "solved"
+        # the first retry may start (clock 0 before its deadline 1), the second may not (clock 2)
+        clock = itertools.chain([0.0], itertools.repeat(2.0))
+        budget = StepBudget(4000, RETRY_MAX_ITER, lambda: next(clock), 1.0, retry_deadline=1.0)
+        qdot, status, tried_here = ctl._run_retry(qp, cell.q0, "orbital", MAX_ITER, budget)
+        assert qdot is None and status != "solved" and tried_here == 1 and ctl._retry is None
     assert tried == [RETRY_GUESSES[0], RETRY_GUESSES[1], RETRY_GUESSES[0], RETRY_GUESSES[1]]
     # with the budget for both, both are tried in order; a solution that passes ends the sequence
     tried.clear()
-    (qdot, status, _), start = qp.retry_cold(StepBudget(4000, RETRY_MAX_ITER), 1)
-    assert tried == [RETRY_GUESSES[1], RETRY_GUESSES[0]] and status != "solved" and start == 0
+    ctl._retry_start = 1
+    qdot, status, _ = ctl._run_retry(qp, cell.q0, "orbital", MAX_ITER, StepBudget(4000, RETRY_MAX_ITER))
+    assert tried == [RETRY_GUESSES[1], RETRY_GUESSES[0]] and status != "solved" and ctl._retry_start == 0
     qp.tol = 1e-6
     tried.clear()
-    (qdot, status, _), start = qp.retry_cold(StepBudget(4000, RETRY_MAX_ITER), 1)
-    assert status == "solved" and start == 0 and len(tried) >= 1
-    # a budget whose time left allows one iteration (1 s per iteration, deadline 1 ns ahead): the
-    # retry still gets its iterations (capped at the time left, it failed where it solves)
-    short = StepBudget(4000, RETRY_MAX_ITER, clock=lambda: 0.0, deadline=1e-9, iteration_time=1.0)
-    assert short.cap() == 1
-    (qdot, status, _), start = qp.retry_cold(short, 1)
-    assert status == "solved" and short.spent > 1
+    ctl._retry_start = 1
+    qdot, status, _ = ctl._run_retry(qp, cell.q0, "orbital", MAX_ITER, StepBudget(4000, RETRY_MAX_ITER))
+    assert status == "solved" and ctl._retry_start == 0 and tried == [RETRY_GUESSES[1]]
+
+
+def test_a_retry_not_converged_by_its_deadline_goes_on_in_the_next_step_at_the_same_q(cell, params):
+    """Capped at its deadline (here 5 outer iterations a step: a clock that stands still and a
+    measured 0.3 ms per iteration against the 1.5 ms retry deadline), a retry that has not
+    converged holds the step ("step overrun") and goes on in the next step at the same q from its
+    own iterate, until it solves: the same step as the retry run to its end at once (no clock).
+    A step at another q starts afresh, and a mode switch drops it."""
+    ctl, qp, target = failing_retry_setup(cell, params)
+    free, _, _ = failing_retry_setup(cell, params)
+    reference = free.step(cell.q0, target)            # no clock: the retry runs to its end in one step
+    assert reference.ok and reference.retries == 1
+    ctl.clock = lambda: 0.0
+    held = 0
+    for k in range(40):
+        ctl._retry_iteration_time = 0.3e-3 if ctl._retry is None or ctl._retry.steps == 0 else ctl._retry_iteration_time
+        res = ctl.step(cell.q0, target)
+        if res.ok:
+            break
+        assert res.status.startswith(OVERRUN) and "goes on next step" in res.status, res.status
+        assert np.array_equal(res.qdot, np.zeros(cell.n)) and ctl._retry is not None
+        held += 1
+    assert res.ok and held >= 1 and ctl._retry is None
+    assert np.allclose(res.qdot, reference.qdot, atol=1e-6 * np.abs(reference.qdot).max())
+    # a pending retry is dropped when the arms moved, or the mode changed
+    res = ctl.step(cell.q0, target)
+    assert not res.ok and ctl._retry is not None and ctl._retry.steps == 1
+    q1 = cell.q0 + 1e-6
+    ctl.step(q1, target)
+    assert ctl._retry is None or np.array_equal(ctl._retry.q, q1)
+    ctl.step(cell.q0, target)
+    if ctl._retry is not None:
+        ctl.set_mode("fixed", cell.q0)
+        assert ctl._retry is None
 
 
 def test_the_study_target_that_held_for_good_with_one_retry_starting_point_is_reached(cell, params):
@@ -296,7 +333,13 @@ def test_a_solve_is_capped_at_the_time_left():
     b.spend(120, 12 * 1e-3, outer=12)             # 12 outer iterations of 10 inner each: per outer
     assert b.iteration_time == pytest.approx(0.7 * before + 0.3 * 1e-3)
     assert StepBudget(100, 300, iteration_time=1.0).cap() == 100   # no deadline: no time cap
-    assert b.cap(timed=False) == 300                 # the retries: not capped at the time left
+    # the retry of a failed main solve: its own deadline and its own (cold, slower) iterations
+    r = StepBudget(4000, 300, clock=lambda: 0.0, deadline=1e-3, retry_deadline=1.5e-3)
+    r.spend(120, 12 * 100e-6, outer=12, retry=True)          # 100 us per outer iteration
+    assert r.retry_iteration_time == pytest.approx(100e-6) and r.iteration_time is None
+    assert r.cap(retry=True) == 15 and r.cap() == 300
+    assert r.available(retry=True) and StepBudget(10, 10, lambda: 2.0, 1.0, retry_deadline=3.0).available(retry=True)
+    assert not StepBudget(10, 10, lambda: 2.0, 1.0, retry_deadline=1.5).available(retry=True)
 
 
 def test_after_an_overrun_the_step_check_begins_at_the_next_stage(cell, params):

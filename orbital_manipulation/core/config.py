@@ -165,7 +165,8 @@ SHARED = {
             "orbital_trocar": CONSTRAINT_GAIN_DISTANCE,
         },
         "qp": {"eps_abs": POS, "max_iter": Num(integer=True, gt=0), "max_iter_in": Num(integer=True, gt=0), "rho": POS},
-        "step_budget": {"max_iter": Num(integer=True, min=0), "time_fraction": Num(min=0.0, max=100.0)},
+        "step_budget": {"max_iter": Num(integer=True, min=0), "time_fraction": Num(min=0.0, max=100.0),
+                        "retry_fraction": Num(min=0.0, max=100.0)},
     },
 }
 

@@ -50,7 +50,7 @@ MODES = ("fixed", "orbital")
 #   (C_t and C_i.forward nearly opposite, the instrument rolls in no row, the light guide's cost
 #   1e-5): it returned x ~ 0 at a state where 0 is strictly feasible, the arms held, the next step
 #   met the same problem, and the arms held for good. Such a solve is retried once with
-#   primal_infeasibility_solving (``_StackQP.retry_infeasible``), which ends
+#   primal_infeasibility_solving (``_StackQP.retry_solver``), which ends
 #   SOLVED_CLOSEST_PRIMAL_FEASIBLE at the true optimum in ~30 iterations; the independent check
 #   of the solution (``result``) still rejects a truly infeasible one. Not on for every solve: on
 #   a truly infeasible problem it runs to max_iter (12 ms instead of 0.3 ms), and the step
@@ -60,10 +60,13 @@ _SOLVED = (proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED,
 _INFEASIBLE = proxsuite.proxqp.QPSolverOutput.PROXQP_PRIMAL_INFEASIBLE
 _MAX_ITER = proxsuite.proxqp.QPSolverOutput.PROXQP_MAX_ITER_REACHED
 RETRY_MAX_ITER = 100     # the spurious cases converge in ~30 iterations
-#: the cold retry's starting points, tried in this order (``_StackQP.retry_cold``)
+#: the cold retry's starting points, tried in this order (``_StackQP.retry_solver``)
 RETRY_GUESSES = (proxsuite.proxqp.InitialGuess.EQUALITY_CONSTRAINED_INITIAL_GUESS,
                  proxsuite.proxqp.InitialGuess.NO_INITIAL_GUESS)
 RESOLVE_MAX_ITER = 300   # one re-solve of the step check (measured up to 204 iterations)
+#: s per outer iteration of a retry until one is measured (``StepBudget.retry_iteration_time``):
+#: a cold outer iteration runs about ten inner ones, 100-250 us on the 2-core VMs of docs/results.md
+RETRY_ITERATION_TIME = 100e-6
 #: one second-order correction of the step check. Replayed from three graph bags (2128 + 1300 +
 #: 2300 steps): the 81 corrections that solved took 4-5 iterations, the 87 that did not (a needle
 #: on the D_OM band's edge) ran to the cap (300+ iterations, 5 ms) before the shrunk box passed
@@ -73,7 +76,7 @@ CORRECT_MAX_ITER = 40
 #   orbital targets (-1, -5) and (-2, -5) mm, primal residual 1.4e-9 against eps_abs 1e-9 although
 #   qdot = 0 is strictly feasible). After the hold the next step met the same problem in a fresh
 #   QP with the same settings and failed again, for good. Such a solve is retried once cold in a
-#   fresh QP with ProxSuite's own defaults (rho 1e-6, its preconditioner; ``retry_cold``), which
+#   fresh QP with ProxSuite's own defaults (rho 1e-6, its preconditioner; ``retry_solver``), which
 #   solves it in ~36 iterations; the retry is accepted only if ``result``'s independent check
 #   passes, and it counts into the step budget (``StepBudget``) like the step check's re-solves.
 
@@ -295,6 +298,37 @@ def _warn_step_check_off():
             "constraints can leak at the sampling period (for studies only, never on a robot)")
 
 
+class Retry:
+    """The retry of a failed main solve (see the notes at ``_SOLVED`` and ``_MAX_ITER``), which may
+    span steps: each step runs it up to the step's retry deadline (``StepBudget.retry_deadline``,
+    ``step_budget.retry_fraction`` T); one that has not converged by then holds the step
+    (``step overrun``) and goes on in the next one, warm from its own iterate, if that step is at
+    the same q in the same mode (the arms held still: the same rows and box; the objective is
+    that step's). ``RETRY_MAX_ITER`` outer iterations over all its steps, then it has failed.
+
+    ``kind``: ``"infeasible"`` (the main QP again, with ProxSuite's primal_infeasibility_solving)
+    or ``"cold"`` (a fresh QP with ProxSuite's defaults from ``RETRY_GUESSES[guess]``); its
+    ``solver`` is made when it first runs (``_StackQP.run_retry``), so a step whose time is
+    spent only notes it, and the next step begins it."""
+
+    __slots__ = ("q", "mode", "qp", "kind", "solver", "guess", "outer", "steps")
+
+    def __init__(self, q, mode: str, qp: "_StackQP", kind: str, guess: int = 0):
+        self.q, self.mode, self.qp, self.kind, self.guess = q.copy(), mode, qp, kind, guess
+        self.solver = None
+        self.outer = 0          # ProxSuite outer iterations spent, over all its steps
+        self.steps = 0          # steps it ran in
+
+    def resumes_at(self, q, mode: str, qp: "_StackQP") -> bool:
+        """True if a step at ``q`` in ``mode`` (bound to ``qp``) meets this retry's problem."""
+        return mode == self.mode and qp is self.qp and same_vector(self.q, q)
+
+    def close(self) -> None:
+        """The main QP's settings back (an infeasible-kind retry changed them)."""
+        if self.kind == "infeasible" and self.solver is not None:
+            self.solver.settings.primal_infeasibility_solving = False
+
+
 class Controller:
     """The two-arm VFI controller of the paper; ``step(q, target)`` -> joint velocities.
 
@@ -317,6 +351,7 @@ class Controller:
         self.clock = clock
         self.budget = params["step_budget"]
         self.budget_time = self.budget["time_fraction"] / params["rate_hz"]   # a fraction of the nominal T
+        self.retry_time = self.budget["retry_fraction"] / params["rate_hz"]   # the retry's deadline (Retry)
         self.stats = StepStats()
         # off only to study the discrete-time leak of the VFIs (a campaign's injected fault)
         self.step_check = params.get("step_check", True)
@@ -326,8 +361,10 @@ class Controller:
         self.stacks = {m: build_stack(cell, m, params, self.registration) for m in MODES}
         self._qps = {}
         self._retry_start = 0         # RETRY_GUESSES index the next cold retry begins with
+        self._retry = None            # a Retry that has not converged yet (goes on at the same q)
         self._check_start = 0         # the step check's stage the next step begins with (after an overrun)
         self._iteration_time = None   # s per ProxSuite iteration of the extra solves (caps them at the time left)
+        self._retry_iteration_time = RETRY_ITERATION_TIME   # ... of the retries (Retry)
         self._spent = {"kinematics": 0.0, "constraints": 0.0}
         self._next_state = None           # (q + T qdot, its CellState) from the last step check
         self._mode = mode or params["mode"]
@@ -385,6 +422,7 @@ class Controller:
         self.register(np.asarray(q, float))
         self._mode = mode
         self._qps.clear()  # cold start after a switch; no rows of the old registration are kept
+        self._drop_retry()
 
     def check_start(self, q) -> None:
         """Every VFI of the active stack and C_j must hold at q; raise StartupError naming the first that does not."""
@@ -434,13 +472,16 @@ class Controller:
                 return self._hold("rejected light-guide target (expected 3 finite values)", mode)
         clock = time.perf_counter
         t0 = clock()
+        start = None if self.clock is None else self.clock()
         budget = StepBudget(self.budget["max_iter"], RESOLVE_MAX_ITER, self.clock,
-                            None if self.clock is None else self.clock() + self.budget_time, self._iteration_time)
+                            None if start is None else start + self.budget_time, self._iteration_time,
+                            None if start is None else start + self.retry_time, self._retry_iteration_time)
         cached, self._next_state = self._next_state, None
         try:
             # the step check evaluated q + T qdot last step: reuse that state when q is exactly it
             state = cached[1] if cached is not None and same_vector(cached[0], q) else self.cell.state(q)
         except ValueError as exc:
+            self._drop_retry()
             return self._hold(f"kinematics: {exc}", mode)
         t1 = clock()
         qp = self._bind(mode, state)
@@ -458,22 +499,22 @@ class Controller:
         tu = clock()
         qp.update(H, g, rows, lb, ub)
         t3 = clock()
-        qp.solver.solve()
+        retry = self._retry
+        if retry is not None and not retry.resumes_at(q, mode, qp):
+            self._drop_retry()           # the arms moved (or the mode changed): a new problem
+            retry = None
+        if retry is None:
+            qp.solver.solve()
+            qdot, status, iters = qp.result()
+            failure = qp.solver.results.info.status
+        else:                            # the main QP failed at this q already: go on with the retry
+            qdot, status, iters, failure = None, "retry", 0, retry
         t4 = clock()
-        qdot, status, iters = qp.result()
-        # ---- the retry of a failed solve, within the step budget
-        retries, failure = 0, qp.solver.results.info.status
-        if failure in (_INFEASIBLE, _MAX_ITER):
-            if not budget.available():
-                status = f"{OVERRUN}: {budget.overrun}"
-            else:
-                retries = 1
-                if failure == _INFEASIBLE:
-                    qdot, status, _ = qp.retry_infeasible(budget)
-                else:
-                    (qdot, status, _), self._retry_start = qp.retry_cold(budget, self._retry_start)
-                if status == "solved" and failure == _MAX_ITER:
-                    qp.fresh = True    # the main QP's warm start is its failed iterate: start the next one cold
+        # ---- the retry of a failed solve, up to the step's retry deadline (Retry)
+        retries = 0
+        if failure in (_INFEASIBLE, _MAX_ITER) or retry is not None:
+            qdot, status, tried = self._run_retry(qp, q, mode, failure, budget)
+            retries = min(tried, 1)
         self._spent = {"kinematics": 0.0, "constraints": 0.0}     # in the step check (next_state, stack_margins)
         resolves = 0
         if status == "solved" and self.step_check:   # discrete-time step check (step_check.py): no boundary crossed
@@ -493,13 +534,13 @@ class Controller:
                 status = f"held: the step would cross {crossed}"
             elif next_state is not None:
                 self._next_state = (q + self.period * qdot, next_state)
-        if status != "solved" and not status.startswith(OVERRUN):
+        if status != "solved" and not status.startswith(OVERRUN) and self._retry is None:
             # a failed solve: its iterate is no warm start, the next step's QP starts cold (a new
             # ProxSuite object; the compiled stack and its buffers are kept: rebuilding them cost
             # ~0.3 ms, in real time right after a hold). A step held because its budget ran out
             # had a solved main QP: the next one starts warm from it.
             qp.fresh = True
-        self._iteration_time = budget.iteration_time
+        self._iteration_time, self._retry_iteration_time = budget.iteration_time, budget.retry_iteration_time
         t5 = clock()
         self.stats.record(t5 - t0, retries, retries and status == "solved", budget,
                           status.startswith(OVERRUN))
@@ -515,6 +556,48 @@ class Controller:
         if status != "solved":
             return self._hold(status, **common)
         return StepResult(qdot=qdot, ok=True, status=status, **common)
+
+    def _run_retry(self, qp, q, mode, failure, budget):
+        """The retry of a failed main solve (``Retry``): begun here (``failure``: the main solve's
+        ProxSuite status) or gone on with (``failure``: the Retry). Returns (qdot, status, retry
+        solves run in this step):
+        ``"solved"``, a ``step overrun`` (not converged by the retry deadline: it goes on in the
+        next step at this q), or why it failed (then the next cold retry begins with the other
+        starting point; offline, without a deadline, it is tried at once)."""
+        tried = 0
+        while True:
+            retry = self._retry
+            if retry is None:
+                retry = self._retry = Retry(q, mode, qp, "infeasible", 0) if failure == _INFEASIBLE else \
+                    Retry(q, mode, qp, "cold", self._retry_start)
+            if not budget.available(retry=True):
+                return None, f"{OVERRUN}: {budget.overrun} (the retry goes on next step)", tried
+            qdot, status, done = qp.run_retry(retry, budget)
+            tried += 1
+            if not done:
+                return None, f"{OVERRUN}: the retry did not converge by the step's deadline (it goes on next step)", tried
+            self._drop_retry()
+            if retry.kind == "infeasible":
+                return qdot, status, tried
+            if status == "solved":
+                self._retry_start = 0
+                qp.fresh = True    # the main QP's warm start is its failed iterate: start the next one cold
+                return qdot, status, tried
+            # a failed cold retry: the next one begins from the other starting point, in this step
+            # while the budget allows (each starting point once); a later step at this q begins
+            # with the one after this step's first
+            if tried == 1:
+                first = retry.guess
+            self._retry_start = (retry.guess + 1) % len(RETRY_GUESSES)
+            if tried == len(RETRY_GUESSES) or not budget.available(retry=True):
+                self._retry_start = (first + 1) % len(RETRY_GUESSES)
+                return None, status, tried
+            failure = _MAX_ITER
+
+    def _drop_retry(self) -> None:
+        if self._retry is not None:
+            self._retry.close()
+            self._retry = None
 
     # ---------------------------------------------------------------- fast path internals
     def _bind(self, mode, state) -> "_StackQP":
@@ -626,12 +709,12 @@ class _StackQP:
         self._solve_within(budget)
         return self.result()[0]
 
-    def _solve_within(self, budget, solver=None, limit=None, timed=True):
-        """One extra solve of this step (retry, re-solve) capped at ``budget.cap(timed)``
-        iterations (and at ``limit``); the retries are not capped at the time left (step_check.py)."""
+    def _solve_within(self, budget, solver=None, limit=None, retry=False):
+        """One extra solve of this step (retry, re-solve) capped at ``budget.cap(retry)``
+        iterations (and at ``limit``): the time left before the step's (retry) deadline."""
         solver = solver or self.solver
         s = solver.settings
-        cap = budget.cap(timed)
+        cap = budget.cap(retry)
         s.max_iter = max(min(cap, limit or cap), 1)
         t0 = budget.clock() if budget.clock is not None else None
         try:
@@ -639,7 +722,7 @@ class _StackQP:
         finally:
             s.max_iter = int(self.settings["max_iter"])
         info = solver.results.info
-        budget.spend(int(info.iter), None if t0 is None else budget.clock() - t0, int(info.iter_ext))
+        budget.spend(int(info.iter), None if t0 is None else budget.clock() - t0, int(info.iter_ext), retry)
 
     def correct(self, qdot, state_next, period, budget):
         """Second-order correction (step_check): solve again with every row k that crossed its
@@ -693,50 +776,47 @@ class _StackQP:
         else:
             self.solver.update(H=H, g=g, C=W, u=w, l_box=lb, u_box=ub)
 
-    def retry_infeasible(self, budget):
-        """Solve again, once, with ProxSuite's primal_infeasibility_solving (see the note at
-        ``_SOLVED``): (qdot, status, iterations) as ``result``; the settings are restored."""
-        s = self.solver.settings
-        s.primal_infeasibility_solving = True
-        try:
-            self._solve_within(budget, limit=RETRY_MAX_ITER, timed=False)
-        finally:
-            s.primal_infeasibility_solving = False
-        return self.result()
+    def retry_solver(self, retry: Retry):
+        """The QP ``retry`` runs in. ``"infeasible"``: the main QP again with ProxSuite's
+        primal_infeasibility_solving (see the note at ``_SOLVED``), warm from its failed iterate
+        (``Retry.close`` turns the setting off). ``"cold"``: a fresh QP with this step's problem
+        and ProxSuite's defaults (proximal rho 1e-6, its preconditioner) instead of the failed warm
+        start (see the note at ``_MAX_ITER``), from ``RETRY_GUESSES[retry.guess]``: the
+        equality-constrained initial guess (the hard problems of a perturbed state: 16-36
+        iterations) or no initial guess (a state of the manipulability study where the first one
+        failed again and again while the arms held at the same q)."""
+        if retry.kind == "infeasible":
+            self.solver.settings.primal_infeasibility_solving = True
+            return self.solver
+        qp = proxsuite.proxqp.dense.QP(self.cell.n, 0, self.m, True)
+        s = qp.settings
+        s.eps_abs, s.eps_rel = self.settings["eps_abs"], 0.0
+        s.eps_primal_inf = s.eps_dual_inf = 1e-15
+        s.max_iter_in = int(self.settings["max_iter_in"])
+        s.initial_guess = RETRY_GUESSES[retry.guess]
+        s.verbose = False
+        qp.init(self.H, self.g, None, None, self.W, self.lower, self.w, self.lb, self.ub,
+                compute_preconditioner=True)
+        return qp
 
-    def retry_cold(self, budget, start: int = 0):
-        """Solve this step's QP again in a fresh ProxSuite QP with ProxSuite's defaults (proximal
-        rho 1e-6, its preconditioner) instead of the failed warm start (see the note at
-        ``_MAX_ITER``): first from the equality-constrained initial guess (the hard problems of a
-        perturbed state: 16-36 iterations), then, if that one fails too and the budget allows,
-        from no initial guess (a state of the manipulability study where the first one failed
-        again and again while the arms held at the same q). ``start``: the index in
-        ``RETRY_GUESSES`` to begin with. Returns ((qdot, status, iterations) as ``result``, the
-        start for the next failed step): a solution is checked against this step's rows and box
-        like every other."""
-        out = None
-        # a step held because every retry failed leaves q where it was, so the next step meets the
-        # same problem: it starts with the next starting point (in real time the step's time
-        # budget may allow only one retry per step)
-        n = len(RETRY_GUESSES)
-        for k in range(n):
-            guess = RETRY_GUESSES[(start + k) % n]
-            if out is not None and not budget.available():
-                break
-            qp = proxsuite.proxqp.dense.QP(self.cell.n, 0, self.m, True)
-            s = qp.settings
-            s.eps_abs, s.eps_rel = self.settings["eps_abs"], 0.0
-            s.eps_primal_inf = s.eps_dual_inf = 1e-15
-            s.max_iter_in = int(self.settings["max_iter_in"])
-            s.initial_guess = guess
-            s.verbose = False
-            qp.init(self.H, self.g, None, None, self.W, self.lower, self.w, self.lb, self.ub,
-                    compute_preconditioner=True)
-            self._solve_within(budget, qp, limit=RETRY_MAX_ITER, timed=False)
-            out = self.result(qp)
-            if out[1] == "solved":
-                return out, 0
-        return out, (start + 1) % n
+    def run_retry(self, retry: Retry, budget):
+        """Run ``retry`` up to the step's retry deadline: (qdot, status, done); not ``done``: it
+        stopped at the deadline and may go on (``RETRY_MAX_ITER`` outer iterations in all). A
+        solution is checked against this step's rows and box like every other."""
+        solver = retry.solver
+        if solver is None:
+            solver = retry.solver = self.retry_solver(retry)
+        elif retry.kind == "cold":
+            solver.update(H=self.H, g=self.g)      # this step's objective; rows and box: the same q
+        self._solve_within(budget, solver, limit=RETRY_MAX_ITER - retry.outer, retry=True)
+        info = solver.results.info
+        retry.outer += int(info.iter_ext)
+        retry.steps += 1
+        solver.settings.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+        qdot, status, iters = self.result(solver)
+        if status == "solved":
+            return qdot, status, True
+        return None, status, not (info.status == _MAX_ITER and retry.outer < RETRY_MAX_ITER)
 
     def result(self, solver=None):
         """(qdot, status, iterations); checks the solution against W qdot <= w and the box."""

@@ -39,9 +39,13 @@ controller has a clock, an extra solve may start only while the step is younger 
 ``step_budget.time_fraction`` T, and no extra solve may run past that deadline: its iteration
 cap is also the time left over the measured time of one ProxSuite iteration (one capped
 re-solve of 300 iterations took 5-8 ms here, and a graph run at 250 Hz once had 16.8 ms steps).
-Not the controller's retry of a failed main solve (at most 100 iterations; it needs 16-70): capped
-by the time left at 1 kHz it failed 61 times in a 30 s quick start, each a held step, where
-uncapped it solved every time.
+The controller's retry of a failed main solve has a deadline of its own,
+``step_budget.retry_fraction`` T after the step began (it needs 16-70 outer iterations, ~0.1 ms
+each, more than the time left after a failed main solve): capped there, a retry that has not
+converged is not thrown away but goes on in the next step from its own iterate, while the arms
+hold at the same q (``controller.Retry``). Run to its end in one step instead, a cold retry took
+up to 11.5 ms inside a 1 ms loop; restarted from scratch in every step, it failed 61 times in a
+30 s quick start.
 A step that needs another solve beyond that holds with the reason ``OVERRUN`` ("step overrun"):
 never a 15 ms chain of re-solves inside a 1 ms loop.
 
@@ -71,50 +75,66 @@ class StepBudget:
     ``max_iter``: iterations of all extra solves together; ``per_solve``: cap of one solve;
     ``deadline``: ``clock()`` value after which no extra solve may start (None: no time limit);
     ``iteration_time``: seconds of one ProxSuite iteration measured on earlier extra solves
-    (None: not yet known), which caps a solve at the time left. Ask ``available()`` before each
+    (None: not yet known), which caps a solve at the time left; ``retry_deadline`` and
+    ``retry_iteration_time`` the same for the controller's retry of a failed main solve. Ask ``available()`` before each
     extra solve; the solver caps itself at ``cap()`` and reports what it used with ``spend``.
     ``overrun`` says why the budget ran out (None while it lasts), ``stage`` at which stage of
     the step check (``check_step``).
     """
 
     __slots__ = ("left", "per_solve", "clock", "deadline", "spent", "overrun", "max_iter", "iteration_time",
-                 "stage")
+                 "stage", "retry_deadline", "retry_iteration_time")
 
-    def __init__(self, max_iter: int, per_solve: int, clock=None, deadline=None, iteration_time=None):
+    def __init__(self, max_iter: int, per_solve: int, clock=None, deadline=None, iteration_time=None,
+                 retry_deadline=None, retry_iteration_time=None):
         self.max_iter = self.left = int(max_iter)
         self.per_solve, self.clock, self.deadline = int(per_solve), clock, deadline
+        self.retry_deadline = deadline if retry_deadline is None else retry_deadline
         self.spent, self.overrun = 0, None
         self.iteration_time = iteration_time
+        self.retry_iteration_time = retry_iteration_time
         self.stage = 0
 
-    def available(self) -> bool:
+    def available(self, retry: bool = False) -> bool:
+        """True while another extra solve may start (``retry``: the controller's retry of a failed
+        main solve, against ``retry_deadline``); else False with ``overrun`` saying why."""
+        deadline = self.retry_deadline if retry else self.deadline
         if self.left <= 0:
             self.overrun = f"{self.spent} of {self.max_iter} extra solver iterations spent"
-        elif self.deadline is not None and self.clock() > self.deadline:
+        elif deadline is not None and self.clock() > deadline:
             self.overrun = "the step's time budget is spent"
         else:
             return True
         return False
 
-    def cap(self, timed: bool = True) -> int:
-        """Iterations the next solve may take: the budget's, one solve's, and (``timed``) the time
-        left's."""
+    def cap(self, retry: bool = False) -> int:
+        """Iterations the next solve may take: the budget's, one solve's, and the time left's
+        before ``deadline`` (``retry``: ``retry_deadline``), at least one."""
         cap = min(self.left, self.per_solve)
-        if timed and self.deadline is not None and self.iteration_time:
-            cap = min(cap, max(1, int((self.deadline - self.clock()) / self.iteration_time)))
+        deadline, per = (self.retry_deadline, self.retry_iteration_time) if retry else \
+            (self.deadline, self.iteration_time)
+        if deadline is not None and per:
+            cap = min(cap, max(1, int((deadline - self.clock()) / per)))
         return cap
 
-    def spend(self, iterations: int, seconds: float | None = None, outer: int | None = None) -> None:
+    def spend(self, iterations: int, seconds: float | None = None, outer: int | None = None,
+              retry: bool = False) -> None:
         """A solve took ``iterations`` (ProxSuite's ``info.iter``, inner iterations summed) and
         ``seconds`` over ``outer`` outer iterations (``info.iter_ext``, what ``max_iter`` and so
         ``cap`` count; default ``iterations``): from 10 of them on, it updates ``iteration_time``,
-        a running mean of the seconds per outer iteration that follows the machine's speed."""
+        a running mean of the seconds per outer iteration that follows the machine's speed. A retry's
+        (``retry``: a cold QP, about twelve inner iterations per outer one where a warm re-solve
+        takes one) updates ``retry_iteration_time`` instead, from 3 outer iterations on."""
         self.spent += iterations
         self.left -= iterations
         outer = iterations if outer is None else outer
-        if seconds is not None and outer >= 10 and seconds > 0.0:
+        if seconds is not None and outer >= (3 if retry else 10) and seconds > 0.0:
             t = seconds / outer
-            self.iteration_time = t if not self.iteration_time else 0.7 * self.iteration_time + 0.3 * t
+            if retry:
+                old = self.retry_iteration_time
+                self.retry_iteration_time = t if not old else 0.7 * old + 0.3 * t
+            else:
+                self.iteration_time = t if not self.iteration_time else 0.7 * self.iteration_time + 0.3 * t
 
 
 @kernel

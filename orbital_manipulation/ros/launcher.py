@@ -146,7 +146,7 @@ def add_arguments(parser) -> None:
 def build_config(args, bag: Path, params_path: Path) -> dict:
     """Merged parameter data with the command-line overrides; validated per node."""
     from orbital_manipulation.core.config import ConfigError, deep_merge, merge_files, node_parameters, validate_node
-    from orbital_manipulation.ros.node_config import NODE_SCHEMAS
+    from orbital_manipulation.ros.node_config import NODE_SCHEMAS, check_vfi_controller
 
     data = merge_files(args.config)
     over = {"/**": {"ros__parameters": {"controller": {}}}}
@@ -173,6 +173,8 @@ def build_config(args, bag: Path, params_path: Path) -> dict:
             continue
         try:
             p = validate_node(node_parameters(data, spec.name, spec.namespace), NODE_SCHEMAS[spec.name])
+            if spec.name == "vfi_controller":
+                check_vfi_controller(p)
             if spec.name == "touch_device":
                 from orbital_manipulation.devices.patterns import PatternError, make_pattern
 

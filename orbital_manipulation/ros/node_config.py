@@ -8,7 +8,7 @@ Each entry is a plain dict; each helper adds its nodes' schemas here. Units: SI.
 
 from __future__ import annotations
 
-from orbital_manipulation.core.config import Bool, Num, NumList, Str, StrList
+from orbital_manipulation.core.config import Bool, ConfigError, Num, NumList, Str, StrList
 
 RATE = Num(gt=0.0, max=10000.0)
 SECONDS = Num(gt=0.0, max=3600.0)
@@ -108,3 +108,14 @@ NODE_SCHEMAS: dict[str, dict] = {
         "description_topic": Str(allow_empty=False),    # the cell URDF (latched)
     },
 }
+
+
+def check_vfi_controller(params: dict) -> None:
+    """What ``NODE_SCHEMAS["vfi_controller"]`` cannot say key by key: the controller's retry may
+    run until ``controller.step_budget.retry_fraction`` T into a step, and a step that took longer
+    than ``step_deadline`` T is dropped, so the first must be below the second (ConfigError)."""
+    retry, deadline = params["controller"]["step_budget"]["retry_fraction"], params["step_deadline"]
+    if retry >= deadline:
+        raise ConfigError("controller.step_budget.retry_fraction",
+                          f"must be below vfi_controller step_deadline ({deadline} T): a step that took longer is "
+                          f"dropped, so a retry run to {retry} T would never be used")

@@ -83,6 +83,7 @@ from orbital_manipulation.core.cell import Cell
 from orbital_manipulation.core.control_loop import MAX_STEP_PERIOD, ControlLoop, margin_names  # noqa: F401
 from orbital_manipulation.core.controller import StartupError
 from orbital_manipulation.ros.interfaces import relative
+from orbital_manipulation.ros.node_config import check_vfi_controller
 from orbital_manipulation.ros.nodes.common import (EXIT_STARTUP, LATCHED, STREAM_PUB, STREAM_SUB, Diagnostics, OMNode,
                      joint_positions, joint_state_msg, log_at, main_for, pose_from_msg, stamp_ns)
 
@@ -98,6 +99,7 @@ class VFIController(OMNode):
         haptic bridge hands it over)."""
         super().__init__("vfi_controller")
         p = self.params
+        check_vfi_controller(p)
         self.hosted = hosted
         self.cell = Cell.from_config(p["cell"])
         self.cparams = p["controller"]
