@@ -15,6 +15,7 @@ No timing is asserted: only the order of events and what is reported.
 
 from __future__ import annotations
 
+import gc
 import json
 import sys
 import threading
@@ -130,6 +131,7 @@ def host(base):
     stop.set()
     thread.join(5)
     h.cleanup()
+    assert gc.isenabled()           # the collector is back once the loop stopped
     for n in h.ros_nodes:
         executor.remove_node(n)
         n.destroy_node()
@@ -156,6 +158,8 @@ def test_the_host_tracks_and_records_both_arms_every_cycle(host, probe):
     assert list(m.name) == list(host.cell.joint_names) and len(m.position) == 12 and len(m.velocity) == 12
     st = status(probe)
     assert st["layout"] == "composed" and st["max_step_us"] > 0 and st["cycles"] > 0
+    # no cyclic garbage collection inside the loop's cycles while it runs (control_host.start)
+    assert not gc.isenabled()
 
 
 def test_a_step_overrun_holds_both_arms_that_cycle_and_the_loop_recovers(host, probe):

@@ -35,6 +35,8 @@ the loop's lateness (docs/control_host.md). So the loop **reserves the GIL**: it
 ``gil_reserve_us`` before its deadline, takes the lock (waiting, if it must, for the holder's
 current piece of work, inside the reserve), and sleeps out the rest of the reserve holding it
 (``sleep_holding_gil``); the cycle then starts on time and runs to its end without a hand-over.
+Python's cyclic garbage collector is off while the loop runs (``start``; reference counting
+frees what the cycles allocate, and a collection would run inside whichever thread allocates).
 The publisher works in the loop's slack: it starts a unit of a record only when at least
 ``PUBLISH_SLOT`` remains before the reserve begins, and otherwise waits (on a lock, not on the
 GIL) for the end of the loop's next cycle.
@@ -301,6 +303,12 @@ class ControlHost:
         sys.setswitchinterval(GIL_SWITCH_INTERVAL)
         gc.collect()
         gc.freeze()          # what start-up allocated is never scanned again by the collector
+        # no cyclic collection while the loop runs: a collection runs in the thread whose
+        # allocation triggers it, which is mostly the loop's; in a 19 s run at 1 kHz the loop
+        # thread ran 92 young collections (up to 0.26 ms) and 8 of the next generation (0.6-1.1
+        # ms, each a late cycle), and none of the 100 in steady state found garbage: what the
+        # loop and the publisher allocate, reference counting frees (docs/control_host.md)
+        gc.disable()
         if self.priority > 1:
             # the host's Python threads share one GIL: a normal-priority thread preempted by other
             # load while it holds the GIL would stall the FIFO loop thread (priority inversion), so
@@ -573,6 +581,7 @@ class ControlHost:
         self._running = False
         if self.loop_thread.is_alive():
             self.loop_thread.join(timeout=2.0)
+        gc.enable()
         self._hold_backends()
         if self.pub_thread.is_alive():
             self.pub_thread.join(timeout=2.0)
