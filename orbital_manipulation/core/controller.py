@@ -103,7 +103,7 @@ class StepResult:
     timing: dict = field(default_factory=dict)      # kinematics / constraints / setup (incl. update) / solve / check (s)
     state: object = None             # CellState at q (None when the input was rejected)
     rows: int = 0
-    retries: int = 0                 # retried solves (MAX_ITER_REACHED / spurious PRIMAL_INFEASIBLE)
+    retries: int = 0                 # 1 if a retry of a failed solve ran in this step (Retry: it may span steps)
     resolves: int = 0                # the step check's extra solves (corrections, shrunk boxes)
     extra_iterations: int = 0        # ProxSuite iterations of the retries and re-solves (the step budget)
     step_time: float = 0.0           # wall time of the whole step (s)
@@ -114,8 +114,8 @@ class StepStats:
     """Counters over a controller's steps for the status and the bench (docs/reach.md sec. 2 and 3)."""
 
     steps: int = 0
-    retries: int = 0                 # failed solves retried (MAX_ITER_REACHED, spurious PRIMAL_INFEASIBLE)
-    retries_solved: int = 0          # ... whose retry was accepted (the step went on)
+    retries: int = 0                 # steps that ran a retry (MAX_ITER_REACHED, spurious PRIMAL_INFEASIBLE; one spanning steps counts in each)
+    retries_solved: int = 0          # ... where it was accepted (the step went on)
     overruns: int = 0                # steps held because the step budget ran out ("step overrun")
     max_step_s: float = 0.0          # the longest step (wall time)
     max_extra_iterations: int = 0    # the most solver iterations one step spent on retries and re-solves
