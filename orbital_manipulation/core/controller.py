@@ -70,8 +70,11 @@ RETRY_ITERATION_TIME = 100e-6
 #: one second-order correction of the step check. Replayed from three graph bags (2128 + 1300 +
 #: 2300 steps): the 81 corrections that solved took 4-5 iterations, the 87 that did not (a needle
 #: on the D_OM band's edge) ran to the cap (300+ iterations, 5 ms) before the shrunk box passed
-#: in ~20; a correction that has not converged by 40 will not
-CORRECT_MAX_ITER = 40
+#: in ~20. Session 8, two 250 Hz bags with the needle on that edge, replayed with the real clock:
+#: 3 of 233 corrections solved at a cap of 40 and 4 of 385 at 10, and the 10 left the step check
+#: the time for its shrunk boxes: budget overruns 55 -> 8 and 41 -> 14 (offline, without a clock,
+#: the same steps solved with either cap)
+CORRECT_MAX_ITER = 10
 # - ProxSuite 0.8 also ends some feasible problems of this cell at MAX_ITER_REACHED (docs/reach.md sec. 2:
 #   orbital targets (-1, -5) and (-2, -5) mm, primal residual 1.4e-9 against eps_abs 1e-9 although
 #   qdot = 0 is strictly feasible). After the hold the next step met the same problem in a fresh
