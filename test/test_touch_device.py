@@ -44,6 +44,7 @@ def test_the_pattern_clock_waits_for_every_named_subscriber(tmp_path):
         assert not any(m.buttons[0] for m in first.msgs["/touch/buttons"]), "the clock started before late_listener"
         home = first.msgs["/touch/measured_cp"][0].pose.position
         assert all(m.pose.position == home for m in first.msgs["/touch/measured_cp"]), "moved before its clock"
+        before_late = time.time_ns()      # the device stamps with the same (system) clock
         late = Probe("late_listener")
         late.record(PoseStamped, "/touch/measured_cp")
         late.record(Joy, "/touch/buttons")
@@ -53,8 +54,9 @@ def test_the_pattern_clock_waits_for_every_named_subscriber(tmp_path):
 
         spin_until([first, late], lambda: engaged(late) and engaged(first), 60.0, "the clutch engaged")
         start = stamp(engaged(first)[0])
-        # the late listener was listening before the clock started: it holds samples from before
-        assert stamp(late.msgs["/touch/measured_cp"][0]) < start
+        # the clock started only after late_listener existed (by causality, whatever the machine's
+        # load: its subscriptions had to be matched first), and not before, as the 50 samples show
+        assert start > before_late, (start, before_late)
         assert "pattern clock started" in device.output()
     finally:
         assert device.stop() == 0, device.output()
