@@ -133,12 +133,26 @@ class Probe:
         for _ in range(n - 1):
             self.executor.spin_once(timeout_sec=0.0)
 
-    def call(self, srvtype, name, request, timeout=20.0):
+    def call(self, srvtype, name, request, timeout=20.0, resend=5.0):
+        """Call a service and wait for its response. A request sent just after discovery can lose
+        its response: ``service_is_ready`` says this client matched the server, not that the
+        server's response writer matched this client yet (a discovery race of ROS 2 services; a
+        fresh-clone CI run once waited 30 s for a response that never came). So an unanswered
+        request is sent again every ``resend`` s; every service the tests call is idempotent."""
         client = self.node.create_client(srvtype, name)
         self.spin_until(lambda: client.service_is_ready(), timeout, f"service {name}")
-        future = client.call_async(request)
-        self.spin_until(future.done, timeout, f"response of {name}")
-        return future.result()
+        deadline = time.monotonic() + timeout
+        futures, sent = [client.call_async(request)], time.monotonic()
+        while time.monotonic() < deadline:
+            for future in futures:
+                if future.done():
+                    return future.result()
+            if time.monotonic() - sent >= resend:
+                futures.append(client.call_async(request))
+                sent = time.monotonic()
+            self.spin_batch()
+        raise AssertionError(f"timed out after {timeout} s waiting for response of {name} "
+                             f"({len(futures)} request(s) sent)")
 
     def close(self):
         import rclpy
