@@ -84,7 +84,7 @@
         retry_fraction: 1.5          # ... and the retry of a failed main solve: it may run until this long after the step
                                      # began, times T (less than vfi_controller.step_deadline, beyond which a step is
                                      # dropped); one not converged by then holds ("step overrun") and goes on in the
-                                     # next step from its own iterate (the arms held still at the same q)
+                                     # next step from its own iterate (the arms held still at the same q); >= 0.5
 
 # ---------------------------------------------------------------- robot-side nodes
 /needle_arm/arm_interface:

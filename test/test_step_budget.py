@@ -212,6 +212,7 @@ def test_step_results_and_stats_report_the_step(cell, params):
 
 @pytest.mark.parametrize("key, value", [("step_budget.max_iter", -1), ("step_budget.max_iter", 2.5),
                                         ("step_budget.time_fraction", -0.1), ("step_budget.time_fraction", "x"),
+                                        ("step_budget.retry_fraction", 0.2), ("step_budget.retry_fraction", "x"),
                                         ("constraints.eye_wall.margin", -0.001),
                                         ("constraints.eye_wall.gain", 0.0)])
 def test_budget_and_eye_wall_keys_are_validated(params, key, value):

@@ -166,7 +166,11 @@ SHARED = {
         },
         "qp": {"eps_abs": POS, "max_iter": Num(integer=True, gt=0), "max_iter_in": Num(integer=True, gt=0), "rho": POS},
         "step_budget": {"max_iter": Num(integer=True, min=0), "time_fraction": Num(min=0.0, max=100.0),
-                        "retry_fraction": Num(min=0.0, max=100.0)},
+                        # below half a period a retry's slices are too thin to converge (ProxSuite
+                        # restarts its ALM parameters at every solve: slices of 1-2 outer
+                        # iterations never did, docs/reach.md sec. 3), and the retry would hold
+                        # step after step
+                        "retry_fraction": Num(min=0.5, max=100.0)},
     },
 }
 

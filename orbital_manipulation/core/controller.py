@@ -816,7 +816,7 @@ class _StackQP:
         retry.outer += int(info.iter_ext)
         retry.steps += 1
         solver.settings.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
-        qdot, status, iters = self.result(solver)
+        qdot, status, _ = self.result(solver)
         if status == "solved":
             return qdot, status, True
         return None, status, not (info.status == _MAX_ITER and retry.outer < RETRY_MAX_ITER)
