@@ -70,11 +70,14 @@
         rotation: {gain: 1.0, height_fraction: 0.5, min_start_margin: 0.001}  # C_rot1, C_rot2
         orbital_trocar: {safe_distance: 0.005, gain: 1.0} # C'_tr (orbital mode)
       qp:                            # ProxSuite, the main solve (docs/reach.md section 3)
-        eps_abs: 1.0e-9              # tolerance
+        eps_abs: 1.0e-10             # tolerance
         rho: 1.0e-7                  # proximal rho
         max_iter: 16                 # outer (ALM) iterations ...
         max_iter_in: 10              # ... and inner (Newton) iterations of each: the main solve's bounded cost;
                                      # beyond it the solve is retried cold within the step budget
+        backend: primal_dual_ldlt    # ProxSuite's dense factorisation (primal_dual_ldlt | primal_ldlt | automatic):
+                                     # its automatic choice for 12 variables and 36 rows, primal_ldlt, failed 1.3 % of
+                                     # the warm main solves of a closed loop, primal_dual_ldlt none (docs/reach.md sec. 3)
       step_budget:                   # bounded step time (docs/reach.md): the retry and the step check's re-solves
         max_iter: 4000               # ProxSuite iterations of all of a step's extra solves together (a retry at most
                                      # 100, a re-solve 300): the step check's whole sequence fits (13 re-solves)

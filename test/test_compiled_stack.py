@@ -46,9 +46,11 @@ def test_closed_loop_reproduces_the_previous_trajectory(cell, params, mode, dura
     with it the needle's approach to the wall is rate-limited and the trajectory differs), and
     with the solver settings the reference was recorded with (no inner/outer iteration cap on the
     main solve: a capped solve that is retried lands on another point of the light guide's flat
-    cost directions, within the tolerance but not within 1e-9 rad of the recorded one)."""
+    cost directions, within the tolerance but not within 1e-9 rad of the recorded one; ProxSuite's
+    automatic factorisation and eps_abs 1e-9, where another factorisation or tolerance ends each
+    solve elsewhere within its tolerance: up to 4e-5 rad apart after 1.5 s)."""
     params["constraints"]["eye_wall"]["enabled"] = False
-    params["qp"].update(max_iter=1000, max_iter_in=1500)
+    params["qp"].update(max_iter=1000, max_iter_in=1500, backend="automatic", eps_abs=1e-9)
     ctl = Controller(cell, params, mode=mode)
     tip = cell.state(cell.q0).arms[0].t + cell.center
     run = simulate(ctl, circle(tip + [0.0, 0.0, -0.001], 0.002, 1.0), duration)

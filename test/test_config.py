@@ -5,10 +5,13 @@ import copy
 
 import numpy as np
 import pytest
+import yaml
 
 from orbital_manipulation.core.cell import Cell, sphere_point
-from orbital_manipulation.core.config import SHARED, ConfigError, default_config_path, load_shared, validate
+from orbital_manipulation.core.config import (SHARED, ConfigError, default_config_path, load_shared, recorded_shared,
+                                              validate)
 from orbital_manipulation.core.controller import Controller, StartupError
+from orbital_manipulation.ros.bag import bag_parameters
 
 # CELL.md, relative to the eye centre c (m)
 NEEDLE_TIP = np.array([3.0, -2.0, -7.0]) * 1e-3
@@ -111,6 +114,35 @@ def test_wrong_type_is_named(shared):
     _raises_key(copy.deepcopy(load_shared()), "controller.beta", lambda s: s["controller"].update(beta=True))
     _raises_key(copy.deepcopy(load_shared()), "cell.needle_arm.base_xyz",
                 lambda s: s["cell"]["needle_arm"].update(base_xyz=[0.0, 0.4]))
+
+
+def test_an_unknown_qp_backend_is_named(shared):
+    _raises_key(shared, "controller.qp.backend", lambda s: s["controller"]["qp"].update(backend="qr"))
+
+
+def _recording_without(tmp_path, mutate):
+    """config/default.yaml as a bag's params.yaml, changed by ``mutate`` (its /** section)."""
+    data = yaml.safe_load(default_config_path().read_text())
+    mutate(data["/**"]["ros__parameters"])
+    (tmp_path / "params.yaml").write_text(yaml.safe_dump(data))
+    return tmp_path
+
+
+def test_a_bag_recorded_before_a_key_existed_reads_with_its_default(tmp_path):
+    """A bag's params.yaml from before controller.qp.backend existed: the key takes the default,
+    named in a warning; a wrong value in a recording is still refused, naming the key."""
+    bag = _recording_without(tmp_path, lambda p: p["controller"]["qp"].pop("backend"))
+    shared, filled = recorded_shared(bag / "params.yaml")
+    assert filled == ["controller.qp.backend"]
+    assert shared["controller"]["qp"]["backend"] == load_shared()["controller"]["qp"]["backend"]
+    with pytest.warns(UserWarning, match=r"recorded before these parameters existed.*controller\.qp\.backend"):
+        _, params, _ = bag_parameters(bag)
+    assert params["qp"]["backend"] == shared["controller"]["qp"]["backend"]
+    assert recorded_shared(_recording_without(tmp_path, lambda p: None) / "params.yaml")[1] == []
+    bad = _recording_without(tmp_path, lambda p: p["controller"]["qp"].update(max_iter=-3))
+    with pytest.raises(ConfigError) as exc:
+        recorded_shared(bad / "params.yaml")
+    assert exc.value.key == "controller.qp.max_iter"
 
 
 def test_negative_gain_is_named(shared):

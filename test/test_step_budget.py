@@ -183,9 +183,16 @@ def test_the_time_budget_with_an_injected_clock(cell, params):
     over = [s for s in tr.status if s.startswith(OVERRUN)]
     assert over and "time budget" in over[0] and ctl.stats.overruns == len(over)
     assert "solved" in tr.status
-    still = iter([0.0] * 10 ** 6)                     # a clock that stands still: never overruns
+    still = iter([0.0] * 10 ** 6)                     # a clock that stands still: time never runs out
     ctl, tr = run_push(cell, params, clock=lambda: next(still))
-    assert ctl.stats.overruns == 0 and ctl.stats.max_extra_iterations > 0
+    over = [s for s in tr.status if s.startswith(OVERRUN)]
+    assert ctl.stats.max_extra_iterations > 0 and ctl.stats.overruns == len(over)
+    # no step holds on the time budget; a retry's slice is still bounded by its estimated time per
+    # outer iteration (1.5 T / RETRY_ITERATION_TIME = 15 until one is measured, and a clock that
+    # stands still measures none), so a retry needing more goes on in the next step (whether one
+    # does depends on round-off in ProxSuite's vectorised builds: qp_solver.py)
+    assert not any("time budget" in s for s in over)
+    assert all("the retry did not converge" in s for s in over)
 
 
 def test_step_budget_caps_each_solve_and_the_total():

@@ -164,7 +164,8 @@ SHARED = {
                          "min_start_margin": NONNEG},
             "orbital_trocar": CONSTRAINT_GAIN_DISTANCE,
         },
-        "qp": {"eps_abs": POS, "max_iter": Num(integer=True, gt=0), "max_iter_in": Num(integer=True, gt=0), "rho": POS},
+        "qp": {"eps_abs": POS, "max_iter": Num(integer=True, gt=0), "max_iter_in": Num(integer=True, gt=0), "rho": POS,
+               "backend": Str(choices=("primal_dual_ldlt", "primal_ldlt", "automatic"))},
         "step_budget": {"max_iter": Num(integer=True, min=0), "time_fraction": Num(min=0.0, max=100.0),
                         # below half a period a retry's slices are too thin to converge (ProxSuite
                         # restarts its ALM parameters at every solve: slices of 1-2 outer
@@ -304,6 +305,25 @@ def load_shared(path: str | Path | None = None) -> dict:
     data = merge_files(path)
     shared = node_parameters(data, None)
     return validate(shared, SHARED)
+
+
+def recorded_shared(path: str | Path) -> tuple[dict, list[str]]:
+    """(validated ``cell`` + ``controller`` parameters, keys filled in) of a recorded parameter
+    file (a bag's ``params.yaml``): a key this version has and the recording lacks (a bag recorded
+    before the key existed) takes ``config/default.yaml``'s value and is named in the list; a
+    wrong or unknown key still raises ``ConfigError``."""
+    recorded = node_parameters(read_parameter_file(path), None)
+    defaults = node_parameters(read_parameter_file(default_config_path()), None)
+
+    def has(d, dotted):
+        for part in dotted.split("."):
+            if not isinstance(d, dict) or part not in d:
+                return False
+            d = d[part]
+        return True
+
+    filled = [k for k in schema_keys(SHARED) if not has(recorded, k)]
+    return validate(deep_merge(defaults, recorded) if filled else recorded, SHARED), filled
 
 
 def validate_node(params: dict, node_schema: dict) -> dict:

@@ -59,6 +59,16 @@ _SOLVED = (proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED,
            proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED_CLOSEST_PRIMAL_FEASIBLE)
 _INFEASIBLE = proxsuite.proxqp.QPSolverOutput.PROXQP_PRIMAL_INFEASIBLE
 _MAX_ITER = proxsuite.proxqp.QPSolverOutput.PROXQP_MAX_ITER_REACHED
+#: ``controller.qp.backend`` -> ProxSuite's dense factorisation. ProxSuite's automatic choice for
+#: this cell (12 variables, 24 rows and the box) is PrimalLDLT, which factors H + rho I + C^T C / mu:
+#: as mu_in falls that matrix loses conditioning, and on 4500 main QPs captured from the bench's
+#: closed loop (AMD EPYC VM, session 9) it ended 57 warm solves at MAX_ITER_REACHED or a spurious
+#: PRIMAL_INFEASIBLE (each a retry), median 7 and p99 56 iterations; PrimalDualLDLT (the KKT
+#: system) failed none, median 4 and p99 8 iterations, solve median 111 -> 60 us, p99 780 -> 140 us
+#: (docs/reach.md sec. 3)
+BACKENDS = {"primal_dual_ldlt": proxsuite.proxqp.dense.DenseBackend.PrimalDualLDLT,
+            "primal_ldlt": proxsuite.proxqp.dense.DenseBackend.PrimalLDLT,
+            "automatic": proxsuite.proxqp.dense.DenseBackend.Automatic}
 RETRY_MAX_ITER = 100     # the spurious cases converge in ~30 iterations
 #: the cold retry's starting points, tried in this order (``_StackQP.retry_solver``)
 RETRY_GUESSES = (proxsuite.proxqp.InitialGuess.EQUALITY_CONSTRAINED_INITIAL_GUESS,
@@ -755,6 +765,12 @@ class _StackQP:
         self._solve_within(budget, limit=CORRECT_MAX_ITER)
         return self.result()[0]
 
+    def new_qp(self):
+        """A ProxSuite dense QP of this stack's size (``n`` variables, ``m`` rows, box), in the
+        factorisation ``qp.backend`` names (``BACKENDS``)."""
+        return proxsuite.proxqp.dense.QP(self.cell.n, 0, self.m, True, proxsuite.proxqp.dense.HessianType.Dense,
+                                         BACKENDS[self.settings["backend"]])
+
     def update(self, H, g, rows, lb, ub):
         """Load this step's objective, rows and box into the QP (created on first use)."""
         self.current = rows
@@ -763,7 +779,7 @@ class _StackQP:
         W, w = self.W, self.w
         if self.solver is None or self.fresh:
             self.fresh = False
-            qp = proxsuite.proxqp.dense.QP(self.cell.n, 0, self.m, True)
+            qp = self.new_qp()
             s = qp.settings
             s.eps_abs = self.settings["eps_abs"]
             s.eps_rel = 0.0
@@ -791,7 +807,7 @@ class _StackQP:
         if retry.kind == "infeasible":
             self.solver.settings.primal_infeasibility_solving = True
             return self.solver
-        qp = proxsuite.proxqp.dense.QP(self.cell.n, 0, self.m, True)
+        qp = self.new_qp()
         s = qp.settings
         s.eps_abs, s.eps_rel = self.settings["eps_abs"], 0.0
         s.eps_primal_inf = s.eps_dual_inf = 1e-15

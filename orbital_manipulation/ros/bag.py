@@ -26,6 +26,7 @@ from __future__ import annotations
 import datetime as _dt
 import json
 import shutil
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -332,12 +333,15 @@ class JointSamples:
 def bag_parameters(path: str | Path, cell=None):
     """(cell, validated controller parameters, validated shared section) from the bag's params.yaml."""
     from orbital_manipulation.core.cell import Cell
-    from orbital_manipulation.core.config import SHARED, node_parameters, read_parameter_file, validate
+    from orbital_manipulation.core.config import recorded_shared
 
     params_file = Path(path) / PARAMS_NAME
     if not params_file.is_file():
         raise FileNotFoundError(f"{params_file}: the recorder stores the parameter file in the bag folder")
-    shared = validate(node_parameters(read_parameter_file(params_file), None), SHARED)
+    shared, filled = recorded_shared(params_file)
+    if filled:
+        warnings.warn(f"{params_file} was recorded before these parameters existed; their defaults are used: "
+                      + ", ".join(filled), stacklevel=2)
     if cell is None:
         cell = Cell.from_config(shared["cell"])
     return cell, shared["controller"], shared

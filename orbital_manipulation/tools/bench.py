@@ -393,9 +393,7 @@ def bag_figures(bag: Path, rate_hz: float, window=None) -> dict:
     """The graph figures of one recorded run (see the module docstring); ``window``: (start, end)
     wall-clock ns, the stretch measured (the launcher's "graph connected" to the end of the run:
     start-up, the controller's first solves and the shutdown are left out)."""
-    from orbital_manipulation.core.cell import Cell
-    from orbital_manipulation.core.config import SHARED, node_parameters, read_parameter_file, validate
-    from orbital_manipulation.ros.bag import read_bag, sample_stamps
+    from orbital_manipulation.ros.bag import bag_parameters, read_bag, sample_stamps
     from orbital_manipulation.ros.interfaces import PACKED_COMMAND_TOPIC
 
     topics = [PACKED_COMMAND_TOPIC, "/needle_arm/servo_jp", "/needle_arm/measured_cp", "/light_guide_arm/measured_cp",
@@ -434,8 +432,7 @@ def bag_figures(bag: Path, rate_hz: float, window=None) -> dict:
     out["max_step_us"] = max_step
     # RCM chord from both arms' measured_cp, paired by stamp (the host stamps both alike; the
     # distributed arms publish on their own timers: nearest stamp within 5 ms)
-    shared = validate(node_parameters(read_parameter_file(bag / "params.yaml"), None), SHARED)
-    cell = Cell.from_config(shared["cell"])
+    cell, _, _ = bag_parameters(bag)
 
     def poses(topic):
         ms = [m for m in data.get(topic, _Empty()).messages if lo <= _stamp_ns(m) <= hi]
