@@ -118,6 +118,8 @@
                                      # one warning and normal scheduling, as ros2_control's controller manager); 0 = normal
     cpu_affinity: [1]                # CPUs for the loop thread ([] = any); the host's other threads avoid them. A CPU
                                      # the machine does not have: one warning, any CPU
+    publisher_cpus: loop             # the publisher thread on the loop's CPUs (it runs in the loop's sleep, so the
+                                     # two never contend for the GIL across CPUs) or on the others (docs/control_host.md)
     cpu_dma_latency_us: 0            # PM QoS (/dev/cpu_dma_latency) while the host runs: 0 keeps idle CPUs out of
                                      # sleep states, so the loop wakes on a warm core (-1: leave the OS alone)
     gil_reserve_us: 200.0            # the loop thread takes the GIL this long before each deadline and keeps it

@@ -77,3 +77,11 @@ def test_a_retry_deadline_past_the_step_deadline_is_refused_naming_the_key(tmp_p
     err = capsys.readouterr().err
     assert "'controller.step_budget.retry_fraction': must be below vfi_controller step_deadline (2.0 T)" in err, err
     assert not (tmp_path / "bag").exists()
+
+
+def test_a_bad_publisher_placement_is_refused_naming_the_key(tmp_path, capsys):
+    cfg = _write(tmp_path / "pub.yaml", "/**/control_host:\n  ros__parameters:\n    publisher_cpus: both\n")
+    assert cli_main(["launch", "--config", str(cfg), "--bag", str(tmp_path / "bag")]) == 2
+    err = capsys.readouterr().err
+    assert "publisher_cpus" in err and "must be one of ['loop', 'others']" in err, err
+    assert not (tmp_path / "bag").exists()

@@ -104,3 +104,14 @@ def test_hosted_bridge_takes_device_samples_in_the_callers_thread_only():
             bridge.destroy_node()
         device.close()
         rclpy.try_shutdown()
+
+
+def test_the_publisher_goes_on_the_loops_cpus_unless_configured_off_them():
+    """publisher_cpus: "loop" puts the publisher thread on the loop's CPUs; "others" leaves it
+    where it starts (off them, as the host's other threads); no loop CPUs: left alone."""
+    from orbital_manipulation.ros.control_host import publisher_cpus
+
+    assert publisher_cpus("loop", [1]) == {1}
+    assert publisher_cpus("loop", [0, 1]) == {0, 1}
+    assert publisher_cpus("others", [1]) is None
+    assert publisher_cpus("loop", []) is None

@@ -179,6 +179,21 @@ class RecordBatch:
         self.publisher.publish(msg)
 
 
+def publisher_cpus(placement: str, loop_cpus) -> set | None:
+    """The publisher thread's CPUs: the loop's (``"loop"``) or the others (``"others"``, which it
+    inherits from the thread that starts it); None: leave it alone (no loop CPUs configured).
+
+    On the loop's CPUs the publisher runs only while the loop sleeps (FIFO one below it) and
+    every GIL hand-over between the two stays on one CPU. Off them, each hand-over is a wake-up
+    across CPUs, and the publisher competes with the other processes for the other CPU: on the
+    2-core AMD EPYC VM of docs/control_host.md (session 9, 3 alternating pairs of 30 s runs at
+    1 kHz) on time 73.5 / 95.9 / 68.8 % off the loop's CPU, 91.2 / 98.8 / 88.6 % on it; on the
+    Intel Xeon VM of session 6 the same within noise."""
+    if not loop_cpus or placement != "loop":
+        return None
+    return set(int(c) for c in loop_cpus)
+
+
 def request_cpu_latency(us: int, log=None):
     """Hold a PM QoS CPU latency request of ``us`` microseconds (``/dev/cpu_dma_latency``, as
     cyclictest does) while the returned file stays open; -1: none. Measured on this kind of VM: a
@@ -240,6 +255,7 @@ class ControlHost:
         self.period = self.loop.period
         self.priority = int(hp["sched_priority"])
         self.cpus = hp["cpu_affinity"]
+        self.publisher_cpus = hp["publisher_cpus"]
         self.record_full_rate = bool(hp["record_full_rate"])
         self.log = self.host.get_logger()
         # the records of the cycles for the publisher: deque.append/popleft are atomic, so the
@@ -289,7 +305,7 @@ class ControlHost:
         self._dma = request_cpu_latency(int(self.host.params["cpu_dma_latency_us"]), self.log)
         # the host's other threads stay off the loop's CPUs: this one (rclpy's executor), the ones
         # that exist already (Fast DDS's receive threads, made with the nodes) and, as they inherit
-        # from this thread, the publisher; with SCHED_FIFO, Fast DDS's threads run at priority - 2
+        # from this thread, the publisher (which then moves to the loop's CPUs: publisher_cpus); with SCHED_FIFO, Fast DDS's threads run at priority - 2
         # (the device samples they receive are on the latency path; measured: docs/control_host.md)
         others = set(range(os.cpu_count() or 1)) - set(self.cpus) if self.cpus else set()
         for tid, name in threads():
@@ -460,6 +476,12 @@ class ControlHost:
         With ``PUBLISH_BACKLOG`` records waiting it works at once: the record comes first."""
         if self.priority > 1:
             apply_realtime(self.priority - 1, [])     # refused: the loop thread says so once
+        cpus = publisher_cpus(self.publisher_cpus, self.cpus)
+        if cpus is not None:
+            try:
+                os.sched_setaffinity(0, cpus)
+            except OSError:
+                pass          # a CPU the machine lacks: the loop thread warns about its own request
         records = self.records
         units = None          # the record being published: its remaining units
         while self._running or records or units is not None:

@@ -34,6 +34,7 @@ NODE_SCHEMAS: dict[str, dict] = {
     "control_host": {
         "sched_priority": Num(integer=True, min=0, max=99),   # SCHED_FIFO priority of the loop thread; 0 = normal
         "cpu_affinity": NumList(min=0.0),      # CPUs the loop thread may run on; [] = any
+        "publisher_cpus": Str(choices=("loop", "others")),   # the publisher thread: on the loop's CPUs, or off them
         "cpu_dma_latency_us": Num(integer=True, min=-1, max=1000000),   # PM QoS request while running; -1 = none
         "gil_reserve_us": Num(min=0.0, max=100000.0),   # the loop holds the GIL this long before each deadline; 0 = off
         "publish_queue": Num(integer=True, min=8, max=100000),   # cycles the publisher thread may lag behind
