@@ -259,3 +259,15 @@ def test_launcher_summary_and_report_agree_on_the_same_bag(graph_bag, tmp_path):
     assert summ.diagnostics == ["t    2.50 s  vfi_controller: WARN hold requested",
                                 "t    2.70 s  vfi_controller: OK solved"], summ.diagnostics
     assert "vfi_controller: WARN hold requested" in summ.text()
+
+
+def test_tracking_errors_pair_each_tip_with_the_target_in_force_at_its_stamp():
+    """The bag summary's tracking error and the launcher's live tip error: each tip against the
+    latest target stamped at or before it (targets in any order); a tip before every target has none."""
+    from orbital_manipulation.ros.launcher import tracking_errors
+
+    targets = {30: [0.0, 0.0, 3e-3], 10: [0.0, 0.0, 1e-3], 20: [0.0, 0.0, 2e-3]}
+    err = tracking_errors(list(targets), list(targets.values()), [5, 20, 25, 35],
+                          [[0.0, 0.0, 0.0], [0.0, 0.0, 2e-3], [1e-3, 0.0, 2e-3], [0.0, 4e-3, 3e-3]])
+    np.testing.assert_allclose(err, [0.0, 1e-3, 4e-3], rtol=0, atol=1e-15)
+    assert tracking_errors([10], [[0.0, 0.0, 0.0]], [9], [[1.0, 0.0, 0.0]]).size == 0

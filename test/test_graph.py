@@ -18,6 +18,7 @@ fails the test). The README's default stays 1 kHz.
 from __future__ import annotations
 
 import json
+import re
 import signal
 import subprocess
 import sys
@@ -133,12 +134,12 @@ def wait_for_motion(rclpy, node, launch, distance, timeout):
     return moved[0]
 
 
-def run(tmp, ros, name, mode, pattern, extra, switch_to=None):
+def run(tmp, ros, name, mode, pattern, extra, switch_to=None, quiet=True):
     rclpy, node = ros
     cfg = write_config(tmp / f"{name}.yaml", extra)
     bag = tmp / name
     launch = Launch(["--mode", mode, "--pattern", pattern, "--config", str(cfg), "--bag", str(bag),
-                     "--duration", str(DURATION), "--quiet"], cwd=tmp)
+                     "--duration", str(DURATION)] + (["--quiet"] if quiet else []), cwd=tmp)
     info = {"bag": bag, "switch": None, "switch_error": None, "moved_before_switch": None}
     try:
         # failures here are recorded, and asserted by the tests that need them
@@ -169,8 +170,9 @@ def run(tmp, ros, name, mode, pattern, extra, switch_to=None):
 @pytest.fixture(scope="module")
 def orbital(tmp_path_factory, ros):
     tmp = tmp_path_factory.mktemp("graph_orbital")
+    # not --quiet: the launcher's progress lines (the live monitor) run too
     return run(tmp, ros, "orbital", "orbital", "circle",
-               {"/**/touch_device": {"ros__parameters": {"clutch_schedule": CLUTCH}}})
+               {"/**/touch_device": {"ros__parameters": {"clutch_schedule": CLUTCH}}}, quiet=False)
 
 
 @pytest.fixture(scope="module")
@@ -218,6 +220,8 @@ def test_launch_succeeds_and_summarises_the_bag(run_name, request):
     out = info["output"]
     assert "summary (from the recorded bag)" in out and "no margin crossed" in out, out
     assert "control rate" in out and "eye rotation" in out and "tracking error" in out, out
+    if run_name == "orbital":   # the live monitor's progress lines, with the live tip error
+        assert re.search(r"^t +\d+\.\d/\d+ s  control +\d+ Hz  tip error +\d+\.\d\d mm", out, re.M), out
     summary = json.loads((info["bag"] / "summary.json").read_text())
     assert summary["exit_code"] == 0 and not summary["violations"]
 

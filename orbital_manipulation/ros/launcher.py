@@ -230,6 +230,21 @@ def node_command(spec: NodeSpec, params_file: str) -> list[str]:
 
 
 # ------------------------------------------------------------------ child processes
+
+def tracking_errors(target_stamps, target_positions, tip_stamps, tip_positions) -> np.ndarray:
+    """|tip - target| (m) of each measured tip against the latest target stamped at or before it
+    (header stamps, ns; the target in force when the tip was measured), for the tips that have one:
+    the bag summary's tracking error and the launcher's live tip error."""
+    ts = np.asarray(target_stamps, dtype=np.int64)
+    order = np.argsort(ts, kind="stable")
+    ts = ts[order]
+    targets = np.asarray(target_positions, float).reshape(-1, 3)[order]
+    k = np.searchsorted(ts, np.asarray(tip_stamps, dtype=np.int64), side="right") - 1
+    ok = k >= 0
+    tips = np.asarray(tip_positions, float).reshape(-1, 3)
+    return np.linalg.norm(tips[ok] - targets[k[ok]], axis=1)
+
+
 class Child:
     """One node process; its merged stdout/stderr goes to a log file and WARN/ERROR lines to us."""
 
@@ -379,8 +394,13 @@ class Monitor:
                 self.latency_ns.append(now - st)
             self.count["/needle_arm/servo_cp"] = self.count.get("/needle_arm/servo_cp", 0) + 1
             self.last["/needle_arm/servo_cp"] = msg
+            p = msg.pose.position
+            self.targets.append((st, (p.x, p.y, p.z)))
 
         self.measuring = False
+        # the recent targets (stamp, position): the live tip error pairs the newest tip with the
+        # target in force at its stamp, not with the newest target (a second of them at 1 kHz)
+        self.targets = collections.deque(maxlen=1000)
         self.node.create_subscription(PoseStamped, absolute("/touch/measured_cp"), on_touch, STREAM_SUB)
         self.node.create_subscription(PoseStamped, absolute("/needle_arm/servo_cp"), on_target, STREAM_SUB)
         sub(PoseStamped, absolute("/needle_arm/measured_cp"), keep=True)
@@ -439,6 +459,19 @@ class Monitor:
     def device_present(self) -> bool:
         return self.node.count_publishers("/touch/measured_cp") > 0
 
+    def tracking_error(self) -> float | None:
+        """The newest measured needle tip against the target in force when it was measured (the
+        bag summary's pairing, ``tracking_errors``), in m; None before both arrived."""
+        tip = self.last.get("/needle_arm/measured_cp")
+        if tip is None or not self.targets:
+            return None
+        stamps, positions = zip(*self.targets)
+        from orbital_manipulation.ros.nodes.common import stamp_ns
+
+        err = tracking_errors(stamps, positions, [stamp_ns(tip.header.stamp)],
+                              [[tip.pose.position.x, tip.pose.position.y, tip.pose.position.z]])
+        return float(err[0]) if err.size else None
+
     def progress(self) -> str:
         parts = []
         st = self.last.get("/controller/status")
@@ -450,11 +483,9 @@ class Monitor:
                 pass
         if "rate_hz" in status:
             parts.append(f"control {float(status['rate_hz']):6.0f} Hz")
-        tgt, tip = self.last.get("/needle_arm/servo_cp"), self.last.get("/needle_arm/measured_cp")
-        if tgt is not None and tip is not None:
-            a = np.array([tgt.pose.position.x, tgt.pose.position.y, tgt.pose.position.z])
-            b = np.array([tip.pose.position.x, tip.pose.position.y, tip.pose.position.z])
-            parts.append(f"tip error {1e3 * np.linalg.norm(a - b):5.2f} mm")
+        err = self.tracking_error()
+        if err is not None:
+            parts.append(f"tip error {1e3 * err:5.2f} mm")
         eye = self.last.get("/eye/measured_cp")
         if eye is not None:
             w = min(1.0, abs(eye.pose.orientation.w))
@@ -633,13 +664,8 @@ def summarize_bag(path, safety: bool = True) -> Summary:
         s.eye_tilt_deg = (float(e[:, 1].min()), float(e[:, 1].max()))
     target, tip = data.get("/needle_arm/servo_cp", empty), data.get("/needle_arm/measured_cp", empty)
     if len(target) and len(tip):
-        # tracking: each measured tip against the latest target stamped before it
-        by_stamp = np.argsort(target.stamps, kind="stable")
-        ts = target.stamps[by_stamp]
-        targets = np.array([B.position(target.messages[i]) for i in by_stamp])
-        k = np.searchsorted(ts, tip.stamps, side="right") - 1
-        ok = k >= 0
-        err = np.linalg.norm(np.array([B.position(m) for m in tip.messages])[ok] - targets[k[ok]], axis=1) * 1e3
+        err = 1e3 * tracking_errors(target.stamps, [B.position(m) for m in target.messages],
+                                    tip.stamps, [B.position(m) for m in tip.messages])
         if err.size:
             s.tracking_mm = {"median": float(np.median(err)), "p95": float(np.percentile(err, 95)),
                              "max": float(err.max())}
