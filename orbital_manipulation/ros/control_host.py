@@ -188,7 +188,7 @@ def publisher_cpus(placement: str, loop_cpus) -> set | None:
     across CPUs, and the publisher competes with the other processes for the other CPU: on the
     2-core AMD EPYC VM of docs/control_host.md (session 9, 3 alternating pairs of 30 s runs at
     1 kHz) on time 73.5 / 95.9 / 68.8 % off the loop's CPU, 91.2 / 98.8 / 88.6 % on it; on the
-    Intel Xeon VM of session 6 the same within noise."""
+    Intel Xeon VM of session 7 the same within noise."""
     if not loop_cpus or placement != "loop":
         return None
     return set(int(c) for c in loop_cpus)
@@ -305,8 +305,9 @@ class ControlHost:
         self._dma = request_cpu_latency(int(self.host.params["cpu_dma_latency_us"]), self.log)
         # the host's other threads stay off the loop's CPUs: this one (rclpy's executor), the ones
         # that exist already (Fast DDS's receive threads, made with the nodes) and, as they inherit
-        # from this thread, the publisher (which then moves to the loop's CPUs: publisher_cpus); with SCHED_FIFO, Fast DDS's threads run at priority - 2
-        # (the device samples they receive are on the latency path; measured: docs/control_host.md)
+        # from this thread, the publisher (which then moves to the loop's CPUs: publisher_cpus);
+        # with SCHED_FIFO, Fast DDS's threads run at priority - 2 (the device samples they receive
+        # are on the latency path; measured: docs/control_host.md)
         others = set(range(os.cpu_count() or 1)) - set(self.cpus) if self.cpus else set()
         for tid, name in threads():
             try:

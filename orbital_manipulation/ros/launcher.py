@@ -229,8 +229,6 @@ def node_command(spec: NodeSpec, params_file: str) -> list[str]:
     return cmd + spec.ros_args(params_file)
 
 
-# ------------------------------------------------------------------ child processes
-
 def tracking_errors(target_stamps, target_positions, tip_stamps, tip_positions) -> np.ndarray:
     """|tip - target| (m) of each measured tip against the latest target stamped at or before it
     (header stamps, ns; the target in force when the tip was measured), for the tips that have one:
@@ -245,6 +243,7 @@ def tracking_errors(target_stamps, target_positions, tip_stamps, tip_positions) 
     return np.linalg.norm(tips[ok] - targets[k[ok]], axis=1)
 
 
+# ------------------------------------------------------------------ child processes
 class Child:
     """One node process; its merged stdout/stderr goes to a log file and WARN/ERROR lines to us."""
 
@@ -399,7 +398,7 @@ class Monitor:
 
         self.measuring = False
         # the recent targets (stamp, position): the live tip error pairs the newest tip with the
-        # target in force at its stamp, not with the newest target (a second of them at 1 kHz)
+        # target in force at its stamp, not with the newest target (10 s of them at 100 Hz)
         self.targets = collections.deque(maxlen=1000)
         self.node.create_subscription(PoseStamped, absolute("/touch/measured_cp"), on_touch, STREAM_SUB)
         self.node.create_subscription(PoseStamped, absolute("/needle_arm/servo_cp"), on_target, STREAM_SUB)
