@@ -314,15 +314,8 @@ def recorded_shared(path: str | Path) -> tuple[dict, list[str]]:
     wrong or unknown key still raises ``ConfigError``."""
     recorded = node_parameters(read_parameter_file(path), None)
     defaults = node_parameters(read_parameter_file(default_config_path()), None)
-
-    def has(d, dotted):
-        for part in dotted.split("."):
-            if not isinstance(d, dict) or part not in d:
-                return False
-            d = d[part]
-        return True
-
-    filled = [k for k in schema_keys(SHARED) if not has(recorded, k)]
+    present = to_ros_overrides(recorded)          # its dotted leaf keys
+    filled = [k for k in schema_keys(SHARED) if k not in present]
     return validate(deep_merge(defaults, recorded) if filled else recorded, SHARED), filled
 
 
