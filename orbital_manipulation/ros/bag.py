@@ -51,6 +51,12 @@ def typestore():
     return _TYPESTORE
 
 
+def decode_cdr(data: bytes, msgtype: str):
+    """A message's CDR bytes (a raw take or a bag record) -> the typestore's message object
+    (fields named as in rclpy's: ``msg.header.stamp.sec``, ``msg.pose.position.x``)."""
+    return typestore().deserialize_cdr(data, msgtype)
+
+
 def ros_type_name(msgtype: str) -> str:
     """``std_msgs/msg/String`` from ``std_msgs/msg/String`` or ``std_msgs/String``."""
     parts = msgtype.split("/")

@@ -101,6 +101,10 @@ CPU_WINDOW = 1000
 #: s: the publisher starts a unit of a record (a message or two) only this long or longer before
 #: the loop's GIL reserve begins (a unit costs 20-150 us; the reserve absorbs an overlong one)
 PUBLISH_SLOT = 150e-6
+#: s: the loop takes the device samples that came before its cycle already in its GIL reserve
+#: when at least this long remains of it (their maths, ~0.2 ms on the AMD EPYC VM, is then off the
+#: path from a sample to its command), and again at the cycle's start (those that came since)
+DEVICE_EARLY = 100e-6
 #: records: with this many waiting, the publisher works without waiting for the loop's slack (a
 #: slow machine leaves too little of it; the record must not be lost: the loop then waits instead)
 PUBLISH_BACKLOG = 20
@@ -355,6 +359,8 @@ class ControlHost:
             if delay > 0:
                 time.sleep(delay)          # releases the GIL
             if reserve > 0:
+                if self.hosted_bridge and deadline - time.monotonic() > DEVICE_EARLY:
+                    self._read_device()       # the samples that came: off the cycle's path (see cycle)
                 sleep_holding_gil(deadline)   # the GIL is this thread's from here to the cycle's end
             now = time.monotonic()
             late = now - deadline

@@ -40,14 +40,19 @@ import time
 
 import numpy as np
 
+from builtin_interfaces.msg import Time
 from geometry_msgs.msg import PoseStamped, WrenchStamped
 from rclpy.node import Node
 from sensor_msgs.msg import Joy
 from std_msgs.msg import Float64MultiArray, String
 
 from orbital_manipulation.devices.haptic import ForceFeedback, ForceParams, HapticBridge, HapticParams
+from orbital_manipulation.ros.bag import decode_cdr
 from orbital_manipulation.ros.interfaces import BRIDGE_INPUT_NAME, BRIDGE_INPUT_NAMESPACE, absolute
 from orbital_manipulation.ros.nodes.common import LATCHED, STREAM_PUB, STREAM_SUB, Diagnostics, OMNode, main_for, pose_from_msg, pose_msg, stamp_ns
+
+#: the device's message type (/touch/measured_cp), as the typestore names it
+DEVICE_TYPE = "geometry_msgs/msg/PoseStamped"
 
 
 class HapticBridgeNode(OMNode):
@@ -211,11 +216,14 @@ class HapticBridgeNode(OMNode):
             return
         handle = self._device_sub.handle
         while True:
+            # the sample's CDR bytes, decoded by the Jazzy typestore (rosbags): rclpy's conversion
+            # to its message classes, field by field in Python, costs 83 us a PoseStamped on the
+            # AMD EPYC VM of docs/control_host.md (session 10), this 44 us with the take
             with handle:         # what rclpy's executors do to take a message
-                taken = handle.take_message(PoseStamped, False)
+                taken = handle.take_message(PoseStamped, True)
             if taken is None:
                 return
-            out, stamp = self._sample(taken[0])
+            out, stamp = self._sample(decode_cdr(taken[0], DEVICE_TYPE))
             if out.target is not None:
                 self._last_pub = time.monotonic()
                 reason = self.target_sink(out.target, None if stamp is None else stamp_ns(stamp))
@@ -232,7 +240,8 @@ class HapticBridgeNode(OMNode):
             while self._processed:
                 out, stamp = self._processed.popleft()
                 self.log(out.messages)
-                self.publish(out, stamp, to_sink=False)
+                # the decoded sample's stamp (rosbags) as rclpy's Time for servo_cp's header
+                self.publish(out, None if stamp is None else Time(sec=stamp.sec, nanosec=stamp.nanosec), to_sink=False)
                 self.publish_force(lambda t: self.force.update(self.core.hand, out.engaged, t))
         return True
 
