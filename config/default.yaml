@@ -131,7 +131,8 @@
                                      # (false: a bridge elsewhere publishes /needle_arm/servo_cp, which the host reads)
 /**/eye_model:
   ros__parameters:
-    rate_hz: 30.0
+    rate_hz: 30.0                    # /eye/measured_cp, /eye/angle, /eye/tilt
+    markers_rate_hz: 10.0            # /eye/markers (a display's; at most rate_hz)
     instrument_length: 0.03          # m of shaft drawn from each tip
 /**/recorder:
   ros__parameters:

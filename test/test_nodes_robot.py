@@ -16,7 +16,7 @@ from std_srvs.srv import SetBool, Trigger
 from visualization_msgs.msg import MarkerArray
 
 from node_helpers import NodeProcess, Probe, write_params
-from orbital_manipulation.ros.nodes.common import STREAM_PUB, joint_state_msg, pose_msg, position_from_msg
+from orbital_manipulation.ros.nodes.common import STREAM_PUB, joint_state_msg, pose_msg, position_from_msg, stamp_ns
 
 
 @pytest.fixture(scope="module")
@@ -265,6 +265,15 @@ def test_eye_model_publishes_pose_angle_and_markers(probe, graph, cell):
     rcm = markers[2].points
     for p in rcm:   # RCM points lie on the eye sphere
         assert np.linalg.norm(np.array([p.x, p.y, p.z]) - cell.center) == pytest.approx(cell.radius, abs=1e-9)
+    # the markers at markers_rate_hz (10 Hz), not at every tick of rate_hz (30 Hz): load only
+    # lengthens the intervals
+    from orbital_manipulation.ros.nodes.common import RECORD
+
+    arrays = []
+    probe.node.create_subscription(MarkerArray, "/eye/markers", arrays.append, RECORD)
+    probe.spin_until(lambda: len(arrays) >= 4, 30, "four more eye/markers")
+    marker_stamps = [stamp_ns(m.markers[0].header.stamp) for m in arrays]
+    assert min(np.diff(marker_stamps)) >= 0.09e9, f"markers faster than 10 Hz: {np.diff(marker_stamps)} ns"
 
 
 def test_every_node_publishes_typed_diagnostics_and_a_hold_is_a_warning(probe, graph):

@@ -43,7 +43,8 @@ NODE_SCHEMAS: dict[str, dict] = {
         "hosted_bridge": Bool(),               # the haptic bridge in the host (its target without a topic hop)
     },
     "eye_model": {
-        "rate_hz": RATE,                       # /eye/measured_cp, /eye/angle, /eye/markers
+        "rate_hz": RATE,                       # /eye/measured_cp, /eye/angle, /eye/tilt
+        "markers_rate_hz": RATE,               # /eye/markers (at most rate_hz)
         "instrument_length": Num(gt=0.0, max=1.0),   # shaft length drawn from the tip (m)
     },
     "recorder": {

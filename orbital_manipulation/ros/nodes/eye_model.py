@@ -16,6 +16,8 @@ Publishes at ``rate_hz``:
     eye/measured_cp  geometry_msgs/PoseStamped  eye centre c and rotation R_e ("world")
     eye/angle        std_msgs/Float64           rotation angle of R_e (rad)
     eye/tilt         std_msgs/Float64           angle between R_e(-z) and -z (rad): fundus turned away
+and at ``markers_rate_hz`` (at most ``rate_hz``; a display's rate: building and publishing the
+array was 45 % of this node's CPU at 30 Hz):
     eye/markers      visualization_msgs/MarkerArray ("world"), namespace "eye":
         0 eye sphere, 1 fundus (disk at the back of the eye, rotating with it), 2 RCM points,
         3 instruments (lines from each tip along the shaft, ``instrument_length``),
@@ -25,6 +27,7 @@ Publishes at ``rate_hz``:
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 from geometry_msgs.msg import Point, PoseStamped
@@ -67,6 +70,8 @@ class EyeModelNode(OMNode):
         self.create_subscription(String, relative("/controller/mode"), self.on_mode, LATCHED)
         self.create_subscription(JointState, relative("/controller/registration"), self.on_registration, LATCHED)
         self.registered_at = None
+        self.markers_period = 1.0 / p["markers_rate_hz"]
+        self._markers_sent = -math.inf      # monotonic s of the last eye/markers
         self.diagnostics = Diagnostics(self, hardware_id="eye model")
         self.diagnostics.update(Diagnostics.WARN, "waiting for controller/registration", self.diagnostic_values)
         self.create_timer(1.0 / p["rate_hz"], self.tick)
@@ -118,7 +123,10 @@ class EyeModelNode(OMNode):
         self.pub_cp.publish(pose_msg(self.cell.center, R, stamp=stamp))
         self.pub_angle.publish(Float64(data=float(self.eye.angle)))
         self.pub_tilt.publish(Float64(data=float(self.eye.tilt)))
-        self.pub_markers.publish(self.markers(state, R, stamp))
+        now = time.monotonic()
+        if now - self._markers_sent >= 0.999 * self.markers_period:   # a timer's jitter: not every other tick
+            self._markers_sent = now
+            self.pub_markers.publish(self.markers(state, R, stamp))
 
     def markers(self, state, R, stamp) -> MarkerArray:
         c, r = self.cell.center, self.cell.radius
