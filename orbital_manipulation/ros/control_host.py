@@ -27,7 +27,8 @@ Threads:
                 the loop never waits for it) and publishes the topic contract through the nodes.
     main        rclpy's executor: services (controller/set_orbital, hold, resume), the hosted
                 haptic bridge's buttons and watchdog (or ``/needle_arm/servo_cp``); the loop thread
-                itself takes the device samples (``HapticBridgeNode.process_device``).
+                itself takes the device samples (``HapticBridgeNode.process_device``), in its GIL
+                reserve (``DEVICE_EARLY``) and at the cycle's start.
 
 The GIL. The three threads share one interpreter lock, and a loop thread that wakes at its
 deadline while another thread holds the lock waits for it; that wait, not the OS, was most of

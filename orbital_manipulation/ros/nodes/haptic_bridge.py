@@ -67,7 +67,8 @@ class HapticBridgeNode(OMNode):
         instead of this node subscribing to them: three 100 Hz topics fewer for its executor.
 
         Hosted, the device samples do not go through the executor: the device topic is read by
-        the host's loop thread at the start of each cycle (``process_device``: the samples are
+        the host's loop thread in its GIL reserve before each cycle and again at the cycle's
+        start (``process_device``: the samples are
         taken from the subscription and run through the bridge's maths, so the target reaches the
         step of that cycle), and the host's publisher thread publishes what they produced
         (``publish_processed``), as a ros2_control controller manager reads its hardware
