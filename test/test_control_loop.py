@@ -281,6 +281,25 @@ def test_a_start_outside_the_safe_set_raises_startup_error(cell, params):
         rig.cycle()
 
 
+def test_warm_up_leaves_the_loop_as_it_was_and_keeps_a_failure_to_the_first_tick(rig, monkeypatch):
+    """warm_up (the host's, before its loop starts) builds and steps a throwaway controller at q0:
+    the loop still waits for both arms and registers at their measured states; a q0 outside the
+    safe set raises nothing there (the first tick checks the measured states)."""
+    rig.loop.warm_up()
+    assert rig.loop.controller is None and rig.loop.steps == 0 and rig.loop.last_result is None
+    bad = rig.cell.q0.copy()
+    bad[1] -= np.radians(3.0)                   # needle shoulder back: the tip leaves the eye
+    monkeypatch.setattr(rig.cell, "q0", bad)
+    rig.loop.warm_up()                          # nothing raised, nothing kept
+    assert rig.loop.controller is None
+    rig.read_arm[1] = False
+    t = rig.cycle()
+    assert t.key == "waiting" and rig.loop.controller is None
+    rig.read_arm[1] = True
+    track(rig)
+    assert rig.loop.controller is not None and rig.loop.steps > 0
+
+
 def test_the_first_command_planned_with_a_target_is_reported_with_its_stamp(rig):
     rig.cycle()
     track(rig)

@@ -113,6 +113,7 @@ class VFIController(OMNode):
                                 # without use_sim_time) without an rclpy call in its loop thread
                                 stamp_clock=time.time_ns if hosted else lambda: self.get_clock().now().nanoseconds)
         self.names = self.loop.names
+        self.loop.warm_up()      # the one-time costs of a first controller here, not in the first tick
         self.margin_names = None
         self._last_key = None
         self._before_overrun = None
