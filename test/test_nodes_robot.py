@@ -39,6 +39,14 @@ def status(msgs):
     return json.loads(msgs[-1].data) if msgs else {}
 
 
+def recorded(probe, msgtype, topic, latched=False, keep=True):
+    """The probe's record of ``topic``, subscribed on first use: each test sets up what it reads
+    (run alone with -k, it must not depend on an earlier test's subscriptions)."""
+    if topic not in probe.msgs:
+        probe.latched(msgtype, topic) if latched else probe.record(msgtype, topic, keep=keep)
+    return probe.msgs[topic]
+
+
 # ------------------------------------------------------------------ arm_interface alone
 @pytest.fixture(scope="module")
 def test_arm(logs):
@@ -82,7 +90,9 @@ def test_arm_interface_publishes_named_joint_states_and_follows_servo_jp(probe, 
 
 def test_arm_interface_holds_on_command_timeout(probe, test_arm, cell):
     names = cell.joint_names[cell.slices[0]]
-    js, st = probe.msgs["/test_arm/measured_js"], probe.msgs["/test_arm/status"]
+    js = recorded(probe, JointState, "/test_arm/measured_js", keep=False)
+    st = recorded(probe, String, "/test_arm/status", latched=True)
+    probe.spin_until(lambda: js and st, 30, "measured_js and status of /test_arm")
     pub = probe.node.create_publisher(JointState, "/test_arm/servo_jp", STREAM_PUB)
     start = positions(js[-1]).copy()
     v = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.2])       # velocity-only command: integrated until timeout
@@ -117,9 +127,9 @@ def test_arm_interface_holds_on_command_timeout(probe, test_arm, cell):
 
 def test_arm_interface_rejects_bad_commands_with_a_reason(probe, test_arm, cell):
     names = cell.joint_names[cell.slices[0]]
-    probe.record(JointState, "/test_arm/measured_js", keep=False)
-    js, st = probe.msgs["/test_arm/measured_js"], probe.msgs["/test_arm/status"]
-    probe.spin_until(lambda: js, 10, "joint states")
+    js = recorded(probe, JointState, "/test_arm/measured_js", keep=False)
+    st = recorded(probe, String, "/test_arm/status", latched=True)
+    probe.spin_until(lambda: js and st, 30, "joint states and status")
     pub = probe.node.create_publisher(JointState, "/test_arm/servo_jp", STREAM_PUB)
     before = positions(js[-1]).copy()
     bad = before.copy()
@@ -210,7 +220,7 @@ def graph(logs):
 
 def test_controller_latches_description_mode_and_margin_names(probe, graph):
     for t in ("/robot_description", "/controller/mode", "/controller/margin_names"):
-        probe.latched(String, t)
+        recorded(probe, String, t, latched=True)
     probe.spin_until(lambda: all(probe.msgs[t] for t in ("/robot_description", "/controller/mode",
                                                           "/controller/margin_names")), 40, "latched topics")
     assert "needle_arm_joint1" in probe.msgs["/robot_description"][-1].data
@@ -221,9 +231,10 @@ def test_controller_latches_description_mode_and_margin_names(probe, graph):
 
 def test_needle_tip_moves_to_the_target_within_every_margin(probe, graph, cell):
     probe.record(PoseStamped, "/needle_arm/measured_cp", keep=False)
-    probe.record(String, "/controller/status")
-    probe.record(Float64MultiArray, "/controller/margins")
-    cp, st, margins = (probe.msgs[t] for t in ("/needle_arm/measured_cp", "/controller/status", "/controller/margins"))
+    st = recorded(probe, String, "/controller/status")
+    margins = recorded(probe, Float64MultiArray, "/controller/margins")
+    names_msgs = recorded(probe, String, "/controller/margin_names", latched=True)
+    cp = probe.msgs["/needle_arm/measured_cp"]
     probe.spin_until(lambda: cp and st and status(st).get("ok"), 40, "the controller tracking")
     start = position_from_msg(cp[-1])
     target = start + np.array([0.0015, 0.0005, -0.001])
@@ -242,7 +253,8 @@ def test_needle_tip_moves_to_the_target_within_every_margin(probe, graph, cell):
     np.testing.assert_allclose(s["target"], target, atol=1e-12)
     values = np.array([m.data for m in margins])
     assert len(values) > 3
-    names = json.loads(probe.msgs["/controller/margin_names"][-1].data)
+    probe.spin_until(lambda: names_msgs, 20, "controller/margin_names (latched)")
+    names = json.loads(names_msgs[-1].data)
     worst = {n: float(np.nanmin(values[:, k])) for k, n in enumerate(names) if not np.all(np.isnan(values[:, k]))}
     # every margin holds, the D_OM band too (+-7.8 um of RCM distance with the defaults): the
     # controller's lockstep makes both arms finish each coordinated step before the next
@@ -306,7 +318,9 @@ def test_every_node_publishes_typed_diagnostics_and_a_hold_is_a_warning(probe, g
 
 
 def test_hold_resume_and_mode_switch_services(probe, graph):
-    st = probe.msgs["/controller/status"]
+    st = recorded(probe, String, "/controller/status")
+    modes = recorded(probe, String, "/controller/mode", latched=True)
+    probe.spin_until(lambda: status(st).get("ok") and modes, 40, "the controller tracking, its mode latched")
     res = probe.call(Trigger, "/controller/hold", Trigger.Request())
     assert res.success
     probe.spin_until(lambda: "hold requested" in (status(st).get("held") or ""), 10, "status held")
@@ -314,7 +328,6 @@ def test_hold_resume_and_mode_switch_services(probe, graph):
     assert res.success and res.message == "resumed"
     probe.spin_until(lambda: status(st).get("ok"), 10, "status ok after resume")
 
-    modes = probe.msgs["/controller/mode"]
     res = probe.call(SetBool, "/controller/set_orbital", SetBool.Request(data=False))
     assert res.success, res.message
     probe.spin_until(lambda: modes[-1].data == "fixed" and status(st).get("mode") == "fixed", 10, "fixed mode")
@@ -324,7 +337,8 @@ def test_hold_resume_and_mode_switch_services(probe, graph):
 
 
 def test_stale_joint_states_hold_and_recover(probe, graph, logs):
-    st = probe.msgs["/controller/status"]
+    st = recorded(probe, String, "/controller/status")
+    probe.spin_until(lambda: status(st).get("ok"), 40, "the controller tracking")
     lg = graph["light_guide_arm_arm_interface"]
     assert lg.stop() == 0
     probe.spin_until(lambda: "stale joint states of ['light_guide_arm']" in (status(st).get("held") or ""),
