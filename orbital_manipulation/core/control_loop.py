@@ -151,22 +151,20 @@ class ControlLoop:
         self.last_tick: Tick | None = None
         self._ticks = []
 
-    def warm_up(self) -> float:
+    def warm_up(self) -> None:
         """Build and step a throwaway controller at the cell's initial joint state ``q0``, so that
         the first tick (which builds the real one, at the measured joint states) does not pay the
         one-time costs inside the loop: the compiled kernels loaded from numba's cache (0.25 s on
         this project's VMs; compiled, with an empty cache, several seconds), Pinocchio's and
         ProxSuite's first calls. In the composed host those ran inside the loop thread's first
         cycle, 0.2-0.46 s late with the GIL held (300-600 missed periods in every bench run's
-        status). Returns the seconds it took. A configuration that fails here fails its start-up
+        status). A configuration that fails here fails its start-up
         check at the first tick as before, naming the constraint: nothing is raised or kept."""
-        t0 = time.perf_counter()
         try:
             q = self.cell.q0
             Controller(self.cell, self.params, q=q).step(q, self.cell.tips(q)[0][0])
         except Exception:  # noqa: BLE001 - the first tick checks (and reports) the configuration
             pass
-        return time.perf_counter() - t0
 
     # ------------------------------------------------------------ inputs
     def joint_state(self, i: int, q, stamp_ns: int, now: float) -> str | None:

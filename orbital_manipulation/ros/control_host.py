@@ -87,8 +87,8 @@ from orbital_manipulation.core.controller import StartupError
 from orbital_manipulation.ros.interfaces import ARMS, PACKED_COMMAND_TOPIC, PACKED_JOINT_TOPIC, qos_profile, relative
 from orbital_manipulation.ros.nodes.arm_interface import ArmInterface
 from orbital_manipulation.ros.nodes.common import (EXIT_STARTUP, OMNode, apply_realtime, float_array, joint_state_msg,
-                                                   run_node, set_stamp)
-from orbital_manipulation.ros.nodes.vfi_controller import VFIController, _time_msg
+                                                   run_node, set_stamp, time_msg)
+from orbital_manipulation.ros.nodes.vfi_controller import VFIController
 
 #: Python's GIL hand-over interval while the host runs (default 5 ms): a loop thread waking at its
 #: deadline waits at most this long for the publisher or executor thread to let go of the GIL.
@@ -591,12 +591,12 @@ class ControlHost:
             stamp = None
             if now - self._last_js[i] >= arm.period:
                 self._last_js[i] = now
-                stamp = _time_msg(read_stamp)
+                stamp = time_msg(read_stamp)
                 arm.pub_js.publish(joint_state_msg(arm.names, q, v_read[i], stamp=stamp))
                 yield True
             if now - self._last_cp[i] >= arm.cp_period:
                 self._last_cp[i] = now
-                p, R = arm.publish_cp(q, stamp or _time_msg(read_stamp))
+                p, R = arm.publish_cp(q, stamp or time_msg(read_stamp))
                 if i == 0 and self.hosted_bridge:
                     self.bridge.feed_tip(p, R)      # what /needle_arm/measured_cp carries
                 yield True

@@ -444,6 +444,13 @@ def joint_state_msg(names, position, velocity=None, stamp=None, frame_id: str = 
     return msg
 
 
+def time_msg(ns: int):
+    """builtin_interfaces/Time (rclpy's) of ``ns`` nanoseconds."""
+    from builtin_interfaces.msg import Time
+
+    return Time(sec=int(ns // 1_000_000_000), nanosec=int(ns % 1_000_000_000))
+
+
 def set_stamp(stamp, ns: int) -> None:
     """Write ``ns`` (nanoseconds) into a builtin_interfaces/Time in place."""
     stamp.sec, stamp.nanosec = divmod(int(ns), 1_000_000_000)

@@ -27,7 +27,6 @@ array was 45 % of this node's CPU at 30 Hz):
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 from geometry_msgs.msg import Point, PoseStamped
@@ -71,7 +70,7 @@ class EyeModelNode(OMNode):
         self.create_subscription(JointState, relative("/controller/registration"), self.on_registration, LATCHED)
         self.registered_at = None
         self.markers_period = 1.0 / p["markers_rate_hz"]
-        self._markers_sent = -math.inf      # monotonic s of the last eye/markers
+        self._markers_sent = -math.inf      # s (node clock) of the last eye/markers
         self.diagnostics = Diagnostics(self, hardware_id="eye model")
         self.diagnostics.update(Diagnostics.WARN, "waiting for controller/registration", self.diagnostic_values)
         self.create_timer(1.0 / p["rate_hz"], self.tick)
@@ -119,13 +118,14 @@ class EyeModelNode(OMNode):
         q = np.concatenate(self.q)
         state = self.cell.state(q)
         R = self.eye.update([a.p for a in state.arms], self.mode == "orbital")
-        stamp = self.get_clock().now().to_msg()
+        now = self.get_clock().now()
+        stamp = now.to_msg()
         self.pub_cp.publish(pose_msg(self.cell.center, R, stamp=stamp))
         self.pub_angle.publish(Float64(data=float(self.eye.angle)))
         self.pub_tilt.publish(Float64(data=float(self.eye.tilt)))
-        now = time.monotonic()
-        if now - self._markers_sent >= 0.999 * self.markers_period:   # a timer's jitter: not every other tick
-            self._markers_sent = now
+        t = now.nanoseconds * 1e-9     # the markers' stamp: their spacing is exactly what was decided
+        if t - self._markers_sent >= 0.999 * self.markers_period:   # a timer's jitter: not every other tick
+            self._markers_sent = t
             self.pub_markers.publish(self.markers(state, R, stamp))
 
     def markers(self, state, R, stamp) -> MarkerArray:

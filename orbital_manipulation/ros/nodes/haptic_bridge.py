@@ -40,7 +40,6 @@ import time
 
 import numpy as np
 
-from builtin_interfaces.msg import Time
 from geometry_msgs.msg import PoseStamped, WrenchStamped
 from rclpy.node import Node
 from sensor_msgs.msg import Joy
@@ -49,7 +48,7 @@ from std_msgs.msg import Float64MultiArray, String
 from orbital_manipulation.devices.haptic import ForceFeedback, ForceParams, HapticBridge, HapticParams
 from orbital_manipulation.ros.bag import decode_cdr
 from orbital_manipulation.ros.interfaces import BRIDGE_INPUT_NAME, BRIDGE_INPUT_NAMESPACE, absolute
-from orbital_manipulation.ros.nodes.common import LATCHED, STREAM_PUB, STREAM_SUB, Diagnostics, OMNode, main_for, pose_from_msg, pose_msg, stamp_ns
+from orbital_manipulation.ros.nodes.common import LATCHED, STREAM_PUB, STREAM_SUB, Diagnostics, OMNode, main_for, pose_from_msg, pose_msg, stamp_ns, time_msg
 
 #: the device's message type (/touch/measured_cp), as the typestore names it
 DEVICE_TYPE = "geometry_msgs/msg/PoseStamped"
@@ -242,7 +241,7 @@ class HapticBridgeNode(OMNode):
                 out, stamp = self._processed.popleft()
                 self.log(out.messages)
                 # the decoded sample's stamp (rosbags) as rclpy's Time for servo_cp's header
-                self.publish(out, None if stamp is None else Time(sec=stamp.sec, nanosec=stamp.nanosec), to_sink=False)
+                self.publish(out, None if stamp is None else time_msg(stamp_ns(stamp)), to_sink=False)
                 self.publish_force(lambda t: self.force.update(self.core.hand, out.engaged, t))
         return True
 

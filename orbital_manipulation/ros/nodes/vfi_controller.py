@@ -85,7 +85,7 @@ from orbital_manipulation.core.controller import StartupError
 from orbital_manipulation.ros.interfaces import relative
 from orbital_manipulation.ros.node_config import check_vfi_controller
 from orbital_manipulation.ros.nodes.common import (EXIT_STARTUP, LATCHED, STREAM_PUB, STREAM_SUB, Diagnostics, OMNode,
-                     joint_positions, joint_state_msg, log_at, main_for, pose_from_msg, stamp_ns)
+                     joint_positions, joint_state_msg, log_at, main_for, pose_from_msg, stamp_ns, time_msg)
 
 __all__ = ["VFIController", "margin_names", "main"]
 
@@ -225,7 +225,7 @@ class VFIController(OMNode):
 
     def publish_command(self, cmd, arms=(0, 1)) -> None:
         """servo_jp of ``arms``: set-points + velocity, or (a hold) velocity 0 and no position."""
-        stamp = _time_msg(cmd.stamp_ns)
+        stamp = time_msg(cmd.stamp_ns)
         for i in arms:
             self.pub_servo[i].publish(joint_state_msg(self.names[i], [] if cmd.q_des is None else cmd.q_des[i],
                                                       cmd.qdot[i], stamp=stamp))
@@ -241,7 +241,7 @@ class VFIController(OMNode):
         else:
             self.get_logger().info(f"switched to {mode} mode")
         self.pub_mode.publish(String(data=mode))
-        stamp = _time_msg(stamp_ns) if stamp_ns is not None else self.get_clock().now().to_msg()
+        stamp = time_msg(stamp_ns) if stamp_ns is not None else self.get_clock().now().to_msg()
         msg = joint_state_msg(self.cell.joint_names, q, np.zeros(self.cell.n), stamp=stamp)
         msg.header.frame_id = mode
         self.pub_registration.publish(msg)
@@ -326,12 +326,6 @@ def diagnostic_level(ok: bool, key, status: str) -> int:
     if status.startswith(("solver:", "controller error")):
         return Diagnostics.ERROR
     return Diagnostics.WARN
-
-
-def _time_msg(ns: int):
-    from builtin_interfaces.msg import Time
-
-    return Time(sec=int(ns // 1_000_000_000), nanosec=int(ns % 1_000_000_000))
 
 
 main = main_for(VFIController, "vfi_controller")
