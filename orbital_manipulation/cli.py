@@ -12,11 +12,12 @@ import os
 import sys
 
 SUBCOMMANDS = {
-    "launch": ("orbital_manipulation.ros.launcher", "start the full ROS 2 node graph (sim arms, scripted device, bag)"),
+    "launch": ("orbital_manipulation.ros.launch.main",
+               "start the full ROS 2 node graph (sim arms, scripted device, bag)"),
     "simulate": ("orbital_manipulation.tools.simulate_cli", "closed-loop kinematic simulation without ROS"),
     "study": ("orbital_manipulation.tools.studies.cli", "reproduce the paper's studies (manipulability, fov)"),
     "report": ("orbital_manipulation.tools.studies.bag_report", "plots and a summary from an experiment bag"),
-    "bench": ("orbital_manipulation.tools.bench", "benchmark the control step and the node graph"),
+    "bench": ("orbital_manipulation.tools.bench.main", "benchmark the control step and the node graph"),
     "campaign": ("orbital_manipulation.tools.campaign", "randomized safety sessions at scale on Dask, with a report"),
 }
 

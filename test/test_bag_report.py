@@ -248,7 +248,7 @@ def test_report_puts_every_series_on_the_header_stamp_time_base(graph_bag, tmp_p
 
 
 def test_launcher_summary_and_report_agree_on_the_same_bag(graph_bag, tmp_path):
-    from orbital_manipulation.ros.launcher import summarize_bag
+    from orbital_manipulation.ros.launch.summary import summarize_bag
 
     bag, traj, t0, t_reg, sent, err_mm = graph_bag
     summ = summarize_bag(bag)
@@ -264,7 +264,7 @@ def test_launcher_summary_and_report_agree_on_the_same_bag(graph_bag, tmp_path):
 def test_tracking_errors_pair_each_tip_with_the_target_in_force_at_its_stamp():
     """The bag summary's tracking error and the launcher's live tip error: each tip against the
     latest target stamped at or before it (targets in any order); a tip before every target has none."""
-    from orbital_manipulation.ros.launcher import tracking_errors
+    from orbital_manipulation.ros.launch.summary import tracking_errors
 
     targets = {30: [0.0, 0.0, 3e-3], 10: [0.0, 0.0, 1e-3], 20: [0.0, 0.0, 2e-3]}
     err = tracking_errors(list(targets), list(targets.values()), [5, 20, 25, 35],

@@ -49,7 +49,7 @@ def test_bench_quick_json_has_the_documented_keys(tmp_path):
 def test_machine_floor_measures_a_bare_loop_with_the_graph_figures():
     """The bench's reference for the graph figures: a bare loop of the same period on the host's
     loop CPUs and priority (no timing assertion: only that the figures are there and consistent)."""
-    from orbital_manipulation.tools.bench import machine_floor
+    from orbital_manipulation.tools.bench.machine import machine_floor
 
     f = machine_floor(1000.0, 1.0)
     assert f["cycles"] > 100

@@ -53,7 +53,7 @@ def test_each_layout_runs_every_node_once_and_every_node_has_a_schema(layout):
 def test_setup_installs_every_executable_of_the_contract():
     text = (REPO / "setup.py").read_text()
     assert 'run_path' in text and '"interfaces.py"' in text                 # the list is read from the contract
-    launcher = (REPO / "orbital_manipulation" / "ros" / "launcher.py").read_text()
+    launcher = (REPO / "orbital_manipulation" / "ros" / "launch" / "config.py").read_text()
     assert not re.search(r'NodeSpec\("eye_model"', launcher)               # no second node list there
     assert set(itf.EXECUTABLES) == set(itf.NODES) | {itf.HOST}
 

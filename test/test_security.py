@@ -38,7 +38,7 @@ def test_entry_points_default_to_localhost_and_respect_an_explicit_choice(tmp_pa
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=60)
     assert out.stdout.strip() == "SUBNET", out
 
-    from orbital_manipulation.ros.launcher import child_environment
+    from orbital_manipulation.ros.launch.config import child_environment
 
     saved = os.environ.pop(ENV, None)
     try:
