@@ -1,13 +1,15 @@
 """A real headless browser for the view tests: Debian's chromium driven by selenium.
 
-Nothing is downloaded at run time: the browser is /usr/bin/chromium and the driver
-/usr/bin/chromedriver (``apt-get install -y chromium chromium-driver``). Missing ones fail the
-test with that line (never a skip).
+Nothing is downloaded at run time: the browser is Debian's chromium and its driver chromedriver
+(``apt-get install -y chromium chromium-driver``), found on PATH (or at OM_CHROMIUM /
+OM_CHROMEDRIVER). Where one is missing the test is skipped with that install line; with
+OM_REQUIRE_BROWSER=1 (as .ci/run sets) it fails with the same text instead.
 """
 
 from __future__ import annotations
 
 import io
+import os
 import shutil
 import tempfile
 import time
@@ -16,22 +18,41 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-CHROMIUM = "/usr/bin/chromium"
-CHROMEDRIVER = "/usr/bin/chromedriver"
-APT_LINE = "apt-get update && apt-get install -y chromium chromium-driver"
+APT_LINE = "apt-get install chromium chromium-driver"
 FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
          "--disable-background-networking", "--disable-component-update", "--disable-sync",
          "--enable-unsafe-swiftshader", "--window-size=1400,900")
 
 
-def require_chromium() -> None:
-    missing = [p for p in (CHROMIUM, CHROMEDRIVER) if not Path(p).is_file()]
+def _find(env: str, name: str) -> str:
+    """The executable named by the environment variable ``env``, else ``name`` on PATH ("" if none)."""
+    path = os.environ.get(env)
+    if path is not None:
+        return path if Path(path).is_file() and os.access(path, os.X_OK) else ""
+    return shutil.which(name) or ""
+
+
+def browser_missing() -> str:
+    """Why the browser test cannot run here ("" when chromium, chromedriver and selenium are all present)."""
+    missing = [name for env, name in (("OM_CHROMIUM", "chromium"), ("OM_CHROMEDRIVER", "chromedriver"))
+               if not _find(env, name)]
     if missing:
-        pytest.fail(f"the browser test needs {', '.join(missing)}: install them with `{APT_LINE}`", pytrace=False)
+        return f"the browser test needs {' and '.join(missing)}, missing here: install with `{APT_LINE}`"
     try:
         import selenium  # noqa: F401
     except ImportError:
-        pytest.fail("the browser test needs selenium: pip install selenium", pytrace=False)
+        return "the browser test needs selenium: pip install selenium"
+    return ""
+
+
+def require_chromium() -> None:
+    """Skip the calling test when the browser is missing, or fail it when OM_REQUIRE_BROWSER=1."""
+    reason = browser_missing()
+    if not reason:
+        return
+    if os.environ.get("OM_REQUIRE_BROWSER") == "1":
+        pytest.fail(reason + " (OM_REQUIRE_BROWSER=1)", pytrace=False)
+    pytest.skip(reason)
 
 
 class Browser:
@@ -44,12 +65,12 @@ class Browser:
 
         self.profile = tempfile.mkdtemp(prefix="om_chromium_")
         opts = webdriver.ChromeOptions()
-        opts.binary_location = CHROMIUM
+        opts.binary_location = _find("OM_CHROMIUM", "chromium")
         for f in FLAGS:
             opts.add_argument(f)
         opts.add_argument(f"--user-data-dir={self.profile}")
         opts.set_capability("goog:loggingPrefs", {"browser": "ALL"})
-        self.driver = webdriver.Chrome(service=Service(CHROMEDRIVER), options=opts)
+        self.driver = webdriver.Chrome(service=Service(_find("OM_CHROMEDRIVER", "chromedriver")), options=opts)
         self.console = []
 
     def get(self, url: str) -> None:
@@ -65,7 +86,6 @@ class Browser:
     def canvas(self) -> np.ndarray:
         """The 3D canvas as an RGB uint8 array (element screenshot)."""
         from PIL import Image
-
         from selenium.webdriver.common.by import By
 
         el = self.driver.find_element(By.TAG_NAME, "canvas")

@@ -27,6 +27,14 @@ import pytest
 from browser_helpers import Browser, blue_mask, dilate, green_mask, red_mask, require_chromium, save_png
 from node_helpers import DEFAULT, Probe, write_params
 
+
+@pytest.fixture(autouse=True)
+def browser_present():
+    """Every test here drives chromium: skipped (with the install line) where it is missing,
+    failed instead under OM_REQUIRE_BROWSER=1 (see browser_helpers.require_chromium)."""
+    require_chromium()
+
+
 VIEW_CMD = "import sys; from orbital_manipulation.ros.nodes.viewer import main; sys.exit(main())"
 
 
