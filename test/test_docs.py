@@ -112,3 +112,27 @@ def test_citation_cff_cites_the_software_and_the_paper():
 @pytest.mark.parametrize("doc", ["docs/reference", "docs/notebook"])
 def test_the_docs_are_split_into_reference_and_notebook(doc):
     assert sorted(p.name for p in (ROOT / doc).glob("*.md"))
+
+
+def slug(heading: str) -> str:
+    """GitHub's anchor of a Markdown heading: lower case, punctuation dropped, spaces to hyphens."""
+    return re.sub(r"[^\w\- ]", "", heading.strip().lower()).replace(" ", "-")
+
+
+def test_every_anchor_of_a_link_exists():
+    missing = []
+    for f in md_files():
+        for n, line in enumerate(f.read_text(encoding="utf-8").splitlines(), 1):
+            for t in LINK.findall(line):
+                if "#" not in t or re.match(r"[a-z][a-z0-9+.-]*:", t):
+                    continue
+                path, anchor = t.split("#", 1)
+                page = (f.parent / path) if path else f
+                if page.suffix != ".md" or not page.exists():
+                    continue                       # a missing page is test_every_cited_document_exists's
+                anchors = {slug(h) for h in re.findall(r"^#+ (.*)$", page.read_text(encoding="utf-8"), flags=re.M)}
+                if anchor not in anchors:
+                    missing.append(f"{f.relative_to(ROOT)}:{n}: {t}")
+    for m in missing:
+        print(m)
+    assert not missing, "links to headings that do not exist:\n" + "\n".join(missing)
