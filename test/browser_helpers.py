@@ -115,7 +115,7 @@ def save_png(path: Path, img: np.ndarray) -> Path:
     return path
 
 
-# colour classes of tools.view_scene's palette (shaded: checked by dominance, not equality)
+# colour classes of view.scene's palette (shaded: checked by dominance, not equality)
 def blue_mask(img):
     r, g, b = (img[..., k].astype(int) for k in range(3))
     return (b > 110) & (b > r + 60) & (b > g + 40)
