@@ -1,7 +1,8 @@
 """The documentation's citations resolve, and LICENSE and CITATION.cff are what they claim.
 
 Checked: every relative link in README.md and docs/ and every `*.md` path cited in README.md, docs/,
-test/ and orbital_manipulation/ (code comments, docstrings) names a file of the repository. A path
+test/ and orbital_manipulation/ (code comments, docstrings), setup.py, config/ and urdf/ names a file of
+the repository. A path
 with a folder resolves from the repository root or from the citing file's folder; a bare name in
 a Markdown file from that file's folder, in a Python file from the repository root (so a comment
 cites `docs/reference/math.md`, not `math.md`). Each missing citation is printed as file:line.
@@ -32,7 +33,9 @@ def md_files() -> list[Path]:
 
 
 def py_files() -> list[Path]:
+    """The code and the files that ship with it (their comments cite docs as the code's do)."""
     files = sorted((ROOT / "test").rglob("*.py")) + sorted((ROOT / "orbital_manipulation").rglob("*.py"))
+    files += [ROOT / "setup.py", *sorted((ROOT / "config").glob("*.yaml")), *sorted((ROOT / "urdf").glob("*.urdf"))]
     return [f for f in files if f.resolve() != HERE]
 
 
