@@ -4,7 +4,8 @@ a reason, the mode switch re-registers the insertion points, the step result is 
 import numpy as np
 import pytest
 
-from orbital_manipulation.core.controller import MODES, Controller, joint_limit_box
+from orbital_manipulation.core.controller import MODES, Controller
+from orbital_manipulation.core.objective import joint_limit_box
 
 
 @pytest.fixture(params=MODES)

@@ -47,7 +47,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from orbital_manipulation.core.compiled import kernel
-from orbital_manipulation.core.controller import MODES, Controller, StartupError, margin_names  # noqa: F401 (re-exported)
+from orbital_manipulation.core.controller import MODES, Controller, StartupError
 
 MAX_STEP_PERIOD = 0.01     # s: the longest step integrated at once (= the arms' default command_timeout)
 SETPOINT_TOL = 1e-9        # rad: an arm "at its set-point"
