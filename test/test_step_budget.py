@@ -17,7 +17,7 @@ import proxsuite
 import pytest
 
 from orbital_manipulation.core import safety_check as sc
-from orbital_manipulation.core.config import ConfigError, SHARED, validate
+from orbital_manipulation.core.config import SHARED, ConfigError, validate
 from orbital_manipulation.core.controller import Controller
 from orbital_manipulation.core.qp import RETRY_GUESSES, RETRY_MAX_ITER
 from orbital_manipulation.core.simulation import constant, simulate
@@ -354,8 +354,9 @@ def test_a_solve_is_capped_at_the_time_left():
 def test_after_an_overrun_the_step_check_begins_at_the_next_stage(cell, params):
     """check_step with a budget for one extra solve: from stage 0 it corrects, then overruns at
     stage 0; begun at stage 2 it re-solves at once with the box shrunk twice."""
-    from orbital_manipulation.core import step_check
     from test_step_check import crossing_step
+
+    from orbital_manipulation.core import step_check
 
     ctl, q, margins, v = crossing_step(cell, params)     # past C_r in one step
     calls = []
@@ -387,7 +388,8 @@ def test_a_step_held_on_its_budget_passes_its_stage_to_the_next(cell, params, mo
     from orbital_manipulation.core import controller as controller_module
     from orbital_manipulation.core import step_check
 
-    real, starts, script = step_check.check_step, [], iter([0, 0, 3, None, step_check.ATTEMPTS, step_check.ATTEMPTS, None])
+    last = step_check.ATTEMPTS
+    real, starts, script = step_check.check_step, [], iter([0, 0, 3, None, last, last, None])
 
     def scripted(controller, q, qdot, margins, resolve, correct=None, budget=None, start=0):
         starts.append(start)

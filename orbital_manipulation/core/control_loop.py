@@ -152,14 +152,11 @@ class ControlLoop:
         self._ticks = []
 
     def warm_up(self) -> None:
-        """Build and step a throwaway controller at the cell's initial joint state ``q0``, so that
-        the first tick (which builds the real one, at the measured joint states) does not pay the
-        one-time costs inside the loop: the compiled kernels loaded from numba's cache (0.25 s on
-        this project's VMs; compiled, with an empty cache, several seconds), Pinocchio's and
-        ProxSuite's first calls. In the composed host those ran inside the loop thread's first
-        cycle, 0.2-0.46 s late with the GIL held (300-600 missed periods in every bench run's
-        status). A configuration that fails here fails its start-up
-        check at the first tick as before, naming the constraint: nothing is raised or kept."""
+        """Build and step a throwaway controller at the cell's ``q0``, so that the first tick (which
+        builds the real one) does not pay the one-time costs inside the loop: the compiled kernels
+        loaded or compiled, Pinocchio's and ProxSuite's first calls (docs/control_host.md). A
+        configuration that fails here fails its start-up check at the first tick, naming the
+        constraint: nothing is raised or kept."""
         try:
             q = self.cell.q0
             Controller(self.cell, self.params, q=q).step(q, self.cell.tips(q)[0][0])

@@ -313,10 +313,8 @@ class Controller:
             elif next_state is not None:
                 self._next_state = (q + self.period * qdot, next_state)
         if status != "solved" and not status.startswith(OVERRUN) and self._retry is None:
-            # a failed solve: its iterate is no warm start, the next step's QP starts cold (a new
-            # ProxSuite object; the compiled stack and its buffers are kept: rebuilding them cost
-            # ~0.3 ms, in real time right after a hold). A step held because its budget ran out
-            # had a solved main QP: the next one starts warm from it.
+            # a failed solve's iterate is no warm start: the next step starts a new ProxSuite QP (the
+            # compiled stack and its buffers are kept). A step held on its budget starts warm.
             qp.fresh = True
         self._iteration_time, self._retry_iteration_time = budget.iteration_time, budget.retry_iteration_time
         t5 = clock()
