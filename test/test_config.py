@@ -8,9 +8,9 @@ import pytest
 import yaml
 
 from orbital_manipulation.core.cell import Cell, sphere_point
-from orbital_manipulation.core.config import (SHARED, ConfigError, default_config_path, load_shared, recorded_shared,
-                                              validate)
+from orbital_manipulation.core.config import ConfigError, default_config_path, load_shared, recorded_shared, validate
 from orbital_manipulation.core.controller import Controller, StartupError
+from orbital_manipulation.core.parameters import SHARED
 from orbital_manipulation.ros.bag import bag_parameters
 
 # CELL.md, relative to the eye centre c (m)

@@ -34,7 +34,7 @@ def test_the_safety_replay_reads_the_topics_the_host_publishes():
 
 @pytest.mark.parametrize("layout", itf.LAYOUTS)
 def test_each_layout_runs_every_node_once_and_every_node_has_a_schema(layout):
-    from orbital_manipulation.ros.node_config import NODE_SCHEMAS
+    from orbital_manipulation.core.parameters import NODE_SCHEMAS
 
     procs = itf.layout_nodes(layout)
     assert procs[0][0].name == "recorder"                               # records from the start

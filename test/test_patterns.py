@@ -5,7 +5,7 @@ import pytest
 
 from orbital_manipulation.core.config import node_parameters, read_parameter_file, validate_node, default_config_path
 from orbital_manipulation.devices.haptic import HapticBridge, HapticParams
-from orbital_manipulation.ros.node_config import NODE_SCHEMAS
+from orbital_manipulation.core.parameters import NODE_SCHEMAS
 from orbital_manipulation.devices.patterns import (CsvPlayback, Circle, ClutchSchedule, PatternError, Raster,
                                            make_pattern)
 

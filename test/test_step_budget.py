@@ -17,8 +17,9 @@ import proxsuite
 import pytest
 
 from orbital_manipulation.core import safety_check as sc
-from orbital_manipulation.core.config import SHARED, ConfigError, validate
+from orbital_manipulation.core.config import ConfigError, validate
 from orbital_manipulation.core.controller import Controller
+from orbital_manipulation.core.parameters import SHARED
 from orbital_manipulation.core.qp import RETRY_GUESSES, RETRY_MAX_ITER
 from orbital_manipulation.core.simulation import constant, simulate
 from orbital_manipulation.core.step_check import OVERRUN, StepBudget

@@ -1,10 +1,11 @@
-"""Parameter schema, loading of ROS 2 parameter files, validation with errors that name the key.
+"""Value specs, loading of ROS 2 parameter files, validation with errors that name the key.
 
 The project's configuration is one ROS 2 parameter file (``config/default.yaml``): a ``/**``
 section shared by every node (the cell and the controller) plus one section per node. The
 core reads the same file without ROS, so a simulation, a study and the node graph all run on
 exactly the same numbers. Every key is required (a file that omits one is refused with the
-key's name); ``merge`` layers a user's partial file over the defaults first.
+key's name); ``merge`` layers a user's partial file over the defaults first. The spec of every
+key (type, range, unit, meaning) is ``core/parameters.py``.
 """
 
 from __future__ import annotations
@@ -29,6 +30,15 @@ class ConfigError(ValueError):
 
 
 # ---------------------------------------------------------------- value specs
+# Each spec checks a value and documents it: ``unit`` and ``doc`` (one line) feed the parameter
+# reference (core/parameters.py, docs/reference/parameters.md) and the nodes' ParameterDescriptors.
+def _bounds(min=None, max=None, gt=None) -> str:
+    parts = [f"> {gt:g}"] if gt is not None else []
+    parts += [f">= {min:g}"] if min is not None else []
+    parts += [f"<= {max:g}"] if max is not None else []
+    return ", ".join(parts)
+
+
 @dataclass(frozen=True)
 class Num:
     """A real number with optional bounds (``min``/``max`` inclusive, ``gt`` exclusive)."""
@@ -37,6 +47,11 @@ class Num:
     max: float | None = None
     gt: float | None = None
     integer: bool = False
+    unit: str = ""
+    doc: str = ""
+
+    kind = property(lambda self: "integer" if self.integer else "real")
+    constraint = property(lambda self: _bounds(self.min, self.max, self.gt))
 
     def check(self, key, v):
         if isinstance(v, bool) or not isinstance(v, (int, float)):
@@ -62,6 +77,12 @@ class NumList:
     length: int | None = None
     min: float | None = None
     gt: float | None = None
+    unit: str = ""
+    doc: str = ""
+
+    kind = property(lambda self: f"real[{self.length if self.length is not None else ''}]")
+    constraint = property(lambda self: ("each " + _bounds(self.min, None, self.gt)) if _bounds(self.min, None, self.gt)
+                          else "")
 
     def check(self, key, v):
         if not isinstance(v, (list, tuple)):
@@ -76,6 +97,12 @@ class NumList:
 class Str:
     choices: tuple[str, ...] | None = None
     allow_empty: bool = True
+    unit: str = ""
+    doc: str = ""
+
+    kind = "string"
+    constraint = property(lambda self: " | ".join(self.choices) if self.choices else
+                          ("" if self.allow_empty else "not empty"))
 
     def check(self, key, v):
         if not isinstance(v, str):
@@ -89,6 +116,12 @@ class Str:
 
 @dataclass(frozen=True)
 class StrList:
+    unit: str = ""
+    doc: str = ""
+
+    kind = "string[]"
+    constraint = ""
+
     def check(self, key, v):
         if not isinstance(v, (list, tuple)) or not all(isinstance(x, str) for x in v):
             raise ConfigError(key, f"expected a list of strings, got {v!r}")
@@ -97,83 +130,16 @@ class StrList:
 
 @dataclass(frozen=True)
 class Bool:
+    unit: str = ""
+    doc: str = ""
+
+    kind = "bool"
+    constraint = ""
+
     def check(self, key, v):
         if not isinstance(v, bool):
             raise ConfigError(key, f"expected true or false, got {v!r}")
         return v
-
-
-POS = Num(gt=0.0)
-NONNEG = Num(min=0.0)
-GAIN = Num(gt=0.0)
-VEC3 = NumList(length=3)
-DISTANCE = Num(gt=0.0, max=1.0)
-
-ARM = {
-    "urdf": Str(allow_empty=False),
-    "tip_frame": Str(allow_empty=False),
-    "tip_offset": Num(min=0.0, max=1.0),
-    "joint_prefix": Str(),
-    "base_xyz": VEC3,
-    "base_rpy_deg": VEC3,
-    "insertion_polar_deg": Num(gt=0.0, max=90.0),
-    "insertion_azimuth_deg": Num(min=-360.0, max=360.0),
-    "initial_joints_deg": NumList(),
-    "joint_lower_deg": NumList(),
-    "joint_upper_deg": NumList(),
-    "velocity_limit": NumList(gt=0.0),
-    "microscope_points": StrList(),
-    "robot_points": StrList(),
-}
-
-CONSTRAINT_GAIN_DISTANCE = {"safe_distance": DISTANCE, "gain": GAIN}
-
-SHARED = {
-    "cell": {
-        "eye": {"center": VEC3, "radius": Num(gt=0.0, max=0.1)},
-        "microscope": {
-            "objective_height": POS,
-            "pupil_radius": POS,
-            "view_half_angle_deg": Num(gt=0.0, max=89.0),
-        },
-        "needle_arm": ARM,
-        "light_guide_arm": ARM,
-    },
-    "controller": {
-        "mode": Str(choices=("orbital", "fixed")),
-        "rate_hz": Num(gt=0.0, max=10000.0),
-        "beta": Num(min=0.0, max=1.0),
-        "eta": GAIN,
-        "damping": NONNEG,
-        "joint_limit_gain": GAIN,
-        "light_guide_task": Str(choices=("damp", "hold")),
-        "rcm_velocity_cost": NONNEG,
-        "step_check": Bool(),
-        "constraints": {
-            "rcm": CONSTRAINT_GAIN_DISTANCE,
-            "retina": {"margin": DISTANCE, "gain": GAIN},
-            "eye_wall": {"enabled": Bool(), "margin": Num(min=0.0, max=1.0), "gain": GAIN},
-            "shaft": CONSTRAINT_GAIN_DISTANCE,
-            "trocar": CONSTRAINT_GAIN_DISTANCE,
-            "microscope": CONSTRAINT_GAIN_DISTANCE,
-            "robots": CONSTRAINT_GAIN_DISTANCE,
-            "tip": CONSTRAINT_GAIN_DISTANCE,
-            "illumination": {"half_angle_deg": Num(gt=0.0, max=89.0), "gain": GAIN},
-            "orbital": {"safe_squared_distance": POS, "gain": GAIN},
-            "rotation": {"gain": GAIN, "height_fraction": Num(min=-1.0, max=1.0),
-                         "min_start_margin": NONNEG},
-            "orbital_trocar": CONSTRAINT_GAIN_DISTANCE,
-        },
-        "qp": {"eps_abs": POS, "max_iter": Num(integer=True, gt=0), "max_iter_in": Num(integer=True, gt=0), "rho": POS,
-               "backend": Str(choices=("primal_dual_ldlt", "primal_ldlt", "automatic"))},
-        "step_budget": {"max_iter": Num(integer=True, min=0), "time_fraction": Num(min=0.0, max=100.0),
-                        # below half a period a retry's slices are too thin to converge (ProxSuite
-                        # restarts its ALM parameters at every solve: slices of 1-2 outer
-                        # iterations never did, docs/reach.md sec. 3), and the retry would hold
-                        # step after step
-                        "retry_fraction": Num(min=0.5, max=100.0)},
-    },
-}
 
 
 def validate(params: dict, schema: dict, prefix: str = "") -> dict:
@@ -302,6 +268,8 @@ def merge_files(user_path: str | Path | None) -> dict:
 def load_shared(path: str | Path | None = None) -> dict:
     """Validated ``cell`` + ``controller`` parameters of a (possibly partial) parameter file
     layered over ``config/default.yaml`` (``merge_files``: as ``launch --config`` does)."""
+    from orbital_manipulation.core.parameters import SHARED  # the spec (it imports the value specs here)
+
     data = merge_files(path)
     shared = node_parameters(data, None)
     return validate(shared, SHARED)
@@ -312,6 +280,8 @@ def recorded_shared(path: str | Path) -> tuple[dict, list[str]]:
     file (a bag's ``params.yaml``): a key this version has and the recording lacks (a bag recorded
     before the key existed) takes ``config/default.yaml``'s value and is named in the list; a
     wrong or unknown key still raises ``ConfigError``."""
+    from orbital_manipulation.core.parameters import SHARED
+
     recorded = node_parameters(read_parameter_file(path), None)
     defaults = node_parameters(read_parameter_file(default_config_path()), None)
     present = to_ros_overrides(recorded)          # its dotted leaf keys
@@ -321,6 +291,8 @@ def recorded_shared(path: str | Path) -> tuple[dict, list[str]]:
 
 def validate_node(params: dict, node_schema: dict) -> dict:
     """Validate a node's full parameter set: the shared schema plus the node's own keys."""
+    from orbital_manipulation.core.parameters import SHARED
+
     return validate(params, {**SHARED, **node_schema})
 
 

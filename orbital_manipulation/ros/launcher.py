@@ -146,7 +146,7 @@ def add_arguments(parser) -> None:
 def build_config(args, bag: Path, params_path: Path) -> dict:
     """Merged parameter data with the command-line overrides; validated per node."""
     from orbital_manipulation.core.config import ConfigError, deep_merge, merge_files, node_parameters, validate_node
-    from orbital_manipulation.ros.node_config import NODE_SCHEMAS, check_vfi_controller
+    from orbital_manipulation.core.parameters import NODE_SCHEMAS, check_vfi_controller
 
     data = merge_files(args.config)
     over = {"/**": {"ros__parameters": {"controller": {}}}}
@@ -191,8 +191,8 @@ def check_shared_section(data: dict) -> None:
     """The ``/**`` section holds the keys every node shares (``cell``, ``controller``): an unknown
     key there is named as a shared key, with the closest valid one, and, when it is a node's
     own key, the section it belongs in (``/**/<node>``)."""
-    from orbital_manipulation.core.config import SHARED, ConfigError, node_parameters, schema_keys, suggestion, validate
-    from orbital_manipulation.ros.node_config import NODE_SCHEMAS
+    from orbital_manipulation.core.config import ConfigError, node_parameters, schema_keys, suggestion, validate
+    from orbital_manipulation.core.parameters import NODE_SCHEMAS, SHARED
 
     shared = node_parameters(data, None)
     try:

@@ -53,6 +53,7 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 
 from orbital_manipulation.core.config import ConfigError, from_ros_overrides, validate_node
+from orbital_manipulation.core.parameters import NODE_SCHEMAS, SHARED, spec_of
 from orbital_manipulation.ros.interfaces import absolute, qos_profile
 # quaternions: one home, core/geometry.py; stamps: one home, ros/bag.py (the bag layer)
 from orbital_manipulation.core.geometry import matrix_from_quat, quat_from_matrix  # noqa: F401
@@ -154,15 +155,12 @@ class OMNode(Node):
                 elif hasattr(value, "tolist"):      # array.array / numpy
                     value = value.tolist()
                 flat[pname] = value
-        from orbital_manipulation.core.config import SHARED
-        from orbital_manipulation.ros.node_config import NODE_SCHEMAS
-
         self._schema = {**SHARED, **NODE_SCHEMAS[schema or name]}
         # validate first: a bad value is refused with the schema's message naming the key
         self.params = validate_node(from_ros_overrides(flat), NODE_SCHEMAS[schema or name])
         for pname, p in types.items():
             self.declare_parameter(pname, None if p.type_ == Parameter.Type.NOT_SET else p.value,
-                                   parameter_descriptor(pname, p.type_, schema_spec(self._schema, pname),
+                                   parameter_descriptor(pname, p.type_, spec_of(self._schema, pname),
                                                         live=pname in self.LIVE))
         if self.LIVE:
             self.add_on_set_parameters_callback(self._on_set_parameters)
@@ -179,7 +177,7 @@ class OMNode(Node):
                 return SetParametersResult(successful=False, reason=f"parameter '{p.name}' is read-only "
                                            f"(set at start-up; live: {list(self.LIVE)})")
             try:
-                checked.append((p.name, schema_spec(self._schema, p.name).check(p.name, p.value)))
+                checked.append((p.name, spec_of(self._schema, p.name).check(p.name, p.value)))
             except ConfigError as exc:
                 return SetParametersResult(successful=False, reason=str(exc))
         for pname, value in checked:
@@ -201,26 +199,26 @@ class OMNode(Node):
             log_at(self.get_logger(), level, text)
 
 
-def schema_spec(schema: dict, dotted: str):
-    """The spec of a dotted parameter name in a nested schema (None if it has none)."""
-    node = schema
-    for part in dotted.split("."):
-        if not isinstance(node, dict) or part not in node:
-            return None
-        node = node[part]
-    return None if isinstance(node, dict) else node
-
-
 def parameter_descriptor(name: str, ptype, spec, live: bool = False) -> ParameterDescriptor:
-    """Read-only (unless ``live``) descriptor with the schema's range where rclpy can express it:
-    ``FloatingPointRange`` for a real, ``IntegerRange`` for an integer (an exclusive lower bound
-    ``gt`` becomes the inclusive ``from_value``; the schema still refuses the bound itself)."""
+    """Read-only (unless ``live``) descriptor carrying the spec (core/parameters.py): its description
+    and unit, its range where rclpy can express it (``FloatingPointRange`` for a real,
+    ``IntegerRange`` for an integer; an exclusive lower bound ``gt`` becomes ``from_value`` and
+    "> x" in the description: the spec still refuses the bound itself) and its choices
+    (``additional_constraints``); ``ros2 param describe`` shows them."""
     from rcl_interfaces.msg import FloatingPointRange, IntegerRange
 
-    from orbital_manipulation.core.config import Num
+    from orbital_manipulation.core.config import Num, Str
 
+    access = "live: takes effect while running" if live else "read-only: set at start-up"
+    text = [getattr(spec, "doc", "")]
+    if getattr(spec, "unit", ""):
+        text[0] += f" [{spec.unit}]"
+    if getattr(spec, "constraint", ""):
+        text.append(spec.constraint)
     d = ParameterDescriptor(name=name, read_only=not live, dynamic_typing=ptype == Parameter.Type.NOT_SET,
-                            description="live: takes effect while running" if live else "read-only: set at start-up")
+                            description="; ".join([t for t in text if t] + [access]))
+    if isinstance(spec, Str) and spec.choices:
+        d.additional_constraints = "one of: " + ", ".join(spec.choices)
     if isinstance(spec, Num):
         lo = spec.gt if spec.gt is not None else spec.min
         hi = spec.max
@@ -284,10 +282,9 @@ def run_node(node_factory, name: str, args=None, multithreaded: bool = False) ->
 
     import rclpy
     from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
+    from rclpy.signals import SignalHandlerOptions
 
     from orbital_manipulation.core.controller import StartupError
-
-    from rclpy.signals import SignalHandlerOptions
 
     try:
         # our own SIGINT/SIGTERM handlers: they stop the spin loop with the context still

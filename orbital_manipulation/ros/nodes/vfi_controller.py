@@ -82,8 +82,8 @@ from std_srvs.srv import SetBool, Trigger
 from orbital_manipulation.core.cell import Cell
 from orbital_manipulation.core.control_loop import MAX_STEP_PERIOD, ControlLoop  # noqa: F401
 from orbital_manipulation.core.controller import StartupError, margin_names
+from orbital_manipulation.core.parameters import check_vfi_controller
 from orbital_manipulation.ros.interfaces import relative
-from orbital_manipulation.ros.node_config import check_vfi_controller
 from orbital_manipulation.ros.nodes.common import (EXIT_STARTUP, LATCHED, STREAM_PUB, STREAM_SUB, Diagnostics, OMNode,
                      joint_positions, joint_state_msg, log_at, main_for, pose_from_msg, stamp_ns, time_msg)
 
