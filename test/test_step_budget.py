@@ -261,19 +261,19 @@ def test_a_step_whose_retries_all_failed_begins_the_next_retry_with_the_other_st
         # the first retry may start (clock 0 before its deadline 1), the second may not (clock 2)
         clock = itertools.chain([0.0], itertools.repeat(2.0))
         budget = StepBudget(4000, RETRY_MAX_ITER, lambda: next(clock), 1.0, retry_deadline=1.0)
-        qdot, status, tried_here = ctl._run_retry(qp, cell.q0, "orbital", MAX_ITER, budget)
-        assert qdot is None and status != "solved" and tried_here == 1 and ctl._retry is None
+        qdot, status, tried_here = ctl.retries.run(qp, cell.q0, "orbital", MAX_ITER, budget)
+        assert qdot is None and status != "solved" and tried_here == 1 and ctl.retries.pending is None
     assert tried == [RETRY_GUESSES[0], RETRY_GUESSES[1], RETRY_GUESSES[0], RETRY_GUESSES[1]]
     # with the budget for both, both are tried in order; a solution that passes ends the sequence
     tried.clear()
-    ctl._retry_start = 1
-    qdot, status, _ = ctl._run_retry(qp, cell.q0, "orbital", MAX_ITER, StepBudget(4000, RETRY_MAX_ITER))
-    assert tried == [RETRY_GUESSES[1], RETRY_GUESSES[0]] and status != "solved" and ctl._retry_start == 0
+    ctl.retries.start = 1
+    qdot, status, _ = ctl.retries.run(qp, cell.q0, "orbital", MAX_ITER, StepBudget(4000, RETRY_MAX_ITER))
+    assert tried == [RETRY_GUESSES[1], RETRY_GUESSES[0]] and status != "solved" and ctl.retries.start == 0
     qp.tol = 1e-6
     tried.clear()
-    ctl._retry_start = 1
-    qdot, status, _ = ctl._run_retry(qp, cell.q0, "orbital", MAX_ITER, StepBudget(4000, RETRY_MAX_ITER))
-    assert status == "solved" and ctl._retry_start == 0 and tried == [RETRY_GUESSES[1]]
+    ctl.retries.start = 1
+    qdot, status, _ = ctl.retries.run(qp, cell.q0, "orbital", MAX_ITER, StepBudget(4000, RETRY_MAX_ITER))
+    assert status == "solved" and ctl.retries.start == 0 and tried == [RETRY_GUESSES[1]]
 
 
 def test_a_retry_not_converged_by_its_deadline_goes_on_in_the_next_step_at_the_same_q(cell, params):
@@ -289,25 +289,26 @@ def test_a_retry_not_converged_by_its_deadline_goes_on_in_the_next_step_at_the_s
     ctl.clock = lambda: 0.0
     held = 0
     for k in range(40):
-        ctl._retry_iteration_time = 0.3e-3 if ctl._retry is None or ctl._retry.steps == 0 else ctl._retry_iteration_time
+        pending = ctl.retries.pending
+        ctl._retry_iteration_time = 0.3e-3 if pending is None or pending.steps == 0 else ctl._retry_iteration_time
         res = ctl.step(cell.q0, target)
         if res.ok:
             break
         assert res.status.startswith(OVERRUN) and "goes on next step" in res.status, res.status
-        assert np.array_equal(res.qdot, np.zeros(cell.n)) and ctl._retry is not None
+        assert np.array_equal(res.qdot, np.zeros(cell.n)) and ctl.retries.pending is not None
         held += 1
-    assert res.ok and held >= 1 and ctl._retry is None
+    assert res.ok and held >= 1 and ctl.retries.pending is None
     assert np.allclose(res.qdot, reference.qdot, atol=1e-6 * np.abs(reference.qdot).max())
     # a pending retry is dropped when the arms moved, or the mode changed
     res = ctl.step(cell.q0, target)
-    assert not res.ok and ctl._retry is not None and ctl._retry.steps == 1
+    assert not res.ok and ctl.retries.pending is not None and ctl.retries.pending.steps == 1
     q1 = cell.q0 + 1e-6
     ctl.step(q1, target)
-    assert ctl._retry is None or np.array_equal(ctl._retry.q, q1)
+    assert ctl.retries.pending is None or np.array_equal(ctl.retries.pending.q, q1)
     ctl.step(cell.q0, target)
-    if ctl._retry is not None:
+    if ctl.retries.pending is not None:
         ctl.set_mode("fixed", cell.q0)
-        assert ctl._retry is None
+        assert ctl.retries.pending is None
 
 
 def test_the_study_target_that_held_for_good_with_one_retry_starting_point_is_reached(cell, params):

@@ -27,9 +27,8 @@ from orbital_manipulation.core.qp import (
     INFEASIBLE,
     MAX_ITER_REACHED,
     RESOLVE_MAX_ITER,
-    RETRY_GUESSES,
     RETRY_ITERATION_TIME,
-    Retry,
+    Retries,
     StackQP,
 )
 from orbital_manipulation.core.step_check import ATTEMPTS, OVERRUN, StepBudget, check_step, first_crossing
@@ -135,8 +134,7 @@ class Controller:
         self.registration = Registration()
         self.stacks = {m: build_stack(cell, m, params, self.registration) for m in MODES}
         self._qps = {}
-        self._retry_start = 0         # RETRY_GUESSES index the next cold retry begins with
-        self._retry = None            # a Retry that has not converged yet (goes on at the same q)
+        self.retries = Retries()      # the retry of a failed solve under way, and where the next begins
         self._check_start = 0         # the step check's stage the next step begins with (after an overrun)
         self._iteration_time = None   # s per ProxSuite iteration of the extra solves (caps them at the time left)
         self._retry_iteration_time = RETRY_ITERATION_TIME   # ... of the retries (Retry)
@@ -200,7 +198,7 @@ class Controller:
         self.register(np.asarray(q, float))
         self._mode = mode
         self._qps.clear()  # cold start after a switch; no rows of the old registration are kept
-        self._drop_retry()
+        self.retries.drop()
 
     def check_start(self, q) -> None:
         """Every VFI of the active stack and C_j must hold at q; raise StartupError naming the first that does not."""
@@ -259,7 +257,7 @@ class Controller:
             # the step check evaluated q + T qdot last step: reuse that state when q is exactly it
             state = cached[1] if cached is not None and same_vector(cached[0], q) else self.cell.state(q)
         except ValueError as exc:
-            self._drop_retry()
+            self.retries.drop()
             return self._hold(f"kinematics: {exc}", mode)
         t1 = clock()
         qp = self._bind(mode, state)
@@ -277,9 +275,9 @@ class Controller:
         tu = clock()
         qp.update(H, g, rows, lb, ub)
         t3 = clock()
-        retry = self._retry
+        retry = self.retries.pending
         if retry is not None and not retry.resumes_at(q, mode, qp):
-            self._drop_retry()           # the arms moved (or the mode changed): a new problem
+            self.retries.drop()           # the arms moved (or the mode changed): a new problem
             retry = None
         if retry is None:
             qp.solver.solve()
@@ -291,7 +289,7 @@ class Controller:
         # ---- the retry of a failed solve, up to the step's retry deadline (Retry)
         retries = 0
         if failure in (INFEASIBLE, MAX_ITER_REACHED) or retry is not None:
-            qdot, status, tried = self._run_retry(qp, q, mode, failure, budget)
+            qdot, status, tried = self.retries.run(qp, q, mode, failure, budget)
             retries = min(tried, 1)
         self._spent = {"kinematics": 0.0, "constraints": 0.0}     # in the step check (next_state, stack_margins)
         resolves = 0
@@ -312,7 +310,7 @@ class Controller:
                 status = f"held: the step would cross {crossed}"
             elif next_state is not None:
                 self._next_state = (q + self.period * qdot, next_state)
-        if status != "solved" and not status.startswith(OVERRUN) and self._retry is None:
+        if status != "solved" and not status.startswith(OVERRUN) and self.retries.pending is None:
             # a failed solve's iterate is no warm start: the next step starts a new ProxSuite QP (the
             # compiled stack and its buffers are kept). A step held on its budget starts warm.
             qp.fresh = True
@@ -332,49 +330,6 @@ class Controller:
         if status != "solved":
             return self._hold(status, **common)
         return StepResult(qdot=qdot, ok=True, status=status, **common)
-
-    def _run_retry(self, qp, q, mode, failure, budget):
-        """The retry of a failed main solve (``Retry``): begun here (``failure``: the main solve's
-        ProxSuite status) or gone on with (``failure``: the Retry). Returns (qdot, status, retry
-        solves run in this step):
-        ``"solved"``, a ``step overrun`` (not converged by the retry deadline: it goes on in the
-        next step at this q), or why it failed (then the next cold retry begins with the other
-        starting point; offline, without a deadline, it is tried at once)."""
-        tried = 0
-        while True:
-            retry = self._retry
-            if retry is None:
-                retry = self._retry = Retry(q, mode, qp, "infeasible", 0) if failure == INFEASIBLE else \
-                    Retry(q, mode, qp, "cold", self._retry_start)
-            if not budget.available(retry=True):
-                return None, f"{OVERRUN}: {budget.overrun} (the retry goes on next step)", tried
-            qdot, status, done = qp.run_retry(retry, budget)
-            tried += 1
-            if not done:
-                return None, (f"{OVERRUN}: the retry did not converge by the step's deadline "
-                              "(it goes on next step)"), tried
-            self._drop_retry()
-            if retry.kind == "infeasible":
-                return qdot, status, tried
-            if status == "solved":
-                self._retry_start = 0
-                qp.fresh = True    # the main QP's warm start is its failed iterate: start the next one cold
-                return qdot, status, tried
-            # a failed cold retry: the next one begins from the other starting point, in this step
-            # while the budget allows (each starting point once); a later step at this q begins
-            # with the one after this step's first
-            if tried == 1:
-                first = retry.guess
-            self._retry_start = (retry.guess + 1) % len(RETRY_GUESSES)
-            if tried == len(RETRY_GUESSES) or not budget.available(retry=True):
-                self._retry_start = (first + 1) % len(RETRY_GUESSES)
-                return None, status, tried
-            failure = MAX_ITER_REACHED
-
-    def _drop_retry(self) -> None:
-        if self._retry is not None:
-            self._retry.close()
-            self._retry = None
 
     # ---------------------------------------------------------------- fast path internals
     def _bind(self, mode, state) -> "StackQP":

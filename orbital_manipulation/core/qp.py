@@ -18,6 +18,7 @@ from orbital_manipulation.core.cell import ARM_BLOCK
 from orbital_manipulation.core.constraints import CompiledStack
 from orbital_manipulation.core.objective import joint_limit_box_into, max_violation, same_vector
 from orbital_manipulation.core.qp_solver import import_proxsuite
+from orbital_manipulation.core.step_check import OVERRUN
 
 proxsuite = import_proxsuite()     # the build OM_PROXSUITE_BUILD names (default: ProxSuite's own choice)
 
@@ -92,6 +93,57 @@ class Retry:
 
     def release(self) -> None:
         self.solver = None
+
+
+class Retries:
+    """A controller's retries of failed main solves: the one under way (``pending``: it goes on in
+    the next step at the same q) and the ``RETRY_GUESSES`` index the next cold one begins with."""
+
+    def __init__(self):
+        self.pending: Retry | None = None
+        self.start = 0
+
+    def drop(self) -> None:
+        if self.pending is not None:
+            self.pending.close()
+            self.pending = None
+
+    def run(self, qp: "StackQP", q, mode: str, failure, budget):
+        """The retry of a failed main solve (``Retry``): begun here (``failure``: the main solve's
+        ProxSuite status) or gone on with (``failure``: the pending Retry). Returns (qdot, status,
+        retry solves run in this step): ``"solved"``, a ``step overrun`` (not converged by the retry
+        deadline: it goes on in the next step at this q), or why it failed (then the next cold retry
+        begins with the other starting point; offline, without a deadline, it is tried at once)."""
+        tried = 0
+        while True:
+            retry = self.pending
+            if retry is None:
+                retry = self.pending = Retry(q, mode, qp, "infeasible", 0) if failure == INFEASIBLE else \
+                    Retry(q, mode, qp, "cold", self.start)
+            if not budget.available(retry=True):
+                return None, f"{OVERRUN}: {budget.overrun} (the retry goes on next step)", tried
+            qdot, status, done = qp.run_retry(retry, budget)
+            tried += 1
+            if not done:
+                return None, (f"{OVERRUN}: the retry did not converge by the step's deadline "
+                              "(it goes on next step)"), tried
+            self.drop()
+            if retry.kind == "infeasible":
+                return qdot, status, tried
+            if status == "solved":
+                self.start = 0
+                qp.fresh = True    # the main QP's warm start is its failed iterate: start the next one cold
+                return qdot, status, tried
+            # a failed cold retry: the next one begins from the other starting point, in this step
+            # while the budget allows (each starting point once); a later step at this q begins
+            # with the one after this step's first
+            if tried == 1:
+                first = retry.guess
+            self.start = (retry.guess + 1) % len(RETRY_GUESSES)
+            if tried == len(RETRY_GUESSES) or not budget.available(retry=True):
+                self.start = (first + 1) % len(RETRY_GUESSES)
+                return None, status, tried
+            failure = MAX_ITER_REACHED
 
 
 class StackQP:
