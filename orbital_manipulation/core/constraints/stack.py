@@ -21,8 +21,12 @@ from orbital_manipulation.core.compiled import kernel
 from orbital_manipulation.core.constraints.base import FP_WIDTH, GAIN, IP_WIDTH, SAFE_VALUE, ZONE, parameter_epoch
 from orbital_manipulation.core.constraints.light_guide import forward_cone, illumination, tip_distance
 from orbital_manipulation.core.constraints.orbital import orbital_distance, rotation_limit, tip_depth
-from orbital_manipulation.core.constraints.safety import (point_plane_distance, point_to_fixed_point, rcm_distance,
-                                                          shaft_distance)
+from orbital_manipulation.core.constraints.safety import (
+    point_plane_distance,
+    point_to_fixed_point,
+    rcm_distance,
+    shaft_distance,
+)
 
 KERNELS = (rcm_distance, point_to_fixed_point, shaft_distance, point_plane_distance, tip_distance, illumination,
            forward_cone, orbital_distance, rotation_limit, tip_depth)
