@@ -59,7 +59,7 @@ class HapticParams:
 
     @classmethod
     def from_config(cls, p: dict, eye_center, eye_radius) -> "HapticParams":
-        """From the validated ``haptic`` parameter section (see node_config.HAPTIC_BRIDGE)."""
+        """From the validated ``haptic`` parameter section (see core/parameters.py)."""
         return cls(scale=p["scale"], rotation_rpy_deg=tuple(p["rotation_rpy_deg"]),
                    cutoff_hz=p["cutoff_hz"], max_speed=p["max_speed"],
                    center=tuple(eye_center), radius=eye_radius - p["clamp_margin"],

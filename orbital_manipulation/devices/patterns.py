@@ -206,7 +206,7 @@ class CsvPlayback(Pattern):
 
 
 def make_pattern(name: str, params: dict) -> Pattern:
-    """Build the pattern ``name`` from the touch_device parameters (node_config.TOUCH_DEVICE)."""
+    """Build the pattern ``name`` from the touch_device parameters (core/parameters.py)."""
     clutch = ClutchSchedule(params["clutch_schedule"])
     home = params["home"]
     if name == "circle":

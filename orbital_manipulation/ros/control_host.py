@@ -220,7 +220,7 @@ def request_cpu_latency(us: int, log=None):
 
 
 class HostNode(OMNode):
-    """/control_host: the host's own parameters (validated; see ros/node_config.py)."""
+    """/control_host: the host's own parameters (validated; see core/parameters.py)."""
 
     def __init__(self):
         super().__init__("control_host")
