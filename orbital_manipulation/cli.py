@@ -1,4 +1,4 @@
-"""`orbital_manipulation` command line: launch | simulate | study | report | bench | campaign.
+"""`orbital_manipulation` command line: launch | simulate | study | report | bag | bench | campaign.
 
 Each subcommand lives in its own module exposing ``add_arguments(parser)`` and ``main(args)``,
 imported only when that subcommand runs (so ``simulate`` never loads rclpy).
@@ -15,7 +15,8 @@ SUBCOMMANDS = {
     "launch": ("orbital_manipulation.ros.launcher", "start the full ROS 2 node graph (sim arms, scripted device, bag)"),
     "simulate": ("orbital_manipulation.tools.simulate_cli", "closed-loop kinematic simulation without ROS"),
     "study": ("orbital_manipulation.tools.studies.cli", "reproduce the paper's studies (manipulability, fov)"),
-    "report": ("orbital_manipulation.tools.studies.bag_report", "plots and a summary from an experiment bag"),
+    "report": ("orbital_manipulation.tools.report", "plots and a summary from an experiment bag"),
+    "bag": ("orbital_manipulation.tools.bag_info", "what a bag holds: bag info BAG (no ros2 CLI needed)"),
     "bench": ("orbital_manipulation.tools.bench", "benchmark the control step and the node graph"),
     "campaign": ("orbital_manipulation.tools.campaign", "randomized safety sessions at scale on Dask, with a report"),
 }

@@ -6,8 +6,8 @@ import math
 
 import numpy as np
 import pytest
-
 from node_helpers import DEFAULT, NodeProcess, Probe, write_params
+
 from orbital_manipulation.cli import main as cli_main
 from orbital_manipulation.core.controller import Controller
 from orbital_manipulation.core.simulation import circle, simulate
@@ -100,14 +100,15 @@ def test_report_writes_every_figure_and_the_summary(recorded, tmp_path, cell):
     assert s["duration_s"] == pytest.approx(traj.time[steps[-1]], abs=1e-9)
     # margins recomputed from the recorded joint states equal the controller's at those steps
     for n, v in traj.margins.items():
-        assert s["worst_margin_recomputed"][n] == pytest.approx(float(np.min(v[steps])), abs=1e-9), n
-        assert s["worst_margin_recorded"][n] == pytest.approx(float(np.min(v[steps])), abs=1e-12), n
-    assert s["eye_angle_deg"]["max"] == pytest.approx(math.degrees(traj.eye_angle[steps].max()), abs=1e-6)
-    assert s["eye_angle_deg"]["max"] > 0.5
+        assert s["worst_recomputed"][n] == pytest.approx(float(np.min(v[steps])), abs=1e-9), n
+        assert s["worst_recorded"][n] == pytest.approx(float(np.min(v[steps])), abs=1e-12), n
+    assert s["eye_angle_deg"][1] == pytest.approx(math.degrees(traj.eye_angle[steps].max()), abs=1e-6)
+    assert s["eye_angle_deg"][1] > 0.5 and s["eye_source"] == "/eye/measured_cp"
     dev = s["D_OM_deviation_mm2"]
     assert -dev["D_safe"] <= dev["min"] <= dev["max"] <= dev["D_safe"] and dev["max"] > dev["min"]
-    assert s["worst_margin_unit"]["C_i"] == "rad" and s["worst_margin_unit"]["D_OM.lower"] == "m"
-    assert s["control_period_ms"]["needle_arm"]["median"] == pytest.approx(EVERY * 1e3 * traj.time[1], rel=1e-6)
+    assert s["worst_unit"]["C_i"] == "rad" and s["worst_unit"]["D_OM.lower"] == "m"
+    assert s["control"]["source"] == "/needle_arm/servo_jp"
+    assert s["control"]["period_ms"]["median"] == pytest.approx(EVERY * 1e3 * traj.time[1], rel=1e-6)
     assert 50.0 <= s["solve_time_us"]["median"] <= 56.0
     md = (out / "summary.md").read_text()
     for n in traj.margins:
@@ -135,8 +136,8 @@ def _graph_shaped_bag(path, cell, params, traj, every, hold_s=2.0):
     (servo_jp stamped at send time, each a coordinated step), the bridge's targets (servo_cp,
     device stamps), the arms' joint states and tip poses after each step, and header-less
     /controller/status JSON. Returns (t0 ns, per step: command stamp ns)."""
+    from orbital_manipulation.bags.io import BagWriter, typestore
     from orbital_manipulation.core.config import default_config_path
-    from orbital_manipulation.ros.bag import BagWriter, typestore
 
     ts = typestore()
     T = ts.types
@@ -221,10 +222,10 @@ def graph_bag(tmp_path_factory, cell_and_params):
 def test_report_puts_every_series_on_the_header_stamp_time_base(graph_bag, tmp_path):
     """The quick-start bug: the joint samples started at the registration while the targets
     started at the first joint state, 2 s apart: a tracking median of 3 mm instead of 0.07."""
-    from orbital_manipulation.tools.studies.bag_report import read_bag
+    from orbital_manipulation.bags.data import load
 
     bag, traj, t0, t_reg, sent, err_mm = graph_bag
-    data = read_bag(bag)
+    data = load(bag)
     assert data.t0_ns == t0
     # the registration sample, then each executed step at its command stamp
     assert data.times[0] == pytest.approx((t_reg - t0) * 1e-9, abs=1e-12)
@@ -247,24 +248,29 @@ def test_report_puts_every_series_on_the_header_stamp_time_base(graph_bag, tmp_p
     assert "| 2.500 | vfi_controller | WARN | hold requested |" in md, md
 
 
-def test_launcher_summary_and_report_agree_on_the_same_bag(graph_bag, tmp_path):
-    from orbital_manipulation.ros.launcher import summarize_bag
+def test_the_run_summary_on_a_graph_shaped_bag(graph_bag, tmp_path):
+    """The summary the launcher prints (``lines()``) and the report's agree: one RunSummary."""
+    from orbital_manipulation.bags.summary import summarize
 
     bag, traj, t0, t_reg, sent, err_mm = graph_bag
-    summ = summarize_bag(bag)
+    summ = summarize(bag)
+    text = "\n".join(summ.lines())
     assert summ.tracking_mm["median"] == pytest.approx(float(np.median(err_mm)), rel=1e-9)
-    assert summ.duration == pytest.approx((sent[-1] + 100_000 - t0) * 1e-9, abs=1e-9)
-    assert summ.safety_samples == len(sent) + 1 and not summ.violations, summ.text()
-    assert summ.control_rate == pytest.approx((len(sent) - 1) / ((sent[-1] - sent[0]) * 1e-9), rel=1e-9)
-    assert summ.diagnostics == ["t    2.50 s  vfi_controller: WARN hold requested",
-                                "t    2.70 s  vfi_controller: OK solved"], summ.diagnostics
-    assert "vfi_controller: WARN hold requested" in summ.text()
+    assert summ.tracking_mm["tip_source"] == "/needle_arm/measured_cp"
+    assert summ.duration_s == pytest.approx((sent[-1] + 100_000 - t0) * 1e-9, abs=1e-9)
+    assert summ.safety_samples == len(sent) + 1 and not summ.violations and summ.safe, text
+    assert summ.control["source"] == "/needle_arm/servo_jp"
+    assert summ.control["rate_hz"] == pytest.approx((len(sent) - 1) / ((sent[-1] - sent[0]) * 1e-9), rel=1e-9)
+    assert "    t    2.50 s  vfi_controller: WARN hold requested" in summ.lines()
+    assert "    t    2.70 s  vfi_controller: OK solved" in summ.lines()
+    assert "/touch/measured_cp (latency)" in summ.missing, summ.missing   # this bag has no device samples
+    assert "control rate" in text and "tracking error" in text and "no margin crossed" in text
 
 
 def test_tracking_errors_pair_each_tip_with_the_target_in_force_at_its_stamp():
     """The bag summary's tracking error and the launcher's live tip error: each tip against the
     latest target stamped at or before it (targets in any order); a tip before every target has none."""
-    from orbital_manipulation.ros.launcher import tracking_errors
+    from orbital_manipulation.bags.figures import tracking_errors
 
     targets = {30: [0.0, 0.0, 3e-3], 10: [0.0, 0.0, 1e-3], 20: [0.0, 0.0, 2e-3]}
     err = tracking_errors(list(targets), list(targets.values()), [5, 20, 25, 35],

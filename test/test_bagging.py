@@ -1,16 +1,15 @@
 """Bags: the ROS-free writer/reader, and the recorder node (a real process) on SIGINT and SIGTERM."""
 
 import signal
-from pathlib import Path
 
 import numpy as np
 import pytest
+from node_helpers import DEFAULT, NodeProcess, Probe, write_params
 from rosbags.highlevel import AnyReader
 from rosbags.rosbag2 import WriterError
 
-from node_helpers import DEFAULT, NodeProcess, Probe, write_params
-from orbital_manipulation.ros.bag import (CONTRACT_TOPICS, LATCHED_TOPICS, BagWriter, bag_topics, read_bag,
-                                          read_params, typestore)
+from orbital_manipulation.bags.io import BagWriter, bag_topics, read_bag, read_params, typestore
+from orbital_manipulation.ros.interfaces import CONTRACT_TOPICS, LATCHED_TOPICS
 
 
 def test_writer_round_trip_with_anyreader(tmp_path):

@@ -19,7 +19,7 @@ import pytest
 import yaml
 
 from orbital_manipulation.cli import main as cli_main
-from orbital_manipulation.ros.bag import check_bag
+from orbital_manipulation.bags.samples import check_bag
 from orbital_manipulation.core.config import default_config_path
 from orbital_manipulation.devices import sessions
 from orbital_manipulation.tools import campaign

@@ -11,7 +11,7 @@ from orbital_manipulation.core.cell import Cell, sphere_point
 from orbital_manipulation.core.config import (SHARED, ConfigError, default_config_path, load_shared, recorded_shared,
                                               validate)
 from orbital_manipulation.core.controller import Controller, StartupError
-from orbital_manipulation.ros.bag import bag_parameters
+from orbital_manipulation.bags.samples import bag_parameters
 
 # CELL.md, relative to the eye centre c (m)
 NEEDLE_TIP = np.array([3.0, -2.0, -7.0]) * 1e-3

@@ -167,7 +167,7 @@ def wait_tracking(probe, driver, timeout=60):
 def test_recorder_sigterm_leaves_a_complete_bag_that_passes_the_safety_check(probe, graph, logs):
     from rosbags.highlevel import AnyReader
 
-    from orbital_manipulation.ros.bag import check_bag
+    from orbital_manipulation.bags.samples import check_bag
 
     driver = probe.driver
     wait_tracking(probe, driver)
@@ -273,7 +273,7 @@ def _last_command_ns(probe, before_ns=None):
 
 
 def test_stalled_controller_arms_stop_on_command_timeout_and_resume(probe, graph, logs, base, cell):
-    from orbital_manipulation.ros.bag import check_bag
+    from orbital_manipulation.bags.samples import check_bag
 
     rec = graph["rec_b"] = recorder(logs, base, "bag_b")
     driver = probe.driver

@@ -242,7 +242,7 @@ def test_bag_holds_every_contracted_topic_with_the_standard_types(run_name, requ
 
 @pytest.mark.parametrize("run_name", ["orbital", "fixed"])
 def test_replayed_joint_states_satisfy_every_constraint(run_name, request):
-    from orbital_manipulation.ros.bag import check_bag, read_joint_samples
+    from orbital_manipulation.bags.samples import check_bag, read_joint_samples
 
     samples = read_joint_samples(request.getfixturevalue(run_name)["bag"])
     report = check_bag(None, samples=samples)

@@ -31,7 +31,7 @@ from std_msgs.msg import String
 
 from node_helpers import DEFAULT, Probe
 from test_faults import Driver  # the slow 2 mm circle on /needle_arm/servo_cp
-from orbital_manipulation.ros.bag import joint_points
+from orbital_manipulation.bags.io import joint_points
 from orbital_manipulation.ros.nodes.common import STREAM_PUB, stamp_ns
 
 RATE = 250.0

@@ -74,7 +74,7 @@ def test_the_recorder_dying_does_not_stop_the_loop(graph, gprobe, logs, base):
 
 
 def test_the_host_killed_leaves_a_complete_bag_that_passes_the_safety_replay(graph, gprobe, logs, base):
-    from orbital_manipulation.ros.bag import check_bag, read_joint_samples
+    from orbital_manipulation.bags.samples import check_bag, read_joint_samples
 
     rec = process("recorder", logs, base, {"/**/recorder": {"bag_path": str(logs / "bag_kill"), "topics": [],
                                                               "config_path": str(base)}}, label="recorder_kill")

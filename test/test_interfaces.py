@@ -15,9 +15,9 @@ REPO = Path(__file__).resolve().parent.parent
 
 
 def test_the_recorder_records_the_contract_and_latches_its_latched_topics():
-    from orbital_manipulation.ros import bag
+    from orbital_manipulation.bags import topics
 
-    assert bag.CONTRACT_TOPICS is itf.CONTRACT_TOPICS and bag.LATCHED_TOPICS is itf.LATCHED_TOPICS
+    assert topics.PACKED_JOINT_TOPIC is itf.PACKED_JOINT_TOPIC and topics.ARMS is itf.ARMS
     assert set(itf.LATCHED_TOPICS) <= set(itf.CONTRACT_TOPICS)
     assert {itf.PACKED_JOINT_TOPIC, itf.PACKED_COMMAND_TOPIC} <= set(itf.CONTRACT_TOPICS)
     assert len({t.name for t in itf.TOPICS}) == len(itf.TOPICS)          # no topic twice
@@ -26,10 +26,10 @@ def test_the_recorder_records_the_contract_and_latches_its_latched_topics():
 def test_the_safety_replay_reads_the_topics_the_host_publishes():
     # the bag layer's joint samples (what the safety replay checks) come from contract topics,
     # the host's full-rate record among them
-    from orbital_manipulation.ros import bag
+    from orbital_manipulation.bags import samples
 
-    assert {itf.PACKED_JOINT_TOPIC, itf.PACKED_COMMAND_TOPIC} <= set(bag.SAMPLE_TOPICS)
-    assert set(bag.SAMPLE_TOPICS) <= set(itf.CONTRACT_TOPICS)
+    assert {itf.PACKED_JOINT_TOPIC, itf.PACKED_COMMAND_TOPIC} <= set(samples.SAMPLE_TOPICS)
+    assert set(samples.SAMPLE_TOPICS) <= set(itf.CONTRACT_TOPICS)
 
 
 @pytest.mark.parametrize("layout", itf.LAYOUTS)

@@ -12,7 +12,7 @@ import pytest
 import yaml
 
 from orbital_manipulation.core import safety_check as sc
-from orbital_manipulation.ros.bag import check_bag
+from orbital_manipulation.bags.samples import check_bag
 from orbital_manipulation.core.controller import Controller
 from orbital_manipulation.core.simulation import circle, simulate
 

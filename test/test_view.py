@@ -250,7 +250,7 @@ def write_bag(path: Path, cell, params, duration=0.6, every=10):
     from orbital_manipulation.core.controller import Controller
     from orbital_manipulation.core.eye import eye_rotation
     from orbital_manipulation.core.simulation import circle, simulate
-    from orbital_manipulation.ros.bag import BagWriter, typestore
+    from orbital_manipulation.bags.io import BagWriter, typestore
     from orbital_manipulation.ros.nodes.common import quat_from_matrix
 
     ctl = Controller(cell, params, mode="orbital")

@@ -1,8 +1,8 @@
 """The interface contract in one place: node list, topic names, message types, QoS, rates.
 
 Used by the nodes and the control host (topic names), the launcher (node list, layouts), the
-recorder and ``ros/bag.py`` (``CONTRACT_TOPICS``, ``LATCHED_TOPICS``), the bench and the tests.
-This module imports no rclpy at import time (``bag.py`` and the tools read it ROS-free);
+recorder (``CONTRACT_TOPICS``, ``LATCHED_TOPICS``), the bench and the tests.
+This module imports no rclpy at import time (the tools read it ROS-free);
 ``qos_profile(kind)`` builds the rclpy ``QoSProfile`` of a kind on demand.
 
 Names are CRTK-style (as dVRK): arm ``needle_arm`` (R1), ``light_guide_arm`` (R2), haptic
@@ -18,7 +18,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-ARMS = ("needle_arm", "light_guide_arm")
+from orbital_manipulation.bags.topics import ARMS, PACKED_COMMAND_TOPIC, PACKED_JOINT_TOPIC
 
 #: the rclpy nodes (console scripts ``ros2 run orbital_manipulation <node>``)
 NODES = ("arm_interface", "vfi_controller", "haptic_bridge", "eye_model", "touch_device", "recorder", "viewer")
@@ -109,9 +109,6 @@ BY_NAME = {t.name: t for t in TOPICS + UNRECORDED_TOPICS}
 CONTRACT_TOPICS: dict[str, str] = {t.name: t.type for t in TOPICS}
 #: topics published transient local: subscribers (the recorder) subscribe the same way
 LATCHED_TOPICS: tuple[str, ...] = tuple(t.name for t in TOPICS if t.qos == "latched")
-#: the full-rate streams of the composed host that the safety replay (core/safety_check.py) reads
-PACKED_JOINT_TOPIC = "/controller/measured_js"
-PACKED_COMMAND_TOPIC = "/controller/servo_jp"
 #: topics that run at the control rate in the distributed layout (subscribers beware)
 CONTROL_RATE_TOPICS = tuple(f"/{a}/{t}" for a in ARMS for t in ("measured_js", "servo_jp")) + (
     PACKED_JOINT_TOPIC, PACKED_COMMAND_TOPIC)

@@ -624,7 +624,9 @@ def _angle_tilt(q):
 def summarize_bag(path, safety: bool = True) -> Summary:
     """Everything the launcher reports, computed from the bag (the truth of the record), on
     the bag layer's one time base (``ros.bag``: header stamps)."""
-    from orbital_manipulation.ros import bag as B
+    from orbital_manipulation.bags import io as B
+    from orbital_manipulation.bags import samples as S
+    from orbital_manipulation.bags import topics as T
 
     path = Path(path)
     s = Summary(bag=str(path))
@@ -632,16 +634,16 @@ def summarize_bag(path, safety: bool = True) -> Summary:
     topics = B.bag_topics(path)
     s.topics = {t: v[0] for t, v in topics.items()}
     wanted = {"/needle_arm/servo_cp", "/touch/measured_cp", "/needle_arm/measured_cp", "/eye/measured_cp",
-              "/eye/angle", "/eye/tilt", "/controller/status", B.DIAGNOSTICS_TOPIC, *B.SAMPLE_TOPICS}
+              "/eye/angle", "/eye/tilt", "/controller/status", T.DIAGNOSTICS_TOPIC, *S.SAMPLE_TOPICS}
     data = B.read_bag(path, [t for t in wanted if t in topics])
     s.duration = B.joint_state_span(data)
-    if B.DIAGNOSTICS_TOPIC in data:
+    if T.DIAGNOSTICS_TOPIC in data:
         s.diagnostics = [f"t {t:7.2f} s  {name}: {level} {message}"
-                         for t, name, level, message in B.diagnostic_events(data[B.DIAGNOSTICS_TOPIC], B.time_origin(data))]
+                         for t, name, level, message in B.diagnostic_events(data[T.DIAGNOSTICS_TOPIC], B.time_origin(data))]
     empty = B.TopicData("")
-    s.modes = list(dict.fromkeys(str(m.data) for m in data.get(B.MODE_TOPIC, empty).messages))
+    s.modes = list(dict.fromkeys(str(m.data) for m in data.get(T.MODE_TOPIC, empty).messages))
     # the control host records every command on the packed topic (the per-arm one is decimated)
-    s.command_topic = B.PACKED_COMMAND_TOPIC if len(data.get(B.PACKED_COMMAND_TOPIC, empty)) else "/needle_arm/servo_jp"
+    s.command_topic = T.PACKED_COMMAND_TOPIC if len(data.get(T.PACKED_COMMAND_TOPIC, empty)) else "/needle_arm/servo_jp"
     servo = data.get(s.command_topic, empty)
     sent = B.sample_stamps(servo)                 # when the controller sent each command
     if len(sent) > 1:
@@ -693,7 +695,7 @@ def summarize_bag(path, safety: bool = True) -> Summary:
                             "samples": int(from_device.sum()), "command_source": source}
     if safety:
         try:
-            report = B.check_bag(path, samples=B.read_joint_samples(path, data=data))
+            report = S.check_bag(path, samples=S.read_joint_samples(path, data=data))
             s.worst = dict(report.worst)
             s.violations = list(report.violations)
             s.safety_samples = report.samples

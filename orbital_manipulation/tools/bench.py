@@ -361,7 +361,7 @@ def _node_label(cmd: str) -> str | None:
 
 def _stamp_ns(msg) -> int:
     """A message's header stamp (ns), through the bag layer's one conversion."""
-    from orbital_manipulation.ros.bag import stamp_ns
+    from orbital_manipulation.bags.io import stamp_ns
 
     return stamp_ns(msg.header.stamp)
 
@@ -393,7 +393,8 @@ def bag_figures(bag: Path, rate_hz: float, window=None) -> dict:
     """The graph figures of one recorded run (see the module docstring); ``window``: (start, end)
     wall-clock ns, the stretch measured (the launcher's "graph connected" to the end of the run:
     start-up, the controller's first solves and the shutdown are left out)."""
-    from orbital_manipulation.ros.bag import bag_parameters, read_bag, sample_stamps
+    from orbital_manipulation.bags.io import read_bag, sample_stamps
+    from orbital_manipulation.bags.samples import bag_parameters
     from orbital_manipulation.ros.interfaces import PACKED_COMMAND_TOPIC
 
     topics = [PACKED_COMMAND_TOPIC, "/needle_arm/servo_jp", "/needle_arm/measured_cp", "/light_guide_arm/measured_cp",

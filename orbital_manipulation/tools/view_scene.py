@@ -530,9 +530,9 @@ class Replay:
 
 def load_replay(bag):
     """(cell, controller params, Replay) of a bag, read with the report's reader."""
-    from orbital_manipulation.tools.studies.bag_report import read_bag
+    from orbital_manipulation.bags.data import load
 
-    data = read_bag(bag)
+    data = load(bag)
     if len(data.times) == 0:
         raise ValueError(f"{bag}: no paired joint samples of both arms")
     rep = Replay(np.asarray(data.times, float), list(data.cell.joint_names), np.asarray(data.q, float),

@@ -56,7 +56,7 @@ from orbital_manipulation.core.config import ConfigError, from_ros_overrides, va
 from orbital_manipulation.ros.interfaces import absolute, qos_profile
 # quaternions: one home, core/geometry.py; stamps: one home, ros/bag.py (the bag layer)
 from orbital_manipulation.core.geometry import matrix_from_quat, quat_from_matrix  # noqa: F401
-from orbital_manipulation.ros.bag import stamp_ns  # noqa: F401
+from orbital_manipulation.bags.io import stamp_ns  # noqa: F401
 
 LOCALHOST_ENV = "ROS_AUTOMATIC_DISCOVERY_RANGE"
 

@@ -398,10 +398,11 @@ def run_bag(bag, config=None, grid_mm=0.1, progress=print):
     """Score a recorded bag: eye rotations from /eye/measured_cp when recorded, else from the
     joint states (RCMs -> Kabsch, docs/math.md section 7)."""
     from orbital_manipulation.core.cell import load_cell
-    from orbital_manipulation.tools.studies.bag_report import eye_rotations_from_bag, read_bag
+    from orbital_manipulation.bags.analysis import eye_rotations_from_bag
+    from orbital_manipulation.bags.data import load
 
     cell, params = load_cell(config)
-    data = read_bag(bag)
+    data = load(bag)
     cell = data.cell
     rotations, source = eye_rotations_from_bag(data, cell)
     mode = "/".join(sorted(set(data.modes)))

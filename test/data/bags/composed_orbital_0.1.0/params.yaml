@@ -1,0 +1,145 @@
+# merged by `orbital_manipulation launch` (config/default.yaml + rec.yaml + command line)
+/**:
+  ros__parameters:
+    cell:
+      eye:
+        center: [0.0, 0.0, 0.3]
+        radius: 0.012
+      microscope: {objective_height: 0.2, pupil_radius: 0.004, view_half_angle_deg: 8.0}
+      needle_arm:
+        urdf: urdf/vs050_instrument.urdf
+        tip_frame: instrument_tip
+        tip_offset: 0.0
+        joint_prefix: needle_arm_
+        base_xyz: [0.0, 0.4, 0.0]
+        base_rpy_deg: [0.0, -15.0, -90.0]
+        insertion_polar_deg: 45.0
+        insertion_azimuth_deg: 70.0
+        initial_joints_deg: [0.291, 54.844, 72.877, 0.38, 34.493, 0.0]
+        joint_lower_deg: [-170.0, -100.0, -60.0, -265.0, -119.0, -355.0]
+        joint_upper_deg: [170.0, 100.0, 124.0, 265.0, 89.9, 355.0]
+        velocity_limit: [0.2, 0.2, 0.2, 0.3, 0.3, 0.5]
+        microscope_points: [joint5, flange]
+        robot_points: [joint3, joint5, flange]
+      light_guide_arm:
+        urdf: urdf/vs050_instrument.urdf
+        tip_frame: instrument_tip
+        tip_offset: 0.0
+        joint_prefix: light_guide_arm_
+        base_xyz: [0.0, -0.4, 0.0]
+        base_rpy_deg: [0.0, -15.0, 90.0]
+        insertion_polar_deg: 45.0
+        insertion_azimuth_deg: 290.0
+        initial_joints_deg: [-0.255, 59.338, 60.319, -0.383, 54.248, 0.0]
+        joint_lower_deg: [-170.0, -100.0, -60.0, -265.0, -119.0, -355.0]
+        joint_upper_deg: [170.0, 100.0, 124.0, 265.0, 89.9, 355.0]
+        velocity_limit: [0.2, 0.2, 0.2, 0.3, 0.3, 0.5]
+        microscope_points: [joint5, flange]
+        robot_points: [joint3, joint5, flange]
+    controller:
+      mode: orbital
+      rate_hz: 1000.0
+      beta: 0.99
+      eta: 140.0
+      damping: 0.001
+      joint_limit_gain: 1.0
+      light_guide_task: damp
+      rcm_velocity_cost: 0.0
+      step_check: true
+      constraints:
+        rcm: {safe_distance: 0.0005, gain: 0.01}
+        retina: {margin: 0.001, gain: 1.0}
+        eye_wall: {enabled: true, margin: 0.0, gain: 1.0}
+        shaft: {safe_distance: 0.001, gain: 1.0}
+        trocar: {safe_distance: 0.005, gain: 1.0}
+        microscope: {safe_distance: 0.02, gain: 1.0}
+        robots: {safe_distance: 0.02, gain: 1.0}
+        tip: {safe_distance: 0.008, gain: 1.0}
+        illumination: {half_angle_deg: 14.0, gain: 1.0}
+        orbital: {safe_squared_distance: 2.5e-07, gain: 0.1}
+        rotation: {gain: 1.0, height_fraction: 0.5, min_start_margin: 0.001}
+        orbital_trocar: {safe_distance: 0.005, gain: 1.0}
+      qp: {eps_abs: 1.0e-10, rho: 1.0e-07, max_iter: 16, max_iter_in: 10, backend: primal_dual_ldlt}
+      step_budget: {max_iter: 4000, time_fraction: 0.5, retry_fraction: 1.5}
+/needle_arm/arm_interface:
+  ros__parameters: {arm: needle_arm, backend: sim, rate_hz: 100.0, cp_rate_hz: 100.0,
+    command_timeout: 0.01}
+/light_guide_arm/arm_interface:
+  ros__parameters: {arm: light_guide_arm, backend: sim, rate_hz: 100.0, cp_rate_hz: 100.0,
+    command_timeout: 0.01}
+/**/vfi_controller:
+  ros__parameters: {state_timeout: 0.05, step_timeout: 0.05, publish_rate_hz: 100.0,
+    step_deadline: 2.0, publish_description: true}
+/**/control_host:
+  ros__parameters:
+    sched_priority: 50
+    cpu_affinity: [1]
+    publisher_cpus: loop
+    cpu_dma_latency_us: 0
+    gil_reserve_us: 200.0
+    publish_queue: 1000
+    record_full_rate: true
+    record_batch: 10
+    hosted_bridge: true
+/**/eye_model:
+  ros__parameters: {rate_hz: 30.0, markers_rate_hz: 10.0, instrument_length: 0.03}
+/**/recorder:
+  ros__parameters:
+    bag_path: /tmp/A_rec/bag1
+    topics: [/touch/measured_cp, /touch/buttons, /needle_arm/servo_cp, /haptic/status,
+      /needle_arm/measured_js, /light_guide_arm/measured_js, /needle_arm/servo_jp,
+      /light_guide_arm/servo_jp, /needle_arm/measured_cp, /light_guide_arm/measured_cp,
+      /needle_arm/status, /light_guide_arm/status, /eye/measured_cp, /eye/angle, /eye/tilt,
+      /controller/status, /controller/margins, /controller/margin_names, /controller/mode,
+      /controller/registration, /controller/servo_jp, /controller/measured_js, /diagnostics]
+    config_path: /tmp/om_launch_slnzi_vb/params.yaml
+/**/haptic_bridge:
+  ros__parameters:
+    scale: 0.1
+    rotation_rpy_deg: [0.0, 0.0, 0.0]
+    cutoff_hz: 6.0
+    max_speed: 0.01
+    clamp_margin: 0.002
+    timeout: 0.1
+    max_jump: 0.02
+    max_age: 0.5
+    clutch_button: 0
+    watchdog_rate_hz: 20.0
+    frame_id: world
+    force:
+      enabled: true
+      max_force: 3.3
+      rate_limit: 50.0
+      onset: 0.002
+      onset_rad: 0.05
+      deadband: 0.0005
+      full: 0.003
+      cutoff_hz: 4.0
+      timeout: 0.2
+      ignore: [D_OM]
+/**/touch_device:
+  ros__parameters:
+    pattern: circle
+    rate_hz: 100.0
+    buttons_rate_hz: 10.0
+    home: [0.0, 0.0, 0.0]
+    clutch_schedule: [0.5, 1000000000.0]
+    frame_id: touch_base
+    wait_for_subscriber: true
+    wait_for:
+      measured_cp: [recorder, device_input]
+      buttons: [recorder, haptic_bridge]
+    sched_priority: 40
+    circle: {radius: 0.03, period: 8.0}
+    raster:
+      width: 0.06
+      height: 0.06
+      spacing: 0.01
+      speed: 0.02
+      center_offset: [-0.03, 0.0, 0.0]
+    csv: {file: '', loop: true}
+/**/viewer:
+  ros__parameters: {port: 8080, rate_hz: 30.0, image_rate_hz: 5.0, panel_pixels: 120,
+    needle_js_topic: needle_arm/measured_js, light_guide_js_topic: light_guide_arm/measured_js,
+    eye_topic: eye/measured_cp, eye_angle_topic: eye/angle, status_topic: controller/status,
+    description_topic: robot_description}
