@@ -237,8 +237,8 @@ def test_report_puts_every_series_on_the_header_stamp_time_base(graph_bag, tmp_p
     out = tmp_path / "report"
     assert cli_main(["report", str(bag), "--out", str(out)]) == 0
     s = json.loads((out / "summary.json").read_text())
-    assert s["tracking_error_mm"]["median"] == pytest.approx(float(np.median(err_mm)), rel=1e-9)
-    assert s["tracking_error_mm"]["max"] == pytest.approx(float(err_mm.max()), rel=1e-9)
+    assert s["tracking_mm"]["median"] == pytest.approx(float(np.median(err_mm)), rel=1e-9)
+    assert s["tracking_mm"]["max"] == pytest.approx(float(err_mm.max()), rel=1e-9)
     assert s["duration_s"] == pytest.approx((sent[-1] + 100_000 - t0) * 1e-9, abs=1e-9)
     # when and why the system left OK, on the same time base
     assert s["diagnostics"] == [

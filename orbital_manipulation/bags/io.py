@@ -329,7 +329,8 @@ def find_bag(path: str | Path) -> tuple[Path, str | None]:
         return path, None
     if not path.is_dir():
         raise FileNotFoundError(f"{path}: not a bag folder (a rosbag2 bag is a folder holding metadata.yaml)")
-    bags = sorted((p for p in path.iterdir() if p.is_dir() and is_bag(p)), key=bag_start_ns)
+    bags = sorted((p for p in path.iterdir() if p.is_dir() and is_bag(p)),
+                  key=lambda p: (bag_start_ns(p), (p / "metadata.yaml").stat().st_mtime_ns))
     if not bags:
         raise FileNotFoundError(f"{path}: neither a bag (no metadata.yaml) nor a folder of bags")
     names = ", ".join(p.name for p in bags)

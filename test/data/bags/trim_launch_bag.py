@@ -15,7 +15,8 @@ PACKED = ("/controller/servo_jp", "/controller/measured_js")
 if dst.exists():
     shutil.rmtree(dst)
 with AnyReader([src]) as r:
-    reg = [t for c, t, raw in r.messages(connections=[c for c in r.connections if c.topic == '/controller/registration'])][0]
+    reg_conns = [c for c in r.connections if c.topic == '/controller/registration']
+    reg = [t for c, t, raw in r.messages(connections=reg_conns)][0]
     lo, hi = reg - int(0.2e9), reg + int(hi_s * 1e9)
     w = BagWriter(dst, params_file=src / 'params.yaml')
     for c in r.connections:
