@@ -220,8 +220,8 @@ def graph_bag(tmp_path_factory, cell_and_params):
 
 
 def test_report_puts_every_series_on_the_header_stamp_time_base(graph_bag, tmp_path):
-    """The quick-start bug: the joint samples started at the registration while the targets
-    started at the first joint state, 2 s apart: a tracking median of 3 mm instead of 0.07."""
+    """Joint samples (from the registration) and targets (from the first joint state, 2 s
+    earlier) on one clock: a shift between them would show in the tracking error."""
     from orbital_manipulation.bags.data import load
 
     bag, traj, t0, t_reg, sent, err_mm = graph_bag
