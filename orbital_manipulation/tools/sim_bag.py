@@ -28,8 +28,8 @@ import numpy as np
 import yaml
 from scipy.spatial.transform import Rotation
 
-from orbital_manipulation.core.controller import margin_names
 from orbital_manipulation.bags.io import BagWriter, typestore
+from orbital_manipulation.core.controller import margin_names
 from orbital_manipulation.ros.interfaces import CONTRACT_TOPICS, LATCHED_TOPICS
 
 PUBLISH_EVERY_S = 0.01          # the controller's and arms' publish_rate_hz (100 Hz)

@@ -45,8 +45,8 @@ from rclpy.node import Node
 from sensor_msgs.msg import Joy
 from std_msgs.msg import Float64MultiArray, String
 
-from orbital_manipulation.devices.haptic import ForceFeedback, ForceParams, HapticBridge, HapticParams
 from orbital_manipulation.bags.io import decode_cdr
+from orbital_manipulation.devices.haptic import ForceFeedback, ForceParams, HapticBridge, HapticParams
 from orbital_manipulation.ros.interfaces import BRIDGE_INPUT_NAME, BRIDGE_INPUT_NAMESPACE, absolute
 from orbital_manipulation.ros.nodes.common import LATCHED, STREAM_PUB, STREAM_SUB, Diagnostics, OMNode, main_for, pose_from_msg, pose_msg, stamp_ns, time_msg
 

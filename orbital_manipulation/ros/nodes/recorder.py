@@ -27,9 +27,8 @@ import yaml
 from std_msgs.msg import String
 
 from orbital_manipulation.bags.io import BagWriter, bag_bytes, default_bag_path, ros_type_name
-from orbital_manipulation.ros.interfaces import CONTRACT_TOPICS, LATCHED_TOPICS
 from orbital_manipulation.core.config import ConfigError
-from orbital_manipulation.ros.interfaces import relative
+from orbital_manipulation.ros.interfaces import CONTRACT_TOPICS, LATCHED_TOPICS, relative
 from orbital_manipulation.ros.nodes.common import LATCHED, RECORD, Diagnostics, OMNode, main_for
 
 
