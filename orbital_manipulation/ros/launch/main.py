@@ -54,7 +54,6 @@ from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
 
-import numpy as np
 import yaml
 
 from orbital_manipulation.ros.launch.config import (
@@ -67,7 +66,7 @@ from orbital_manipulation.ros.launch.config import (
 )
 from orbital_manipulation.ros.launch.monitor import Monitor
 from orbital_manipulation.ros.launch.processes import Child, stop_children
-from orbital_manipulation.ros.launch.summary import summarize_bag
+from orbital_manipulation.ros.launch.summary import launch_summary
 
 EXIT_OK, EXIT_NODE, EXIT_CONFIG, EXIT_SAFETY = 0, 1, 2, 4
 
@@ -310,19 +309,9 @@ def summarise(run: Run) -> int:
     if not (bag / "metadata.yaml").is_file():
         print(f"error: no complete bag at {bag} (metadata.yaml missing)", file=sys.stderr)
         return code or EXIT_NODE
-    summary = summarize_bag(bag)
-    summary.run_time = run.wall
-    summary.cpu = {k: v / run.cpu_wall for k, v in run.cpu.items() if v is not None and run.cpu_wall > 0}
-    summary.load = run.load
-    summary.configured_rate = float(run.shared["rate_hz"])
-    summary.layout = run.layout
-    if run.monitor.latency_ns:
-        lat = np.asarray(run.monitor.latency_ns) * 1e-6
-        summary.live_latency_ms = {"median": float(np.median(lat)), "p99": float(np.percentile(lat, 99)),
-                                   "samples": int(lat.size)}
-    (bag / "summary.json").write_text(json.dumps({**summary.to_dict(), "wall_duration": run.wall, "exit_code": code,
-                                                 "window_ns": run.window}, indent=1, default=str))
-    print(summary.text(), flush=True)
+    summary, text, data = launch_summary(run, code)
+    (bag / "summary.json").write_text(json.dumps(data, indent=1, default=str))
+    print("\n".join(text), flush=True)
     if code == EXIT_OK and not summary.safe:
         code = EXIT_SAFETY
     print("result: " + {EXIT_OK: "ok", EXIT_NODE: "a node died or did not connect",

@@ -123,9 +123,7 @@ def graph_bench(rate_hz: float, seconds: float, workdir: Path | None = None, lay
         out["error"] = f"no bag summary (launcher exit code {proc.returncode}; see {log.name})"
         return out
     summary = json.loads(summary_path.read_text())
-    out.update(bag_figures(bag, rate_hz, summary.get("window_ns")))
-    lat = summary.get("latency_ms") or {}
-    out["latency_bridge_ms"] = {"median": lat.get("bridge_median"), "p99": lat.get("bridge_p99")}
+    out.update(bag_figures(bag, summary.get("window_ns")))
     out["safety_violations"] = len(summary.get("violations", []))
     out["safety_samples"] = summary.get("safety_samples")
     nodes = {}
@@ -156,107 +154,25 @@ def graph_runs(args) -> list[tuple[str, float, dict]]:
 
 
 # ---------------------------------------------------------------- figures of a recorded bag
-# bag_figures and rcm_chords (the run's figures from the bag) are kept apart: the one run summary
-# (bags/summary.py) is to replace them.
-def _stamp_ns(msg) -> int:
-    """A message's header stamp (ns), through the bag layer's one conversion."""
-    from orbital_manipulation.ros.bag import stamp_ns
+def bag_figures(bag: Path, window=None) -> dict:
+    """The graph figures of one recorded run, from the one run summary (bags/summary.py) over
+    ``window``: (start, end) wall-clock ns, the stretch measured (the launcher's "graph connected" to
+    the end of the run: start-up, the controller's first solves and the shutdown are left out)."""
+    from orbital_manipulation.bags.summary import summarize
 
-    return stamp_ns(msg.header.stamp)
-
-
-def rcm_chords(cell, needle_poses, light_poses) -> np.ndarray:
-    """|p1 - p2| (m) of pose pairs: each RCM where the shaft (the pose's z axis through the tip)
-    crosses the eye sphere, the root s > 0 of |t - s l - c|^2 = r^2."""
-    from orbital_manipulation.ros.nodes.common import matrix_from_quat
-
-    def rcm(pose):
-        p, o = pose
-        t = p - cell.center
-        lz = matrix_from_quat(o)[:, 2]
-        b = float(t @ lz)
-        disc = b * b - (float(t @ t) - cell.radius ** 2)
-        if disc < 0:
-            return None
-        return t - (b + math.sqrt(disc)) * lz
-
-    out = []
-    for a, b in zip(needle_poses, light_poses):
-        p1, p2 = rcm(a), rcm(b)
-        if p1 is not None and p2 is not None:
-            out.append(float(np.linalg.norm(p1 - p2)))
-    return np.asarray(out)
-
-
-def bag_figures(bag: Path, rate_hz: float, window=None) -> dict:
-    """The graph figures of one recorded run (see tools/bench/main.py); ``window``: (start, end)
-    wall-clock ns, the stretch measured (the launcher's "graph connected" to the end of the run:
-    start-up, the controller's first solves and the shutdown are left out)."""
-    from orbital_manipulation.ros.bag import bag_parameters, read_bag, sample_stamps
-    from orbital_manipulation.ros.interfaces import PACKED_COMMAND_TOPIC
-
-    topics = [PACKED_COMMAND_TOPIC, "/needle_arm/servo_jp", "/needle_arm/measured_cp", "/light_guide_arm/measured_cp",
-              "/controller/status", "/touch/measured_cp"]
-    data = read_bag(bag, topics)
-    cmd_topic = PACKED_COMMAND_TOPIC if data.get(PACKED_COMMAND_TOPIC) and data[PACKED_COMMAND_TOPIC].messages \
-        else "/needle_arm/servo_jp"
-    out = {"command_topic": cmd_topic}
-    # the period: send stamps of every command (the recorder's receive times add its own scheduling)
-    times = sample_stamps(data[cmd_topic]) \
-        if cmd_topic in data else np.zeros(0, np.int64)
-    lo, hi = window if window and None not in window else (-1, 2 ** 62)
-    times = times[(times >= lo) & (times <= hi)]
-    T = 1.0 / rate_hz
-    if times.size > 2:
-        dt = np.diff(times) * 1e-9
-        out["achieved_rate_hz"] = float((times.size - 1) / ((times[-1] - times[0]) * 1e-9))
-        out["on_time_fraction"] = float(np.mean(dt <= 1.5 * T))
-        out["period_ms"] = {"median": float(np.median(dt) * 1e3), "p99": float(np.percentile(dt, 99) * 1e3),
-                            "p999": float(np.percentile(dt, 99.9) * 1e3), "max": float(dt.max() * 1e3)}
-        out["cycles"] = int(dt.size)
-    # device -> arm command: the controller reports each target's first command (same clock)
-    device = {_stamp_ns(m) for m in data.get("/touch/measured_cp", _Empty()).messages}
-    lat, max_step, status = [], math.nan, {}
-    for m in data.get("/controller/status", _Empty()).messages:
-        status = json.loads(m.data)
-        for st, ct in status.get("target_uses", []):
-            if st in device and lo <= ct <= hi:
-                lat.append((ct - st) * 1e-6)
-    if status:
-        max_step = float(status.get("max_step_us", math.nan))
-        out["final_status"] = status
-    out["latency_ms_median"] = float(np.median(lat)) if lat else math.nan
-    out["latency_ms_p99"] = float(np.percentile(lat, 99)) if lat else math.nan
-    out["latency_samples"] = len(lat)
-    out["max_step_us"] = max_step
-    # RCM chord from both arms' measured_cp, paired by stamp (the host stamps both alike; the
-    # distributed arms publish on their own timers: nearest stamp within 5 ms)
-    cell, _, _ = bag_parameters(bag)
-
-    def poses(topic):
-        ms = [m for m in data.get(topic, _Empty()).messages if lo <= _stamp_ns(m) <= hi]
-        st = np.array([_stamp_ns(m) for m in ms], dtype=np.int64)
-        ps = [(np.array([m.pose.position.x, m.pose.position.y, m.pose.position.z]),
-               np.array([m.pose.orientation.x, m.pose.orientation.y, m.pose.orientation.z, m.pose.orientation.w]))
-              for m in ms]
-        order = np.argsort(st, kind="stable")
-        return st[order], [ps[k] for k in order]
-
-    (ta, pa), (tb, pb) = poses("/needle_arm/measured_cp"), poses("/light_guide_arm/measured_cp")
-    if ta.size and tb.size:
-        k = np.clip(np.searchsorted(tb, ta), 0, tb.size - 1)
-        k = np.where((k > 0) & (np.abs(tb[np.maximum(k - 1, 0)] - ta) < np.abs(tb[k] - ta)), k - 1, k)
-        near = np.abs(tb[k] - ta) <= 5_000_000
-        chords = rcm_chords(cell, [pa[j] for j in np.flatnonzero(near)], [pb[j] for j in k[near]])
-        if chords.size:
-            out["chord_spread_um"] = float((chords.max() - chords.min()) * 1e6)
-            out["chord_um"] = {"min": float(chords.min() * 1e6), "max": float(chords.max() * 1e6),
-                               "pairs": int(chords.size), "exact_stamp_pairs": int(np.sum(tb[k[near]] == ta[near]))}
-    out.setdefault("chord_spread_um", math.nan)
+    s = summarize(bag, safety=False, window=window if window and None not in window else None)
+    c, lat, chord = s.control, s.latency_ms, s.chord_um
+    out = {"command_topic": c.get("source"), "final_status": s.final_status,
+           "latency_ms_median": lat.get("median", math.nan), "latency_ms_p99": lat.get("p99", math.nan),
+           "latency_samples": lat.get("samples", 0), "max_step_us": s.final_status.get("max_step_us", math.nan),
+           "latency_bridge_ms": {"median": s.transport_ms.get("median"), "p99": s.transport_ms.get("p99")},
+           "chord_spread_um": chord.get("spread_um", math.nan), "missing": s.missing}
+    for key in ("period_ms", "cycles", "on_time_fraction"):
+        if key in c:
+            out[key] = c[key]
+    if "rate_hz" in c:
+        out["achieved_rate_hz"] = c["rate_hz"]
+    if chord:
+        out["chord_um"] = {"min": chord["min_um"], "max": chord["max_um"], "pairs": chord["pairs"],
+                           "exact_stamp_pairs": chord["exact_stamp_pairs"]}
     return out
-
-
-class _Empty:
-    messages = ()
-
-
