@@ -21,7 +21,7 @@ requires = [
     "proxsuite>=0.6",
     "rosbags>=0.10",
     "matplotlib>=3.7",
-    "numba>=0.59",         # the compiled constraint stack (docs/compiled_stack.md)
+    "numba>=0.59",         # the compiled constraint stack (docs/reference/compiled_stack.md)
     "dask[distributed]>=2024.1",   # campaign and studies fan out on a Dask cluster (tools/distributed.py)
     "viser>=1.0",          # the browser view (ros/nodes/viewer.py, tools/view_scene.py)
 ]

@@ -54,7 +54,7 @@
       light_guide_task: damp
       rcm_velocity_cost: 0.0
       step_check: true
-      constraints:                   # the VFIs (docs/math.md section 5)
+      constraints:                   # the VFIs (docs/reference/math.md section 5)
         rcm: {safe_distance: 0.0005, gain: 0.01}
         retina: {margin: 0.001, gain: 1.0}
         eye_wall: {enabled: true, margin: 0.0, gain: 1.0}
@@ -67,13 +67,13 @@
         orbital: {safe_squared_distance: 2.5e-7, gain: 0.1}   # D_safe = (0.5 mm)^2
         rotation: {gain: 1.0, height_fraction: 0.5, min_start_margin: 0.001}
         orbital_trocar: {safe_distance: 0.005, gain: 1.0}
-      qp:                            # ProxSuite, the main solve (docs/reach.md section 3)
+      qp:                            # ProxSuite, the main solve (docs/reference/reach.md section 3)
         eps_abs: 1.0e-10
         rho: 1.0e-7
         max_iter: 16
         max_iter_in: 10
         backend: primal_dual_ldlt    # ProxSuite's automatic choice here, primal_ldlt, failed 1.3 % of warm solves
-      step_budget:                   # bounded step time (docs/reach.md): the retry and the step check's re-solves
+      step_budget:                   # bounded step time (docs/reference/reach.md): the retry and the step check's re-solves
         max_iter: 4000               # a retry at most 100, a re-solve 300: the step check's whole sequence fits
         time_fraction: 0.5
         retry_fraction: 1.5          # below vfi_controller.step_deadline, beyond which a step is dropped
@@ -100,7 +100,7 @@
     publish_rate_hz: 100.0
     step_deadline: 2.0
     publish_description: true
-/**/control_host:                   # the composed layout (docs/control_host.md)
+/**/control_host:                   # the composed layout (docs/reference/control_host.md)
   ros__parameters:
     sched_priority: 50               # needs root or CAP_SYS_NICE, else one warning and normal scheduling
     cpu_affinity: [1]                # a CPU the machine does not have: one warning, any CPU

@@ -6,7 +6,7 @@ The ROS-free core (import without rclpy):
 * ``controller.Controller(cell, params, mode)`` with ``step(q, needle_target)`` -> ``StepResult``.
 * ``eye``: ``tip_to_rcm_distance``, ``orbital_distance``, ``EyeModel``.
 * ``constraints``: one VFI object per constraint of the paper, each with its compiled kernel
-  (numba, compiled on first use and cached on disk: docs/compiled_stack.md).
+  (numba, compiled on first use and cached on disk: docs/reference/compiled_stack.md).
 * ``simulation.simulate(controller, target, duration)`` -> ``Trajectory``.
 """
 

@@ -226,7 +226,7 @@ def test_mode_switch_at_run_time_re_registers(cell, params):
     assert tr.failures == 0
 
 
-# ------------------------------------------------------------------ reachability (docs/math.md section 8)
+# ------------------------------------------------------------------ reachability (docs/reference/math.md section 8)
 REACH_SUBSET = [(-7, 0), (7, 0), (0, -7), (0, 7), (5, 5), (-5, -5), (3, -4), (0, 0)]
 
 

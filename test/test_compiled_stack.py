@@ -1,4 +1,4 @@
-"""The compiled constraint stack (docs/compiled_stack.md) against what it replaced and against itself.
+"""The compiled constraint stack (docs/reference/compiled_stack.md) against what it replaced and against itself.
 
 ``test/data/reference_stack.npz`` holds the per-constraint Python implementation's rows
 (W, w normalised, margins) at 8 states per mode and two closed-loop circles, recorded before
@@ -27,7 +27,7 @@ FD_RTOL = 1e-6
 @pytest.mark.parametrize("mode", ["fixed", "orbital"])
 def test_rows_and_margins_equal_the_previous_implementation(cell, params, mode):
     """Every row the previous implementation had, compared by name: the stack has since gained
-    the needle eye wall C_w (docs/math.md sec. 5), which that implementation did not have."""
+    the needle eye wall C_w (docs/reference/math.md sec. 5), which that implementation did not have."""
     ctl = Controller(cell, params, mode=mode)
     names = [c.name for c in ctl.stack]
     previous = REFERENCE[f"{mode}_names"].tolist()

@@ -1,5 +1,5 @@
 """The default cell and its configuration: it validates, starts inside every constraint, puts the
-tips and shafts where CELL.md says; bad configurations are refused with the offending key."""
+tips and shafts where docs/reference/cell.md says; bad configurations are refused with the offending key."""
 
 import copy
 
@@ -13,7 +13,7 @@ from orbital_manipulation.core.controller import Controller, StartupError
 from orbital_manipulation.bags.samples import bag_parameters
 from orbital_manipulation.core.parameters import SHARED
 
-# CELL.md, relative to the eye centre c (m)
+# docs/reference/cell.md, relative to the eye centre c (m)
 NEEDLE_TIP = np.array([3.0, -2.0, -7.0]) * 1e-3
 LIGHT_GUIDE_TIP = np.array([2.965, -4.159, -1.402]) * 1e-3
 
@@ -34,7 +34,7 @@ def test_default_cell_matches_cell_md(cell):
     assert cell.n == 12 and cell.names == ("needle_arm", "light_guide_arm")
     assert cell.joint_names[0] == "needle_arm_joint1" and cell.joint_names[6] == "light_guide_arm_joint1"
     st = cell.state(cell.q0)
-    # tips where CELL.md says (the IK that produced the joints was solved to ~5 um: 3-decimal degrees)
+    # tips where docs/reference/cell.md says (the IK that produced the joints was solved to ~5 um: 3-decimal degrees)
     assert np.linalg.norm(st.arms[0].t - NEEDLE_TIP) < 1e-5
     assert np.linalg.norm(st.arms[1].t - LIGHT_GUIDE_TIP) < 1e-5
     for a, P in zip(st.arms, cell.insertion_points):
@@ -61,7 +61,7 @@ def test_startup_check_passes_at_the_default_cell(cell, params, mode):
         assert c.evaluate(st).w >= 0.0, c.name
     ctl.check_start(cell.q0)
     n1, o1 = ctl.registration.planes["C_rot1"]
-    for p in (a.p for a in st.arms):   # docs/math.md: RCMs 2.9 mm / 2.5 mm on the positive side of the planes
+    for p in (a.p for a in st.arms):   # docs/reference/math.md: RCMs 2.9 mm / 2.5 mm on the positive side of the planes
         assert n1 @ p - o1 > 0.0028
         assert p[2] - cell.radius / 2 > 0.0024
 

@@ -68,7 +68,7 @@ def test_row_and_margin_conventions(cell, params, mode):
 
 
 def test_margins_in_metres_at_the_default_start(cell, params):
-    """Margins read like CELL.md: C_t 8 mm - 6 mm = 2 mm, C_r r - 1 mm - |t2|, C_i 14 deg (needle on the axis)."""
+    """Margins read like docs/reference/cell.md: C_t 8 mm - 6 mm = 2 mm, C_r r - 1 mm - |t2|, C_i 14 deg (needle on the axis)."""
     ctl = Controller(cell, params, mode="fixed")
     m = ctl.margins(cell.state(cell.q0))
     st = cell.state(cell.q0)

@@ -1,4 +1,4 @@
-"""Orbital-manipulation geometry (docs/math.md section 4) and the kinematic eye model (section 7).
+"""Orbital-manipulation geometry (docs/reference/math.md section 4) and the kinematic eye model (section 7).
 
 J_d, J_p and J_OM against central finite differences at random configurations with both tips
 inside the eye; p'J_p = 0 and |p| = r; and the paper's misprinted forms (its d(h1)/dt = eq. 17
@@ -74,7 +74,7 @@ def test_paper_misprints_fail_finite_differences(cell, configs):
 
 
 def test_compact_form_of_J_p(cell, configs):
-    """docs/math.md: J_p = (I - l p'/(p'l)) (J_t - d J_l)."""
+    """docs/reference/math.md: J_p = (I - l p'/(p'l)) (J_t - d J_l)."""
     for q in configs[:3]:
         for a in cell.state(q).arms:
             P = np.eye(3) - np.outer(a.l, a.p) / (a.p @ a.l)

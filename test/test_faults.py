@@ -239,7 +239,7 @@ def pushed_outside(probe, graph, cell_and_params):
 
 
 def test_a_target_outside_the_eye_stops_the_needle_at_the_wall_without_a_violation(probe, pushed_outside, cell, params):
-    """A target 5 cm below the eye centre: the needle eye wall C_w (docs/math.md sec. 5) stops the
+    """A target 5 cm below the eye centre: the needle eye wall C_w (docs/reference/math.md sec. 5) stops the
     tip at the retina, or another constraint stops it on the way; no constraint is crossed."""
     params = dict(params, mode="fixed")
     since = pushed_outside

@@ -1,4 +1,4 @@
-"""Distance primitives of docs/math.md section 3 (compiled kernels on the geometry vector x): values
+"""Distance primitives of docs/reference/math.md section 3 (compiled kernels on the geometry vector x): values
 against plain geometry, gradients against central finite differences of the primitive's own
 distance, and C_s's two-arm Jacobian against finite differences of the real arm kinematics."""
 
@@ -87,7 +87,7 @@ def test_primitive_gradients_match_finite_differences_and_accumulate(rng):
 
 
 def test_dropping_an_arm_block_of_c_s_fails_finite_differences(cell, rng):
-    """docs/math.md sec. 3: the C_s Jacobian needs both arms; either block alone is wrong."""
+    """docs/reference/math.md sec. 3: the C_s Jacobian needs both arms; either block alone is wrong."""
     c = ShaftConstraint(0.001, 1.0)
     q = random_inside_configs(cell, rng, 1)[0]
     J = c.evaluate(cell.state(q)).J

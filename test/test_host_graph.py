@@ -3,7 +3,7 @@ the recorder, the eye model, the haptic bridge and the scripted device. Each pee
 (SIGKILL) must leave the loop running (its cycle count in /controller/status keeps growing and it
 keeps tracking); the host killed leaves the recorder with a complete bag that passes the safety
 replay over the host's full-rate record. (The sim backends' command timeout is inside the host,
-so they die with it: a real arm's driver needs its own watchdog, docs/control_host.md.)
+so they die with it: a real arm's driver needs its own watchdog, docs/reference/control_host.md.)
 
 No timing is asserted: only that the loop goes on and what is reported.
 """

@@ -1,4 +1,4 @@
-"""The control host's thread mechanics (ros/control_host.py, docs/control_host.md "The GIL"):
+"""The control host's thread mechanics (ros/control_host.py, docs/reference/control_host.md "The GIL"):
 the loop's GIL reserve, and the hosted haptic bridge whose device samples the loop reads itself.
 Real rclpy nodes over real DDS; every wait is on a condition, bounded by a deadline."""
 

@@ -1,4 +1,4 @@
-"""Per-arm kinematics (docs/math.md section 1): the URDF against the VS050 DH table, J_t and J_l
+"""Per-arm kinematics (docs/reference/math.md section 1): the URDF against the VS050 DH table, J_t and J_l
 against central finite differences, the IK helper, and another arm (UR3) through configuration.
 """
 
@@ -17,7 +17,7 @@ from orbital_manipulation.core.kinematics import ArmModel, rpy_placement
 from orbital_manipulation.core.resources import share_path
 from fd_helpers import random_inside_configs
 
-# CELL.md: standard DH Rz(theta + q) Tz(d) Tx(a) Rx(alpha): (theta offset, d, a, alpha)
+# docs/reference/cell.md: standard DH Rz(theta + q) Tz(d) Tx(a) Rx(alpha): (theta offset, d, a, alpha)
 VS050_DH = [(-np.pi, 0.345, 0.0, np.pi / 2), (np.pi / 2, 0.0, 0.250, 0.0), (-np.pi / 2, 0.0, 0.010, -np.pi / 2),
             (0.0, 0.255, 0.0, np.pi / 2), (np.pi, 0.0, 0.0, np.pi / 2), (0.0, 0.070, 0.0, 0.0)]
 H = 1e-7          # finite-difference step (rad): truncation ~1e-8 relative
@@ -62,7 +62,7 @@ def test_urdf_flange_equals_vs050_dh_end_frame(rng):
         assert np.allclose(p, M[:3, 3], atol=1e-12, rtol=0)
         assert np.allclose(R, M[:3, :3], atol=1e-12, rtol=0)
     p0, R0 = arm.tip_pose(np.zeros(6))
-    assert np.allclose(p0, [-0.010, 0.0, 0.920], atol=1e-12)  # CELL.md: flange at q = 0
+    assert np.allclose(p0, [-0.010, 0.0, 0.920], atol=1e-12)  # docs/reference/cell.md: flange at q = 0
     assert np.allclose(R0, np.eye(3), atol=1e-12)
 
 
@@ -109,7 +109,7 @@ def test_cell_state_jacobians_are_full_width_and_zero_padded(cell):
 
 # ------------------------------------------------------------------ inverse kinematics
 def test_place_instrument_recomputes_the_initial_configuration(cell):
-    """From the CELL.md tip and the insertion point, IK from a seed 0.1 rad away finds q0's pose."""
+    """From the docs/reference/cell.md tip and the insertion point, IK from a seed 0.1 rad away finds q0's pose."""
     for arm, sl, P in zip(cell.arms, cell.slices, cell.insertion_points):
         q0 = cell.q0[sl]
         tip0, R0 = arm.tip_pose(q0)
@@ -136,7 +136,7 @@ UR3_BASES = {"needle_arm": ([0.0, 0.30, 0.10], [0.0, 0.0, -90.0]),
 # IK seeds (deg) of an elbow configuration that keeps both UR3s clear of the microscope and each other
 UR3_SEEDS = {"needle_arm": [-33.0, 0.0, -134.0, -344.0, -73.0, 149.0],
              "light_guide_arm": [209.0, -68.0, -122.0, -61.0, 80.0, -120.0]}
-CELL_TIPS = {"needle_arm": np.array([3.0, -2.0, -7.0]) * 1e-3,               # CELL.md, relative to c
+CELL_TIPS = {"needle_arm": np.array([3.0, -2.0, -7.0]) * 1e-3,               # docs/reference/cell.md, relative to c
              "light_guide_arm": np.array([2.965, -4.159, -1.402]) * 1e-3}
 
 

@@ -35,9 +35,9 @@ def test_every_key_of_the_spec_has_a_description():
 
 def test_the_parameter_reference_is_the_generated_one():
     """docs/reference/parameters.md is generated: `python -m orbital_manipulation.core.parameters`."""
-    committed = (REPO / "docs" / "reference" / "parameters.md").read_text()
-    assert committed == markdown_table(), "regenerate: python -m orbital_manipulation.core.parameters " \
-                                          "> docs/reference/parameters.md"
+    committed = (REPO / "docs/reference/parameters.md").read_text()
+    regenerate = "python -m orbital_manipulation.core.parameters > docs/reference/parameters.md"
+    assert committed == markdown_table(), f"regenerate: {regenerate}"
 
 
 @pytest.fixture(scope="module")

@@ -12,7 +12,7 @@ trajectory is then checked with the **independent** checker ``safety_check.check
 
 Sessions: the default profile ``ci`` runs ``OM_RANDOMIZED_SESSIONS`` sessions (default 10, plus the
 @example regressions; derandomized so the suite is reproducible); ``HYPOTHESIS_PROFILE=full`` runs
-200 random seeds. Thousands of sessions with a report: ``orbital_manipulation campaign`` (docs/campaign.md).
+200 random seeds. Thousands of sessions with a report: ``orbital_manipulation campaign`` (docs/reference/campaign.md).
 A failing seed is replayed with ``orbital_manipulation simulate --seed S --mode M --duration 2 --bag DIR``.
 
 ``OM_RANDOMIZED_REPORT=file.json`` appends one line per session (seed, mode, worst margins).

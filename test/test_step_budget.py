@@ -1,4 +1,4 @@
-"""The retry of a failed solve (docs/reach.md sec. 2) and the bounded step time (docs/reach.md sec. 3).
+"""The retry of a failed solve (docs/reference/reach.md sec. 2) and the bounded step time (docs/reference/reach.md sec. 3).
 
 * A solve that ends at MAX_ITER_REACHED is retried once, cold, in a fresh ProxSuite QP with
   ProxSuite's defaults; the retry is accepted only if the controller's own check of the solution

@@ -1,7 +1,7 @@
 <?xml version="1.0"?>
 <!-- Denso VS050-like 6-DOF arm holding a straight 0.10 m instrument (needle or light guide).
      Plain URDF, no meshes. Zero pose = arm straight up; joint values equal the DH q of the VS050
-     table in CELL.md (theta offsets absorbed). Position limits: the standard VS050 range; the
+     table in docs/reference/cell.md (theta offsets absorbed). Position limits: the standard VS050 range; the
      tighter SmartArm software limits and the surgical velocity caps live in config/default.yaml.
      Frames used by the controller: instrument_tip (z axis = shaft, pointing out of the flange),
      joint3 (elbow), joint5 (wrist), flange. -->

@@ -80,7 +80,7 @@ class ArmState:
 
 @kernel
 def fill_arm_geometry(J, P, R, masks, center, radius, o, col0, point_rows, G, x):
-    """One arm's block of x and G from its Pinocchio pass (docs/math.md sec. 1, 4); returns |t|^2,
+    """One arm's block of x and G from its Pinocchio pass (docs/reference/math.md sec. 1, 4); returns |t|^2,
     or -1 when the shaft line misses the eye sphere.
 
     J: world-frame joint Jacobian (6 x n_i), P: world positions of the tip and the collision

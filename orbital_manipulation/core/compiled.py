@@ -1,4 +1,4 @@
-"""The compiler of the control step's kernels: numba ``@njit(cache=True)`` (docs/compiled_stack.md).
+"""The compiler of the control step's kernels: numba ``@njit(cache=True)`` (docs/reference/compiled_stack.md).
 
 ``kernel`` compiles a function on its first call (never at import) and caches the machine code
 on disk (``__pycache__`` next to the source, or numba's user-wide cache when that is not

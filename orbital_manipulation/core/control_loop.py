@@ -154,7 +154,7 @@ class ControlLoop:
     def warm_up(self) -> None:
         """Build and step a throwaway controller at the cell's ``q0``, so that the first tick (which
         builds the real one) does not pay the one-time costs inside the loop: the compiled kernels
-        loaded or compiled, Pinocchio's and ProxSuite's first calls (docs/control_host.md). A
+        loaded or compiled, Pinocchio's and ProxSuite's first calls (docs/reference/control_host.md). A
         configuration that fails here fails its start-up check at the first tick, naming the
         constraint: nothing is raised or kept."""
         try:
@@ -271,7 +271,7 @@ class ControlLoop:
               "resends": self.resends, "overruns": self.overruns,
               "step_period_ms": round(1e3 * self.step_period, 3),
               "step_time_us": round(1e6 * self.step_time, 1), "max_step_us": round(1e6 * self.max_step_time, 1)}
-        if self.controller is not None:   # the step budget's counters (docs/reach.md)
+        if self.controller is not None:   # the step budget's counters (docs/reference/reach.md)
             stats = self.controller.stats
             st.update(retries=stats.retries, retries_solved=stats.retries_solved,
                       budget_overruns=stats.overruns, max_extra_iterations=stats.max_extra_iterations)

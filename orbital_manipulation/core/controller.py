@@ -4,7 +4,7 @@
     s.t.      W qdot <= w,   lb <= qdot <= ub
     f_ti = |J_ti qdot_i + eta (t_i - t_i,d)|^2,  f_lambdai = lambda |qdot_i|^2
 
-The box holds both the joint velocity limits and C_j (joint limits as a VFI), docs/math.md sec. 2.
+The box holds both the joint velocity limits and C_j (joint limits as a VFI), docs/reference/math.md sec. 2.
 Every VFI row is normalised by |W_k|. A failed or infeasible solve, or bad input, returns zero
 velocity and a reason: the arms hold still.
 """
@@ -66,7 +66,7 @@ class StepResult:
 
 @dataclass
 class StepStats:
-    """Counters over a controller's steps for the status and the bench (docs/reach.md sec. 2 and 3)."""
+    """Counters over a controller's steps for the status and the bench (docs/reference/reach.md sec. 2 and 3)."""
 
     steps: int = 0
     retries: int = 0                 # steps that ran a retry (a retry spanning steps counts in each)

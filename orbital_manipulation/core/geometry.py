@@ -1,4 +1,4 @@
-"""Distance primitives of the vector-field inequalities and their gradients (docs/math.md section 3).
+"""Distance primitives of the vector-field inequalities and their gradients (docs/reference/math.md section 3).
 
 Compiled kernels (``core/compiled.py``) over the step's geometry vector ``x`` (``CellState.x``:
 per arm t, l, p, d, then the collision points, in the row order of the geometry Jacobian ``G``).

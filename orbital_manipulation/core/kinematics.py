@@ -1,4 +1,4 @@
-"""Per-arm kinematics with Pinocchio: tip t, shaft direction l and their Jacobians (docs/math.md sec. 1).
+"""Per-arm kinematics with Pinocchio: tip t, shaft direction l and their Jacobians (docs/reference/math.md sec. 1).
 
 An ``ArmModel`` is any serial-arm URDF plus a tip frame whose z axis is the instrument shaft,
 placed in the world by a base transform. ``ArmModel.geometry_pass(q)`` is the control step's

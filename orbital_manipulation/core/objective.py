@@ -1,4 +1,4 @@
-"""The QP's compiled kernels (docs/compiled_stack.md): H, g of paper eq. 4, C_j in the box, the
+"""The QP's compiled kernels (docs/reference/compiled_stack.md): H, g of paper eq. 4, C_j in the box, the
 independent check of ProxSuite's solution and the state-reuse test."""
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ from orbital_manipulation.core.compiled import kernel
 
 @kernel
 def joint_limit_box_into(q, limits, scale, gain, lb, ub_neg_lb):
-    """C_j in the QP box (docs/math.md sec. 2), joint velocity limits times ``scale``:
+    """C_j in the QP box (docs/reference/math.md sec. 2), joint velocity limits times ``scale``:
     lb = max(-qdot_max, eta_j (q_min - q)), ub = min(qdot_max, eta_j (q_max - q)), lb <= ub, with
     ``limits`` = (q_min, q_max, qdot_max); writes lb and [ub, -lb] (the box rows of the solution check)."""
     n = q.shape[0]
@@ -58,7 +58,7 @@ def max_violation(A, x, b):
 
 @kernel
 def objective_into(G, x, target, t2d, hold, rcm_cost, consts, index, out):
-    """H, g of 1/2 x'Hx + g'x for paper eq. 4 from the tip rows of G (docs/math.md sec. 2):
+    """H, g of 1/2 x'Hx + g'x for paper eq. 4 from the tip rows of G (docs/reference/math.md sec. 2):
     with A = diag(sqrt w) [J_t1; J_t2] (w = beta x3, 1 - beta x3; full-width, zero-padded):
     H = 2 (A'A + blkdiag(beta lambda I, (1 - beta) lambda I)) [+ 2 c_rcm (J_p1'J_p1 + J_p2'J_p2)],
     g = A' (2 eta sqrt(w) e), e = [t_1 - t_1d; t_2 - t_2d] (t_1d ``target`` in the world; the

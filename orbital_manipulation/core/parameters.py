@@ -75,7 +75,7 @@ SHARED = {
     },
     "controller": {
         "mode": Str(choices=("orbital", "fixed"), doc="orbital manipulation, or conventional fixed RCMs"),
-        "rate_hz": Num(gt=0.0, max=10000.0, unit="Hz", doc="control rate 1/T (docs/math.md sec. 2: VFIs leak at 4 ms)"),
+        "rate_hz": Num(gt=0.0, max=10000.0, unit="Hz", doc="control rate 1/T (docs/reference/math.md sec. 2: VFIs leak at 4 ms)"),
         "beta": Num(min=0.0, max=1.0, doc="priority of the needle task (paper eq. 4)"),
         "eta": Num(gt=0.0, unit="1/s", doc="task gain"),
         "damping": Num(min=0.0, doc="lambda, joint-velocity damping"),
@@ -89,7 +89,7 @@ SHARED = {
             "rcm": gain_distance("C_R (fixed mode)"),
             "retina": {"margin": Num(gt=0.0, max=1.0, unit="m", doc="C_r: |t2| <= r - margin"),
                        "gain": gain("C_r")},
-            "eye_wall": {"enabled": Bool(doc="C_w (extension, docs/reach.md); false: exactly the paper's stacks"),
+            "eye_wall": {"enabled": Bool(doc="C_w (extension, docs/reference/reach.md); false: exactly the paper's stacks"),
                          "margin": Num(min=0.0, max=1.0, unit="m", doc="C_w: needle |t1| <= r - margin (0: fundus "
                                                                        "targets on the retina)"),
                          "gain": gain("C_w")},
@@ -108,18 +108,18 @@ SHARED = {
                          "min_start_margin": Num(min=0.0, unit="m", doc="least RCM distance from the planes at start")},
             "orbital_trocar": gain_distance("C'_tr (orbital mode)"),
         },
-        "qp": {"eps_abs": Num(gt=0.0, doc="ProxSuite absolute tolerance (docs/reach.md sec. 3)"),
+        "qp": {"eps_abs": Num(gt=0.0, doc="ProxSuite absolute tolerance (docs/reference/reach.md sec. 3)"),
                "max_iter": Num(integer=True, gt=0, doc="outer (ALM) iterations of the main solve; beyond: retried"),
                "max_iter_in": Num(integer=True, gt=0, doc="inner (Newton) iterations of each outer one"),
                "rho": Num(gt=0.0, doc="proximal rho (docs/notebook/C_notes.md)"),
                "backend": Str(choices=("primal_dual_ldlt", "primal_ldlt", "automatic"),
-                              doc="ProxSuite's dense factorisation (docs/reach.md sec. 3)")},
+                              doc="ProxSuite's dense factorisation (docs/reference/reach.md sec. 3)")},
         "step_budget": {
             "max_iter": Num(integer=True, min=0, doc="ProxSuite iterations of all of a step's extra solves "
                                                      "(retry, re-solves) together"),
             "time_fraction": Num(min=0.0, max=100.0, unit="T", doc="wall time of the step before an extra solve "
                                                                    "may start (with a clock: the nodes)"),
-            # below half a period a retry's slices are too thin to converge (docs/reach.md sec. 3)
+            # below half a period a retry's slices are too thin to converge (docs/reference/reach.md sec. 3)
             "retry_fraction": Num(min=0.5, max=100.0, unit="T", doc="the retry of a failed solve may run until this "
                                                                     "long after the step began"),
         },
@@ -144,7 +144,7 @@ NODE_SCHEMAS: dict[str, dict] = {
                                                                "hold \"step overrun\""),
         "publish_description": Bool(doc="latch /robot_description (the cell URDF)"),
     },
-    # the composed layout's control host (ros/control_host.py, docs/control_host.md)
+    # the composed layout's control host (ros/control_host.py, docs/reference/control_host.md)
     "control_host": {
         "sched_priority": Num(integer=True, min=0, max=99, doc="SCHED_FIFO priority of the loop thread; 0 = normal"),
         "cpu_affinity": NumList(min=0.0, doc="CPUs of the loop thread ([] = any); the host's other threads avoid "

@@ -1,6 +1,6 @@
 """The ProxSuite side of the controller: the dense QP of a constraint stack (``StackQP``), its
 settings and the retry of a failed solve (``Retry``). The numerics behind each setting:
-docs/reach.md sections 2-3 and docs/notebook/C_notes.md.
+docs/reference/reach.md sections 2-3 and docs/notebook/C_notes.md.
 
 Every ``StackQP`` and ``Retry`` is registered in ``_LIVE`` (weakly) and ``release_all`` drops their
 ProxSuite objects at interpreter exit (``atexit``): one still referenced then, e.g. by a daemon
@@ -30,7 +30,7 @@ SOLVED = (proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED,
 INFEASIBLE = proxsuite.proxqp.QPSolverOutput.PROXQP_PRIMAL_INFEASIBLE     # retried: ``Retry`` kind "infeasible"
 MAX_ITER_REACHED = proxsuite.proxqp.QPSolverOutput.PROXQP_MAX_ITER_REACHED     # retried: ``Retry`` kind "cold"
 #: ``controller.qp.backend`` -> ProxSuite's dense factorisation; PrimalDualLDLT (the KKT system) keeps
-#: its conditioning as mu falls, PrimalLDLT does not (docs/reach.md sec. 3, docs/notebook/C_notes.md)
+#: its conditioning as mu falls, PrimalLDLT does not (docs/reference/reach.md sec. 3, docs/notebook/C_notes.md)
 BACKENDS = {"primal_dual_ldlt": proxsuite.proxqp.dense.DenseBackend.PrimalDualLDLT,
             "primal_ldlt": proxsuite.proxqp.dense.DenseBackend.PrimalLDLT,
             "automatic": proxsuite.proxqp.dense.DenseBackend.Automatic}
@@ -61,7 +61,7 @@ def release_all() -> None:
 
 
 class Retry:
-    """The retry of a failed main solve (docs/notebook/C_notes.md, docs/reach.md sec. 2), which may
+    """The retry of a failed main solve (docs/notebook/C_notes.md, docs/reference/reach.md sec. 2), which may
     span steps: each step runs it up to the step's retry deadline (``StepBudget.retry_deadline``,
     ``step_budget.retry_fraction`` T); one that has not converged by then holds the step
     (``step overrun``) and goes on in the next one, warm from its own iterate, if that step is at
@@ -197,7 +197,7 @@ class StackQP:
         self.solver = None
 
     def rows(self, state):
-        """Every VFI row at ``state`` (docs/math.md section 2): W_k = +-J_d_k / |J_d_k|, w_k = eta_k
+        """Every VFI row at ``state`` (docs/reference/math.md section 2): W_k = +-J_d_k / |J_d_k|, w_k = eta_k
         error_k / |J_d_k|; safe-zone rows keep +J_d, restricted ones -J_d."""
         memo = self.memo
         if memo is not None and memo.state is state:

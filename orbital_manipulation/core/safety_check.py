@@ -2,7 +2,7 @@
 
 Given the cell, the controller parameters (the safe distances), the mode at each sample and
 the joint samples ``q`` (N x 12), this module recomputes the distance of every safety
-constraint of docs/math.md sections 3-6 **with its own code**: it uses Pinocchio forward kinematics
+constraint of docs/reference/math.md sections 3-6 **with its own code**: it uses Pinocchio forward kinematics
 of the cell's arm models (tip pose and collision-point frames, with its own Pinocchio data),
 but none of the controller's constraint objects, none of ``eye.py``'s RCM functions and none
 of ``geometry.py``'s distances. It re-derives
@@ -13,7 +13,7 @@ of ``geometry.py``'s distances. It re-derives
 * the illumination angle with ``atan2(|v x l|, v . l)`` (not ``acos``);
 * the registrations: insertion points = the RCMs at the first sample and at every mode
   switch, ``D_OM,init`` likewise, the rotation planes pi_rot1/pi_rot2 from the RCMs of the
-  first sample (docs/math.md section 4), the C_ro plane normals from the base positions.
+  first sample (docs/reference/math.md section 4), the C_ro plane normals from the base positions.
 
 Margins use the controller's convention (metres, radians for ``C_i``; >= 0 holds; squared
 distances converted back to plain distances), so on the same trajectory they must agree with

@@ -32,7 +32,7 @@ each smaller step corrected once more if it still crosses, and, if no step passe
 the one kinematics evaluation, which ``Controller`` reuses at the next step when the next
 configuration is exactly ``q + T qdot`` (simulation).
 
-Bounded step time (docs/reach.md sec. 3, ``StepBudget``): every extra solve of a step (the controller's
+Bounded step time (docs/reference/reach.md sec. 3, ``StepBudget``): every extra solve of a step (the controller's
 retry of a failed solve, each correction and shrunk-box re-solve here) is capped in ProxSuite
 iterations; together they may spend at most ``step_budget.max_iter`` iterations and, when the
 controller has a clock, an extra solve may start only while the step is younger than

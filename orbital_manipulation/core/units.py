@@ -9,7 +9,7 @@ shown as
     angle margins      mrad        (C_i, C_j.*)
     velocity margins   mrad/s      (velocity.*)
 
-D_OM itself (|p_1 - p_2|^2, docs/math.md section 4) and its band D_OM,init +- D_safe are shown in
+D_OM itself (|p_1 - p_2|^2, docs/reference/math.md section 4) and its band D_OM,init +- D_safe are shown in
 mm^2; eye rotation angle and tilt in degrees; times in s, periods in ms, solve times in us.
 """
 

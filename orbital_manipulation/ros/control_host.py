@@ -32,7 +32,7 @@ Threads:
 
 The GIL. The three threads share one interpreter lock, and a loop thread that wakes at its
 deadline while another thread holds the lock waits for it; that wait, not the OS, was most of
-the loop's lateness (docs/control_host.md). So the loop **reserves the GIL**: it wakes
+the loop's lateness (docs/reference/control_host.md). So the loop **reserves the GIL**: it wakes
 ``gil_reserve_us`` before its deadline, takes the lock (waiting, if it must, for the holder's
 current piece of work, inside the reserve), and sleeps out the rest of the reserve holding it
 (``sleep_holding_gil``); the cycle then starts on time and runs to its end without a hand-over.
@@ -66,7 +66,7 @@ holds both arms in the same cycle naming the arm (ControlLoop reason ``rejected`
 ``command`` that raises or refuses holds both arms in the same cycle (``<arm> command failed``);
 a step longer than ``vfi_controller.step_deadline`` x T holds (``step overrun``). The sim
 backends' command timeout is inside this process: if the host dies, they die with it. A real
-arm's driver must run its own watchdog (see docs/control_host.md).
+arm's driver must run its own watchdog (see docs/reference/control_host.md).
 """
 
 from __future__ import annotations
@@ -92,7 +92,7 @@ from orbital_manipulation.ros.nodes.vfi_controller import VFIController
 
 #: Python's GIL hand-over interval while the host runs (default 5 ms): a loop thread waking at its
 #: deadline waits at most this long for the publisher or executor thread to let go of the GIL.
-#: 1 ms measured best of 50 us, 0.2, 1, 2 and 5 ms (docs/control_host.md): shorter intervals
+#: 1 ms measured best of 50 us, 0.2, 1, 2 and 5 ms (docs/reference/control_host.md): shorter intervals
 #: also make the loop thread hand the GIL over more often while it computes
 GIL_SWITCH_INTERVAL = 1e-3
 #: s: a full-rate batch is published at the latest this long after its first sample
@@ -191,7 +191,7 @@ def publisher_cpus(placement: str, loop_cpus) -> set | None:
     On the loop's CPUs the publisher runs only while the loop sleeps (FIFO one below it) and
     every GIL hand-over between the two stays on one CPU. Off them, each hand-over is a wake-up
     across CPUs, and the publisher competes with the other processes for the other CPU: on the
-    2-core AMD EPYC VM of docs/control_host.md (session 9, 3 alternating pairs of 30 s runs at
+    2-core AMD EPYC VM of docs/reference/control_host.md (session 9, 3 alternating pairs of 30 s runs at
     1 kHz) on time 73.5 / 95.9 / 68.8 % off the loop's CPU, 91.2 / 98.8 / 88.6 % on it; on the
     Intel Xeon VM of session 7 the same within noise."""
     if not loop_cpus or placement != "loop":
@@ -204,7 +204,7 @@ def request_cpu_latency(us: int, log=None):
     cyclictest does) while the returned file stays open; -1: none. Measured on this kind of VM: a
     1 kHz loop that sleeps between cycles wakes on a cold core and its cycle costs 1.65x the CPU of
     the same cycle run back to back; with the loop on its own CPU and a 0 us request the cost is
-    that of the back-to-back cycle (docs/control_host.md). Refused (no root): one warning, None."""
+    that of the back-to-back cycle (docs/reference/control_host.md). Refused (no root): one warning, None."""
     if us < 0:
         return None
     import struct
@@ -312,7 +312,7 @@ class ControlHost:
         # that exist already (Fast DDS's receive threads, made with the nodes) and, as they inherit
         # from this thread, the publisher (which then moves to the loop's CPUs: publisher_cpus);
         # with SCHED_FIFO, Fast DDS's threads run at priority - 2 (the device samples they receive
-        # are on the latency path; measured: docs/control_host.md)
+        # are on the latency path; measured: docs/reference/control_host.md)
         others = set(range(os.cpu_count() or 1)) - set(self.cpus) if self.cpus else set()
         for tid, name in threads():
             try:
@@ -329,7 +329,7 @@ class ControlHost:
         # allocation triggers it, which is mostly the loop's; in a 19 s run at 1 kHz the loop
         # thread ran 92 young collections (up to 0.26 ms) and 8 of the next generation (0.6-1.1
         # ms, each a late cycle), and none of the 100 in steady state found garbage: what the
-        # loop and the publisher allocate, reference counting frees (docs/control_host.md)
+        # loop and the publisher allocate, reference counting frees (docs/reference/control_host.md)
         gc.disable()
         if self.priority > 1:
             # the host's Python threads share one GIL: a normal-priority thread preempted by other

@@ -1,5 +1,5 @@
 """One vector-field inequality per object, each with its compiled kernel; ``stack`` evaluates the
-active stack in one compiled call (see ``controller.py`` and docs/compiled_stack.md)."""
+active stack in one compiled call (see ``controller.py`` and docs/reference/compiled_stack.md)."""
 
 from orbital_manipulation.core.constraints.base import RESTRICTED, SAFE, VFI, Evaluation, Registration
 from orbital_manipulation.core.constraints.light_guide import ForwardConeConstraint, IlluminationConstraint, TipDistanceConstraint

@@ -1,4 +1,4 @@
-"""A mode's constraint stack (docs/math.md section 5) and the geometry it is registered with."""
+"""A mode's constraint stack (docs/reference/math.md section 5) and the geometry it is registered with."""
 
 from __future__ import annotations
 
@@ -25,7 +25,7 @@ from orbital_manipulation.core.constraints import (
 
 
 def build_stack(cell, mode: str, params: dict, registration: Registration):
-    """The paper's constraint stack of a mode (docs/math.md section 5, last paragraph)."""
+    """The paper's constraint stack of a mode (docs/reference/math.md section 5, last paragraph)."""
     c = params["constraints"]
     names = cell.names
     stack = []
@@ -61,7 +61,7 @@ def build_stack(cell, mode: str, params: dict, registration: Registration):
 
 
 def eye_wall_constraint(radius, margin, gain) -> RetinaConstraint:
-    """C_w (extension of the paper's stacks, docs/math.md sec. 5, docs/reach.md): the needle tip stays in
+    """C_w (extension of the paper's stacks, docs/reference/math.md sec. 5, docs/reference/reach.md): the needle tip stays in
     the eye, |t_1|^2 <= (r - m_w)^2 (safe zone): the form of C_r on the needle arm. m_w = 0 by
     default (fundus targets lie on the retina: the needle must be able to touch it)."""
     if not margin < radius:
@@ -82,7 +82,7 @@ def robots_plane_normal(cell, arm: int) -> np.ndarray:
 
 def rotation_planes(rcms, radius, height_fraction):
     """pi_rot1: vertical plane through c containing the initial chord, normal to the RCMs' side;
-    pi_rot2: horizontal plane ``height_fraction * r`` above c, normal up (docs/math.md section 4).
+    pi_rot2: horizontal plane ``height_fraction * r`` above c, normal up (docs/reference/math.md section 4).
     ValueError when pi_rot1 is undefined (the controller reports it as a StartupError of C_rot1)."""
     p1, p2 = rcms
     chord = p1 - p2

@@ -1,7 +1,7 @@
 """The vector-field inequality (paper eq. 2, 3): a distance, its gradient, a zone.
 
 A constraint is one object that states its distance ``d`` as a compiled kernel
-(``kernel(x, ip, fp, coef) -> (d, margin)``, see docs/compiled_stack.md) over the step's geometry
+(``kernel(x, ip, fp, coef) -> (d, margin)``, see docs/reference/compiled_stack.md) over the step's geometry
 vector x (``CellState.x``: tips t_i, shafts l_i, RCM points p_i, tip-to-RCM distances d_i,
 collision points). The kernel adds the gradient dd/dx into ``coef``; the chain rule through the
 arms' Jacobians is J_d = coef' G (``CellState.G``). The stack evaluates every row of the active

@@ -1,6 +1,6 @@
 """Safety constraints of the paper's section IV (T-MRB 2022 section VIII): C_R, C_r, C_s, C_tr, C_m, C_ro.
 
-C_j (joint limits) is not a row: it is written into the QP's box (docs/math.md section 2,
+C_j (joint limits) is not a row: it is written into the QP's box (docs/reference/math.md section 2,
 ``controller.joint_limit_box``).
 """
 
@@ -25,7 +25,7 @@ def rcm_distance(x, ip, fp, coef):
 class RCMConstraint(VFI):
     """C_R: the shaft passes through its insertion point (fixed-RCM mode).
 
-    Squared distance from the registered insertion point to the shaft line (docs/math.md sec. 3, 5;
+    Squared distance from the registered insertion point to the shaft line (docs/reference/math.md sec. 3, 5;
     kernel ``rcm_distance``).
     """
 

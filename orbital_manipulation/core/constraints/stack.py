@@ -1,8 +1,8 @@
-"""The active constraint stack as one compiled evaluation (docs/compiled_stack.md).
+"""The active constraint stack as one compiled evaluation (docs/reference/compiled_stack.md).
 
 ``evaluate_stack`` runs every row's kernel (the VFI objects' own, dispatched by ``KERNELS``)
 and fills preallocated arrays: per row k the gradient on the geometry ``coef_k`` (C), the row
-W_k = s_k (coef_k' G) / |coef_k' G| and w_k = eta_k e_k / |coef_k' G| of W qdot <= w (docs/math.md
+W_k = s_k (coef_k' G) / |coef_k' G| and w_k = eta_k e_k / |coef_k' G| of W qdot <= w (docs/reference/math.md
 section 2: every row normalised), the signed error e_k = s_k (d_safe,k - d_k) (>= 0 inside),
 the norm and the margin. ``CompiledStack`` packs the kernels' parameters once and again only
 when a constraint or the registration changed (``parameter_epoch``).

@@ -1,5 +1,5 @@
 """The launcher's configuration: which processes the graph has, their merged and validated
-parameter file, and each child's command line and environment (docs/interfaces.md, the launcher)."""
+parameter file, and each child's command line and environment (docs/reference/interfaces.md, the launcher)."""
 
 from __future__ import annotations
 

@@ -3,7 +3,7 @@
     ros2 run orbital_manipulation eye_model --ros-args --params-file config/default.yaml
 
 From both arms' joint states it computes the RCM points p_i = t_i - d_i l_i (paper eq. 10) and
-the eye rotation R_e that maps the insertion points onto the current RCMs (docs/math.md section 7,
+the eye rotation R_e that maps the insertion points onto the current RCMs (docs/reference/math.md section 7,
 Kabsch on the RCM directions). The insertion points are the controller's: the RCMs at the joint
 states of its latched ``controller/registration`` (the start and every mode switch; the mode in
 ``header.frame_id``), so ``eye/angle`` is the rotation the controller and the report compute.

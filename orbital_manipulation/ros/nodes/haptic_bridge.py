@@ -218,7 +218,7 @@ class HapticBridgeNode(OMNode):
         while True:
             # the sample's CDR bytes, decoded by the Jazzy typestore (rosbags): rclpy's conversion
             # to its message classes, field by field in Python, costs 83 us a PoseStamped on the
-            # AMD EPYC VM of docs/control_host.md (session 10), this 44 us with the take
+            # AMD EPYC VM of docs/reference/control_host.md (session 10), this 44 us with the take
             with handle:         # what rclpy's executors do to take a message
                 taken = handle.take_message(PoseStamped, True)
             if taken is None:

@@ -51,7 +51,7 @@ class TouchDevice(OMNode):
                                          else (self.get_clock().now().nanoseconds - self.t0) * 1e-9})
         # the sampling thread (this one: the executor's timer) at real-time priority, as a real
         # device's driver: a sample is stamped, then published; preempted between the two by the
-        # control host's threads, its latency grows (docs/control_host.md)
+        # control host's threads, its latency grows (docs/reference/control_host.md)
         for w in apply_realtime(int(p["sched_priority"]), []):
             self.get_logger().warning(w.replace("the loop", "the device"))
         self.get_logger().info(f"pattern {p['pattern']} at {p['rate_hz']:.0f} Hz, clutch schedule "

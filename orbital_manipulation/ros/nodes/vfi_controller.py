@@ -36,7 +36,7 @@ Publishes:
          time of the last / the longest Controller.step), "target_uses": [[servo_cp stamp, stamp
          of the first command planned with it], ...] since the last status (ns; the latency from
          a device sample to the arms' command), "target": [x, y, z] world,
-         "worst": [constraint, margin], and the step budget's counters (docs/reach.md):
+         "worst": [constraint, margin], and the step budget's counters (docs/reference/reach.md):
          "retries", "retries_solved", "budget_overruns" (steps held with "step overrun" because
          the extra solves' budget ran out), "max_extra_iterations"}
     controller/margins       std_msgs/Float64MultiArray, at ``publish_rate_hz``: one margin per

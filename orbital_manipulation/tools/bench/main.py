@@ -8,7 +8,7 @@ Control step: one complete ``Controller.step`` (kinematics of both arms, every
 constraint row, QP set-up and the warm-started ProxSuite solve) timed from Python over a
 closed-loop run along a scripted needle-target circle, after a warm-up, for three stacks:
 
-* ``fixed_full``      the conventional fixed-RCM stack (docs/math.md section 5),
+* ``fixed_full``      the conventional fixed-RCM stack (docs/reference/math.md section 5),
 * ``orbital_full``    the orbital-manipulation stack,
 * ``orbital_minimal`` the D_OM band and the two tips-inside-the-eye rows (C'_tr) only: the
   constraints the authors' public example code solves,

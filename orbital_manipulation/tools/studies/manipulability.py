@@ -1,4 +1,4 @@
-"""Manipulability study (paper section VI-B, Fig. 7; docs/math.md section 8).
+"""Manipulability study (paper section VI-B, Fig. 7; docs/reference/math.md section 8).
 
 From the same initial pose the real VFI controller (ProxSuite QP with the mode's whole
 constraint stack) positions the needle tip on each of the 149 fundus targets, once with fixed
@@ -48,7 +48,7 @@ TARGET_DISC_RADIUS_MM = 7
 
 # ---------------------------------------------------------------- the 149 targets
 def fundus_targets(radius: float, disc_radius_mm: int = TARGET_DISC_RADIUS_MM):
-    """The paper's targets (docs/math.md section 8): every integer-mm (i, j) with i^2 + j^2 <= 7^2,
+    """The paper's targets (docs/reference/math.md section 8): every integer-mm (i, j) with i^2 + j^2 <= 7^2,
     projected onto the fundus sphere: ``r * normalize((i, j, -sqrt(r^2 - i^2 - j^2)))``.
 
     Returns ``(ij, points)``: ``ij`` (149, 2) integers in mm, ``points`` (149, 3) in metres,
