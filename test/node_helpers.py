@@ -46,7 +46,8 @@ class NodeProcess:
         self.log_path = Path(log_dir) / f"{self.label}.log"
         exe = [str(BIN / node)]
         if not (BIN / node).is_file():   # an entry point not installed as a console script (yet)
-            module = f"orbital_manipulation.ros.{node}" if node == "control_host" else f"orbital_manipulation.ros.nodes.{node}"
+            module = (f"orbital_manipulation.ros.{node}" if node == "control_host"
+                      else f"orbital_manipulation.ros.nodes.{node}")
             exe = [sys.executable, "-m", module]
         args = exe + ["--ros-args"]
         for f in ([base] if base else []) + list(params_files):
@@ -103,7 +104,7 @@ class Probe:
         self.msgs: dict[str, list] = {}
 
     def record(self, msgtype, topic, qos=None, keep=True):
-        from orbital_manipulation.ros.nodes.common import LATCHED, RECORD
+        from orbital_manipulation.ros.msgs import RECORD
 
         self.msgs.setdefault(topic, [])
         store = self.msgs[topic]
@@ -114,7 +115,7 @@ class Probe:
         return self.node.create_subscription(msgtype, topic, cb, qos or RECORD)
 
     def latched(self, msgtype, topic):
-        from orbital_manipulation.ros.nodes.common import LATCHED
+        from orbital_manipulation.ros.msgs import LATCHED
 
         return self.record(msgtype, topic, LATCHED)
 

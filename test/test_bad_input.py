@@ -22,11 +22,11 @@ import numpy as np
 import pytest
 import yaml
 from geometry_msgs.msg import PoseStamped
+from node_helpers import DEFAULT, NodeProcess, Probe
 from sensor_msgs.msg import JointState, Joy
 from std_msgs.msg import String
 
-from node_helpers import DEFAULT, NodeProcess, Probe, write_params
-from orbital_manipulation.ros.nodes.common import STREAM_PUB, joint_state_msg, pose_msg, position_from_msg
+from orbital_manipulation.ros.msgs import STREAM_PUB, joint_state_msg, pose_msg, position_from_msg
 
 
 @pytest.fixture(scope="module")

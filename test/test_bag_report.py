@@ -24,7 +24,7 @@ def recorded(tmp_path_factory, cell_and_params):
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
 
-    from orbital_manipulation.ros.nodes.common import LATCHED, RECORD, joint_state_msg, pose_msg
+    from orbital_manipulation.ros.msgs import LATCHED, RECORD, joint_state_msg, pose_msg
     from orbital_manipulation.ros.nodes.vfi_controller import margin_names
 
     cell, params = cell_and_params
@@ -55,7 +55,7 @@ def recorded(tmp_path_factory, cell_and_params):
     try:
         probe.spin_until(lambda: all(p.get_subscription_count() > 0 for p in streams), 60, "the recorder subscribed")
         from orbital_manipulation.core.eye import eye_rotation
-        from orbital_manipulation.ros.nodes.common import quat_from_matrix  # noqa: F401  (pose_msg uses it)
+        from orbital_manipulation.core.geometry import quat_from_matrix  # noqa: F401  (pose_msg uses it)
 
         steps = list(range(0, len(traj.status), EVERY))
         t0 = 1_000_000_000

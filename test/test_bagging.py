@@ -59,7 +59,7 @@ def test_recorder_writes_a_readable_bag_and_closes_it_on_signal(tmp_path, probe,
     from sensor_msgs.msg import JointState
     from std_msgs.msg import String
 
-    from orbital_manipulation.ros.nodes.common import LATCHED, RECORD, joint_state_msg, pose_msg
+    from orbital_manipulation.ros.msgs import LATCHED, RECORD, joint_state_msg, pose_msg
 
     # a latched description published before the recorder exists must still land in the bag
     desc = probe.node.create_publisher(String, "/robot_description", LATCHED)

@@ -21,12 +21,13 @@ import time
 import numpy as np
 import pytest
 from geometry_msgs.msg import PoseStamped
+from node_helpers import DEFAULT, NodeProcess, Probe, write_params
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
-from node_helpers import DEFAULT, NodeProcess, Probe, write_params
-from orbital_manipulation.ros.nodes.common import STREAM_PUB, pose_msg, position_from_msg, stamp_ns
+from orbital_manipulation.ros.bag import stamp_ns
+from orbital_manipulation.ros.msgs import STREAM_PUB, pose_msg, position_from_msg
 
 ARMS = ("needle_arm", "light_guide_arm")
 TIMES: dict[str, float] = {}

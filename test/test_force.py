@@ -248,7 +248,8 @@ def test_bridge_node_publishes_servo_cf_bounded_rate_limited_and_zero_on_release
     from std_msgs.msg import Float64MultiArray, String
 
     from node_helpers import NodeProcess, Probe
-    from orbital_manipulation.ros.nodes.common import LATCHED, STREAM_PUB, pose_msg, stamp_ns
+    from orbital_manipulation.ros.bag import stamp_ns
+    from orbital_manipulation.ros.msgs import LATCHED, STREAM_PUB, pose_msg
 
     fp = ForceParams()
     node = NodeProcess("haptic_bridge", tmp_path)

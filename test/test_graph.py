@@ -114,7 +114,7 @@ def wait_for_motion(rclpy, node, launch, distance, timeout):
     """Spin until /needle_arm/measured_cp has moved ``distance`` from its first sample."""
     from geometry_msgs.msg import PoseStamped
 
-    from orbital_manipulation.ros.nodes.common import STREAM_SUB
+    from orbital_manipulation.ros.msgs import STREAM_SUB
 
     first, moved = [], [0.0]
 

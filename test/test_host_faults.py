@@ -26,13 +26,13 @@ import numpy as np
 import pytest
 import yaml
 from geometry_msgs.msg import PoseStamped
-from trajectory_msgs.msg import JointTrajectory
-from std_msgs.msg import String
-
 from node_helpers import DEFAULT, Probe
+from std_msgs.msg import String
 from test_faults import Driver  # the slow 2 mm circle on /needle_arm/servo_cp
-from orbital_manipulation.ros.bag import joint_points
-from orbital_manipulation.ros.nodes.common import STREAM_PUB, stamp_ns
+from trajectory_msgs.msg import JointTrajectory
+
+from orbital_manipulation.ros.bag import joint_points, stamp_ns
+from orbital_manipulation.ros.msgs import STREAM_PUB
 
 RATE = 250.0
 T = 1.0 / RATE

@@ -14,7 +14,7 @@ import numpy as np
 def test_sleep_holding_gil_keeps_the_other_python_threads_out():
     """While the loop sleeps out its reserve no other Python thread of the process runs: the
     cycle then starts on time whatever they were doing. (``time.sleep`` lets them run.)"""
-    from orbital_manipulation.ros.control_host import sleep_holding_gil
+    from orbital_manipulation.ros.realtime import sleep_holding_gil
 
     counter, stop, running = [0], threading.Event(), threading.Event()
 
@@ -52,12 +52,14 @@ def test_sleep_holding_gil_keeps_the_other_python_threads_out():
 def test_hosted_bridge_takes_device_samples_in_the_callers_thread_only():
     """Hosted (``target_sink`` given), the bridge's executor never sees the device topic: the
     samples wait in the subscription of /haptic_bridge/device_input until the host's loop calls
-    ``process_device``, which turns each into a target stamped as the sample. What they publish (servo_cp) goes out with ``publish_processed``."""
+    ``process_device``, which turns each into a target stamped as the sample. What they publish (servo_cp)
+    goes out with ``publish_processed``."""
     import rclpy
     from geometry_msgs.msg import PoseStamped
-
     from node_helpers import DEFAULT, Probe
-    from orbital_manipulation.ros.nodes.common import STREAM_PUB, stamp_ns
+
+    from orbital_manipulation.ros.bag import stamp_ns
+    from orbital_manipulation.ros.msgs import STREAM_PUB
     from orbital_manipulation.ros.nodes.haptic_bridge import HapticBridgeNode
 
     # the bridge's nodes take the default context (as in a node process), with the default parameters
@@ -109,7 +111,7 @@ def test_hosted_bridge_takes_device_samples_in_the_callers_thread_only():
 def test_the_publisher_goes_on_the_loops_cpus_unless_configured_off_them():
     """publisher_cpus: "loop" puts the publisher thread on the loop's CPUs; "others" leaves it
     where it starts (off them, as the host's other threads); no loop CPUs: left alone."""
-    from orbital_manipulation.ros.control_host import publisher_cpus
+    from orbital_manipulation.ros.realtime import publisher_cpus
 
     assert publisher_cpus("loop", [1]) == {1}
     assert publisher_cpus("loop", [0, 1]) == {0, 1}

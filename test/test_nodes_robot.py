@@ -5,18 +5,18 @@ Every wait is on a condition (messages received, a service answered) with a time
 
 import json
 import math
-import signal
 
 import numpy as np
 import pytest
 from geometry_msgs.msg import PoseStamped
+from node_helpers import NodeProcess, Probe, write_params
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray, String
 from std_srvs.srv import SetBool, Trigger
 from visualization_msgs.msg import MarkerArray
 
-from node_helpers import NodeProcess, Probe, write_params
-from orbital_manipulation.ros.nodes.common import STREAM_PUB, joint_state_msg, pose_msg, position_from_msg, stamp_ns
+from orbital_manipulation.ros.bag import stamp_ns
+from orbital_manipulation.ros.msgs import STREAM_PUB, joint_state_msg, pose_msg, position_from_msg
 
 
 @pytest.fixture(scope="module")
@@ -158,7 +158,7 @@ def test_eye_angle_is_measured_from_the_controllers_registration(probe, logs, ce
     (in the quick-start run those came 2.3 s into the motion: the angle was up to 15 deg off)."""
     from orbital_manipulation.core.controller import Controller
     from orbital_manipulation.core.simulation import circle, simulate
-    from orbital_manipulation.ros.nodes.common import LATCHED
+    from orbital_manipulation.ros.msgs import LATCHED
 
     ctl = Controller(cell, params, mode="orbital")
     start = cell.state(cell.q0).arms[0].t + cell.center
@@ -279,7 +279,7 @@ def test_eye_model_publishes_pose_angle_and_markers(probe, graph, cell):
         assert np.linalg.norm(np.array([p.x, p.y, p.z]) - cell.center) == pytest.approx(cell.radius, abs=1e-9)
     # the markers at markers_rate_hz (10 Hz), not at every tick of rate_hz (30 Hz): load only
     # lengthens the intervals
-    from orbital_manipulation.ros.nodes.common import RECORD
+    from orbital_manipulation.ros.msgs import RECORD
 
     arrays = []
     probe.node.create_subscription(MarkerArray, "/eye/markers", arrays.append, RECORD)
@@ -306,7 +306,8 @@ def test_every_node_publishes_typed_diagnostics_and_a_hold_is_a_warning(probe, g
                      and any(kv.key == "solve time (us)" for kv in latest()["vfi_controller"].values),
                      30, f"/diagnostics from {sorted(names)} with the controller solving")
     ctl = {kv.key: kv.value for kv in latest()["vfi_controller"].values}
-    assert {"rate (Hz)", "solve time (us)", "worst margin", "worst margin constraint", "hold reason", "mode"} <= set(ctl)
+    assert {"rate (Hz)", "solve time (us)", "worst margin", "worst margin constraint", "hold reason",
+            "mode"} <= set(ctl)
     assert ctl["worst margin"].split()[-1] in ("mm", "mrad"), ctl      # the margin names its unit
     probe.spin_until(lambda: latest()["eye_model"].level == DiagnosticStatus.OK
                      and "registered" in latest()["eye_model"].message, 20, "the eye model OK: registered")
@@ -351,7 +352,6 @@ def test_stale_joint_states_hold_and_recover(probe, graph, logs):
 def test_controller_exits_naming_the_constraint_violated_at_start(graph, logs, cell):
     """A second controller whose C_t (tip distance) is below the arms' current tip distance."""
     import yaml
-
     from node_helpers import DEFAULT
 
     tips = cell.tips(cell.q0)
@@ -385,7 +385,6 @@ def test_each_node_with_a_bad_parameter_file_exits_non_zero_naming_the_key(logs)
     import copy
 
     import yaml
-
     from node_helpers import DEFAULT
 
     base = yaml.safe_load(DEFAULT.read_text())
@@ -431,7 +430,8 @@ def DEFAULT_TEXT():  # noqa: N802
 def test_parameters_are_read_only_with_ranges_except_the_bridges_live_ones(logs):
     """`ros2 param set` on a start-up parameter is refused (it was silently ignored); the
     bridge's scale, max_speed and cutoff_hz take effect live, checked by the schema."""
-    from rcl_interfaces.msg import Parameter as ParameterMsg, ParameterType, ParameterValue
+    from rcl_interfaces.msg import Parameter as ParameterMsg
+    from rcl_interfaces.msg import ParameterType, ParameterValue
     from rcl_interfaces.srv import DescribeParameters, GetParameters, SetParameters
 
     # in its own namespace, its absolute topics remapped away from the graph of this module

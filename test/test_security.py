@@ -21,15 +21,14 @@ import time
 import psutil
 import pytest
 
-from orbital_manipulation.ros.nodes.common import safe_environment
-
 from orbital_manipulation.ros.interfaces import EXECUTABLES, layout_nodes
+from orbital_manipulation.ros.node import safe_environment
 
 ENV = "ROS_AUTOMATIC_DISCOVERY_RANGE"
 
 
 def test_entry_points_default_to_localhost_and_respect_an_explicit_choice(tmp_path):
-    code = ("import os; from orbital_manipulation.ros.nodes.common import safe_environment; "
+    code = ("import os; from orbital_manipulation.ros.node import safe_environment; "
             "safe_environment(); print(os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'])")
     env = {k: v for k, v in os.environ.items() if k != ENV}
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=60)

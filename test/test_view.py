@@ -88,7 +88,7 @@ class CellPublisher:
         from sensor_msgs.msg import JointState
         from std_msgs.msg import Float64, String
 
-        from orbital_manipulation.ros.nodes.common import LATCHED, STREAM_PUB
+        from orbital_manipulation.ros.msgs import LATCHED, STREAM_PUB
 
         self.cell, self.speed = cell, speed
         self.probe = Probe("view_test_publisher")
@@ -124,7 +124,7 @@ class CellPublisher:
             pass
 
     def tick(self):
-        from orbital_manipulation.ros.nodes.common import joint_state_msg, pose_msg
+        from orbital_manipulation.ros.msgs import joint_state_msg, pose_msg
 
         t = time.monotonic() - self.t0
         q = self.cell.q0.copy()
@@ -251,7 +251,7 @@ def write_bag(path: Path, cell, params, duration=0.6, every=10):
     from orbital_manipulation.core.eye import eye_rotation
     from orbital_manipulation.core.simulation import circle, simulate
     from orbital_manipulation.ros.bag import BagWriter, typestore
-    from orbital_manipulation.ros.nodes.common import quat_from_matrix
+    from orbital_manipulation.core.geometry import quat_from_matrix
 
     ctl = Controller(cell, params, mode="orbital")
     start = cell.state(cell.q0).arms[0].t + cell.center

@@ -24,7 +24,8 @@ Threads:
                 warning and runs with normal scheduling.
     publisher   takes each cycle's record from a bounded queue (``publish_queue`` cycles; when
                 full the newest record is dropped and counted, ``publish_dropped`` in the status:
-                the loop never waits for it) and publishes the topic contract through the nodes.
+                the loop never waits for it) and publishes the topic contract through the nodes
+                (``HostPublisher``, ros/host_records.py).
     main        rclpy's executor: services (controller/set_orbital, hold, resume), the hosted
                 haptic bridge's buttons and watchdog (or ``/needle_arm/servo_cp``); the loop thread
                 itself takes the device samples (``HapticBridgeNode.process_device``), in its GIL
@@ -72,7 +73,6 @@ arm's driver must run its own watchdog (see docs/control_host.md).
 from __future__ import annotations
 
 import collections
-import ctypes
 import gc
 import os
 import sys
@@ -80,143 +80,33 @@ import threading
 import time
 
 import numpy as np
-from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+from trajectory_msgs.msg import JointTrajectory
 
 from orbital_manipulation.core.config import ConfigError
 from orbital_manipulation.core.controller import StartupError
+from orbital_manipulation.ros.host_records import HostPublisher, RecordBatch
 from orbital_manipulation.ros.interfaces import ARMS, PACKED_COMMAND_TOPIC, PACKED_JOINT_TOPIC, qos_profile, relative
+from orbital_manipulation.ros.node import OMNode
 from orbital_manipulation.ros.nodes.arm_interface import ArmInterface
-from orbital_manipulation.ros.nodes.common import (EXIT_STARTUP, OMNode, apply_realtime, float_array, joint_state_msg,
-                                                   run_node, set_stamp, time_msg)
 from orbital_manipulation.ros.nodes.vfi_controller import VFIController
+from orbital_manipulation.ros.realtime import (
+    apply_realtime,
+    request_cpu_latency,
+    sleep_holding_gil,
+    threads,
+)
+from orbital_manipulation.ros.runner import EXIT_STARTUP, run_node
 
 #: Python's GIL hand-over interval while the host runs (default 5 ms): a loop thread waking at its
-#: deadline waits at most this long for the publisher or executor thread to let go of the GIL.
-#: 1 ms measured best of 50 us, 0.2, 1, 2 and 5 ms (docs/control_host.md): shorter intervals
-#: also make the loop thread hand the GIL over more often while it computes
+#: deadline waits at most this long for the publisher or executor thread to let go of the GIL;
+#: shorter intervals make the loop hand it over more often while it computes (docs/control_host.md)
 GIL_SWITCH_INTERVAL = 1e-3
-#: s: a full-rate batch is published at the latest this long after its first sample
-BATCH_MAX_AGE = 0.05
 #: cycles over which the status reports the loop thread's CPU time per cycle (median, p99)
 CPU_WINDOW = 1000
-#: s: the publisher starts a unit of a record (a message or two) only this long or longer before
-#: the loop's GIL reserve begins (a unit costs 20-150 us; the reserve absorbs an overlong one)
-PUBLISH_SLOT = 150e-6
 #: s: the loop takes the device samples that came before its cycle already in its GIL reserve
-#: when at least this long remains of it (their maths, ~0.2 ms on the AMD EPYC VM, is then off the
-#: path from a sample to its command), and again at the cycle's start (those that came since)
+#: when at least this long remains of it (their maths is then off the path from a sample to its
+#: command), and again at the cycle's start (those that came since)
 DEVICE_EARLY = 100e-6
-#: records: with this many waiting, the publisher works without waiting for the loop's slack (a
-#: slow machine leaves too little of it; the record must not be lost: the loop then waits instead)
-PUBLISH_BACKLOG = 20
-
-
-class _Timespec(ctypes.Structure):
-    _fields_ = [("tv_sec", ctypes.c_long), ("tv_nsec", ctypes.c_long)]
-
-
-# ctypes.PyDLL, unlike CDLL, keeps the GIL during the call: the sleep that holds it
-_clock_nanosleep = ctypes.PyDLL(None).clock_nanosleep
-_clock_nanosleep.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.POINTER(_Timespec), ctypes.c_void_p]
-_TIMER_ABSTIME, _EINTR = 1, 4
-
-
-def threads() -> list[tuple[int, str]]:
-    """(thread id, name) of every thread of this process (Linux /proc; [] elsewhere)."""
-    out = []
-    try:
-        for tid in os.listdir("/proc/self/task"):
-            with open(f"/proc/self/task/{tid}/comm") as f:
-                out.append((int(tid), f.read().strip()))
-    except OSError:
-        pass
-    return out
-
-
-def sleep_holding_gil(until: float) -> None:
-    """Sleep until ``until`` (``time.monotonic()`` s, i.e. CLOCK_MONOTONIC) without releasing the
-    GIL: no other Python thread of the process runs meanwhile (``clock_nanosleep``, absolute).
-    Returns at once when ``until`` has passed."""
-    sec = int(until)
-    ts = _Timespec(sec, int((until - sec) * 1e9))
-    while _clock_nanosleep(time.CLOCK_MONOTONIC, _TIMER_ABSTIME, ctypes.byref(ts), None) == _EINTR:
-        pass
-
-
-class RecordBatch:
-    """The host's full-rate record of one stream in ``trajectory_msgs/JointTrajectory`` batches:
-    ``joint_names`` both arms' joints, one point per cycle (``positions``, ``velocities``; a hold
-    has no positions), ``header.stamp`` the first sample's stamp and each point's
-    ``time_from_start`` its own stamp minus that one (ns exact). One message per ``size`` cycles
-    instead of one per cycle: a publish is the expensive part of the publisher thread (and of the
-    recorder's), and the batches keep every sample (``ros/bag.py`` ``joint_points`` unpacks
-    them)."""
-
-    def __init__(self, publisher, names, size: int, first: int | None = None):
-        self.publisher, self.names, self.size = publisher, list(names), int(size)
-        self.samples: list = []     # (stamp ns, JointTrajectoryPoint): each point built as it comes
-        self.started = 0.0          # monotonic time the first sample of the batch was added
-        self._limit = max(1, int(first)) if first else self.size   # the first batch may be shorter
-
-    def add(self, stamp_ns: int, position, velocity) -> bool:
-        """Adds one sample; publishes the batch when it is full (then returns True)."""
-        if not self.samples:
-            self.started = time.monotonic()
-        pt = JointTrajectoryPoint()
-        pt.positions = float_array(position)
-        pt.velocities = float_array(velocity)
-        self.samples.append((int(stamp_ns), pt))
-        if len(self.samples) >= self._limit:
-            self._limit = self.size
-            self.publish()
-            return True
-        return False
-
-    def publish(self) -> None:
-        samples, self.samples = self.samples, []
-        msg = JointTrajectory()
-        msg.joint_names = self.names
-        t0 = samples[0][0]
-        set_stamp(msg.header.stamp, t0)
-        for stamp, pt in samples:
-            pt.time_from_start.sec, pt.time_from_start.nanosec = divmod(stamp - t0, 1_000_000_000)
-        msg.points = [pt for _, pt in samples]
-        self.publisher.publish(msg)
-
-
-def publisher_cpus(placement: str, loop_cpus) -> set | None:
-    """The publisher thread's CPUs: the loop's (``"loop"``) or the others (``"others"``, which it
-    inherits from the thread that starts it); None: leave it alone (no loop CPUs configured).
-
-    On the loop's CPUs the publisher runs only while the loop sleeps (FIFO one below it) and
-    every GIL hand-over between the two stays on one CPU. Off them, each hand-over is a wake-up
-    across CPUs, and the publisher competes with the other processes for the other CPU: on the
-    2-core AMD EPYC VM of docs/control_host.md (session 9, 3 alternating pairs of 30 s runs at
-    1 kHz) on time 73.5 / 95.9 / 68.8 % off the loop's CPU, 91.2 / 98.8 / 88.6 % on it; on the
-    Intel Xeon VM of session 7 the same within noise."""
-    if not loop_cpus or placement != "loop":
-        return None
-    return set(int(c) for c in loop_cpus)
-
-
-def request_cpu_latency(us: int, log=None):
-    """Hold a PM QoS CPU latency request of ``us`` microseconds (``/dev/cpu_dma_latency``, as
-    cyclictest does) while the returned file stays open; -1: none. Measured on this kind of VM: a
-    1 kHz loop that sleeps between cycles wakes on a cold core and its cycle costs 1.65x the CPU of
-    the same cycle run back to back; with the loop on its own CPU and a 0 us request the cost is
-    that of the back-to-back cycle (docs/control_host.md). Refused (no root): one warning, None."""
-    if us < 0:
-        return None
-    import struct
-
-    try:
-        f = open("/dev/cpu_dma_latency", "wb", buffering=0)
-        f.write(struct.pack("i", us))
-        return f
-    except OSError as exc:
-        if log is not None:
-            log.warning(f"CPU latency request of {us} us refused ({exc}); idle CPUs may sleep between cycles")
-        return None
 
 
 class HostNode(OMNode):
@@ -231,7 +121,7 @@ class HostNode(OMNode):
         self.params["cpu_affinity"] = [int(c) for c in cpus]
 
 
-class ControlHost:
+class ControlHost(HostPublisher):
     """The composed layout in one process (see the module docstring). ``run_node`` spins
     ``ros_nodes`` and calls ``cleanup()``; ``exit_code`` set by the loop stops it."""
 
@@ -326,10 +216,9 @@ class ControlHost:
         gc.collect()
         gc.freeze()          # what start-up allocated is never scanned again by the collector
         # no cyclic collection while the loop runs: a collection runs in the thread whose
-        # allocation triggers it, which is mostly the loop's; in a 19 s run at 1 kHz the loop
-        # thread ran 92 young collections (up to 0.26 ms) and 8 of the next generation (0.6-1.1
-        # ms, each a late cycle), and none of the 100 in steady state found garbage: what the
-        # loop and the publisher allocate, reference counting frees (docs/control_host.md)
+        # allocation triggers it, mostly the loop's (each a late cycle), and in steady state none
+        # found garbage: reference counting frees what the loop and the publisher allocate
+        # (measured: docs/control_host.md)
         gc.disable()
         if self.priority > 1:
             # the host's Python threads share one GIL: a normal-priority thread preempted by other
@@ -475,73 +364,11 @@ class ControlHost:
             except Exception:  # noqa: BLE001 - the other arm must still get its hold
                 pass
 
-    # ------------------------------------------------------------ the publisher thread
-    def _run_publisher(self) -> None:
-        """Publishes the records in the loop's slack, one unit of work at a time (``publish_units``:
-        a message or two): a unit is started only when at least ``PUBLISH_SLOT`` remains before
-        the loop's GIL reserve; otherwise (and when there is no record) this thread waits for the
-        end of the loop's next cycle (``_wait_for_cycle_end``, on a lock, not on the GIL).
-        With ``PUBLISH_BACKLOG`` records waiting it works at once: the record comes first."""
-        if self.priority > 1:
-            apply_realtime(self.priority - 1, [])     # refused: the loop thread says so once
-        cpus = publisher_cpus(self.publisher_cpus, self.cpus)
-        if cpus is not None:
-            try:
-                os.sched_setaffinity(0, cpus)
-            except OSError:
-                pass          # a CPU the machine lacks: the loop thread warns about its own request
-        records = self.records
-        units = None          # the record being published: its remaining units
-        while self._running or records or units is not None:
-            if self._running:
-                live = self.loop_thread.is_alive()
-                wait = self.next_deadline - self.gil_reserve - time.monotonic()
-                if (units is None and not records) or (live and wait < PUBLISH_SLOT and len(records) < PUBLISH_BACKLOG):
-                    if units is None:
-                        self._flush_batches(time.monotonic() - BATCH_MAX_AGE)   # a stalled loop: what is batched goes out
-                    if live:
-                        self._wait_for_cycle_end()
-                    else:
-                        time.sleep(BATCH_MAX_AGE)
-                    continue
-            try:
-                if units is None:
-                    item = records.popleft()
-                    units = self.publish_units(*item)
-                if next(units, None) is None:
-                    units = None
-                    self._flush_batches(item[0] - BATCH_MAX_AGE)
-            except Exception as exc:  # noqa: BLE001 - e.g. the context shut down under us
-                units = None
-                if not self._running:
-                    return
-                if self._pub_error != repr(exc):
-                    self._pub_error = repr(exc)
-                    import traceback
-
-                    self.log.error("publishing failed:\n" + traceback.format_exc())
-
-    def _wait_for_cycle_end(self) -> None:
-        """Block (without the GIL) until the loop ends a cycle: ``_cycle_end`` is a lock the loop
-        releases at the end of each cycle and this acquire takes again (a release from an earlier
-        cycle lets it through at once; the caller then looks at the slack again). Waiting on the
-        GIL instead would hand this thread the GIL whenever the loop releases it mid-cycle: numpy
-        releases it in every BLAS call (``@``, ``dot``, ``linalg.norm``), even on 3-vectors."""
-        self._cycle_end.acquire(timeout=BATCH_MAX_AGE)
-
-    def _flush_batches(self, older_than: float | None = None) -> None:
-        """Publish the partial full-rate batches whose first sample is older than ``older_than``
-        (monotonic s; a full one went out when it filled); None: every non-empty batch."""
-        if not self.record_full_rate:
-            return
-        for b in self.batches:
-            if b.samples and (older_than is None or b.started < older_than):
-                b.publish()
-
+    # ------------------------------------------------------------ status
     def host_status(self) -> dict:
         n = min(self.cycles, CPU_WINDOW)
         cpu = (0.0, 0.0)
-        if n:     # one sort, not np.percentile (~15x its cost: 64 vs 4 us, in the publisher thread)
+        if n:     # one sort, not np.percentile (much dearer, in the publisher thread)
             s = np.sort(self.cycle_cpu[:n])
             cpu = (1e6 * s[n // 2], 1e6 * s[min(n - 1, int(0.99 * n))])
         return {"layout": "composed", "scheduling": self.realtime, "cycles": self.cycles,
@@ -553,57 +380,6 @@ class ControlHost:
         st = self.loop.status(t)
         st.update(self.host_status())
         return st
-
-    def publish(self, now, read_stamp, q_read, v_read, ticks, changes) -> None:
-        """Everything one cycle's record has to publish, at once."""
-        for _ in self.publish_units(now, read_stamp, q_read, v_read, ticks, changes):
-            pass
-
-    def publish_units(self, now, read_stamp, q_read, v_read, ticks, changes):
-        """``publish`` as a generator: it yields (True) after each unit of work that may take
-        tens of microseconds (a message published), so the publisher thread can stop between them
-        for the loop (``_run_publisher``)."""
-        ctl = self.controller
-        if self.record_full_rate and q_read[0] is not None and q_read[1] is not None:
-            if self.batches[0].add(read_stamp, np.concatenate(q_read),
-                                   () if v_read[0] is None or v_read[1] is None else np.concatenate(v_read)):
-                yield True
-        for t in ticks:
-            # the status dict is built only when the controller publishes one (a change, or due)
-            ctl.handle_tick(t, None if t.waited else (lambda t=t: self.status(t)), publish_command=False)
-            yield True
-            cmd = t.command
-            if cmd is None:
-                continue
-            if self.record_full_rate:
-                if self.batches[1].add(cmd.stamp_ns, () if cmd.q_des is None else np.concatenate(cmd.q_des),
-                                       np.concatenate(cmd.qdot)):
-                    yield True
-            kind = "hold" if cmd.q_des is None else "step"
-            if kind != self._last_kind or now - self._last_servo >= self.arms[0].period:
-                self._last_kind, self._last_servo = kind, now
-                ctl.publish_command(cmd)
-                yield True
-        for i, arm in enumerate(self.arms):
-            q = q_read[i]
-            if q is None:
-                continue
-            stamp = None
-            if now - self._last_js[i] >= arm.period:
-                self._last_js[i] = now
-                stamp = time_msg(read_stamp)
-                arm.pub_js.publish(joint_state_msg(arm.names, q, v_read[i], stamp=stamp))
-                yield True
-            if now - self._last_cp[i] >= arm.cp_period:
-                self._last_cp[i] = now
-                p, R = arm.publish_cp(q, stamp or time_msg(read_stamp))
-                if i == 0 and self.hosted_bridge:
-                    self.bridge.feed_tip(p, R)      # what /needle_arm/measured_cp carries
-                yield True
-        if self.hosted_bridge and self.bridge.publish_processed():
-            yield True
-        for i, state in changes:
-            self.arms[i].set_state(*state)
 
     # ------------------------------------------------------------ shutdown
     def cleanup(self) -> None:

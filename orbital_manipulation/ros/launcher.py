@@ -345,7 +345,8 @@ class Monitor:
         from sensor_msgs.msg import JointState
         from std_msgs.msg import String
 
-        from orbital_manipulation.ros.nodes.common import LATCHED, STREAM_SUB, stamp_ns
+        from orbital_manipulation.ros.bag import stamp_ns
+        from orbital_manipulation.ros.msgs import LATCHED, STREAM_SUB
 
         self.rclpy = rclpy
         self.node = rclpy.create_node("om_launcher")
@@ -465,7 +466,7 @@ class Monitor:
         if tip is None or not self.targets:
             return None
         stamps, positions = zip(*self.targets)
-        from orbital_manipulation.ros.nodes.common import stamp_ns
+        from orbital_manipulation.ros.bag import stamp_ns
 
         err = tracking_errors(stamps, positions, [stamp_ns(tip.header.stamp)],
                               [[tip.pose.position.x, tip.pose.position.y, tip.pose.position.z]])

@@ -369,7 +369,7 @@ def _stamp_ns(msg) -> int:
 def rcm_chords(cell, needle_poses, light_poses) -> np.ndarray:
     """|p1 - p2| (m) of pose pairs: each RCM where the shaft (the pose's z axis through the tip)
     crosses the eye sphere, the root s > 0 of |t - s l - c|^2 = r^2."""
-    from orbital_manipulation.ros.nodes.common import matrix_from_quat
+    from orbital_manipulation.core.geometry import matrix_from_quat
 
     def rcm(pose):
         p, o = pose

@@ -39,9 +39,11 @@ from std_msgs.msg import String
 from orbital_manipulation.core.cell import Cell
 from orbital_manipulation.core.config import ConfigError
 from orbital_manipulation.devices.arm_backend import make_backend
+from orbital_manipulation.ros.diagnostics import Diagnostics, log_at
 from orbital_manipulation.ros.interfaces import arm_relative
-from orbital_manipulation.ros.nodes.common import LATCHED, STREAM_PUB, Diagnostics, OMNode, joint_state_msg, log_at, main_for, pose_msg
-
+from orbital_manipulation.ros.msgs import LATCHED, STREAM_PUB, joint_state_msg, pose_msg
+from orbital_manipulation.ros.node import OMNode
+from orbital_manipulation.ros.runner import main_for
 
 LOG_TIMEOUT_AFTER = 0.1   # s: a command-timeout hold is logged once it lasts this long
 
@@ -109,8 +111,10 @@ class ArmInterface(OMNode):
         # command-timeout gaps between a slow controller's steps (WARN once they last 0.1 s)
         short = reason == "command timeout"
         self.diagnostics.update(Diagnostics.OK if state == "following" or short or reason == "no command yet"
-                                else Diagnostics.WARN, "following" if short else f"{state}" + (f": {reason}" if reason else ""),
-                                lambda: {"state": self._state[0], "reason": self._state[1], "configured rate (Hz)": 1.0 / self.period})
+                                else Diagnostics.WARN,
+                                "following" if short else f"{state}" + (f": {reason}" if reason else ""),
+                                lambda: {"state": self._state[0], "reason": self._state[1],
+                                         "configured rate (Hz)": 1.0 / self.period})
         if short:
             self._timeout_since, self._timeout_logged = time.monotonic(), False
             return
@@ -121,7 +125,9 @@ class ArmInterface(OMNode):
     def _log_state(self, state: str, reason: str) -> None:
         text = f"{self.arm_name}: {state}" + (f" ({reason})" if reason else "")
         if self.throttle(text, text):   # each distinct line at most every 2 s
-            log_at(self.get_logger(), "info" if state == "following" else "warn", text)
+            # the hold before the first command is expected at start-up: INFO; every other hold WARN
+            expected = state == "following" or reason == "no command yet"
+            log_at(self.get_logger(), "info" if expected else "warn", text)
 
     def log_long_timeout(self) -> None:
         if self._state == ("holding", "command timeout") and not self._timeout_logged and \

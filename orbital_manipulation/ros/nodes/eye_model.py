@@ -36,8 +36,12 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 from orbital_manipulation.core.cell import Cell
 from orbital_manipulation.core.eye import EyeModel, view_region
+from orbital_manipulation.core.geometry import quat_from_matrix
+from orbital_manipulation.ros.diagnostics import Diagnostics
 from orbital_manipulation.ros.interfaces import relative
-from orbital_manipulation.ros.nodes.common import LATCHED, STREAM_PUB, STREAM_SUB, Diagnostics, OMNode, joint_positions, main_for, pose_msg, quat_from_matrix
+from orbital_manipulation.ros.msgs import LATCHED, STREAM_PUB, STREAM_SUB, joint_positions, pose_msg
+from orbital_manipulation.ros.node import OMNode
+from orbital_manipulation.ros.runner import main_for
 
 
 def _point(v) -> Point:
@@ -65,7 +69,8 @@ class EyeModelNode(OMNode):
         self.pub_tilt = self.create_publisher(Float64, relative("/eye/tilt"), STREAM_PUB)
         self.pub_markers = self.create_publisher(MarkerArray, relative("/eye/markers"), STREAM_PUB)
         for i, a in enumerate(self.cell.names):
-            self.create_subscription(JointState, relative(f"/{a}/measured_js"), lambda m, i=i: self.on_js(i, m), STREAM_SUB)
+            self.create_subscription(JointState, relative(f"/{a}/measured_js"), lambda m, i=i: self.on_js(i, m),
+                                     STREAM_SUB)
         self.create_subscription(String, relative("/controller/mode"), self.on_mode, LATCHED)
         self.create_subscription(JointState, relative("/controller/registration"), self.on_registration, LATCHED)
         self.registered_at = None

@@ -39,16 +39,18 @@ import threading
 import time
 
 import numpy as np
-
 from geometry_msgs.msg import PoseStamped, WrenchStamped
 from rclpy.node import Node
 from sensor_msgs.msg import Joy
 from std_msgs.msg import Float64MultiArray, String
 
 from orbital_manipulation.devices.haptic import ForceFeedback, ForceParams, HapticBridge, HapticParams
-from orbital_manipulation.ros.bag import decode_cdr
+from orbital_manipulation.ros.bag import decode_cdr, stamp_ns
+from orbital_manipulation.ros.diagnostics import Diagnostics
 from orbital_manipulation.ros.interfaces import BRIDGE_INPUT_NAME, BRIDGE_INPUT_NAMESPACE, absolute
-from orbital_manipulation.ros.nodes.common import LATCHED, STREAM_PUB, STREAM_SUB, Diagnostics, OMNode, main_for, pose_from_msg, pose_msg, stamp_ns, time_msg
+from orbital_manipulation.ros.msgs import LATCHED, STREAM_PUB, STREAM_SUB, pose_from_msg, pose_msg, time_msg
+from orbital_manipulation.ros.node import OMNode
+from orbital_manipulation.ros.runner import main_for
 
 #: the device's message type (/touch/measured_cp), as the typestore names it
 DEVICE_TYPE = "geometry_msgs/msg/PoseStamped"
@@ -247,7 +249,8 @@ class HapticBridgeNode(OMNode):
 
     # ------------------------------------------------------------ force feedback (/touch/servo_cf)
     def _init_force(self, p, eye) -> None:
-        self.force = ForceFeedback(ForceParams.from_config(p["force"]), eye["center"], eye["radius"] - p["clamp_margin"])
+        self.force = ForceFeedback(ForceParams.from_config(p["force"]), eye["center"],
+                                   eye["radius"] - p["clamp_margin"])
         self.force_frame = "touch_base"            # until a device sample names its frame
         self._margin_names = None
         self.pub_force = self.create_publisher(WrenchStamped, absolute("/touch/servo_cf"), STREAM_PUB)

@@ -12,9 +12,9 @@ other listed topic is subscribed as soon as a publisher shows its type. Latched 
 the recorder started. ``config_path`` (the merged parameter file the launcher gives every node)
 is copied into the bag folder as ``params.yaml``; with "" the recorder stores its own
 parameters. Publishes ``recorder/status`` (std_msgs/String, latched, every second): JSON
-{"bag", "messages", "topics": {topic: messages written}}. SIGINT/SIGTERM: the messages still queued are taken (until 0.1 s without one,
-at most 2 s), then the bag is closed (last chunk + metadata.yaml). Refuses a ``bag_path``
-that exists (rosbags never overwrites).
+{"bag", "messages", "topics": {topic: messages written}}. SIGINT/SIGTERM: the messages still
+queued are taken (until 0.1 s without one, at most 2 s), then the bag is closed (last chunk +
+metadata.yaml). Refuses a ``bag_path`` that exists (rosbags never overwrites).
 """
 
 from __future__ import annotations
@@ -26,10 +26,20 @@ from pathlib import Path
 import yaml
 from std_msgs.msg import String
 
-from orbital_manipulation.ros.bag import CONTRACT_TOPICS, LATCHED_TOPICS, BagWriter, bag_bytes, default_bag_path, ros_type_name
 from orbital_manipulation.core.config import ConfigError
+from orbital_manipulation.ros.bag import (
+    CONTRACT_TOPICS,
+    LATCHED_TOPICS,
+    BagWriter,
+    bag_bytes,
+    default_bag_path,
+    ros_type_name,
+)
+from orbital_manipulation.ros.diagnostics import Diagnostics
 from orbital_manipulation.ros.interfaces import relative
-from orbital_manipulation.ros.nodes.common import LATCHED, RECORD, Diagnostics, OMNode, main_for
+from orbital_manipulation.ros.msgs import LATCHED, RECORD
+from orbital_manipulation.ros.node import OMNode
+from orbital_manipulation.ros.runner import main_for
 
 
 def message_class(msgtype: str):

@@ -22,8 +22,12 @@ from sensor_msgs.msg import Joy
 
 from orbital_manipulation.core.config import ConfigError
 from orbital_manipulation.devices.patterns import PatternError, make_pattern
+from orbital_manipulation.ros.diagnostics import Diagnostics
 from orbital_manipulation.ros.interfaces import absolute
-from orbital_manipulation.ros.nodes.common import STREAM_PUB, Diagnostics, OMNode, apply_realtime, main_for
+from orbital_manipulation.ros.msgs import STREAM_PUB
+from orbital_manipulation.ros.node import OMNode
+from orbital_manipulation.ros.realtime import apply_realtime
+from orbital_manipulation.ros.runner import main_for
 
 
 class TouchDevice(OMNode):
@@ -56,7 +60,8 @@ class TouchDevice(OMNode):
             self.get_logger().warning(w.replace("the loop", "the device"))
         self.get_logger().info(f"pattern {p['pattern']} at {p['rate_hz']:.0f} Hz, clutch schedule "
                                f"{p['clutch_schedule']}" + (", waiting for a subscriber" if self.wait else "")
-                               + "".join(f", {t} by {', '.join(n)}" for t, n in self.wait_for.items() if self.wait and n))
+                               + "".join(f", {t} by {', '.join(n)}" for t, n in self.wait_for.items()
+                                         if self.wait and n))
 
     def tick(self) -> None:
         now = self.get_clock().now()

@@ -82,10 +82,21 @@ from std_srvs.srv import SetBool, Trigger
 from orbital_manipulation.core.cell import Cell
 from orbital_manipulation.core.control_loop import MAX_STEP_PERIOD, ControlLoop, margin_names  # noqa: F401
 from orbital_manipulation.core.controller import StartupError
+from orbital_manipulation.ros.bag import stamp_ns
+from orbital_manipulation.ros.diagnostics import Diagnostics, log_at
 from orbital_manipulation.ros.interfaces import relative
+from orbital_manipulation.ros.msgs import (
+    LATCHED,
+    STREAM_PUB,
+    STREAM_SUB,
+    joint_positions,
+    joint_state_msg,
+    pose_from_msg,
+    time_msg,
+)
+from orbital_manipulation.ros.node import OMNode
 from orbital_manipulation.ros.node_config import check_vfi_controller
-from orbital_manipulation.ros.nodes.common import (EXIT_STARTUP, LATCHED, STREAM_PUB, STREAM_SUB, Diagnostics, OMNode,
-                     joint_positions, joint_state_msg, log_at, main_for, pose_from_msg, stamp_ns, time_msg)
+from orbital_manipulation.ros.runner import EXIT_STARTUP, main_for
 
 __all__ = ["VFIController", "margin_names", "main"]
 
@@ -123,7 +134,8 @@ class VFIController(OMNode):
         #: control host feeds its own haptic bridge's force feedback in-process
         self.report_sink = None
 
-        self.pub_servo = [self.create_publisher(JointState, relative(f"/{a}/servo_jp"), STREAM_PUB) for a in self.cell.names]
+        self.pub_servo = [self.create_publisher(JointState, relative(f"/{a}/servo_jp"), STREAM_PUB)
+                          for a in self.cell.names]
         self.pub_status = self.create_publisher(String, relative("/controller/status"), STREAM_PUB)
         self.pub_margins = self.create_publisher(Float64MultiArray, relative("/controller/margins"), STREAM_PUB)
         self.pub_names = self.create_publisher(String, relative("/controller/margin_names"), LATCHED)

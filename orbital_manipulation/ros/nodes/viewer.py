@@ -38,8 +38,11 @@ from std_msgs.msg import Float64, String
 from std_srvs.srv import SetBool, Trigger
 
 from orbital_manipulation.core.cell import Cell
+from orbital_manipulation.core.geometry import matrix_from_quat
 from orbital_manipulation.ros.interfaces import relative
-from orbital_manipulation.ros.nodes.common import LATCHED, STREAM_SUB, OMNode, main_for, matrix_from_quat
+from orbital_manipulation.ros.msgs import LATCHED, STREAM_SUB
+from orbital_manipulation.ros.node import OMNode
+from orbital_manipulation.ros.runner import main_for
 
 LATEST_RAW = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT, history=HistoryPolicy.KEEP_LAST)
 HOST = "127.0.0.1"    # never served beyond this machine
