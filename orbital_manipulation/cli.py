@@ -1,7 +1,9 @@
-"""`orbital_manipulation` command line: launch | simulate | study | report | bench | campaign.
+"""`orbital_manipulation` command line: launch | simulate | study | report | bench | campaign | hold | resume |
+mode | param.
 
-Each subcommand lives in its own module exposing ``add_arguments(parser)`` and ``main(args)``,
-imported only when that subcommand runs (so ``simulate`` never loads rclpy).
+Each subcommand lives in its own module exposing ``add_arguments(parser)`` and ``main(args)``
+(or in an object of a module, ``module:object``, with the two), imported only when that
+subcommand runs (so ``simulate`` never loads rclpy).
 """
 
 from __future__ import annotations
@@ -18,6 +20,11 @@ SUBCOMMANDS = {
     "report": ("orbital_manipulation.tools.studies.bag_report", "plots and a summary from an experiment bag"),
     "bench": ("orbital_manipulation.tools.bench", "benchmark the control step and the node graph"),
     "campaign": ("orbital_manipulation.tools.campaign", "randomized safety sessions at scale on Dask, with a report"),
+    # what `ros2 service call` / `ros2 param` do, for a pip-only install (no `ros2` executable)
+    "hold": ("orbital_manipulation.ros.clients:hold", "hold both arms still until resumed (/controller/hold)"),
+    "resume": ("orbital_manipulation.ros.clients:resume", "release a hold (/controller/resume)"),
+    "mode": ("orbital_manipulation.ros.clients:mode", "fixed RCMs or orbital manipulation (/controller/set_orbital)"),
+    "param": ("orbital_manipulation.ros.clients:param", "get, set or describe a running node's parameter"),
 }
 
 
@@ -30,10 +37,13 @@ def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     chosen = argv[0] if argv and argv[0] in SUBCOMMANDS else None
     modules = {}
-    for name, (module, help_text) in SUBCOMMANDS.items():
+    for name, (spec, help_text) in SUBCOMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
         if name == chosen:
+            module, _, attr = spec.partition(":")
             modules[name] = importlib.import_module(module)
+            if attr:
+                modules[name] = getattr(modules[name], attr)
             modules[name].add_arguments(p)
     args = parser.parse_args(argv)
     return int(modules[args.command].main(args) or 0)

@@ -4,7 +4,6 @@ and a log level chosen at run time (``log_at``)."""
 from __future__ import annotations
 
 from orbital_manipulation.ros.interfaces import absolute
-from orbital_manipulation.ros.msgs import STREAM_PUB
 
 
 def log_at(logger, level: str, text: str) -> None:
@@ -40,6 +39,9 @@ class Diagnostics:
         import time
 
         from diagnostic_msgs.msg import DiagnosticArray
+
+        # here, not at the top: ros/node.py (and the cli's clients) need no numpy conversions
+        from orbital_manipulation.ros.msgs import STREAM_PUB
 
         self._clock = time.monotonic
         self.node = node
