@@ -1,5 +1,4 @@
-"""`orbital_manipulation` command line: launch | simulate | study | report | bench | campaign | hold | resume |
-mode | param.
+"""`orbital_manipulation` command line: launch, simulate, study, report, bench, campaign, hold, resume, mode, param.
 
 Each subcommand lives in its own module exposing ``add_arguments(parser)`` and ``main(args)``
 (or in an object of a module, ``module:object``, with the two), imported only when that

@@ -125,7 +125,8 @@ def test_a_missing_node_is_one_line_naming_it_and_exit_1(probe):
 
 
 @pytest.mark.parametrize("args", [("mode", "sideways"), ("param", "set", "/haptic_bridge", "scale", "{a: 1}"),
-                                  ("param", "get", "/", "x"), ("hold", "--timeout", "0")])
+                                  ("param", "get", "/", "x"), ("hold", "--timeout", "0"),
+                                  ("resume", "--timeout", "inf"), ("mode", "fixed", "--timeout", "nan")])
 def test_a_bad_argument_is_exit_2_without_waiting_for_the_graph(args):
     code, out, err = cli(None, *args, timeout=60)
     assert code == 2 and err, (out, err)

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 import time
@@ -243,8 +244,8 @@ def _timeout(text: str) -> float:
         t = float(text)
     except ValueError:
         t = -1.0
-    if not t > 0:
-        raise argparse.ArgumentTypeError(f"expected seconds > 0, got {text!r}")
+    if not (t > 0 and math.isfinite(t)):     # inf would wait for ever
+        raise argparse.ArgumentTypeError(f"expected finite seconds > 0, got {text!r}")
     return t
 
 
