@@ -23,7 +23,7 @@ validates both implementations. Extra invariants the controller has no row for:
 ``C_j.lower/upper.<joint>`` (rad) and, when sample times are given, ``velocity.<joint>``
 (rad/s, velocity limit minus |finite-difference velocity|).
 
-Public API (ROS-free, arrays in; reading a bag is the bag layer's: ``ros/bag.py``
+Public API (ROS-free, arrays in; reading a bag is the bag layer's: ``bags/``
 ``read_joint_samples`` and ``check_bag`` feed this module):
 
 ``check_trajectory(cell, params, q, modes, times=None, tolerance=TOLERANCE) -> SafetyReport``

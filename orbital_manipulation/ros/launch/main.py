@@ -32,7 +32,7 @@ What it does, in order:
    and the rest are stopped.
 6. Stops every node (SIGINT; SIGTERM then SIGKILL after a timeout), the recorder last so that
    the bag is complete, then prints a summary computed from the recorded bag: duration,
-   control rate achieved, worst margin per constraint (``ros.bag.check_bag``: the joint
+   control rate achieved, worst margin per constraint (``bags.samples.check_bag``: the joint
    states replayed through an independent kinematic check), eye rotation range, tracking error,
    device-to-command latency, bag size.
 
