@@ -130,3 +130,13 @@ def test_a_missing_node_is_one_line_naming_it_and_exit_1(probe):
 def test_a_bad_argument_is_exit_2_without_waiting_for_the_graph(args):
     code, out, err = cli(None, *args, timeout=60)
     assert code == 2 and err, (out, err)
+
+
+def test_param_table_prints_the_parameter_reference():
+    """`param table` needs no graph: it prints the generated reference, the committed one."""
+    from pathlib import Path
+
+    run = subprocess.run([sys.executable, "-m", "orbital_manipulation.cli", "param", "table"],
+                         capture_output=True, text=True, timeout=60)
+    committed = (Path(__file__).resolve().parents[1] / "docs/reference/parameters.md").read_text()
+    assert run.returncode == 0 and run.stdout == committed, run.stderr

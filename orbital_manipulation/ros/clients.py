@@ -271,6 +271,11 @@ def _run(args, work: Callable[[OMClient], str]) -> int:
 
 
 def _param(args) -> int:
+    if args.action == "table":      # the spec itself, no graph needed (docs/reference/parameters.md)
+        from orbital_manipulation.core.parameters import markdown_table
+
+        print(markdown_table(), end="")
+        return 0
     try:                    # the arguments first: a bad one never waits for the graph
         node = _node_name(args.node)
         value = parse_value(args.value) if args.action == "set" else None
@@ -301,6 +306,8 @@ def _add_param(parser) -> None:
         if action == "set":
             p.add_argument("value", metavar="VALUE", help="YAML: 2.5, true, [0.1, 0.2], text")
         _add_timeout(p)
+    sub.add_parser("table", help="every parameter of the spec: type, default, range, unit, description",
+                   description="the parameter reference (docs/reference/parameters.md), offline")
 
 
 def _add_mode(parser) -> None:
