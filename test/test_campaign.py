@@ -19,9 +19,9 @@ import pytest
 import yaml
 
 from orbital_manipulation.cli import main as cli_main
-from orbital_manipulation.ros.bag import check_bag
 from orbital_manipulation.core.config import default_config_path
 from orbital_manipulation.devices import sessions
+from orbital_manipulation.ros.bag import check_bag
 from orbital_manipulation.tools import campaign
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -82,7 +82,8 @@ def test_same_seeds_same_rows_on_1_and_2_workers_and_an_existing_scheduler(tmp_p
     assert cli_main(["campaign", *args, "--out", str(tmp_path / "w2"), "--workers", "2"]) == 0
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
                       dashboard_address=None) as existing:
-        assert cli_main(["campaign", *args, "--out", str(tmp_path / "ext"), "--scheduler", existing.scheduler_address]) == 0
+        assert cli_main(["campaign", *args, "--out", str(tmp_path / "ext"), "--scheduler",
+                         existing.scheduler_address]) == 0
     one, two, ext = (_by_session(_rows(tmp_path / d)) for d in ("w1", "w2", "ext"))
     assert set(one) == {(str(s), ("orbital", "fixed")[s % 2]) for s in range(3, 8)}
     assert one == two == ext                 # every column, margins to the last bit (repr round-trips)
@@ -141,6 +142,19 @@ def test_an_injected_violation_is_found_reported_and_replayed_into_a_bag(tmp_pat
         assert (tmp_path / "r" / png).stat().st_size > 10_000
 
 
+def test_the_report_table_prints_round_off_as_zero_in_display_units(tmp_path):
+    """core/units.py: a margin below zero by round-off reads 0 (SI value named), a real one mm / mrad."""
+    row = {"seed": 3, "mode": "orbital", "duration_s": 1.0, "steps": 1000, "held_steps": 0, "violations": 0,
+           "violated": "", "error": "", "wall_s": 1.0,
+           "worst": {"velocity.needle_arm.1": -9.93733e-08, "C_R.needle_arm": 1.234e-4, "C_i": 0.05}}
+    campaign.write_report(tmp_path, [row])
+    lines = (tmp_path / "report.md").read_text().splitlines()
+    table = {line.split("|")[1].strip(): line.split("|")[2].strip()
+             for line in lines if line.startswith("| ") and "seed" not in line}
+    assert table == {"velocity.needle_arm.1": "0 mrad/s (-9.9e-08 rad/s: round-off)", "C_R.needle_arm": "0.1234 mm",
+                     "C_i": "50.0000 mrad"}, table
+
+
 # ------------------------------------------------------------------ resume
 def test_an_interrupted_campaign_resumes_where_it_stopped(tmp_path):
     """Interrupted after its first rows, a campaign keeps them and says how to resume; the same
@@ -148,8 +162,8 @@ def test_an_interrupted_campaign_resumes_where_it_stopped(tmp_path):
     for far more sessions (~1 min of work) than can finish between seeing its second row and
     the signal."""
     out = tmp_path / "c"
-    cmd = [PY, "-m", "orbital_manipulation.cli", "campaign", "--sessions", "400", "--duration", "0.5", "--out", str(out),
-           "--workers", "1"]
+    cmd = [PY, "-m", "orbital_manipulation.cli", "campaign", "--sessions", "400", "--duration", "0.5",
+           "--out", str(out), "--workers", "1"]
     # started with SIGINT ignored, as a non-interactive shell starts a background job (CI): the
     # campaign must still stop on it (it once ran all its sessions there)
     proc = subprocess.Popen(cmd, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,

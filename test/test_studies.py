@@ -11,7 +11,7 @@ import pytest
 from orbital_manipulation.cli import main as cli_main
 from orbital_manipulation.core.cell import load_cell
 from orbital_manipulation.core.controller import Controller
-from orbital_manipulation.tools.studies import field_of_view as fov
+from orbital_manipulation.core.microscope import FundusGrid, Microscope, accumulate
 from orbital_manipulation.tools.studies import manipulability as man
 
 
@@ -101,7 +101,7 @@ def test_reduced_manipulability_run_through_the_cli(tmp_path):
 
 
 def test_static_visible_region_is_the_analytic_cap(cell):
-    m = fov.Microscope.from_cell(cell)
+    m = Microscope.from_cell(cell)
     a, r, al = cell.pupil_radius, cell.radius, cell.view_half_angle
     assert m.static_cap_angle == pytest.approx(2 * al + math.asin(a / r), rel=1e-12)
     # just inside / outside the analytic boundary, all around
@@ -110,12 +110,12 @@ def test_static_visible_region_is_the_analytic_cap(cell):
         th = m.static_cap_angle + dth
         x = r * np.column_stack([np.sin(th) * np.cos(phi), np.sin(th) * np.sin(phi), -np.cos(th) * np.ones_like(phi)])
         assert np.all(m.visible(x, np.array([0.0, 0.0, 1.0])) == expect)
-    grid = fov.FundusGrid(r, 0.1e-3)
-    seen = fov.accumulate(m, grid, [np.array([0.0, 0.0, 1.0])])
+    grid = FundusGrid(r, 0.1e-3)
+    seen = accumulate(m, grid, [np.array([0.0, 0.0, 1.0])])
     assert grid.area(seen) == pytest.approx(m.static_cap_area, rel=5e-3)
     # a tilted microscope direction sees a region centred away from the pole
     u = np.array([math.sin(0.2), 0.0, math.cos(0.2)])
-    tilted = fov.accumulate(m, grid, [u])
+    tilted = accumulate(m, grid, [u])
     assert np.mean(grid.points[tilted, 0]) < -1e-3 and np.any(tilted & ~seen)
 
 
@@ -124,7 +124,7 @@ def test_reduced_fov_run(cell, tmp_path):
     assert cli_main(["study", "fov", "--out", str(out), "--raster-half-mm", "1.5", "--line-spacing-mm", "3",
                      "--speed-mm-s", "8", "--grid-mm", "0.2"]) == 0
     res = json.loads((out / "fov.json").read_text())
-    m = fov.Microscope.from_cell(cell)
+    m = Microscope.from_cell(cell)
     assert res["area_mm2"]["fixed"] == pytest.approx(1e6 * m.static_cap_area, rel=1e-2)
     assert res["area_mm2"]["orbital"] > 1.05 * res["area_mm2"]["fixed"]
     assert res["ratio"] == pytest.approx(res["area_mm2"]["orbital"] / res["area_mm2"]["fixed"])

@@ -44,6 +44,18 @@ def tip_to_rcm_distance(t, l, radius: float) -> float:
     return d
 
 
+def rcm_point(t, l, radius: float) -> np.ndarray | None:
+    """The insertion point p = t - d l (paper eq. 10) of a tip t (relative to c) on the unit shaft
+    direction l (towards the tip; a tool pose's z axis), d = ``tip_to_rcm_distance``: where the shaft,
+    followed back from the tip, crosses the eye sphere. None when the shaft line misses the sphere."""
+    t, l = np.asarray(t, float), np.asarray(l, float)
+    try:
+        d = tip_to_rcm_distance(t, l, radius)
+    except ValueError:
+        return None
+    return t - float(d) * l
+
+
 def orbital_distance(p1, p2) -> float:
     """D_OM = |p_1 - p_2|^2, the squared chord between the RCMs (paper eq. 6; at registration,
     D_OM,init; the constraint is ``constraints.OrbitalDistance``)."""
@@ -116,7 +128,8 @@ def view_region(center, radius, R, half_angle, n=48) -> list[np.ndarray]:
     apex = center + R @ np.array([0.0, 0.0, radius])
     out = []
     for phi in np.linspace(0.0, 2.0 * math.pi, n + 1):
-        d = np.array([math.sin(half_angle) * math.cos(phi), math.sin(half_angle) * math.sin(phi), -math.cos(half_angle)])
+        sa = math.sin(half_angle)
+        d = np.array([sa * math.cos(phi), sa * math.sin(phi), -math.cos(half_angle)])
         m = apex - center
         b = m @ d
         disc = b * b - (m @ m - radius * radius)

@@ -35,6 +35,7 @@ import sys
 import time
 from pathlib import Path
 
+from orbital_manipulation.core.units import format_margin
 from orbital_manipulation.tools import distributed
 from orbital_manipulation.tools.arguments import non_negative_int, positive_float, positive_int
 
@@ -64,7 +65,8 @@ def add_arguments(p):
     p.add_argument("--out", required=True, help="campaign folder (table, report, histograms); rerun to resume")
     p.add_argument("--modes", type=_modes, default=["orbital", "fixed"],
                    help="starting modes, comma-separated (default orbital,fixed; seed s runs modes[s %% len])")
-    p.add_argument("--seed", type=non_negative_int, default=0, help="first seed (default 0): sessions are seeds S..S+N-1")
+    p.add_argument("--seed", type=non_negative_int, default=0,
+                   help="first seed (default 0): sessions are seeds S..S+N-1")
     p.add_argument("--duration", type=positive_float, default=2.0, help="simulated seconds per session (default 2)")
     p.add_argument("--config", help="complete parameter file (default: the embedded config/default.yaml)")
     distributed.add_arguments(p)
@@ -212,8 +214,9 @@ def main(args) -> int:
     todo = [(s, args.modes[s % len(args.modes)]) for s in seeds]
     todo = [t for t in todo if t not in done]
     skipped = args.sessions - len(todo)
-    print(f"campaign {out}: {args.sessions} sessions of {args.duration:g} s (seeds {args.seed}..{args.seed + args.sessions - 1}, "
-          f"modes {','.join(args.modes)})" + (f", {skipped} already in {TABLE}: resuming" if skipped else ""), flush=True)
+    print(f"campaign {out}: {args.sessions} sessions of {args.duration:g} s "
+          f"(seeds {args.seed}..{args.seed + args.sessions - 1}, modes {','.join(args.modes)})"
+          + (f", {skipped} already in {TABLE}: resuming" if skipped else ""), flush=True)
     run = {"interrupted": False}
     if todo:
         try:
@@ -283,7 +286,7 @@ def _run_tasks(args, out, table, columns, new_table, tasks, text) -> dict:
                         last = now
                         rate = done / (now - t0)
                         eta = (len(tasks) - done) / rate if rate > 0 else math.inf
-                        w = f"{worst[1]} {1e3 * worst[0]:.4g} mm (seed {worst[2]})" if worst[1] else "-"
+                        w = f"{worst[1]} {format_margin(worst[1], worst[0])} (seed {worst[2]})" if worst[1] else "-"
                         print(f"[{done:6d}/{len(tasks)}] {rate:6.2f} sessions/s, ETA {eta:5.0f} s, "
                               f"violations {violations}, worst distance margin so far {w}", flush=True)
                 info["sessions_run"] = done
@@ -348,14 +351,16 @@ def write_report(out_dir, rows, config=None, run=None) -> dict:
         lines.append(f"- last run: {run['sessions_run']} sessions in {run['wall_s']:.1f} s = "
                      f"{run['sessions_per_s']:.2f} sessions/s on {run.get('cluster')}, load average "
                      f"{run['load_start'][0]:.2f} -> {run['load_end'][0]:.2f}")
-    lines += ["", "## Worst margin per constraint", "", "| constraint | worst margin | seed | mode |", "|---|---|---|---|"]
+    lines += ["", "## Worst margin per constraint", "", "| constraint | worst margin | seed | mode |",
+              "|---|---|---|---|"]
     for name, w in s["worst"].items():
-        k, u = _scale(w["unit"])
-        lines.append(f"| {name} | {k * w['margin']:.6g} {u} | {w['seed']} | {w['mode']} |")
+        lines.append(f"| {name} | {format_margin(name, w['margin'])} | {w['seed']} | {w['mode']} |")
     if s["violations"]:
-        lines += ["", "## Violations: replay each session (writes its bag; then `orbital_manipulation report BAG --out DIR`)", ""]
+        lines += ["", "## Violations: replay each session (writes its bag; then "
+                      "`orbital_manipulation report BAG --out DIR`)", ""]
         for v in s["violations"]:
-            lines += [f"- seed {v['seed']} ({v['mode']}): {', '.join(v['constraints'])}", "", f"      {v['replay']}", ""]
+            lines += [f"- seed {v['seed']} ({v['mode']}): {', '.join(v['constraints'])}", "",
+                      f"      {v['replay']}", ""]
     if s["errors"]:
         lines += ["", "## Sessions that failed to run", ""] + [f"- seed {e['seed']} ({e['mode']}): {e['error']}"
                                                               for e in s["errors"]]

@@ -3,7 +3,7 @@
     ros2 run orbital_manipulation viewer --ros-args --params-file config/default.yaml
     orbital_manipulation launch --view          (starts it with the graph)
 
-Prints ``viewer: open http://127.0.0.1:<port>``. The page is ``tools.view_scene.CellView`` (the
+Prints ``viewer: open http://127.0.0.1:<port>``. The page is ``view.scene.CellView`` (the
 same page ``orbital_manipulation report --view BAG`` replays a bag in); this node only
 translates topics into its ``ViewState`` and the buttons into service calls.
 
@@ -48,7 +48,7 @@ HOST = "127.0.0.1"    # never served beyond this machine
 class ViewerNode(OMNode):
     def __init__(self):
         super().__init__("viewer")
-        from orbital_manipulation.tools.view_scene import CellView, ViewState
+        from orbital_manipulation.view.scene import CellView, ViewState
 
         p = self.params
         self.cell = Cell.from_config(p["cell"])
@@ -83,7 +83,7 @@ class ViewerNode(OMNode):
         self._dirty = True
 
     def on_description(self, msg: String) -> None:
-        from orbital_manipulation.tools.view_scene import CellLinks
+        from orbital_manipulation.view.scene import CellLinks
 
         try:
             links = CellLinks(msg.data)

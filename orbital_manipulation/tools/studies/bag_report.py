@@ -459,7 +459,7 @@ def add_arguments(p):
 
 def main(args) -> int:
     if getattr(args, "view", False):
-        from orbital_manipulation.tools.view_scene import serve_bag
+        from orbital_manipulation.view.replay import serve_bag
 
         try:
             serve_bag(args.bag, port=args.port)

@@ -40,11 +40,9 @@ def add_arguments(p):
     f.add_argument("--bag", help="score a recorded experiment bag instead of the scripted simulation")
     f.add_argument("--quick", action="store_true", help="a short raster and a coarser grid")
     f.add_argument("--grid-mm", type=mm, default=None, help="fundus grid spacing (default 0.1 mm, quick 0.2)")
-    f.add_argument("--speed-mm-s", type=cli_number(Num(gt=0.0, max=1000.0), " (mm/s)"), default=5.0, help="scripted tip speed (default 5 mm/s)")
+    f.add_argument("--speed-mm-s", type=mm_s, default=5.0, help="scripted tip speed (default 5 mm/s)")
     f.add_argument("--raster-half-mm", type=mm, default=None, help="raster half-width (default 5 mm, quick 3)")
     f.add_argument("--line-spacing-mm", type=mm, default=None, help="raster line spacing (default 2.5 mm, quick 3)")
-
-
     distributed.add_arguments(f, "one per core, at most 2 (one per mode); 1: in this process")
 
 
@@ -56,9 +54,9 @@ def main(args) -> int:
         return 2
     try:
         if args.study == "manipulability":
-            from orbital_manipulation.tools.studies import manipulability
+            from orbital_manipulation.tools.studies import manipulability_cli
 
-            return manipulability.main(args)
+            return manipulability_cli.main(args)
         from orbital_manipulation.tools.studies import field_of_view
 
         return field_of_view.main(args)

@@ -4,7 +4,7 @@ One page for both uses:
 
 * the ``viewer`` node (``orbital_manipulation.ros.nodes.viewer``) feeds it from topics;
 * ``orbital_manipulation report --view BAG`` replays a recorded bag with a time slider
-  (:func:`serve_bag`).
+  (``view.replay.serve_bag``).
 
 What it draws (world frame, metres, z up):
 
@@ -18,10 +18,13 @@ What it draws (world frame, metres, z up):
   microscope's objective, view cone and view region on the fundus (``core.eye.view_region``);
 * a microscope panel: the fundus as the surgeon sees it through the pupil (top view, +x right,
   +y up): seen now, seen before at the start pose (the static cap) and the extra region
-  orbital manipulation has opened so far, computed with the field-of-view study's
-  ``Microscope.visible`` / ``FundusGrid``; the needle (blue) and light-guide (yellow) tips;
+  orbital manipulation has opened so far, computed with ``core.microscope``'s
+  ``Microscope.visible`` / ``FundusGrid`` (``view.panel``); the needle (blue) and light-guide (yellow) tips;
 * live numbers (mode, rate, worst margin and its constraint, hold reason, eye angle) and, when
   given callbacks, a mode toggle and hold / resume buttons.
+
+The page opens on the eye close-up (both instrument tips, the eye and the light cone fill the
+view: docs/view.png); the "camera" buttons switch to the whole cell and back.
 
 Colours: needle arm blue, light-guide arm green, eye pale peach, fundus orange-red, target red.
 """
@@ -35,7 +38,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from orbital_manipulation.core.eye import rotation_angle, tip_to_rcm_distance, view_region
+from orbital_manipulation.core.eye import rcm_point, view_region
+from orbital_manipulation.view.meshes import cap_mesh, cone_mesh, rotation_to_z, strip, wxyz_from_matrix
+from orbital_manipulation.view.panel import MicroscopePanel, img_html
 
 NEEDLE_RGB = (30, 90, 230)
 LIGHT_RGB = (40, 170, 70)
@@ -48,28 +53,9 @@ PORT_RGB = (0, 200, 220)
 CONE_RGB = (255, 235, 90)
 VIEW_RGB = (20, 200, 60)
 ARM_PREFIXES = ("needle_arm_", "light_guide_arm_")
-CAMERA_OFFSET = np.array([1.5, 0.0, 0.45])        # initial camera: from +x (the ports' side), looking at c
-CLOSE_UP_OFFSET = np.array([0.045, 0.0, 0.03])    # "eye close-up" button
-
-
-def wxyz_from_matrix(R) -> np.ndarray:
-    """Unit quaternion (w, x, y, z) of a rotation matrix (viser's order)."""
-    R = np.asarray(R, float)
-    w = math.sqrt(max(0.0, 1.0 + R[0, 0] + R[1, 1] + R[2, 2])) / 2.0
-    x = math.copysign(math.sqrt(max(0.0, 1.0 + R[0, 0] - R[1, 1] - R[2, 2])) / 2.0, R[2, 1] - R[1, 2])
-    y = math.copysign(math.sqrt(max(0.0, 1.0 - R[0, 0] + R[1, 1] - R[2, 2])) / 2.0, R[0, 2] - R[2, 0])
-    z = math.copysign(math.sqrt(max(0.0, 1.0 - R[0, 0] - R[1, 1] + R[2, 2])) / 2.0, R[1, 0] - R[0, 1])
-    q = np.array([w, x, y, z])
-    return q / np.linalg.norm(q)
-
-
-def rotation_to_z(d) -> np.ndarray:
-    """A rotation matrix whose z axis is the unit vector d."""
-    z = np.asarray(d, float) / np.linalg.norm(d)
-    a = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    x = np.cross(a, z)
-    x /= np.linalg.norm(x)
-    return np.column_stack([x, np.cross(z, x), z])
+# camera positions relative to c (from +x, the ports' side; looking at c, z up), by button label
+CAMERA_VIEWS = {"eye close-up": np.array([0.045, 0.0, 0.03]), "whole cell": np.array([1.5, 0.0, 0.45])}
+INITIAL_VIEW = "eye close-up"
 
 
 # ---------------------------------------------------------------- arms from the URDF
@@ -121,90 +107,6 @@ class CellLinks:
         return [(np.array(s, float).reshape(-1, 2, 3), np.array(i, float).reshape(-1, 2, 3)) for s, i in out]
 
 
-# ---------------------------------------------------------------- the microscope panel
-class MicroscopePanel:
-    """What the surgeon sees through the pupil, as an RGB image (top view of the fundus).
-
-    Pixel (X, Y) (world, relative to c, |(X, Y)| < r) stands for the fundus point straight below
-    it on the lower hemisphere, w = (X, Y, -sqrt(r^2 - X^2 - Y^2)); in eye coordinates
-    e = R_e' w. Colours: never seen dark red; seen so far at the start pose (the static cap,
-    R_e = I) dim orange; the extra region opened so far (seen at some earlier eye pose, outside
-    the static cap) green; visible now bright. Visibility is the field-of-view study's
-    ``Microscope.visible`` and its ``FundusGrid`` accumulates what was seen.
-    """
-
-    def __init__(self, cell, pixels: int = 160, grid_mm: float = 0.25):
-        from orbital_manipulation.tools.studies.field_of_view import FundusGrid, Microscope
-
-        self.micro = Microscope.from_cell(cell)
-        self.grid = FundusGrid(cell.radius, grid_mm * 1e-3)
-        self.r = cell.radius
-        self.center = np.asarray(cell.center, float)
-        self.n = int(pixels)
-        ax = (np.arange(self.n) + 0.5) / self.n * 2.0 - 1.0
-        X, Y = np.meshgrid(ax * self.r, -ax * self.r, indexing="xy")    # row 0 = +y (image up)
-        rho2 = X ** 2 + Y ** 2
-        self.disc = rho2 < (0.995 * self.r) ** 2
-        self.w = np.column_stack([X[self.disc], Y[self.disc], -np.sqrt(self.r ** 2 - rho2[self.disc])])
-        # grid index of every grid cell, to look up "seen" per pixel
-        self._cell_index = np.full(self.grid.shape, -1, int)
-        self._cell_index[self.grid.inside] = np.arange(int(self.grid.inside.sum()))
-        self.static = self.micro.visible(self.grid.points, np.array([0.0, 0.0, 1.0]))
-        self.seen = self.static.copy()
-        self._last_up = None
-        self._base = None
-        self.extra_area = 0.0
-
-    def _grid_lookup(self, e) -> np.ndarray:
-        xy = self.grid.map_xy(e)
-        n = self.grid.shape[0]
-        ij = np.floor((xy - self.grid.axis[0]) / self.grid.spacing + 0.5).astype(int)
-        ix, iy = np.clip(ij[:, 0], 0, n - 1), np.clip(ij[:, 1], 0, n - 1)
-        return self._cell_index[iy, ix]
-
-    def observe(self, R) -> bool:
-        """Accumulate what is visible at eye rotation R; True if the eye moved (image changes)."""
-        from orbital_manipulation.tools.studies.field_of_view import accumulate
-
-        R = np.asarray(R, float)
-        up = R[2, :] / np.linalg.norm(R[2, :])
-        if self._last_up is not None and up @ self._last_up >= math.cos(math.radians(0.05)):
-            return False
-        self._last_up = up
-        self.seen |= accumulate(self.micro, self.grid, [up])
-        self.extra_area = self.grid.area(self.seen & ~self.static)
-        e = self.w @ R               # rows: R' w
-        idx = self._grid_lookup(e)
-        ok = idx >= 0
-        seen = np.zeros(len(e), bool)
-        static = np.zeros(len(e), bool)
-        seen[ok], static[ok] = self.seen[idx[ok]], self.static[idx[ok]]
-        now = self.micro.visible(e, up)
-        col = np.empty((len(e), 3), np.uint8)
-        col[:] = (70, 12, 8)
-        col[seen & static] = (150, 70, 25)
-        col[seen & ~static] = (40, 150, 60)
-        col[now] = (255, 150, 70)
-        col[now & ~static] = (140, 255, 140)
-        img = np.zeros((self.n, self.n, 3), np.uint8)
-        img[self.disc] = col
-        self._base = img
-        return True
-
-    def image(self, R, tips=()) -> np.ndarray:
-        """The panel image at eye rotation R with the instrument tips (world) drawn as dots."""
-        self.observe(R)
-        img = self._base.copy()
-        for p, rgb in tips:
-            if p is None:
-                continue
-            x, y = (np.asarray(p, float) - self.center)[:2]
-            u = (x / self.r + 1.0) / 2.0 * self.n
-            v = (1.0 - y / self.r) / 2.0 * self.n
-            yy, xx = np.ogrid[:self.n, :self.n]
-            img[(xx - u) ** 2 + (yy - v) ** 2 <= (self.n / 40.0) ** 2] = rgb
-        return img
-
 
 # ---------------------------------------------------------------- what one frame shows
 @dataclass
@@ -248,7 +150,7 @@ class CellView:
                                         show_logo=False, dark_mode=False)
         self.server.scene.set_up_direction("+z")
         cam = self.server.initial_camera
-        cam.position = tuple(self.c + CAMERA_OFFSET)
+        cam.position = tuple(self.c + CAMERA_VIEWS[INITIAL_VIEW])
         cam.look_at = tuple(self.c)
         cam.up = (0.0, 0.0, 1.0)
         cam.fov = math.radians(50.0)
@@ -282,7 +184,7 @@ class CellView:
         self.h_eye = s.add_frame("/eye", show_axes=False, position=tuple(c))
         s.add_icosphere("/eye/sphere", radius=r, color=EYE_RGB, opacity=0.45, subdivisions=4)
         # fundus: the back cap of the eye (polar angle <= 60 deg from the bottom pole), eye-fixed
-        verts, faces = _cap_mesh(0.995 * r, math.radians(60.0))
+        verts, faces = cap_mesh(0.995 * r, math.radians(60.0))
         s.add_mesh_simple("/eye/fundus", verts, faces, color=FUNDUS_RGB, side="double")
         self.h_ports = None
         self.h_rcm = s.add_point_cloud("/rcm", np.zeros((2, 3)) + c, colors=RCM_RGB, point_size=0.0007,
@@ -291,12 +193,12 @@ class CellView:
         self.h_tips = s.add_point_cloud("/tips", np.zeros((2, 3)) + c, colors=np.array([INSTRUMENT_RGB[0],
                                         INSTRUMENT_RGB[1]], np.uint8), point_size=0.0008, point_shape="circle")
         length = 1.6 * r
-        verts, faces = _cone_mesh(length, self.half_angle)
+        verts, faces = cone_mesh(length, self.half_angle)
         self.h_cone = s.add_mesh_simple("/illumination", verts, faces, color=CONE_RGB, opacity=0.35, side="double")
         # microscope: objective ring, view cone to the pupil, view region on the fundus
         h = self.cell.objective_height
         ring = [c + np.array([0.02 * math.cos(a), 0.02 * math.sin(a), h]) for a in np.linspace(0, 2 * math.pi, 33)]
-        s.add_line_segments("/microscope/objective", _strip(ring), colors=(90, 90, 90), thickness=2.0,
+        s.add_line_segments("/microscope/objective", strip(ring), colors=(90, 90, 90), thickness=2.0,
                             thickness_units="screen")
         apex = c + np.array([0.0, 0.0, h])
         rim = [c + np.array([self.cell.pupil_radius * math.cos(a), self.cell.pupil_radius * math.sin(a),
@@ -313,26 +215,25 @@ class CellView:
         # an <img> with a data: URI (viser's image widget swaps blob URLs, which the browser
         # reports as failed loads when updates come fast)
         g.add_markdown("**microscope** (top view through the pupil, +x right, +y up)")
-        self.h_image = g.add_html(_img_html(np.zeros((self.panel.n, self.panel.n, 3), np.uint8)))
+        self.h_image = g.add_html(img_html(np.zeros((self.panel.n, self.panel.n, 3), np.uint8)))
         g.add_markdown("<small>bright: visible now · orange: static view · green: opened by orbital "
                        "manipulation · dots: needle (blue), light guide (yellow) tips</small>")
-        views = g.add_button_group("camera", ("whole cell", "eye close-up"))
+        views = g.add_button_group("camera", tuple(CAMERA_VIEWS))
 
         @views.on_click
         def _(evt):
             if evt.client is None:
                 return
-            offset = CAMERA_OFFSET if views.value == "whole cell" else CLOSE_UP_OFFSET
             with evt.client.atomic():
-                evt.client.camera.position = tuple(self.c + offset)
+                evt.client.camera.position = tuple(self.c + CAMERA_VIEWS[views.value])
                 evt.client.camera.look_at = tuple(self.c)
                 evt.client.camera.up_direction = (0.0, 0.0, 1.0)
 
         self.h_orbital = self.h_hold = self.h_resume = None
         if controls:
             with g.add_folder("controller"):
-                self.h_orbital = g.add_checkbox("orbital manipulation", True,
-                                                hint="on: orbital manipulation; off: fixed RCMs (controller/set_orbital)")
+                hint = "on: orbital manipulation; off: fixed RCMs (controller/set_orbital)"
+                self.h_orbital = g.add_checkbox("orbital manipulation", True, hint=hint)
                 self.h_hold = g.add_button("hold", color="red", hint="controller/hold")
                 self.h_resume = g.add_button("resume", color="green", hint="controller/resume")
                 self.h_reply = g.add_markdown("")
@@ -366,7 +267,7 @@ class CellView:
                     shaft = inst[-1, 1] - inst[0, 0]
                     shaft /= max(np.linalg.norm(shaft), 1e-12)
                 tips.append(tip)
-                p = _rcm(tip - self.c, shaft, self.r) if tip is not None and shaft is not None else None
+                p = rcm_point(tip - self.c, shaft, self.r) if tip is not None and shaft is not None else None
                 rcms.append(None if p is None else p + self.c)
             with self.server.atomic():
                 for i, (links, inst) in enumerate(segs):
@@ -392,12 +293,12 @@ class CellView:
                 if target is not None and len(target) == 3 and all(math.isfinite(v) for v in target):
                     self.h_target.position = tuple(float(v) for v in target)
                 region = np.array(view_region(self.c, self.r, R, self.cell.view_half_angle))
-                self._set_points(self.h_view, _strip(self.c + 0.985 * (region - self.c)))   # just inside the fundus
+                self._set_points(self.h_view, strip(self.c + 0.985 * (region - self.c)))   # just inside the fundus
             now = time.monotonic()
             if now - self._last_image_t >= image_period:
                 self._last_image_t = now
                 img = self.panel.image(R, [(tips[0], (60, 140, 255)), (tips[1], (255, 240, 60))])
-                self.h_image.content = _img_html(img)
+                self.h_image.content = img_html(img)
             numbers = self.numbers(st)
             if numbers != self._last_numbers:
                 self._last_numbers = numbers
@@ -441,146 +342,3 @@ class CellView:
     def stop(self) -> None:
         self.server.stop()
 
-
-def _rcm(t, l, r) -> np.ndarray | None:
-    """p = t - d l (paper eq. 10) with d the distance back along the shaft to the sphere (core.eye)."""
-    t, l = np.asarray(t, float), np.asarray(l, float)
-    try:
-        d = tip_to_rcm_distance(t, l, r)
-    except ValueError:           # the shaft misses the eye (an arm outside it): no insertion point
-        return None
-    return t - float(d) * l
-
-
-def _img_html(img: np.ndarray, width_px: int = 240) -> str:
-    """An RGB array as an inline PNG <img>."""
-    import base64
-    import io
-
-    from PIL import Image
-
-    buf = io.BytesIO()
-    Image.fromarray(np.ascontiguousarray(img)).save(buf, format="PNG")
-    data = base64.b64encode(buf.getvalue()).decode("ascii")
-    return (f'<img alt="microscope view" src="data:image/png;base64,{data}" '
-            f'style="width:{width_px}px;image-rendering:pixelated;border-radius:50%"/>')
-
-
-def _strip(points) -> np.ndarray:
-    p = np.asarray(points, float)
-    return np.stack([p[:-1], p[1:]], axis=1)
-
-
-def _cap_mesh(radius, max_polar, n_theta=12, n_phi=36):
-    """Spherical cap about the bottom pole (-z), polar angle <= max_polar: vertices, faces."""
-    verts = [[0.0, 0.0, -radius]]
-    for i in range(1, n_theta + 1):
-        th = max_polar * i / n_theta
-        for j in range(n_phi):
-            ph = 2 * math.pi * j / n_phi
-            verts.append([radius * math.sin(th) * math.cos(ph), radius * math.sin(th) * math.sin(ph),
-                          -radius * math.cos(th)])
-    faces = []
-    for j in range(n_phi):
-        faces.append([0, 1 + j, 1 + (j + 1) % n_phi])
-    for i in range(1, n_theta):
-        a0, b0 = 1 + (i - 1) * n_phi, 1 + i * n_phi
-        for j in range(n_phi):
-            j1 = (j + 1) % n_phi
-            faces += [[a0 + j, b0 + j, b0 + j1], [a0 + j, b0 + j1, a0 + j1]]
-    return np.array(verts, np.float32), np.array(faces, np.uint32)
-
-
-def _cone_mesh(length, half_angle, n=32):
-    """A cone with its apex at the origin opening along +z: vertices, faces."""
-    rr = length * math.tan(half_angle)
-    verts = [[0.0, 0.0, 0.0]] + [[rr * math.cos(2 * math.pi * j / n), rr * math.sin(2 * math.pi * j / n), length]
-                                 for j in range(n)]
-    faces = [[0, 1 + j, 1 + (j + 1) % n] for j in range(n)]
-    return np.array(verts, np.float32), np.array(faces, np.uint32)
-
-
-# ---------------------------------------------------------------- bag replay
-@dataclass
-class Replay:
-    """A recorded session as arrays on one time axis (s since the first joint sample)."""
-
-    times: np.ndarray
-    joint_names: list
-    q: np.ndarray
-    eye_times: np.ndarray
-    eye_R: list
-    status_times: np.ndarray
-    status: list
-
-    def state(self, t: float) -> ViewState:
-        """The newest sample of every stream at time t."""
-        i = max(0, int(np.searchsorted(self.times, t, side="right")) - 1)
-        st = ViewState(joint_names=self.joint_names, joints=list(self.q[i]), time=float(t))
-        if len(self.eye_times):
-            k = max(0, int(np.searchsorted(self.eye_times, t, side="right")) - 1)
-            st.eye_R = self.eye_R[k]
-        if len(self.status_times):
-            k = max(0, int(np.searchsorted(self.status_times, t, side="right")) - 1)
-            st.status = self.status[k]
-        if st.eye_R is not None:
-            st.eye_angle = rotation_angle(st.eye_R)
-        return st
-
-
-def load_replay(bag):
-    """(cell, controller params, Replay) of a bag, read with the report's reader."""
-    from orbital_manipulation.tools.studies.bag_report import read_bag
-
-    data = read_bag(bag)
-    if len(data.times) == 0:
-        raise ValueError(f"{bag}: no paired joint samples of both arms")
-    rep = Replay(np.asarray(data.times, float), list(data.cell.joint_names), np.asarray(data.q, float),
-                 np.asarray(data.eye_times, float), list(data.eye_R), np.asarray(data.status_times, float),
-                 list(data.status))
-    return data.cell, data.params, rep
-
-
-def serve_bag(bag, host: str = "127.0.0.1", port: int = 8080, block: bool = True):
-    """``report --view BAG``: the same page with a time slider and a play toggle."""
-    cell, params, rep = load_replay(bag)
-    view = CellView(cell, params, cell.urdf(), host=host, port=port, title=f"replay {bag}",
-                    expect_eye=bool(len(rep.eye_times)))
-    t_end = float(rep.times[-1])
-    g = view.server.gui
-    with g.add_folder("replay"):
-        slider = g.add_slider("time (s)", min=0.0, max=max(t_end, 1e-3), step=0.01, initial_value=0.0)
-        play = g.add_checkbox("play", False)
-        speed = g.add_slider("speed", min=0.1, max=4.0, step=0.1, initial_value=1.0)
-
-    @slider.on_update
-    def _(_evt):
-        view.update(rep.state(float(slider.value)), image_period=0.0)
-
-    view.update(rep.state(0.0), image_period=0.0)
-    stop = threading.Event()
-
-    def player():
-        last = time.monotonic()
-        while not stop.wait(1.0 / 30.0):
-            now = time.monotonic()
-            if play.value:
-                t = float(slider.value) + (now - last) * float(speed.value)
-                slider.value = 0.0 if t > t_end else round(t, 2)
-            last = now
-
-    threading.Thread(target=player, daemon=True, name="replay-player").start()
-    view.stop_player = stop
-    view.slider, view.play = slider, play
-    print(f"replaying {bag} ({t_end:.2f} s) at {view.url}  (Ctrl-C to stop)", flush=True)
-    if not block:
-        return view
-    try:
-        while True:
-            time.sleep(1.0)
-    except KeyboardInterrupt:
-        pass
-    finally:
-        stop.set()
-        view.stop()
-    return view
