@@ -3,7 +3,9 @@
 The test process publishes what the graph would (the latched cell URDF on /robot_description,
 both arms' joint states, the eye pose and angle, controller/status) with the needle arm turning
 about its first joint; the viewer node (a real process) serves the page; chromium (selenium,
-/usr/bin/chromium) loads it. Checked: no console errors, the 3D scene shows both arms (their
+/usr/bin/chromium) loads it. Checked: no console errors, the page opens on the eye close-up (the
+fundus filling the centre of the view; in the replay test, the camera state the browser reports to
+the server: looking at c from a few eye radii), one click shows the whole cell with both arms (their
 colours, each on its side of the cell) and the eye (at the centre of the view, where the camera
 looks), and two screenshots a second apart differ where the needle arm moved and not where the
 light-guide arm stands. The screenshots are kept under the test's tmp dir (path printed).
@@ -147,6 +149,44 @@ class CellPublisher:
         self.probe.close()
 
 
+def test_rcm_point_is_where_the_shaft_crosses_the_sphere():
+    """core.eye.rcm_point (the view's insertion points): on the sphere, behind the tip on the shaft."""
+    from orbital_manipulation.core.eye import rcm_point
+
+    r, t = 0.012, np.array([0.002, -0.001, -0.004])
+    l = np.array([0.3, -0.2, -0.9]) / np.linalg.norm([0.3, -0.2, -0.9])
+    p = rcm_point(t, l, r)
+    assert abs(np.linalg.norm(p) - r) < 1e-15 and np.dot(t - p, l) > 0
+    assert np.linalg.norm(np.cross(t - p, l)) < 1e-15
+    assert rcm_point(np.array([0.02, 0.03, 0.0]), np.array([0.0, 0.0, 1.0]), r) is None   # misses the eye
+
+
+def close_up(img):
+    """The canvas when the eye fills the view (the fundus red over 3 % of it and at its centre), else None."""
+    H, W = img.shape[:2]
+    red = red_mask(img)
+    centre = red[H // 2 - 40:H // 2 + 40, W // 2 - 40:W // 2 + 40]
+    return img if red.sum() > 0.03 * H * W and centre.sum() > 400 else None
+
+
+def whole_cell(img):
+    """The canvas when both arms are drawn and the eye is small (under 1 % of it), else None."""
+    H, W = img.shape[:2]
+    arms = blue_mask(img).sum() > 300 and green_mask(img).sum() > 300
+    return img if arms and red_mask(img).sum() < 0.01 * H * W else None
+
+
+def client_camera(server, timeout=30.0):
+    """The camera the first connected browser reports to the viser server (world frame)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        clients = list(server.get_clients().values())
+        if clients and clients[0].camera._state.update_timestamp > 0.0:
+            return clients[0].camera
+        time.sleep(0.1)
+    raise AssertionError(f"no browser reported its camera within {timeout} s")
+
+
 def test_view_in_headless_chromium(tmp_path, cell):
     require_chromium()
     shots = tmp_path / "view_screenshots"
@@ -167,12 +207,15 @@ def test_view_in_headless_chromium(tmp_path, cell):
         pub = CellPublisher(cell)
         browser = Browser()
         browser.get(url)
+        from selenium.webdriver.common.by import By
 
-        def scene_ready():
-            img = browser.canvas()
-            return img if blue_mask(img).sum() > 300 and green_mask(img).sum() > 300 else None
-
-        first = browser.wait_for(scene_ready, 90.0, "both arms drawn in the 3D canvas")
+        # the page opens on the eye close-up: the fundus fills the centre of the view
+        close = browser.wait_for(lambda: close_up(browser.canvas()), 90.0, "the eye close-up (fundus filling the view)")
+        save_png(shots / "close_up.png", close)
+        (shots / "close_up_page.png").write_bytes(browser.driver.get_screenshot_as_png())
+        # the whole cell, one click away: the eye becomes a dot and both arms come into view
+        browser.driver.find_element(By.XPATH, "//button[normalize-space(.)='whole cell']").click()
+        first = browser.wait_for(lambda: whole_cell(browser.canvas()), 60.0, "both arms drawn in the whole cell")
         page = browser.driver.get_screenshot_as_png()
         (shots / "page.png").write_bytes(page)
         # two canvas screenshots a second apart (the needle arm keeps turning)
@@ -190,7 +233,7 @@ def test_view_in_headless_chromium(tmp_path, cell):
         blue, green = blue_mask(a) | blue_mask(b), green_mask(a)
         ys, xs = np.nonzero(blue_mask(a))
         yg, xg = np.nonzero(green)
-        # camera at c + (1.15, 0, 0.35) looking at c, z up: +y (the needle arm's base) is screen right
+        # camera at c + (1.5, 0, 0.45) looking at c, z up: +y (the needle arm's base) is screen right
         assert xs.mean() > W / 2 > xg.mean(), (xs.mean(), xg.mean(), W)
         # the eye (fundus red through the sclera) where the camera looks: the centre of the canvas
         centre = red_mask(a)[H // 2 - 20:H // 2 + 20, W // 2 - 20:W // 2 + 20]
@@ -207,8 +250,6 @@ def test_view_in_headless_chromium(tmp_path, cell):
         lg_only = green & ~dilate(~green, 2) & ~dilate(blue, 6)
         assert (changed & lg_only).sum() <= 0.01 * max(lg_only.sum(), 1), "the light-guide arm changed"
         # the controls call the controller's services (asynchronously) and show the reply
-        from selenium.webdriver.common.by import By
-
         drv = browser.driver
         drv.find_element(By.XPATH, "//button[normalize-space(.)='hold']").click()
         browser.wait_for(lambda: ("hold", None) in pub.calls or None, 30.0, "controller/hold called")
@@ -239,13 +280,14 @@ def test_view_in_headless_chromium(tmp_path, cell):
 def write_bag(path: Path, cell, params, duration=0.6, every=10):
     """A small rosbag2 bag (the project's BagWriter, rosbags CDR) of a closed-loop simulation: both
     arms' joint states, the eye pose and the controller status, and params.yaml."""
-    from rosbags.typesys.stores.ros2_jazzy import (builtin_interfaces__msg__Time as Time,
-                                                   geometry_msgs__msg__Point as Point,
-                                                   geometry_msgs__msg__Pose as Pose,
-                                                   geometry_msgs__msg__PoseStamped as PoseStamped,
-                                                   geometry_msgs__msg__Quaternion as Quaternion,
-                                                   sensor_msgs__msg__JointState as JointState,
-                                                   std_msgs__msg__Header as Header, std_msgs__msg__String as String)
+    from rosbags.typesys.stores.ros2_jazzy import builtin_interfaces__msg__Time as Time
+    from rosbags.typesys.stores.ros2_jazzy import geometry_msgs__msg__Point as Point
+    from rosbags.typesys.stores.ros2_jazzy import geometry_msgs__msg__Pose as Pose
+    from rosbags.typesys.stores.ros2_jazzy import geometry_msgs__msg__PoseStamped as PoseStamped
+    from rosbags.typesys.stores.ros2_jazzy import geometry_msgs__msg__Quaternion as Quaternion
+    from rosbags.typesys.stores.ros2_jazzy import sensor_msgs__msg__JointState as JointState
+    from rosbags.typesys.stores.ros2_jazzy import std_msgs__msg__Header as Header
+    from rosbags.typesys.stores.ros2_jazzy import std_msgs__msg__String as String
 
     from orbital_manipulation.core.controller import Controller
     from orbital_manipulation.core.eye import eye_rotation
@@ -284,7 +326,7 @@ def write_bag(path: Path, cell, params, duration=0.6, every=10):
 
 
 def test_report_view_replays_a_bag_with_a_time_slider(tmp_path, cell, params):
-    from orbital_manipulation.tools.view_scene import load_replay, serve_bag
+    from orbital_manipulation.view.replay import load_replay, serve_bag
 
     require_chromium()
     shots = tmp_path / "replay_screenshots"
@@ -305,24 +347,31 @@ def test_report_view_replays_a_bag_with_a_time_slider(tmp_path, cell, params):
         browser.get(view.url)
         from selenium.webdriver.common.by import By
 
-        first = browser.wait_for(lambda: (lambda img: img if blue_mask(img).sum() > 300 and
-                                          green_mask(img).sum() > 300 else None)(browser.canvas()),
-                                 90.0, "both arms drawn in the replay")
-        save_png(shots / "replay_start.png", first)
-        assert browser.driver.find_elements(By.XPATH, "//*[contains(text(), 'time (s)')]"), "no time slider"
-        # the eye close-up (camera button), then the slider to the end: the needle moved there
-        button = browser.driver.find_element(By.XPATH, "//button[contains(., 'eye close-up')]")
-        button.click()
-        close = browser.wait_for(lambda: (lambda img: img if red_mask(img).sum() > 2000 else None)(browser.canvas()),
-                                 30.0, "the eye close-up (fundus filling the view)")
+        # the page opens on the eye close-up: the browser's camera looks at c from a few eye radii
+        cam = client_camera(view.server)
+        c, r = np.asarray(cell.center, float), cell.radius
+        look_at, position = np.asarray(cam.look_at, float), np.asarray(cam.position, float)
+        assert np.linalg.norm(look_at - c) < 0.1 * r, (look_at, c)
+        assert r < np.linalg.norm(position - c) < 6.0 * r, (position, c, r)
+        close = browser.wait_for(lambda: close_up(browser.canvas()), 90.0, "the eye close-up (fundus filling the view)")
         save_png(shots / "closeup_start.png", close)
+        assert browser.driver.find_elements(By.XPATH, "//*[contains(text(), 'time (s)')]"), "no time slider"
+        # the slider to half the bag: the needle moved there
         a = browser.canvas()
         view.slider.value = float(rep.times[-1] / 2)       # half a circle later: the needle 4 mm away
-        b = browser.wait_for(lambda: (lambda img: img if (np.abs(img.astype(int) - a.astype(int)).max(axis=2) > 40).sum()
-                                      > 100 else None)(browser.canvas()), 30.0, "the view following the slider")
+        def moved():
+            img = browser.canvas()
+            return img if (np.abs(img.astype(int) - a.astype(int)).max(axis=2) > 40).sum() > 100 else None
+
+        b = browser.wait_for(moved, 30.0, "the view following the slider")
         save_png(shots / "closeup_later.png", b)
         page = browser.driver.get_screenshot_as_png()
         (shots / "replay_page.png").write_bytes(page)
+        # the whole cell, one click away; the camera moves out to it
+        browser.driver.find_element(By.XPATH, "//button[normalize-space(.)='whole cell']").click()
+        cell_view = browser.wait_for(lambda: whole_cell(browser.canvas()), 30.0, "both arms drawn in the whole cell")
+        save_png(shots / "replay_whole_cell.png", cell_view)
+        assert np.linalg.norm(np.asarray(client_camera(view.server).position, float) - c) > 0.5
         text = browser.driver.find_element(By.TAG_NAME, "body").text
         assert "t: " in text and "mode: orbital" in text, text[:500]
         errors = browser.errors()
