@@ -347,14 +347,15 @@ def test_report_view_replays_a_bag_with_a_time_slider(tmp_path, cell, params):
         browser.get(view.url)
         from selenium.webdriver.common.by import By
 
-        # the page opens on the eye close-up: the browser's camera looks at c from a few eye radii
+        # the page opens on the eye close-up: once drawn, the camera the browser reports to the server
+        # looks at c from a few eye radii
+        close = browser.wait_for(lambda: close_up(browser.canvas()), 90.0, "the eye close-up (fundus filling the view)")
+        save_png(shots / "closeup_start.png", close)
         cam = client_camera(view.server)
         c, r = np.asarray(cell.center, float), cell.radius
         look_at, position = np.asarray(cam.look_at, float), np.asarray(cam.position, float)
         assert np.linalg.norm(look_at - c) < 0.1 * r, (look_at, c)
         assert r < np.linalg.norm(position - c) < 6.0 * r, (position, c, r)
-        close = browser.wait_for(lambda: close_up(browser.canvas()), 90.0, "the eye close-up (fundus filling the view)")
-        save_png(shots / "closeup_start.png", close)
         assert browser.driver.find_elements(By.XPATH, "//*[contains(text(), 'time (s)')]"), "no time slider"
         # the slider to half the bag: the needle moved there
         a = browser.canvas()
