@@ -22,7 +22,7 @@ import numpy as np
 
 from orbital_manipulation.bags.io import position, quaternion, sample_stamps, stamp_ns
 from orbital_manipulation.bags.topics import TIP_TOPICS
-from orbital_manipulation.core.eye import rotation_angle, tilt_angle
+from orbital_manipulation.core.eye import rcm_point, rotation_angle, tilt_angle
 from orbital_manipulation.core.geometry import matrix_from_quat
 
 TIP_TOPIC = TIP_TOPICS[0]        # the needle tip
@@ -128,17 +128,10 @@ def transport_latency(target, device_stamps, window=None) -> np.ndarray:
 # ------------------------------------------------------------------ RCM chord
 def rcm_chords(cell, needle_poses, light_poses) -> np.ndarray:
     """|p1 - p2| (m) of pose pairs ((position, quaternion xyzw) world): each RCM where the shaft
-    (the pose's z axis through the tip) crosses the eye sphere, the root s > 0 of
-    |t - s l - c|^2 = r^2."""
+    (the pose's z axis through the tip) crosses the eye sphere (``core.eye.rcm_point``)."""
     def rcm(pose):
         p, o = pose
-        t = p - cell.center
-        lz = matrix_from_quat(o)[:, 2]
-        b = float(t @ lz)
-        disc = b * b - (float(t @ t) - cell.radius ** 2)
-        if disc < 0:
-            return None
-        return t - (b + math.sqrt(disc)) * lz
+        return rcm_point(p - cell.center, matrix_from_quat(o)[:, 2], cell.radius)
 
     out = []
     for a, b in zip(needle_poses, light_poses):

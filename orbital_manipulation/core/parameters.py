@@ -220,7 +220,7 @@ NODE_SCHEMAS: dict[str, dict] = {
         "csv": {"file": Str(doc="t,x,y,z[,qx,qy,qz,qw][,clutch] in s and m"),
                 "loop": Bool(doc="start again at the end")},
     },
-    # the browser view (tools.view_scene), served on 127.0.0.1 only
+    # the browser view (view/scene.py), served on 127.0.0.1 only
     "viewer": {
         "port": Num(integer=True, min=1024, max=65535, doc="http://127.0.0.1:<port> (the next free one if taken)"),
         "rate_hz": Num(min=1.0, max=60.0, unit="Hz", doc="redraw rate (the 3D scene and the numbers)"),

@@ -61,7 +61,7 @@ def add_arguments(p):
     p.add_argument("--max-samples", type=cli_number(Num(integer=True, min=2, max=10**7)), default=4000,
                    help="joint samples evaluated at most (default 4000)")
     p.add_argument("--view", action="store_true",
-                   help="replay the bag in the browser view (tools.view_scene) with a time slider instead")
+                   help="replay the bag in the browser view (view/replay.py) with a time slider instead")
     p.add_argument("--port", type=cli_number(Num(integer=True, min=1, max=65535)), default=8080,
                    help="--view: port on 127.0.0.1 (default 8080)")
 
@@ -75,7 +75,7 @@ def main(args) -> int:
     if note:
         print(f"report: {note}")
     if getattr(args, "view", False):
-        from orbital_manipulation.tools.view_scene import serve_bag
+        from orbital_manipulation.view.replay import serve_bag
 
         try:
             serve_bag(bag, port=args.port)
