@@ -20,7 +20,7 @@ planned. A velocity without position is integrated at the node's rate until the 
 
 Both moves (``step``, and the set-point move of ``command``) are one compiled kernel each
 (``core/compiled.py``): the control host calls them twice per cycle in its 1 kHz loop, where
-the ~20 small numpy calls they replace cost ~100 us per cycle on a 2-core VM.
+the ~20 small numpy calls they replace cost far more there (docs/reference/compiled_stack.md).
 """
 
 from __future__ import annotations

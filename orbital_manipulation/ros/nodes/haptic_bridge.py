@@ -219,9 +219,8 @@ class HapticBridgeNode(OMNode):
             return
         handle = self._device_sub.handle
         while True:
-            # the sample's CDR bytes, decoded by the Jazzy typestore (rosbags): rclpy's conversion
-            # to its message classes, field by field in Python, costs 83 us a PoseStamped on the
-            # AMD EPYC VM of docs/reference/control_host.md (session 10), this 44 us with the take
+            # the sample's CDR bytes, decoded by the Jazzy typestore (rosbags): about half the cost of
+            # rclpy's field-by-field conversion (measured: docs/notebook/control_host.md)
             with handle:         # what rclpy's executors do to take a message
                 taken = handle.take_message(PoseStamped, True)
             if taken is None:
