@@ -49,7 +49,8 @@ setup(
     ],
     install_requires=requires,
     extras_require={"test": ["pytest>=7", "hypothesis>=6", "example-robot-data>=4", "colcon-common-extensions",
-                             "psutil>=5", "selenium>=4"]},   # selenium drives Debian's chromium (test_view)
+                             # selenium drives Debian's chromium (test_view); ruff: test_lint
+                             "psutil>=5", "selenium>=4", "ruff>=0.5"]},
     python_requires=">=3.11",
     zip_safe=False,
     maintainer="orbital_manipulation developers",

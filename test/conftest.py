@@ -2,6 +2,7 @@
 
 import os
 import tempfile
+from pathlib import Path
 
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"   # never discover beyond this machine
 os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
@@ -50,18 +51,14 @@ def rng():
     return np.random.default_rng(20230529)
 
 
-#: the ROS-free tests of the core, the devices and the contract: no rclpy, no processes, no
-#: closed-loop studies (``pytest -m core``, the fast subset; colcon test runs it in CI)
-CORE_MODULES = {
-    "test_geometry", "test_kinematics", "test_eye", "test_constraints", "test_compiled_stack", "test_config",
-    "test_controller", "test_step_check", "test_step_budget", "test_safety_check", "test_control_loop",
-    "test_patterns", "test_haptic", "test_units", "test_interfaces",
-}
+#: the ROS-free, fast tests of the core: the folder test/core/ (``pytest -m core`` or ``pytest test/core``;
+#: colcon test runs them in CI). The other folders follow the package's layers: devices, bags, ros, tools.
+CORE_DIR = Path(__file__).resolve().parent / "core"
 
 
 def pytest_collection_modifyitems(config, items):
     for item in items:
-        if item.module.__name__.rsplit(".", 1)[-1] in CORE_MODULES:
+        if CORE_DIR in Path(str(item.path)).resolve().parents:
             item.add_marker(pytest.mark.core)
 
 

@@ -52,7 +52,7 @@ class JointSamples:
 def bag_parameters(path: str | Path, cell=None):
     """(cell, validated controller parameters, validated shared section) from the bag's params.yaml."""
     from orbital_manipulation.core.cell import Cell
-    from orbital_manipulation.core.config import recorded_shared
+    from orbital_manipulation.core.parameters import recorded_shared
 
     params_file = Path(path) / PARAMS_NAME
     if not params_file.is_file():

@@ -8,13 +8,14 @@ the controller (every vector relative to the eye centre c, Jacobians full width)
 from __future__ import annotations
 
 import xml.etree.ElementTree as ET
+
 import numpy as np
 
 from orbital_manipulation.core.compiled import kernel, refresh_stale_caches
-from orbital_manipulation.core.config import ConfigError
 from orbital_manipulation.core.eye import tip_to_rcm_distance_gradient
 from orbital_manipulation.core.kinematics import ArmModel, lwa_linear, rpy_placement
 from orbital_manipulation.core.resources import resolve
+from orbital_manipulation.core.spec import ConfigError
 
 ARM_KEYS = ("needle_arm", "light_guide_arm")
 
@@ -315,7 +316,7 @@ class Cell:
 def load_cell(path=None) -> tuple[Cell, dict]:
     """The cell and the validated controller parameters of a (partial) parameter file layered
     over config/default.yaml (None: the defaults)."""
-    from orbital_manipulation.core.config import load_shared
+    from orbital_manipulation.core.parameters import load_shared
 
     shared = load_shared(path)
     return Cell.from_config(shared["cell"]), shared["controller"]

@@ -3,7 +3,7 @@
 All positions are relative to the eye centre c (docs/reference/math.md sections 4 and 7). The RCM geometry
 (d_i, its gradient, p_i and J_p) is a compiled kernel used by ``Cell.state`` for every step.
 The paper's d(h1)/dt, its eq. 17 and the sign in its eq. 19 are misprinted; the forms here
-are the corrected ones, proven against finite differences in test/test_eye.py.
+are the corrected ones, proven against finite differences in test/core/test_eye.py.
 """
 
 from __future__ import annotations

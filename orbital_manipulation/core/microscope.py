@@ -1,6 +1,6 @@
 """The microscope and the fundus grid: which fundus points the surgical microscope sees.
 
-Model (parameters in ``cell.microscope``; docs/view_and_force.md):
+Model (parameters in ``cell.microscope``; docs/reference/view_and_force.md):
 
 * The eye is a sphere of radius r about the fixed centre c. Its **pupil** is an eye-fixed
   circular opening of radius ``a = pupil_radius`` at the top of the eye: the disc of centre

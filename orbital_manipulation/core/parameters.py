@@ -10,19 +10,17 @@ carry it, and ``markdown_table`` renders docs/reference/parameters.md from it an
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 from orbital_manipulation.core.config import (
-    Bool,
-    ConfigError,
-    Num,
-    NumList,
-    Str,
-    StrList,
+    deep_merge,
     default_config_path,
+    merge_files,
+    node_parameters,
     read_parameter_file,
-    schema_keys,
     to_ros_overrides,
 )
+from orbital_manipulation.core.spec import Bool, ConfigError, Num, NumList, Str, StrList, schema_keys, validate
 
 
 def arm(which: str) -> dict:
@@ -75,7 +73,8 @@ SHARED = {
     },
     "controller": {
         "mode": Str(choices=("orbital", "fixed"), doc="orbital manipulation, or conventional fixed RCMs"),
-        "rate_hz": Num(gt=0.0, max=10000.0, unit="Hz", doc="control rate 1/T (docs/reference/math.md sec. 2: VFIs leak at 4 ms)"),
+        "rate_hz": Num(gt=0.0, max=10000.0, unit="Hz",
+                       doc="control rate 1/T (docs/reference/math.md sec. 2: VFIs leak at 4 ms)"),
         "beta": Num(min=0.0, max=1.0, doc="priority of the needle task (paper eq. 4)"),
         "eta": Num(gt=0.0, unit="1/s", doc="task gain"),
         "damping": Num(min=0.0, doc="lambda, joint-velocity damping"),
@@ -89,7 +88,8 @@ SHARED = {
             "rcm": gain_distance("C_R (fixed mode)"),
             "retina": {"margin": Num(gt=0.0, max=1.0, unit="m", doc="C_r: |t2| <= r - margin"),
                        "gain": gain("C_r")},
-            "eye_wall": {"enabled": Bool(doc="C_w (extension, docs/reference/reach.md); false: exactly the paper's stacks"),
+            "eye_wall": {"enabled": Bool(doc="C_w (extension, docs/reference/reach.md); "
+                                             "false: exactly the paper's stacks"),
                          "margin": Num(min=0.0, max=1.0, unit="m", doc="C_w: needle |t1| <= r - margin (0: fundus "
                                                                        "targets on the retina)"),
                          "gain": gain("C_w")},
@@ -295,3 +295,29 @@ def missing_docs() -> list[str]:
 
 if __name__ == "__main__":
     print(markdown_table(), end="")
+
+
+# ---------------------------------------------------------------- a loaded file against the spec
+def load_shared(path: str | Path | None = None) -> dict:
+    """Validated ``cell`` + ``controller`` parameters of a (possibly partial) parameter file
+    layered over ``config/default.yaml`` (``merge_files``: as ``launch --config`` does)."""
+    data = merge_files(path)
+    shared = node_parameters(data, None)
+    return validate(shared, SHARED)
+
+
+def recorded_shared(path: str | Path) -> tuple[dict, list[str]]:
+    """(validated ``cell`` + ``controller`` parameters, keys filled in) of a recorded parameter
+    file (a bag's ``params.yaml``): a key this version has and the recording lacks (a bag recorded
+    before the key existed) takes ``config/default.yaml``'s value and is named in the list; a
+    wrong or unknown key still raises ``ConfigError``."""
+    recorded = node_parameters(read_parameter_file(path), None)
+    defaults = node_parameters(read_parameter_file(default_config_path()), None)
+    present = to_ros_overrides(recorded)          # its dotted leaf keys
+    filled = [k for k in schema_keys(SHARED) if k not in present]
+    return validate(deep_merge(defaults, recorded) if filled else recorded, SHARED), filled
+
+
+def validate_node(params: dict, node_schema: dict) -> dict:
+    """Validate a node's full parameter set: the shared schema plus the node's own keys."""
+    return validate(params, {**SHARED, **node_schema})

@@ -17,7 +17,7 @@ of ``geometry.py``'s distances. It re-derives
 
 Margins use the controller's convention (metres, radians for ``C_i``; >= 0 holds; squared
 distances converted back to plain distances), so on the same trajectory they must agree with
-``StepResult.margins`` to round-off: ``test/test_safety_check.py`` checks 1e-9, which
+``StepResult.margins`` to round-off: ``test/core/test_safety_check.py`` checks 1e-9, which
 validates both implementations. Extra invariants the controller has no row for:
 ``inside_eye.<arm>`` (r - |t_i|, the tip is inside the eye; the RCM is undefined otherwise),
 ``C_j.lower/upper.<joint>`` (rad) and, when sample times are given, ``velocity.<joint>``

@@ -28,7 +28,8 @@ tolerance, which matters on a boundary, inside it). This lets the arms keep slid
 behaviour) instead of stopping on it. If that does not pass, the QP is solved again with the
 joint-velocity box shrunk by ``SHRINK`` (up to ``ATTEMPTS`` times; the second-order leak falls
 with the square of the step, the first-order progress only linearly, so a smaller step passes),
-each smaller step corrected once more if it still crosses, and, if no step passes, the arms hold still (zero velocity) with the reason. In ordinary motion the first step passes and the only cost is
+each smaller step corrected once more if it still crosses, and, if no step passes, the arms hold
+still (zero velocity) with the reason. In ordinary motion the first step passes and the only cost is
 the one kinematics evaluation, which ``Controller`` reuses at the next step when the next
 configuration is exactly ``q + T qdot`` (simulation).
 

@@ -14,7 +14,8 @@ Per device sample, with the clutch held (button 0 pressed = engaged):
 ``t_anchor`` is the needle's measured tip at the engage instant and ``p_dev,anchor`` the device
 position then, so engaging the clutch never makes the needle jump. Released clutch, a silent
 device (no good sample for ``timeout`` s) or rejected input (NaN/Inf, a jump larger than
-``max_jump`` from a sample less than ``timeout`` s old, a stamp older than ``max_age``) hold the needle where it is (the measured tip at that instant);
+``max_jump`` from a sample less than ``timeout`` s old, a stamp older than ``max_age``) hold the
+needle where it is (the measured tip at that instant);
 when good input returns the motion restarts from a fresh anchor, again without a jump.
 
 ``ForceFeedback`` computes the force command of ``/touch/servo_cf``: the hand is pushed back when
@@ -389,7 +390,8 @@ class ForceFeedback:
         # the inputs counts as at most MAX_FORCE_DT (no jump after a stall)
         dt = 0.0 if self._last_t is None else min(max(t - self._last_t, 0.0), MAX_FORCE_DT)
         self._last_t = t
-        self._filtered = self._filtered + (1.0 - math.exp(-2.0 * math.pi * p.cutoff_hz * dt)) * (target - self._filtered)
+        alpha = 1.0 - math.exp(-2.0 * math.pi * p.cutoff_hz * dt)
+        self._filtered = self._filtered + alpha * (target - self._filtered)
         step = self._filtered - self.force
         k = float(np.linalg.norm(step))
         if k > p.rate_limit * dt:

@@ -14,7 +14,7 @@ A session is a pure function of ``(seed, mode, duration)`` (``random_session``: 
 seeded with ``seed``; the mode only overrides the drawn starting mode, so the rest of a seed's
 session is the same in both modes), and its result is a pure function of the session and the
 parameter file, so a campaign row can be replayed anywhere (``orbital_manipulation simulate
---seed S --mode M --duration D``). Used by ``test/test_randomized.py`` (hypothesis draws the
+--seed S --mode M --duration D``). Used by ``test/devices/test_randomized.py`` (hypothesis draws the
 seeds), ``orbital_manipulation campaign`` and ``simulate --seed``.
 
 Lives in ``devices`` (not ``core``) because it drives the haptic bridge: devices import core only.

@@ -82,8 +82,8 @@ import time
 import numpy as np
 from trajectory_msgs.msg import JointTrajectory
 
-from orbital_manipulation.core.config import ConfigError
 from orbital_manipulation.core.controller import StartupError
+from orbital_manipulation.core.spec import ConfigError
 from orbital_manipulation.ros.host_records import HostPublisher, RecordBatch
 from orbital_manipulation.ros.interfaces import ARMS, PACKED_COMMAND_TOPIC, PACKED_JOINT_TOPIC, qos_profile, relative
 from orbital_manipulation.ros.node import OMNode

@@ -10,7 +10,7 @@ device ``touch``. Topic and service names below are absolute and written only he
 takes every name it publishes, subscribes, serves or calls through ``absolute(name)``,
 ``relative(name)`` (the robot-side nodes: a node started in a namespace then publishes under
 it) or ``arm_relative(leaf)`` (the arm interface, started in ``/<arm>``), which refuse a name
-that is not in the contract; ``test/test_interfaces.py`` checks every such call of the nodes
+that is not in the contract; ``test/ros/test_interfaces.py`` checks every such call of the nodes
 without starting one.
 """
 

@@ -8,7 +8,7 @@ Parameters (``OMNode``)
     raises on such a value): ``OMNode`` reads the overrides, turns NOT_SET into ``[]``, declares
     every parameter (the NOT_SET ones dynamically typed), un-flattens them
     (``config.from_ros_overrides``) and validates them against ``NODE_SCHEMAS[name]``
-    (``config.validate_node``). ``self.params`` is the validated nested dict.
+    (``parameters.validate_node``). ``self.params`` is the validated nested dict.
 
 Pre-check (``check_params_file``)
     What rcl would refuse with an unreadable message (bad YAML, mixed-type arrays such as
@@ -22,9 +22,10 @@ import os
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
-from orbital_manipulation.core.config import ConfigError, from_ros_overrides, validate_node
+from orbital_manipulation.core.config import from_ros_overrides
+from orbital_manipulation.core.parameters import NODE_SCHEMAS, SHARED, spec_of, validate_node
+from orbital_manipulation.core.spec import ConfigError
 from orbital_manipulation.ros.diagnostics import Throttle, log_at
-from orbital_manipulation.core.parameters import NODE_SCHEMAS, SHARED, spec_of
 from orbital_manipulation.ros.params import parameter_descriptor
 
 LOCALHOST_ENV = "ROS_AUTOMATIC_DISCOVERY_RANGE"

@@ -17,7 +17,7 @@ def parameter_descriptor(name: str, ptype, spec, live: bool = False) -> Paramete
     (``additional_constraints``); ``ros2 param describe`` shows them."""
     from rcl_interfaces.msg import FloatingPointRange, IntegerRange
 
-    from orbital_manipulation.core.config import Num, Str
+    from orbital_manipulation.core.spec import Num, Str
 
     access = "live: takes effect while running" if live else "read-only: set at start-up"
     text = [getattr(spec, "doc", "")]

@@ -24,7 +24,7 @@ import signal
 import sys
 import traceback
 
-from orbital_manipulation.core.config import ConfigError
+from orbital_manipulation.core.spec import ConfigError
 from orbital_manipulation.ros.node import check_params_file, params_files, safe_environment
 
 # exit codes

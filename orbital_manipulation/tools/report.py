@@ -52,7 +52,7 @@ def make_report(bag, out, max_samples=4000) -> dict:
 
 
 def add_arguments(p):
-    from orbital_manipulation.core.config import Num, cli_number
+    from orbital_manipulation.core.spec import Num, cli_number
 
     p.add_argument("bag", metavar="BAG_DIR",
                    help="rosbag2 folder recorded by the node graph (with params.yaml), or a folder of bags "

@@ -21,7 +21,7 @@ from orbital_manipulation.tools.arguments import non_negative_int
 
 
 def add_arguments(p):
-    from orbital_manipulation.core.config import Num, cli_number
+    from orbital_manipulation.core.spec import Num, cli_number
 
     p.add_argument("--config", help="a (partial) ROS 2 parameter file layered over config/default.yaml "
                                     "(as `launch --config`)")
@@ -40,7 +40,7 @@ def add_arguments(p):
 def main(args) -> int:
     from pathlib import Path
 
-    from orbital_manipulation.core.config import ConfigError
+    from orbital_manipulation.core.spec import ConfigError
 
     if args.bag and Path(args.bag).exists():
         print(f"simulate: --bag {args.bag} exists (a bag is never overwritten); choose another folder",
@@ -53,10 +53,8 @@ def main(args) -> int:
         return 2
     if args.seed is not None:
         return _session(args, cell, params)
-    from orbital_manipulation.core.controller import Controller
+    from orbital_manipulation.core.controller import Controller, StartupError
     from orbital_manipulation.core.simulation import circle, simulate
-
-    from orbital_manipulation.core.controller import StartupError
 
     duration = 4.0 if args.duration is None else args.duration
     try:

@@ -1,9 +1,10 @@
 """Record the pre-compiled implementation's rows, margins and closed-loop trajectories (test/data/reference_stack.npz).
 
 Run once at commit 9fd3770 (before the compiled stack: it calls the removed Controller.constraint_rows);
-kept to document what the file holds. test/test_compiled_stack.py compares against it.
+kept to document what the file holds. test/core/test_compiled_stack.py compares against it.
 """
 import numpy as np
+
 from orbital_manipulation.core.cell import load_cell
 from orbital_manipulation.core.controller import Controller
 from orbital_manipulation.core.simulation import circle, simulate
@@ -18,10 +19,13 @@ for mode in ("fixed", "orbital"):
         q = cell.q0 + rng.normal(scale=0.004, size=cell.n)
         st = cell.state(q)
         W, w, m = ctl.constraint_rows(st)
-        Qs.append(q); Ws.append(W); ws.append(w); Ms.append(list(m.values()))
+        Qs.append(q)
+        Ws.append(W)
+        ws.append(w)
+        Ms.append(list(m.values()))
     out[f"{mode}_names"] = np.array(list(m.keys()))
-    out[f"{mode}_q"] = np.array(Qs); out[f"{mode}_W"] = np.array(Ws)
-    out[f"{mode}_w"] = np.array(ws); out[f"{mode}_margins"] = np.array(Ms)
+    out[f"{mode}_q"], out[f"{mode}_W"] = np.array(Qs), np.array(Ws)
+    out[f"{mode}_w"], out[f"{mode}_margins"] = np.array(ws), np.array(Ms)
     # closed loop: the needle target on a 2 mm circle below the start tip, 1.5 s
     ctl = Controller(cell, params, mode=mode)
     tip = cell.state(cell.q0).arms[0].t + cell.center

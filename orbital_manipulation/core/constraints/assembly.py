@@ -6,7 +6,6 @@ import math
 
 import numpy as np
 
-from orbital_manipulation.core.config import ConfigError
 from orbital_manipulation.core.constraints import (
     ForwardConeConstraint,
     IlluminationConstraint,
@@ -22,6 +21,7 @@ from orbital_manipulation.core.constraints import (
     microscope_constraint,
     robots_constraint,
 )
+from orbital_manipulation.core.spec import ConfigError
 
 
 def build_stack(cell, mode: str, params: dict, registration: Registration):
@@ -61,8 +61,8 @@ def build_stack(cell, mode: str, params: dict, registration: Registration):
 
 
 def eye_wall_constraint(radius, margin, gain) -> RetinaConstraint:
-    """C_w (extension of the paper's stacks, docs/reference/math.md sec. 5, docs/reference/reach.md): the needle tip stays in
-    the eye, |t_1|^2 <= (r - m_w)^2 (safe zone): the form of C_r on the needle arm. m_w = 0 by
+    """C_w (extension of the paper's stacks, docs/reference/math.md sec. 5, docs/reference/reach.md): the
+    needle tip stays in the eye, |t_1|^2 <= (r - m_w)^2 (safe zone): the form of C_r on the needle arm. m_w = 0 by
     default (fundus targets lie on the retina: the needle must be able to touch it)."""
     if not margin < radius:
         raise ConfigError("controller.constraints.eye_wall.margin",

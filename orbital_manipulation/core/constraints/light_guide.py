@@ -8,7 +8,14 @@ from __future__ import annotations
 import math
 
 from orbital_manipulation.core.compiled import kernel
-from orbital_manipulation.core.constraints.base import FIRST_CONSTANT, RESTRICTED, SAFE, VFI, plain_margin, squared_margin
+from orbital_manipulation.core.constraints.base import (
+    FIRST_CONSTANT,
+    RESTRICTED,
+    SAFE,
+    VFI,
+    plain_margin,
+    squared_margin,
+)
 from orbital_manipulation.core.geometry import points_squared
 
 _COS2, _HALF_ANGLE = FIRST_CONSTANT, FIRST_CONSTANT + 1

@@ -3,7 +3,14 @@
 from __future__ import annotations
 
 from orbital_manipulation.core.compiled import kernel
-from orbital_manipulation.core.constraints.base import FIRST_CONSTANT, RESTRICTED, SAFE, VFI, plain_margin, squared_margin
+from orbital_manipulation.core.constraints.base import (
+    FIRST_CONSTANT,
+    RESTRICTED,
+    SAFE,
+    VFI,
+    plain_margin,
+    squared_margin,
+)
 from orbital_manipulation.core.geometry import point_to_plane, points_squared
 
 

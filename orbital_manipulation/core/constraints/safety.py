@@ -9,10 +9,20 @@ from __future__ import annotations
 import numpy as np
 
 from orbital_manipulation.core.compiled import kernel
-from orbital_manipulation.core.constraints.base import FIRST_CONSTANT, RESTRICTED, SAFE, VFI, plain_margin, squared_margin
-from orbital_manipulation.core.geometry import (moving_point_to_line_squared, point_to_line_squared, point_to_plane,
-                                                point_to_point_squared)
-
+from orbital_manipulation.core.constraints.base import (
+    FIRST_CONSTANT,
+    RESTRICTED,
+    SAFE,
+    VFI,
+    plain_margin,
+    squared_margin,
+)
+from orbital_manipulation.core.geometry import (
+    moving_point_to_line_squared,
+    point_to_line_squared,
+    point_to_plane,
+    point_to_point_squared,
+)
 
 
 @kernel

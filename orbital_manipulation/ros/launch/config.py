@@ -56,8 +56,9 @@ def node_specs(specs: list[NodeSpec]) -> list[NodeSpec]:
 # ------------------------------------------------------------------ configuration
 def build_config(args, bag: Path, params_path: Path) -> dict:
     """Merged parameter data with the command-line overrides; validated per node."""
-    from orbital_manipulation.core.config import ConfigError, deep_merge, merge_files, node_parameters, validate_node
-    from orbital_manipulation.core.parameters import NODE_SCHEMAS, check_vfi_controller
+    from orbital_manipulation.core.config import deep_merge, merge_files, node_parameters
+    from orbital_manipulation.core.parameters import NODE_SCHEMAS, check_vfi_controller, validate_node
+    from orbital_manipulation.core.spec import ConfigError
 
     data = merge_files(args.config)
     over = {"/**": {"ros__parameters": {"controller": {}}}}
@@ -102,8 +103,9 @@ def check_shared_section(data: dict) -> None:
     """The ``/**`` section holds the keys every node shares (``cell``, ``controller``): an unknown
     key there is named as a shared key, with the closest valid one, and, when it is a node's
     own key, the section it belongs in (``/**/<node>``)."""
-    from orbital_manipulation.core.config import ConfigError, node_parameters, schema_keys, suggestion, validate
+    from orbital_manipulation.core.config import node_parameters
     from orbital_manipulation.core.parameters import NODE_SCHEMAS, SHARED
+    from orbital_manipulation.core.spec import ConfigError, schema_keys, suggestion, validate
 
     shared = node_parameters(data, None)
     try:

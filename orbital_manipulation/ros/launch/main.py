@@ -72,7 +72,7 @@ EXIT_OK, EXIT_NODE, EXIT_CONFIG, EXIT_SAFETY = 0, 1, 2, 4
 
 
 def add_arguments(parser) -> None:
-    from orbital_manipulation.core.config import Num, cli_number
+    from orbital_manipulation.core.spec import Num, cli_number
 
     # numbers are checked by argparse (finite, in range): a bad value exits 2 before anything starts
     seconds0 = cli_number(Num(min=0.0, max=1e6), " (seconds; 0 = until Ctrl-C)")
@@ -154,7 +154,7 @@ class Run:
 def prepare(args) -> Run | int:
     """The bag folder (must not exist), the merged parameter file written for every node, and the
     children's environment; an exit code instead when the configuration is refused."""
-    from orbital_manipulation.core.config import ConfigError
+    from orbital_manipulation.core.spec import ConfigError
 
     bag = Path(args.bag) if args.bag else default_bag()
     bag = bag.resolve()

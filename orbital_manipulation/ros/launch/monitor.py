@@ -8,9 +8,9 @@ import json
 import math
 import time
 
+from orbital_manipulation.bags.figures import tracking_errors
 from orbital_manipulation.ros.interfaces import BRIDGE_INPUT_NAME, BRIDGE_INPUT_NAMESPACE, absolute
 from orbital_manipulation.ros.launch.config import NodeSpec, node_specs
-from orbital_manipulation.bags.figures import tracking_errors
 
 #: the control-rate streams the monitor takes only the first message of, and that the recorder
 #: must subscribe before the other nodes start

@@ -37,7 +37,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 
 from orbital_manipulation.core.cell import Cell
-from orbital_manipulation.core.config import ConfigError
+from orbital_manipulation.core.spec import ConfigError
 from orbital_manipulation.devices.arm_backend import make_backend
 from orbital_manipulation.ros.diagnostics import Diagnostics, log_at
 from orbital_manipulation.ros.interfaces import arm_relative

@@ -44,9 +44,8 @@ from rclpy.node import Node
 from sensor_msgs.msg import Joy
 from std_msgs.msg import Float64MultiArray, String
 
-from orbital_manipulation.bags.io import decode_cdr
-from orbital_manipulation.devices.haptic import ForceFeedback, ForceParams, HapticBridge, HapticParams
 from orbital_manipulation.bags.io import decode_cdr, stamp_ns
+from orbital_manipulation.devices.haptic import ForceFeedback, ForceParams, HapticBridge, HapticParams
 from orbital_manipulation.ros.diagnostics import Diagnostics
 from orbital_manipulation.ros.interfaces import BRIDGE_INPUT_NAME, BRIDGE_INPUT_NAMESPACE, absolute
 from orbital_manipulation.ros.msgs import LATCHED, STREAM_PUB, STREAM_SUB, pose_from_msg, pose_msg, time_msg

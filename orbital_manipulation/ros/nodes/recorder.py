@@ -26,8 +26,8 @@ from pathlib import Path
 import yaml
 from std_msgs.msg import String
 
-from orbital_manipulation.core.config import ConfigError
 from orbital_manipulation.bags.io import BagWriter, bag_bytes, default_bag_path, ros_type_name
+from orbital_manipulation.core.spec import ConfigError
 from orbital_manipulation.ros.diagnostics import Diagnostics
 from orbital_manipulation.ros.interfaces import CONTRACT_TOPICS, LATCHED_TOPICS, relative
 from orbital_manipulation.ros.msgs import LATCHED, RECORD

@@ -20,7 +20,7 @@ from __future__ import annotations
 from geometry_msgs.msg import PoseStamped
 from sensor_msgs.msg import Joy
 
-from orbital_manipulation.core.config import ConfigError
+from orbital_manipulation.core.spec import ConfigError
 from orbital_manipulation.devices.patterns import PatternError, make_pattern
 from orbital_manipulation.ros.diagnostics import Diagnostics
 from orbital_manipulation.ros.interfaces import absolute

@@ -79,8 +79,8 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
 from std_srvs.srv import SetBool, Trigger
 
-from orbital_manipulation.core.cell import Cell
 from orbital_manipulation.bags.io import stamp_ns
+from orbital_manipulation.core.cell import Cell
 from orbital_manipulation.core.control_loop import MAX_STEP_PERIOD, ControlLoop  # noqa: F401
 from orbital_manipulation.core.controller import StartupError, margin_names
 from orbital_manipulation.core.parameters import check_vfi_controller

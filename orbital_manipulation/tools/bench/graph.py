@@ -11,7 +11,6 @@ import sys
 import time
 from pathlib import Path
 
-
 from orbital_manipulation.tools.bench.machine import busy_loops
 
 

@@ -70,7 +70,7 @@ from orbital_manipulation.tools.bench.step import MEASURED, STACKS, scaling_dof,
 
 
 def add_arguments(parser) -> None:
-    from orbital_manipulation.core.config import Num, cli_number
+    from orbital_manipulation.core.spec import Num, cli_number
 
     parser.add_argument("--quick", action="store_true", help="shortened run (whole bench under a minute)")
     parser.add_argument("--json", metavar="FILE", default=None, help="write every figure to FILE")
@@ -151,7 +151,7 @@ def print_floor(f) -> None:
 
 
 def run(args) -> dict:
-    from orbital_manipulation.core.config import load_shared
+    from orbital_manipulation.core.parameters import load_shared
 
     steps = args.steps or (1500 if args.quick else 5000)
     shared = load_shared()

@@ -6,7 +6,7 @@ from orbital_manipulation.tools import distributed
 
 
 def add_arguments(p):
-    from orbital_manipulation.core.config import Num, cli_number
+    from orbital_manipulation.core.spec import Num, cli_number
 
     count = cli_number(Num(integer=True, min=1, max=100000))
     seconds = cli_number(Num(gt=0.0, max=3600.0), " (seconds)")

@@ -216,9 +216,9 @@ def run_simulated(config=None, half_mm=5.0, spacing_mm=2.5, speed=5e-3, grid_mm=
 def run_bag(bag, config=None, grid_mm=0.1, progress=print):
     """Score a recorded bag: eye rotations from /eye/measured_cp when recorded, else from the
     joint states (RCMs -> Kabsch, docs/reference/math.md section 7)."""
-    from orbital_manipulation.core.cell import load_cell
     from orbital_manipulation.bags.analysis import eye_rotations_from_bag
     from orbital_manipulation.bags.data import load
+    from orbital_manipulation.core.cell import load_cell
 
     cell, params = load_cell(config)
     data = load(bag)

@@ -1,4 +1,5 @@
-"""``orbital_manipulation study manipulability``: the study's CSV, JSON summary and plot (docs/reach.md section 4).
+"""``orbital_manipulation study manipulability``: the study's CSV, JSON summary and plot
+(docs/reference/reach.md section 4).
 
 The protocol (targets, measures, positioning, the study, the summary) is ``manipulability``.
 """

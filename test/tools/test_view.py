@@ -25,7 +25,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from browser_helpers import Browser, blue_mask, dilate, green_mask, red_mask, require_chromium, save_png
 from node_helpers import DEFAULT, Probe, write_params
 
@@ -297,11 +296,11 @@ def write_bag(path: Path, cell, params, duration=0.6, every=10):
     from rosbags.typesys.stores.ros2_jazzy import std_msgs__msg__Header as Header
     from rosbags.typesys.stores.ros2_jazzy import std_msgs__msg__String as String
 
+    from orbital_manipulation.bags.io import BagWriter, typestore
     from orbital_manipulation.core.controller import Controller
     from orbital_manipulation.core.eye import eye_rotation
-    from orbital_manipulation.core.simulation import circle, simulate
-    from orbital_manipulation.bags.io import BagWriter, typestore
     from orbital_manipulation.core.geometry import quat_from_matrix
+    from orbital_manipulation.core.simulation import circle, simulate
 
     ctl = Controller(cell, params, mode="orbital")
     start = cell.state(cell.q0).arms[0].t + cell.center

@@ -138,5 +138,5 @@ def test_param_table_prints_the_parameter_reference():
 
     run = subprocess.run([sys.executable, "-m", "orbital_manipulation.cli", "param", "table"],
                          capture_output=True, text=True, timeout=60)
-    committed = (Path(__file__).resolve().parents[1] / "docs/reference/parameters.md").read_text()
+    committed = (Path(__file__).resolve().parents[2] / "docs/reference/parameters.md").read_text()
     assert run.returncode == 0 and run.stdout == committed, run.stderr

@@ -13,7 +13,7 @@ from orbital_manipulation.bags.summary import summarize
 from orbital_manipulation.cli import main as cli_main
 from orbital_manipulation.ros.interfaces import LATCHED_TOPICS
 
-STORED = Path(__file__).resolve().parent / "data" / "bags" / "composed_orbital_0.1.0"
+STORED = Path(__file__).resolve().parents[1] / "data" / "bags" / "composed_orbital_0.1.0"
 
 
 def _read(bag, topic):

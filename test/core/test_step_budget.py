@@ -1,4 +1,4 @@
-"""The retry of a failed solve (docs/reference/reach.md sec. 2) and the bounded step time (docs/reference/reach.md sec. 3).
+"""The retry of a failed solve and the bounded step time (docs/reference/reach.md sec. 2 and 3).
 
 * A solve that ends at MAX_ITER_REACHED is retried once, cold, in a fresh ProxSuite QP with
   ProxSuite's defaults; the retry is accepted only if the controller's own check of the solution
@@ -17,14 +17,14 @@ import proxsuite
 import pytest
 
 from orbital_manipulation.core import safety_check as sc
-from orbital_manipulation.core.config import ConfigError, validate
 from orbital_manipulation.core.controller import Controller
 from orbital_manipulation.core.parameters import SHARED
 from orbital_manipulation.core.qp import RETRY_GUESSES, RETRY_MAX_ITER
 from orbital_manipulation.core.simulation import constant, simulate
+from orbital_manipulation.core.spec import ConfigError, validate
 from orbital_manipulation.core.step_check import OVERRUN, StepBudget
 
-DATA = Path(__file__).parent / "data"
+DATA = Path(__file__).resolve().parents[1] / "data"
 MAX_ITER = proxsuite.proxqp.QPSolverOutput.PROXQP_MAX_ITER_REACHED
 SOLVED = proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
 

@@ -77,8 +77,8 @@ _EDGE = (-0.2468, 0.2667, 0.1672)    # 0.4 m along (-0.62, 0.67, 0.42): beyond t
 @given(seeded_sessions())
 # found with the step check disabled: C_R.light_guide_arm -1.24 mm, C_i -0.042 rad (fixed mode)
 @example(Session("fixed", SESSION_SECONDS, (S("push", 2.0, _EDGE, 0.1),), None, "damp"))
-@example(Session("fixed", SESSION_SECONDS, (S("jump", 0.5, (0.0, 0.0, 0.4), 1.0), S("move", 1.0, (0.4, 0.4, -0.4), 2.0)),
-                 None, "damp"))
+@example(Session("fixed", SESSION_SECONDS,
+                 (S("jump", 0.5, (0.0, 0.0, 0.4), 1.0), S("move", 1.0, (0.4, 0.4, -0.4), 2.0)), None, "damp"))
 @example(Session("orbital", SESSION_SECONDS, (S("move", 0.7, (0.0, 0.0, -0.4), 2.0), S("release", 0.3, (0, 0, 0), 0.1),
                                               S("move", 1.0, (0.4, 0.0, 0.0), 2.0)), 1.0, "hold"))
 def test_random_operator_sessions_never_violate_a_constraint(session):

@@ -11,7 +11,7 @@ import pytest
 
 from orbital_manipulation.ros import interfaces as itf
 
-REPO = Path(__file__).resolve().parent.parent
+REPO = Path(__file__).resolve().parents[2]
 
 
 def test_the_recorder_records_the_contract_and_latches_its_latched_topics():

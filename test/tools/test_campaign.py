@@ -18,13 +18,13 @@ from pathlib import Path
 import pytest
 import yaml
 
-from orbital_manipulation.cli import main as cli_main
 from orbital_manipulation.bags.samples import check_bag
+from orbital_manipulation.cli import main as cli_main
 from orbital_manipulation.core.config import default_config_path
 from orbital_manipulation.devices import sessions
 from orbital_manipulation.tools import campaign
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 PY = sys.executable
 
 

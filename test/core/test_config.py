@@ -7,11 +7,12 @@ import numpy as np
 import pytest
 import yaml
 
-from orbital_manipulation.core.cell import Cell, sphere_point
-from orbital_manipulation.core.config import ConfigError, default_config_path, load_shared, recorded_shared, validate
-from orbital_manipulation.core.controller import Controller, StartupError
 from orbital_manipulation.bags.samples import bag_parameters
-from orbital_manipulation.core.parameters import SHARED
+from orbital_manipulation.core.cell import Cell, sphere_point
+from orbital_manipulation.core.config import default_config_path
+from orbital_manipulation.core.controller import Controller, StartupError
+from orbital_manipulation.core.parameters import SHARED, load_shared, recorded_shared
+from orbital_manipulation.core.spec import ConfigError, validate
 
 # docs/reference/cell.md, relative to the eye centre c (m)
 NEEDLE_TIP = np.array([3.0, -2.0, -7.0]) * 1e-3

@@ -8,7 +8,6 @@ push reach its boundary within a short run, the pushed constraint's safe value i
 target lies far past that boundary. Each test checks that the boundary was actually reached.
 """
 
-import copy
 
 import numpy as np
 import pytest

@@ -9,13 +9,13 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 import pytest
+from fd_helpers import random_inside_configs
 
 from orbital_manipulation.core.cell import Cell
-from orbital_manipulation.core.config import load_shared
 from orbital_manipulation.core.controller import Controller
 from orbital_manipulation.core.kinematics import ArmModel, rpy_placement
+from orbital_manipulation.core.parameters import load_shared
 from orbital_manipulation.core.resources import share_path
-from fd_helpers import random_inside_configs
 
 # docs/reference/cell.md: standard DH Rz(theta + q) Tz(d) Tx(a) Rx(alpha): (theta offset, d, a, alpha)
 VS050_DH = [(-np.pi, 0.345, 0.0, np.pi / 2), (np.pi / 2, 0.0, 0.250, 0.0), (-np.pi / 2, 0.0, 0.010, -np.pi / 2),

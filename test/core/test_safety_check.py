@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 import yaml
 
-from orbital_manipulation.core import safety_check as sc
 from orbital_manipulation.bags.samples import check_bag
+from orbital_manipulation.core import safety_check as sc
 from orbital_manipulation.core.controller import Controller
 from orbital_manipulation.core.simulation import circle, simulate
 
@@ -158,14 +158,16 @@ def _write_graph_like_bag(path, cell, traj, params_data, mode_switch_time=None, 
         for k, (t, q) in enumerate(zip(traj.time, traj.q)):
             sec, nsec = divmod(int(t0 * 1e9) + int(round(t * 1e9)), 10**9)
             if mode_switch_time is not None and not switched and t >= mode_switch_time:
-                w.write(mconn, sec * 10**9 + nsec - 1, ts.serialize_cdr(String(data=traj.mode[k]), "std_msgs/msg/String"))
+                w.write(mconn, sec * 10**9 + nsec - 1,
+                        ts.serialize_cdr(String(data=traj.mode[k]), "std_msgs/msg/String"))
                 switched = True
             for i, conn in enumerate(conns):
                 sl = cell.slices[i]
                 # joint order in the message differs from the cell's (reversed): the reader must map names
                 names = list(cell.joint_names[sl])[::-1]
                 msg = JointState(header=Header(stamp=Time(sec=sec, nanosec=nsec), frame_id=""), name=names,
-                                 position=np.ascontiguousarray(q[sl][::-1], float), velocity=np.zeros(0), effort=np.zeros(0))
+                                 position=np.ascontiguousarray(q[sl][::-1], float), velocity=np.zeros(0),
+                                 effort=np.zeros(0))
                 w.write(conn, sec * 10**9 + nsec + 1000 * i, ts.serialize_cdr(msg, "sensor_msgs/msg/JointState"))
     (path / "params.yaml").write_text(yaml.safe_dump(params_data))
 

@@ -3,10 +3,10 @@ against plain geometry, gradients against central finite differences of the prim
 distance, and C_s's two-arm Jacobian against finite differences of the real arm kinematics."""
 
 import numpy as np
+from fd_helpers import random_inside_configs
 
 from orbital_manipulation.core import geometry as G
 from orbital_manipulation.core.constraints import ShaftConstraint
-from fd_helpers import random_inside_configs
 
 H = 1e-7          # central differences: truncation error ~1e-8 relative, rounding ~1e-10
 FD_RTOL = 1e-6

@@ -7,9 +7,8 @@ from __future__ import annotations
 import time
 
 from geometry_msgs.msg import PoseStamped
-from sensor_msgs.msg import Joy
-
 from node_helpers import NodeProcess, Probe, write_params
+from sensor_msgs.msg import Joy
 
 
 def spin_until(probes, cond, timeout, what):

@@ -17,8 +17,14 @@ import math
 import numpy as np
 import pytest
 
-from orbital_manipulation.devices.haptic import (MAX_FORCE_DT, ForceFeedback, ForceParams, HapticBridge,
-                                                 HapticParams, rpy_matrix)
+from orbital_manipulation.devices.haptic import (
+    MAX_FORCE_DT,
+    ForceFeedback,
+    ForceParams,
+    HapticBridge,
+    HapticParams,
+    rpy_matrix,
+)
 
 T_CTRL = 0.001      # controller period of the closed loop (s): the real T (a longer step trips the step check)
 EVERY = 10          # inputs and force at 100 Hz
@@ -101,10 +107,12 @@ def test_force_grows_monotonically_into_the_eye_wall_and_saturates(cell, params)
 def test_force_grows_monotonically_into_C_t_with_the_light_guide_held(cell, params):
     fp = ForceParams()
     t2 = cell.tips(cell.q0)[1][0] - cell.center
-    rows = closed_loop(cell, params, -t2, duration=3.2, speed=0.006, light_guide_task="hold")   # away from the light guide
+    # away from the light guide
+    rows = closed_loop(cell, params, -t2, duration=3.2, speed=0.006, light_guide_task="hold")
     f, m = check_push(rows, fp, "C_t")
     on = next(i for i, r in enumerate(rows) if r["f"] > 0)
-    assert rows[on]["m"] < 1.0 and rows[on]["margins"]["C_t"] < fp.onset, "C_t not within the onset at the force's start"
+    assert rows[on]["m"] < 1.0 and rows[on]["margins"]["C_t"] < fp.onset, \
+        "C_t not within the onset at the force's start"
     assert min(r["margins"]["C_t"] for r in rows) < 0.1e-3
     print("\nC_t: t (s), C_t margin (mm), binding, |F| (N)")
     for r in rows[::15]:
@@ -244,10 +252,10 @@ def test_bridge_node_publishes_servo_cf_bounded_rate_limited_and_zero_on_release
     import time
 
     from geometry_msgs.msg import PoseStamped, WrenchStamped
+    from node_helpers import NodeProcess, Probe
     from sensor_msgs.msg import Joy
     from std_msgs.msg import Float64MultiArray, String
 
-    from node_helpers import NodeProcess, Probe
     from orbital_manipulation.bags.io import stamp_ns
     from orbital_manipulation.ros.msgs import LATCHED, STREAM_PUB, pose_msg
 
@@ -306,7 +314,8 @@ def test_bridge_node_publishes_servo_cf_bounded_rate_limited_and_zero_on_release
         assert all(m.header.frame_id == "touch_base" for m in push)
         assert all(m.wrench.force.z >= 0.0 and abs(m.wrench.force.x) < 1e-9 for m in push)   # back up, device frame
         t = np.array([stamp_ns(m.header.stamp) * 1e-9 for m in push])
-        steps = np.linalg.norm(np.diff([[m.wrench.force.x, m.wrench.force.y, m.wrench.force.z] for m in push], axis=0), axis=1)
+        forces = [[m.wrench.force.x, m.wrench.force.y, m.wrench.force.z] for m in push]
+        steps = np.linalg.norm(np.diff(forces, axis=0), axis=1)
         allowed = fp.rate_limit * np.minimum(np.diff(t), MAX_FORCE_DT)
         # every change within the rate limit, except a drop to exactly zero: a fault (here: the
         # probe's 100 Hz streams stalling beyond the timeout on the loaded machine) zeroes at once

@@ -13,13 +13,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from fd_helpers import random_inside_configs
 
 from orbital_manipulation.core.constraints.stack import KERNELS, CompiledStack
 from orbital_manipulation.core.controller import Controller
 from orbital_manipulation.core.simulation import circle, simulate
-from fd_helpers import random_inside_configs
 
-REFERENCE = np.load(Path(__file__).parent / "data" / "reference_stack.npz")
+REFERENCE = np.load(Path(__file__).resolve().parents[1] / "data" / "reference_stack.npz")
 H = 1e-7
 FD_RTOL = 1e-6
 

@@ -3,10 +3,10 @@ finite differences of its distance, and the row/margin conventions of paper eq. 
 
 import numpy as np
 import pytest
+from fd_helpers import random_inside_configs
 
 from orbital_manipulation.core.constraints import RESTRICTED, SAFE
 from orbital_manipulation.core.controller import Controller
-from fd_helpers import random_inside_configs
 
 H = 1e-7          # central differences: truncation error ~1e-8 relative, rounding ~1e-10
 FD_RTOL = 1e-6
@@ -68,7 +68,8 @@ def test_row_and_margin_conventions(cell, params, mode):
 
 
 def test_margins_in_metres_at_the_default_start(cell, params):
-    """Margins read like docs/reference/cell.md: C_t 8 mm - 6 mm = 2 mm, C_r r - 1 mm - |t2|, C_i 14 deg (needle on the axis)."""
+    """Margins read like docs/reference/cell.md: C_t 8 mm - 6 mm = 2 mm, C_r r - 1 mm - |t2|, C_i 14 deg
+    (needle on the axis)."""
     ctl = Controller(cell, params, mode="fixed")
     m = ctl.margins(cell.state(cell.q0))
     st = cell.state(cell.q0)

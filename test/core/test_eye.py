@@ -7,10 +7,10 @@ and the "+ d J_l" of eq. 19) shown to FAIL the same finite differences.
 
 import numpy as np
 import pytest
+from fd_helpers import random_inside_configs
 
 from orbital_manipulation.core import eye as E
 from orbital_manipulation.core.constraints import OrbitalDistance, Registration
-from fd_helpers import random_inside_configs
 
 H = 1e-7          # central differences: truncation error ~1e-8 relative, rounding ~1e-10
 FD_RTOL = 1e-6

@@ -18,7 +18,7 @@ threading.Thread(target=lambda c=ctl: time.sleep(60), daemon=True).start()   # a
 
 
 def test_a_controller_alive_at_exit_leaks_no_proxsuite_instances():
-    root = str(Path(__file__).resolve().parents[1])
+    root = str(Path(__file__).resolve().parents[2])
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([root, os.environ.get("PYTHONPATH", "")])}
     run = subprocess.run([sys.executable, "-c", SCRIPT], env=env, capture_output=True, text=True, timeout=120)
     assert run.returncode == 0, run.stderr

@@ -3,11 +3,17 @@
 import numpy as np
 import pytest
 
-from orbital_manipulation.core.config import node_parameters, read_parameter_file, validate_node, default_config_path
+from orbital_manipulation.core.config import default_config_path, node_parameters, read_parameter_file
+from orbital_manipulation.core.parameters import NODE_SCHEMAS, validate_node
 from orbital_manipulation.devices.haptic import HapticBridge, HapticParams
-from orbital_manipulation.core.parameters import NODE_SCHEMAS
-from orbital_manipulation.devices.patterns import (CsvPlayback, Circle, ClutchSchedule, PatternError, Raster,
-                                           make_pattern)
+from orbital_manipulation.devices.patterns import (
+    Circle,
+    ClutchSchedule,
+    CsvPlayback,
+    PatternError,
+    Raster,
+    make_pattern,
+)
 
 
 @pytest.fixture

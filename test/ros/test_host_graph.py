@@ -14,9 +14,8 @@ import json
 import signal
 
 import pytest
-from std_msgs.msg import String
-
 from node_helpers import NodeProcess, write_params
+from std_msgs.msg import String
 from test_host_faults import base, drive_until, logs, make_probe, status, tracking  # noqa: F401 (fixtures)
 
 

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-REPO = Path(__file__).resolve().parent.parent
+REPO = Path(__file__).resolve().parents[2]
 COLCON = Path(sys.executable).parent / "colcon"
 from orbital_manipulation.ros.interfaces import EXECUTABLES as NODES  # noqa: E402  (the nodes + control_host)
 
@@ -50,9 +50,10 @@ def test_installed_node_starts_and_stops_cleanly(install, exe_name, topic, node_
     site = prefix / "lib" / f"python{sys.version_info.major}.{sys.version_info.minor}" / "site-packages"
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(site)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
-    env["AMENT_PREFIX_PATH"] = os.pathsep.join([str(prefix)] + [p for p in env.get("AMENT_PREFIX_PATH", "").split(os.pathsep) if p])
+    ament = [p for p in env.get("AMENT_PREFIX_PATH", "").split(os.pathsep) if p]
+    env["AMENT_PREFIX_PATH"] = os.pathsep.join([str(prefix)] + ament)
     # the installed copy is the one imported
-    where = subprocess.run([sys.executable, "-c", "import orbital_manipulation, sys; print(orbital_manipulation.__file__)"],
+    where = subprocess.run([sys.executable, "-c", "import orbital_manipulation; print(orbital_manipulation.__file__)"],
                            env=env, cwd=install, capture_output=True, text=True, timeout=60)
     assert where.stdout.strip().startswith(str(site)), where.stdout + where.stderr
     params = prefix / "share" / "orbital_manipulation" / "config" / "default.yaml"
