@@ -3,8 +3,9 @@
 ``Backend`` is the seam where a real robot driver plugs in: ``read() -> q``,
 ``command(q_des, qdot) -> reason or None``, ``step(dt)``. The node calls ``step`` at its own
 rate, publishes ``read()`` as ``measured_js`` and forwards every accepted ``servo_jp``
-through ``command``. A driver for a real arm (e.g. a Denso VS050 in b-CAP slave mode)
-implements the same three methods; none ships with this package.
+through ``command``. ``GuardedBackend`` is the same seam for a real arm behind its own ROS 2 driver
+(``ros/drivers/``: ros2_control, the SmartArm Stack): every check lives in its
+``driver_guard.DriverGuard``, and the connection sends the guard's set-points once per driver period.
 
 ``SimBackend`` is a kinematic simulation: it integrates the commanded joint velocity with the
 arm's velocity limits (the direction is kept, the whole vector scaled down) and position
@@ -26,10 +27,12 @@ the ~20 small numpy calls they replace cost ~100 us per cycle on a 2-core VM.
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 
 from orbital_manipulation.core.compiled import kernel
+from orbital_manipulation.devices.driver_guard import DriverGuard
 
 
 @kernel
@@ -180,8 +183,57 @@ class SimBackend(Backend):
         self._age += dt
 
 
+class GuardedBackend(Backend):
+    """A real arm behind its driver: ``read()`` is the guard's joint reference (what the controller
+    plans from; the measured state only supervises it, ``driver_guard``), ``command`` hands the
+    planned set-point to the guard, and the driver connection sends ``due(t)`` once per period.
+    A velocity-only command moves nothing (a position driver takes positions): the arm holds in place."""
+
+    def __init__(self, guard: DriverGuard, clock=None):
+        self.guard = guard
+        self.n, self.lower, self.upper = guard.n, guard.lower, guard.upper
+        self.velocity_limit = guard.velocity_limit
+        self.clock = clock or time.monotonic
+        self.qdot = np.zeros(self.n)
+        self._read = None
+
+    def read(self) -> np.ndarray:
+        q = self.guard.reference
+        if q is None:
+            raise RuntimeError(self.guard.status[1])
+        self._read = q
+        return q.copy()
+
+    def command(self, q_des, qdot) -> str | None:
+        checked = self.validate(q_des, qdot)
+        if isinstance(checked, str):
+            return checked
+        q, v = checked
+        self.qdot = np.zeros(self.n) if v is None or self.guard.holding else v
+        if q is None:
+            return None
+        return self.guard.on_plan(self.clock(), q, q_from=self._read)
+
+    def step(self, dt: float) -> None:
+        """Nothing: the driver connection's own timer sends the set-points at the driver period."""
+
+    @property
+    def holding(self) -> bool:
+        return self.guard.holding
+
+    @property
+    def status(self) -> tuple[str, str]:
+        return self.guard.status
+
+
 def make_backend(kind: str, **kwargs) -> Backend:
-    """The backend named by the arm_interface parameter ``backend``."""
+    """The backend named by the arm_interface parameter ``backend``: ``sim`` (kwargs of
+    ``SimBackend``), or ``ros2_control`` / ``sas`` (kwargs of ``DriverGuard``; the node connects it)."""
     if kind == "sim":
         return SimBackend(**kwargs)
-    raise ValueError(f"unknown backend {kind!r} (available: sim)")
+    if kind in DRIVER_BACKENDS:
+        return GuardedBackend(DriverGuard(**kwargs))
+    raise ValueError(f"unknown backend {kind!r} (available: sim, {', '.join(DRIVER_BACKENDS)})")
+
+
+DRIVER_BACKENDS = ("ros2_control", "sas")
