@@ -7,8 +7,18 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from orbital_manipulation.devices.arm_backend import GuardedBackend, make_backend
-from orbital_manipulation.devices.driver_guard import (FOLLOWING, HOLDING, PARTNER, STALE, TRACKING, WAITING,
-                                                       DriverGuard, pair, segment_samples, step_bounded)
+from orbital_manipulation.devices.driver_guard import (
+    FOLLOWING,
+    HOLDING,
+    PARTNER,
+    STALE,
+    TRACKING,
+    WAITING,
+    DriverGuard,
+    pair,
+    segment_samples,
+    step_bounded,
+)
 
 N = 3
 LOWER, UPPER = np.full(N, -1.0), np.full(N, 1.0)
@@ -72,8 +82,10 @@ def test_nothing_before_a_state_then_the_measured_state_first():
     q0 = np.array([0.1, -0.2, 0.3])
     g.on_state(0.001, q0)
     assert g.needs_reregistration
-    g.on_plan(0.002, q0 + 0.0001)                   # planned after the state: taken
-    np.testing.assert_array_equal(g.due(0.003), q0 + 0.0001)
+    g.on_plan(0.002, q0 + 0.0001)                   # before the measured state was sent: ignored
+    np.testing.assert_array_equal(g.due(0.003), q0)
+    g.on_plan(0.004, q0 + 0.0001)                   # then taken
+    np.testing.assert_array_equal(g.due(0.003 + PERIOD), q0 + 0.0001)
     g2 = guard()
     g2.on_state(0.0, q0)
     np.testing.assert_array_equal(g2.due(0.001), q0)
@@ -268,6 +280,7 @@ def test_the_guarded_backend_is_the_controllers_seam():
         b.read()
     b.guard.on_state(b.clock(), np.full(N, 0.1))
     q = b.read()
+    np.testing.assert_array_equal(b.guard.due(b.clock()), q)
     assert b.command(q + 1e-4, np.full(N, 0.1)) is None
     np.testing.assert_allclose(b.read(), q + 1e-4)
     assert b.command([], np.zeros(N)) is None                 # velocity only: holds in place

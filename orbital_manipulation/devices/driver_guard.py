@@ -11,8 +11,9 @@ step bound, no command timeout (docs/reference/drivers.md, /work/shared/design/D
   ``q_planned - q_from`` (``q_from`` default: r, i.e. the controller planned from ``reference``),
   each step scaled down (direction kept) to ``velocity_limit`` x its time and clamped to the limits.
 * ``due(t)``: called by the sender once per driver period: exactly one set-point, r (or the hold
-  set-point while holding), clamped to [lower, upper] and to ``velocity_limit x period`` from the
-  previous one sent (direction kept; counted in ``limited``). Never a NaN, never a wrong length.
+  set-point while holding; the first after a start or resume is the measured state it began at),
+  clamped to [lower, upper] and to ``velocity_limit x period`` from the previous one sent
+  (direction kept; counted in ``limited``). Never a NaN, never a wrong length.
 
 Tracking. The arm follows the sent stream with a servo lag of a few periods, so the measured state
 is compared with the *tube* of the reference over the expected lag: per joint the interval spanned
@@ -59,14 +60,18 @@ FOLLOWING, HOLDING, WAITING = "following", "holding", "waiting"
 STALE, TRACKING, PARTNER = "stale state", "tracking fault", "partner"
 
 
+#: a step over its bound by less than this (relative) is the QP's round-off: still scaled, not counted
+COUNT_ABOVE = 1e-6
+
+
 def step_bounded(q, previous, bound):
     """``q`` moved back towards ``previous`` so that |q - previous| <= bound on every joint
     (the whole step scaled, direction kept). Returns (q, limited)."""
     d = q - previous
     ratio = float(np.max(np.abs(d) / bound))
-    if ratio <= 1.0 + 1e-12:
+    if ratio <= 1.0:
         return q, False
-    return previous + d / ratio, True
+    return previous + d / ratio, ratio > 1.0 + COUNT_ABOVE
 
 
 def segment_samples(setpoints, per_segment: int):
@@ -112,6 +117,7 @@ class DriverGuard:
         self.q_meas = None           # last fresh finite state, its time
         self.t_meas = -math.inf
         self.ref = None              # the joint reference r (None before the first state)
+        self._start = None           # the measured state r restarted at, until it is sent
         self.last_sent = None
         self._next_due = -math.inf
         self._t_plan = None          # time of the last plan taken into r
@@ -151,19 +157,20 @@ class DriverGuard:
 
     def on_plan(self, t: float, q_planned, q_from=None) -> str | None:
         """The newest planned set-point; None, or why it was rejected. Ignored (not queued) while
-        holding or before the first state."""
+        holding, and until the measured state a (re)start began at has been sent."""
         a, why = self._finite(q_planned)
         if a is None:
             return f"planned set-point: {why}"
         with self._lock:
-            if self.ref is None or self.hold is not None:
+            if self.ref is None or self.hold is not None or self._start is not None:
                 self.ignored_plans += 1
                 return None
-            base = self.ref if q_from is None else np.asarray(q_from, float)
+            # planned from r itself (GuardedBackend): r takes the planned set-point bit for bit
+            planned = a if q_from is None or np.array_equal(q_from, self.ref) else self.ref + (a - q_from)
             dt = self.plan_period if self._t_plan is None else min(max(t - self._t_plan, self.plan_period),
                                                                     self.period)
             self._t_plan = float(t)
-            target, limited = step_bounded(self.ref + (a - base), self.ref, self.velocity_limit * dt)
+            target, limited = step_bounded(planned, self.ref, self.velocity_limit * dt)
             clamped = np.clip(target, self.lower, self.upper)
             self.limited += bool(limited or (clamped != target).any())
             self.ref = clamped
@@ -177,6 +184,8 @@ class DriverGuard:
                 return None
             self._supervise(t)
             target = self.ref if self.hold is None else self.hold[2]
+            if self._start is not None and self.hold is None:    # the first set-point after a (re)start
+                target, self._start = self._start, None
             sp = np.clip(target, self.lower, self.upper)
             limited = (sp != target).any()
             if self.last_sent is not None:
@@ -251,6 +260,7 @@ class DriverGuard:
     def _restart(self, q) -> None:
         """r restarts at the measured state; nothing planned before is kept."""
         self.ref = np.clip(q, self.lower, self.upper)
+        self._start = self.ref.copy()
         self._t_plan = None
         self._sent_history.clear()
         self._over_since = None
