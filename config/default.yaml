@@ -98,6 +98,19 @@
                                      # every servo_jp set-point, i.e. at the control rate while the controller runs
     cp_rate_hz: 100.0                # measured_cp (tip pose)
     command_timeout: 0.01            # s without servo_jp -> hold still
+    # backend ros2_control | sas: a real arm behind its driver (docs/reference/drivers.md)
+    state_timeout: 0.05              # s without a fresh, finite state -> hold
+    tracking_tolerance: 0.005        # rad: measured state vs the reference the set-points define, any joint ...
+    tracking_timeout: 0.1            # ... for this long -> hold (the arm is not following)
+    connect_timeout: 10.0            # s to wait for the driver's first state (0 = for ever)
+    ros2_control:
+      command_topic: /needle_arm/forward_position_controller/commands
+      state_topic: /needle_arm/joint_states
+      joints: [joint1, joint2, joint3, joint4, joint5, joint6]   # the driver's names, in its controller's order
+      period: 0.008                  # s: the driver's update period (DENSO b-CAP slave mode: 8 ms)
+    sas:
+      prefix: /needle_arm/sas_driver
+      period: 0.004
 /light_guide_arm/arm_interface:
   ros__parameters:
     arm: light_guide_arm
@@ -105,6 +118,18 @@
     rate_hz: 100.0
     cp_rate_hz: 100.0
     command_timeout: 0.01
+    state_timeout: 0.05
+    tracking_tolerance: 0.005
+    tracking_timeout: 0.1
+    connect_timeout: 10.0
+    ros2_control:
+      command_topic: /light_guide_arm/forward_position_controller/commands
+      state_topic: /light_guide_arm/joint_states
+      joints: [joint1, joint2, joint3, joint4, joint5, joint6]
+      period: 0.008
+    sas:
+      prefix: /light_guide_arm/sas_driver
+      period: 0.004
 /**/vfi_controller:
   ros__parameters:
     state_timeout: 0.05              # s: older joint states -> hold still

@@ -39,6 +39,7 @@ tracking      the measured state (an arm  only by ``resume(t)`` with a fresh sta
               does not jump)              driver problem (a DENSO out of slave mode) the
                                           operator must see and clear at the driver first
 partner       the last set-point sent     when the other arm's fault clears
+driver error  the last set-point sent     never (``fault``: e.g. the driver's limits are narrower)
 ============  ==========================  ====================================================
 
 A hold drops the plan: nothing planned before it is ever sent. A resume restarts r at the measured
@@ -57,7 +58,7 @@ from collections import deque
 import numpy as np
 
 FOLLOWING, HOLDING, WAITING = "following", "holding", "waiting"
-STALE, TRACKING, PARTNER = "stale state", "tracking fault", "partner"
+STALE, TRACKING, PARTNER, DRIVER_ERROR = "stale state", "tracking fault", "partner", "driver error"
 
 
 #: a step over its bound by less than this (relative) is the QP's round-off: still scaled, not counted
@@ -118,6 +119,7 @@ class DriverGuard:
         self.t_meas = -math.inf
         self.ref = None              # the joint reference r (None before the first state)
         self._start = None           # the measured state r restarted at, until it is sent
+        self._dead = False           # a driver error before anything was sent: never send
         self.last_sent = None
         self._next_due = -math.inf
         self._t_plan = None          # time of the last plan taken into r
@@ -128,6 +130,7 @@ class DriverGuard:
         self.needs_reregistration = False
         self.sent = self.limited = self.bad_states = self.ignored_plans = 0
         self.last_bad_state = ""
+        self.tracking_detectable = None   # when the last tracking fault's error first exceeded the tolerance
         self.holds: list[tuple[float, str, str]] = []   # (t, kind, reason) of every hold begun
 
     # ------------------------------------------------------------ inputs
@@ -148,7 +151,7 @@ class DriverGuard:
                 self.last_bad_state = why
                 return False
             self.q_meas, self.t_meas = a, float(t)
-            if self.ref is None:
+            if self.ref is None and self.hold is None:
                 self._restart(a)
             if self.hold is not None and self.hold[0] == STALE and self._fresh_since is None:
                 self._fresh_since = float(t)
@@ -180,7 +183,7 @@ class DriverGuard:
     def due(self, t: float):
         """The set-point to send at ``t`` (one per period), or None (not due, or no state yet)."""
         with self._lock:
-            if self.ref is None or t < self._next_due - 0.5 * self.period:
+            if self.ref is None or self._dead or t < self._next_due - 0.5 * self.period:
                 return None
             self._supervise(t)
             target = self.ref if self.hold is None else self.hold[2]
@@ -197,6 +200,11 @@ class DriverGuard:
             self.sent += 1
             self._next_due = self._next_due + self.period if t - self._next_due < self.period else t + self.period
             return sp.copy()
+
+    @property
+    def next_due(self) -> float:
+        """When the next set-point is due (the sender's wake-up time; -inf before the first)."""
+        return self._next_due
 
     # ------------------------------------------------------------ supervision
     def _supervise(self, t: float) -> None:
@@ -245,6 +253,7 @@ class DriverGuard:
         if self._over_since is None:
             self._over_since = min(t, self.t_meas)
         if t - self._over_since >= self.tracking_timeout:
+            self.tracking_detectable = self._over_since
             j = int(np.argmax(err))
             self._begin(t, TRACKING, f"not following: joint {j + 1} {1e3 * err[j]:.1f} mrad from the reference "
                                      f"for {1e3 * (t - self._over_since):.0f} ms", self.q_meas.copy())
@@ -278,10 +287,19 @@ class DriverGuard:
                 return None
             if self.q_meas is None or not self._fresh(t):
                 return f"{self.name}: no fresh state on {self.source}: cannot resume"
+            if self.hold[0] == DRIVER_ERROR:
+                return f"{self.hold[1]}: cannot resume"
             if self.hold[0] == PARTNER and any(g.own_fault for g in self.partners):
                 return f"{self.name}: {self.hold[1]}"
             self._resume_locked()
             return None
+
+    def fault(self, t: float, reason: str) -> None:
+        """A driver error (e.g. its limits are narrower than ours): hold at the last set-point, for good."""
+        with self._lock:
+            self._dead = self.last_sent is None       # nothing was ever sent: nothing will be
+            q = np.zeros(self.n) if self.ref is None else self._held_last()
+            self._begin(t, DRIVER_ERROR, reason, q, replace=True)
 
     def acknowledge_registration(self) -> None:
         self.needs_reregistration = False
@@ -306,9 +324,11 @@ class DriverGuard:
     def status(self) -> tuple[str, str]:
         """(state, reason): following / holding / waiting, the reason naming the arm."""
         h = self.hold
+        if h is not None:
+            return HOLDING, h[1]
         if self.ref is None:
             return WAITING, f"{self.name}: no state yet on {self.source}"
-        return (FOLLOWING, "") if h is None else (HOLDING, h[1])
+        return FOLLOWING, ""
 
 
 def pair(*guards: DriverGuard) -> None:

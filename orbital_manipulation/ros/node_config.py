@@ -17,10 +17,18 @@ NODE_SCHEMAS: dict[str, dict] = {
     # one instance per arm, namespaced: /needle_arm/arm_interface, /light_guide_arm/arm_interface
     "arm_interface": {
         "arm": Str(choices=("needle_arm", "light_guide_arm")),   # which arm of the cell
-        "backend": Str(choices=("sim",)),      # the seam where a real driver plugs in (arm_backend.py)
+        "backend": Str(choices=("sim", "ros2_control", "sas")),   # sim, or a real arm's driver (ros/drivers/)
         "rate_hz": RATE,                       # integration + measured_js rate
         "cp_rate_hz": RATE,                    # measured_cp (tip pose) rate
         "command_timeout": SECONDS,            # no servo_jp for this long -> hold still
+        # real backends (devices/driver_guard.py): the safety on our side
+        "state_timeout": SECONDS,              # s without a fresh, finite driver state -> hold
+        "tracking_tolerance": Num(gt=0.0, max=1.0),   # rad: measured vs the reference, any joint ...
+        "tracking_timeout": SECONDS,           # ... for this long -> hold (the arm is not following)
+        "connect_timeout": Num(min=0.0, max=3600.0),  # s for the driver's first state (0 = for ever)
+        "ros2_control": {"command_topic": Str(allow_empty=False), "state_topic": Str(allow_empty=False),
+                         "joints": StrList(), "period": Num(gt=0.0, max=1.0)},
+        "sas": {"prefix": Str(allow_empty=False), "period": Num(gt=0.0, max=1.0)},
     },
     "vfi_controller": {
         "state_timeout": SECONDS,              # joint states older than this -> hold still

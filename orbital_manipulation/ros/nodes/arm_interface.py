@@ -25,6 +25,14 @@ The arm itself is a ``arm_backend.Backend`` (parameter ``backend``; ``sim`` = ki
 integration within the URDF/YAML position and velocity limits). A command with the wrong length,
 NaN, or unknown names is rejected with a logged reason and the arm holds; no command for
 ``command_timeout`` seconds -> hold still; commands resume motion as soon as they return.
+
+``backend: ros2_control | sas``: a real arm behind its driver (``ros/drivers/``). ``measured_js`` is
+then the guard's joint reference (what the controller plans from; the driver's measured state
+supervises it, devices/driver_guard.py), published once the driver's first state came; ``status``
+carries the guard's hold and reason. A driver that does not match the configuration (a joint
+missing from its state, narrower sas limits) ends the node with exit 2, a driver that never
+speaks within ``connect_timeout`` with exit 1. ``driver_resume`` (std_srvs/Trigger) clears a
+tracking fault (the operator's decision, see driver_guard).
 """
 
 from __future__ import annotations
@@ -38,10 +46,19 @@ from std_msgs.msg import String
 
 from orbital_manipulation.core.cell import Cell
 from orbital_manipulation.core.config import ConfigError
-from orbital_manipulation.devices.arm_backend import make_backend
+from orbital_manipulation.devices.arm_backend import DRIVER_BACKENDS, make_backend
+from orbital_manipulation.ros.drivers.connection import make_connection
 from orbital_manipulation.ros.interfaces import arm_relative
-from orbital_manipulation.ros.nodes.common import LATCHED, STREAM_PUB, Diagnostics, OMNode, joint_state_msg, log_at, main_for, pose_msg
-
+from orbital_manipulation.ros.nodes.common import (
+    LATCHED,
+    STREAM_PUB,
+    Diagnostics,
+    OMNode,
+    joint_state_msg,
+    log_at,
+    main_for,
+    pose_msg,
+)
 
 LOG_TIMEOUT_AFTER = 0.1   # s: a command-timeout hold is logged once it lasts this long
 
@@ -70,9 +87,13 @@ class ArmInterface(OMNode):
         self.names = list(self.cell.joint_names[sl])
         self._index = {n: k for k, n in enumerate(self.names)}
         self.period = 1.0 / p["rate_hz"]
-        self.backend = make_backend(p["backend"], q0=self.cell.q0[sl], lower=self.cell.lower[sl],
-                                    upper=self.cell.upper[sl], velocity_limit=self.cell.velocity_limit[sl],
-                                    command_timeout=p["command_timeout"])
+        self.driver = None
+        limits = dict(lower=self.cell.lower[sl], upper=self.cell.upper[sl], velocity_limit=self.cell.velocity_limit[sl])
+        if p["backend"] in DRIVER_BACKENDS:
+            self._make_driver(p, limits)
+        else:
+            self.backend = make_backend(p["backend"], q0=self.cell.q0[sl], command_timeout=p["command_timeout"],
+                                        **limits)
         self.max_dt = max(p["command_timeout"], 2.0 * self.period)
         self.pub_js = self.create_publisher(JointState, arm_relative("measured_js"), STREAM_PUB)
         self.pub_cp = self.create_publisher(PoseStamped, arm_relative("measured_cp"), STREAM_PUB)
@@ -87,11 +108,47 @@ class ArmInterface(OMNode):
             self.create_subscription(JointState, arm_relative("servo_jp"), self.on_servo_jp, STREAM_PUB)
             self.create_timer(self.period, self.tick)
             self.create_timer(self.cp_period, self.publish_cp)
+        if self.driver is not None:
+            self.driver.start()
         self.diagnostics = Diagnostics(self, hardware_id=f"{self.arm_name} ({p['backend']} backend)")
         self.set_state("holding", "no command yet")
         self.get_logger().info(f"{self.arm_name}: {p['backend']} backend, {len(self.names)} joints, "
                                + ("in the control host, " if hosted else "")
                                + f"{p['rate_hz']:.0f} Hz, command timeout {1e3 * p['command_timeout']:.0f} ms")
+
+    def _make_driver(self, p, limits) -> None:
+        """A GuardedBackend and its driver connection (ros/drivers/)."""
+        from std_srvs.srv import Trigger
+
+        kind = p["backend"]
+        section = p[kind]
+        source = section["state_topic"] if kind == "ros2_control" else f"{section['prefix']}/get/joint_states"
+        self.backend = make_backend(kind, period=section["period"], state_timeout=p["state_timeout"],
+                                    tracking_tolerance=p["tracking_tolerance"], tracking_timeout=p["tracking_timeout"],
+                                    name=self.arm_name, source=source, plan_period=1.0 / p["controller"]["rate_hz"],
+                                    **limits)
+        self.driver = make_connection(kind, self, self.backend, section, self.names, p["connect_timeout"],
+                                      on_error=self.on_driver_error)
+        self.create_service(Trigger, arm_relative("driver_resume"), self.on_driver_resume)
+
+    def on_driver_error(self, code: int, message: str) -> None:
+        self.get_logger().error(message)
+        self.exit_code = code
+
+    def on_driver_resume(self, req, res):
+        why = self.backend.guard.resume(time.monotonic())
+        res.success, res.message = why is None, why or "resumed"
+        return res
+
+    def cleanup(self) -> None:
+        if self.driver is not None:
+            self.driver.stop()
+
+    def _q(self):
+        """The backend's joints, or None (a driver backend before its first state)."""
+        if self.driver is not None and not self.driver.connected:
+            return None
+        return self.backend.read()
 
     # ------------------------------------------------------------ state reporting
     def set_state(self, state: str, reason: str) -> None:
@@ -108,9 +165,10 @@ class ArmInterface(OMNode):
         # /diagnostics: a hold is WARN, except before the first command and the short
         # command-timeout gaps between a slow controller's steps (WARN once they last 0.1 s)
         short = reason == "command timeout"
-        self.diagnostics.update(Diagnostics.OK if state == "following" or short or reason == "no command yet"
-                                else Diagnostics.WARN, "following" if short else f"{state}" + (f": {reason}" if reason else ""),
-                                lambda: {"state": self._state[0], "reason": self._state[1], "configured rate (Hz)": 1.0 / self.period})
+        level = Diagnostics.OK if state == "following" or short or reason == "no command yet" else Diagnostics.WARN
+        self.diagnostics.update(level, "following" if short else f"{state}" + (f": {reason}" if reason else ""),
+                                lambda: {"state": self._state[0], "reason": self._state[1],
+                                         "configured rate (Hz)": 1.0 / self.period})
         if short:
             self._timeout_since, self._timeout_logged = time.monotonic(), False
             return
@@ -148,8 +206,9 @@ class ArmInterface(OMNode):
         if reason is not None:
             return self.reject(f"servo_jp rejected: {reason}")
         self._rejected = None
-        if pos:   # the sim made the step at once: report it now (the controller waits for it)
-            self.pub_js.publish(joint_state_msg(self.names, self.backend.read(), self.backend.qdot,
+        q = self._q() if pos else None
+        if q is not None:   # the sim made the step at once: report it now (the controller waits for it)
+            self.pub_js.publish(joint_state_msg(self.names, q, self.backend.qdot,
                                                 stamp=self.get_clock().now().to_msg()))
 
     def reject(self, reason: str) -> None:
@@ -164,11 +223,16 @@ class ArmInterface(OMNode):
         self.backend.step(dt)
         self.set_state(*self.arm_state(self.backend.holding, self._rejected))
         self.log_long_timeout()
-        self.pub_js.publish(joint_state_msg(self.names, self.backend.read(), self.backend.qdot,
-                                            stamp=self.get_clock().now().to_msg()))
+        q = self._q()
+        if q is not None:
+            self.pub_js.publish(joint_state_msg(self.names, q, self.backend.qdot,
+                                                stamp=self.get_clock().now().to_msg()))
 
     def arm_state(self, holding: bool, rejected: str | None) -> tuple[str, str]:
         """("holding", reason) or ("following", "") from the backend's state."""
+        if self.driver is not None and (rejected is None or self.backend.guard.hold is not None):
+            state, reason = self.backend.status
+            return ("following", "") if state == "following" else ("holding", reason)
         if not holding:
             return "following", ""
         if rejected:
@@ -179,7 +243,10 @@ class ArmInterface(OMNode):
 
     def publish_cp(self, q=None, stamp=None):
         """measured_cp at ``q`` (default: the backend's); returns the tip pose (p, R)."""
-        p, R = self.arm.tip_pose(self.backend.read() if q is None else q)
+        q = self._q() if q is None else q
+        if q is None:
+            return None
+        p, R = self.arm.tip_pose(q)
         self.pub_cp.publish(pose_msg(p, R, stamp=stamp or self.get_clock().now().to_msg()))
         return p, R
 

@@ -1,0 +1,77 @@
+"""``orbital_manipulation fake-driver ros2_control|sas --arm needle_arm``: one arm's driver fake.
+
+It reads the arm's section of the parameter file (``/<arm>/arm_interface``: the ``ros2_control`` or
+``sas`` topics, joints and period; the cell's start joints and limits) so that the graph started
+with the same file finds it. ``--fault`` starts with a fault; change it while running with
+``ros2 param set /<arm>/fake_<kind> fault stall|freeze|nan|none``.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+
+from orbital_manipulation.core.cell import Cell
+from orbital_manipulation.core.config import ConfigError, merge_files, node_parameters, validate_node
+
+DEFAULT_ARM = {"ros2_control": "needle_arm", "sas": "light_guide_arm"}
+
+
+def add_arguments(p) -> None:
+    p.add_argument("kind", choices=("ros2_control", "sas"), help="which driver to fake")
+    p.add_argument("--arm", choices=("needle_arm", "light_guide_arm"), help="the arm (default: needle_arm for "
+                   "ros2_control, light_guide_arm for sas)")
+    p.add_argument("--config", help="parameter file layered over config/default.yaml")
+    p.add_argument("--period", type=float, help="s per update (default: the arm's configured period)")
+    p.add_argument("--lag-periods", type=int, default=1, help="the state is the command of this many periods ago")
+    p.add_argument("--fault", choices=("none", "stall", "freeze", "nan"), default="none")
+    p.add_argument("--limits-margin-deg", type=float, default=0.0,
+                   help="sas: publish limits this much wider (< 0: narrower) than the configured ones")
+
+
+def fake_for(kind: str, arm: str, config=None, period=None, lag_periods: int = 1, fault: str = "none",
+             limits_margin_deg: float = 0.0, record: bool = False):
+    """The fake driver node for ``arm`` as the parameter file configures its backend (rclpy initialised)."""
+    from orbital_manipulation.ros.drivers.fakes import FakeRos2Control, FakeSas
+    from orbital_manipulation.ros.node_config import NODE_SCHEMAS
+
+    data = merge_files(config)
+    params = validate_node(node_parameters(data, "arm_interface", f"/{arm}"), NODE_SCHEMAS["arm_interface"])
+    cell = Cell.from_config(params["cell"])
+    i = cell.names.index(arm)
+    sl = cell.slices[i]
+    section = params[kind]
+    period = section["period"] if period is None else period
+    common = dict(q0=cell.q0[sl], period=period, lag_periods=lag_periods, fault=fault, record=record,
+                  namespace=f"/{arm}")
+    if kind == "ros2_control":
+        return FakeRos2Control(command_topic=section["command_topic"], state_topic=section["state_topic"],
+                               joints=section["joints"], **common)
+    margin = math.radians(limits_margin_deg)
+    return FakeSas(prefix=section["prefix"], lower=cell.lower[sl] - margin, upper=cell.upper[sl] + margin, **common)
+
+
+def main(args) -> int:
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+
+    arm = args.arm or DEFAULT_ARM[args.kind]
+    rclpy.init()
+    try:
+        node = fake_for(args.kind, arm, args.config, args.period, args.lag_periods, args.fault,
+                        args.limits_margin_deg)
+    except ConfigError as exc:
+        print(f"fake-driver: bad configuration: {exc}")
+        rclpy.try_shutdown()
+        return 2
+    node.get_logger().info(f"fake {args.kind} driver for {arm}: command {node.command_topic}, state "
+                           f"{node.state_topic}, {1e3 * node.period:g} ms, fault {args.fault}")
+    try:
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
