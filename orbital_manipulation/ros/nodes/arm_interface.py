@@ -31,8 +31,8 @@ then the guard's joint reference (what the controller plans from; the driver's m
 supervises it, devices/driver_guard.py), published once the driver's first state came; ``status``
 carries the guard's hold and reason. A driver that does not match the configuration (a joint
 missing from its state, narrower sas limits) ends the node with exit 2, a driver that never
-speaks within ``connect_timeout`` with exit 1. ``driver_resume`` (std_srvs/Trigger) clears a
-tracking fault (the operator's decision, see driver_guard).
+speaks within ``connect_timeout`` with exit 1. ``on_driver_resume`` clears a tracking fault (the
+operator's decision, see driver_guard).
 """
 
 from __future__ import annotations
@@ -118,8 +118,6 @@ class ArmInterface(OMNode):
 
     def _make_driver(self, p, limits) -> None:
         """A GuardedBackend and its driver connection (ros/drivers/)."""
-        from std_srvs.srv import Trigger
-
         kind = p["backend"]
         section = p[kind]
         source = section["state_topic"] if kind == "ros2_control" else f"{section['prefix']}/get/joint_states"
@@ -129,13 +127,13 @@ class ArmInterface(OMNode):
                                     **limits)
         self.driver = make_connection(kind, self, self.backend, section, self.names, p["connect_timeout"],
                                       on_error=self.on_driver_error)
-        self.create_service(Trigger, arm_relative("driver_resume"), self.on_driver_resume)
 
     def on_driver_error(self, code: int, message: str) -> None:
         self.get_logger().error(message)
         self.exit_code = code
 
     def on_driver_resume(self, req, res):
+        """std_srvs/Trigger: clear a tracking fault (served once the contract names the service)."""
         why = self.backend.guard.resume(time.monotonic())
         res.success, res.message = why is None, why or "resumed"
         return res

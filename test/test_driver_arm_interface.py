@@ -1,0 +1,132 @@
+"""The distributed layout's arm_interface with ``backend: ros2_control`` as a real process, against
+a driver fake in the test process: it follows, and it ends with the issue's exit codes on a joint
+missing from the driver's state (2) and on a driver that never speaks (1)."""
+
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+import rclpy
+from rclpy.context import Context
+from rclpy.executors import MultiThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+from std_msgs.msg import String
+
+from node_helpers import DEFAULT, write_params
+from orbital_manipulation.ros.drivers.fakes import FakeRos2Control
+
+JOINTS = [f"joint{k}" for k in range(1, 7)]
+CMD, STATE = "/ai/ctrl/commands", "/ai/joint_states"
+
+
+def wait_until(cond, timeout=20.0, what="condition"):
+    end = time.monotonic() + timeout
+    ev = threading.Event()
+    while not cond():
+        if time.monotonic() > end:
+            raise AssertionError(f"timed out waiting for {what}")
+        ev.wait(0.01)
+
+
+@pytest.fixture
+def ros():
+    ctx = Context()
+    rclpy.init(context=ctx)
+    ex = MultiThreadedExecutor(num_threads=2, context=ctx)
+    nodes = []
+
+    def add(node):
+        nodes.append(node)
+        ex.add_node(node)
+        return node
+
+    th = threading.Thread(target=ex.spin, daemon=True)
+    th.start()
+    yield ctx, add
+    ex.shutdown()
+    for n in nodes:
+        n.destroy_node()
+    rclpy.shutdown(context=ctx)
+
+
+def start_arm_interface(tmp_path, connect_timeout=10.0):
+    params = write_params(tmp_path / "driver.yaml", {"/needle_arm/arm_interface": {
+        "backend": "ros2_control", "connect_timeout": connect_timeout,
+        "ros2_control": {"command_topic": CMD, "state_topic": STATE, "joints": JOINTS, "period": 0.008}}})
+    log = open(tmp_path / "arm_interface.log", "w")
+    code = "from orbital_manipulation.ros.nodes.arm_interface import main; main()"
+    proc = subprocess.Popen([sys.executable, "-c", code, "--ros-args", "--params-file", str(DEFAULT),
+                             "--params-file", str(params), "-r", "__ns:=/needle_arm"],
+                            stdout=log, stderr=subprocess.STDOUT, env=dict(os.environ))
+    return proc, tmp_path / "arm_interface.log"
+
+
+def stop(proc, timeout=15.0):
+    if proc.poll() is None:
+        proc.send_signal(2)
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+    return proc.returncode
+
+
+def test_follows_through_the_driver(tmp_path, ros, cell):
+    ctx, add = ros
+    q0 = cell.q0[cell.slices[0]]
+    fake = add(FakeRos2Control(q0, 0.008, CMD, STATE, JOINTS, record=True, context=ctx))
+    probe = add(Node("probe_ai", context=ctx))
+    js, status = [], []
+    latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    probe.create_subscription(JointState, "/needle_arm/measured_js", js.append, 10)
+    probe.create_subscription(String, "/needle_arm/status", lambda m: status.append(json.loads(m.data)), latched)
+    servo = probe.create_publisher(JointState, "/needle_arm/servo_jp", 10)
+    proc, log = start_arm_interface(tmp_path)
+    try:
+        wait_until(lambda: js and fake.received, what=f"measured_js and set-points:\n{log.read_text()}")
+        np.testing.assert_allclose(js[-1].position, q0)              # the reference, at the measured state
+        assert list(js[-1].name) == list(cell.joint_names[cell.slices[0]])
+        np.testing.assert_allclose(fake.received[0][1], q0)
+        wait_until(lambda: status and status[-1]["state"] == "following", what="following")
+        target = q0 + 1e-4
+        msg = JointState(position=[float(v) for v in target])
+        wait_until(lambda: (servo.publish(msg), np.allclose(fake.command, target))[1], what="the set-point applied")
+        fake.fault = "stall"
+        wait_until(lambda: status[-1]["state"] == "holding" and "stale state" in status[-1]["reason"],
+                   what="the stale hold")
+        assert "needle_arm" in status[-1]["reason"]
+    finally:
+        code = stop(proc)
+    assert code == 0, log.read_text()
+
+
+def test_a_missing_joint_exits_2_naming_joint_and_topic(tmp_path, ros, cell):
+    ctx, add = ros
+    add(FakeRos2Control(cell.q0[cell.slices[0]], 0.008, CMD, STATE, JOINTS[:5] + ["wrist"], context=ctx))
+    proc, log = start_arm_interface(tmp_path)
+    try:
+        code = proc.wait(30)
+    finally:
+        stop(proc)
+    out = log.read_text()
+    assert code == 2, out
+    assert "'joint6'" in out and STATE in out
+
+
+def test_no_driver_exits_1_naming_the_topic(tmp_path, ros):
+    proc, log = start_arm_interface(tmp_path, connect_timeout=1.0)
+    try:
+        code = proc.wait(30)
+    finally:
+        stop(proc)
+    out = log.read_text()
+    assert code == 1, out
+    assert STATE in out
