@@ -90,27 +90,28 @@
                                      # next step from its own iterate (the arms held still at the same q); >= 0.5
 
 # ---------------------------------------------------------------- robot-side nodes
-/needle_arm/arm_interface:
-  ros__parameters:
-    arm: needle_arm
-    backend: sim                     # sim: kinematic integration (a real driver plugs in at arm_backend.Backend)
-    rate_hz: 100.0                   # measured_js (and integration of velocity commands); also at once after
-                                     # every servo_jp set-point, i.e. at the control rate while the controller runs
-    cp_rate_hz: 100.0                # measured_cp (tip pose)
-    command_timeout: 0.01            # s without servo_jp -> hold still
-    # backend ros2_control | sas: a real arm behind its driver (docs/reference/drivers.md)
+/**/arm_interface:                  # every arm: backend ros2_control | sas, a real arm behind its driver
+  ros__parameters:                  # (devices/driver_guard.py); relative names resolve in the arm's namespace
     state_timeout: 0.05              # s without a fresh, finite state -> hold
     tracking_tolerance: 0.005        # rad: measured state vs the reference the set-points define, any joint ...
     tracking_timeout: 0.1            # ... for this long -> hold (the arm is not following)
     connect_timeout: 10.0            # s to wait for the driver's first state (0 = for ever)
     ros2_control:
-      command_topic: /needle_arm/forward_position_controller/commands
-      state_topic: /needle_arm/joint_states
+      command_topic: forward_position_controller/commands   # = /needle_arm/forward_position_controller/commands
+      state_topic: joint_states      # = /needle_arm/joint_states (light_guide_arm: /light_guide_arm/...)
       joints: [joint1, joint2, joint3, joint4, joint5, joint6]   # the driver's names, in its controller's order
       period: 0.008                  # s: the driver's update period (DENSO b-CAP slave mode: 8 ms)
     sas:
-      prefix: /needle_arm/sas_driver
+      prefix: sas_driver             # = /needle_arm/sas_driver: <prefix>/set/target_joint_positions ...
       period: 0.004
+/needle_arm/arm_interface:
+  ros__parameters:
+    arm: needle_arm
+    backend: sim                     # sim (kinematic integration) | ros2_control | sas (its driver, below)
+    rate_hz: 100.0                   # measured_js (and integration of velocity commands); also at once after
+                                     # every servo_jp set-point, i.e. at the control rate while the controller runs
+    cp_rate_hz: 100.0                # measured_cp (tip pose)
+    command_timeout: 0.01            # s without servo_jp -> hold still
 /light_guide_arm/arm_interface:
   ros__parameters:
     arm: light_guide_arm
@@ -118,18 +119,6 @@
     rate_hz: 100.0
     cp_rate_hz: 100.0
     command_timeout: 0.01
-    state_timeout: 0.05
-    tracking_tolerance: 0.005
-    tracking_timeout: 0.1
-    connect_timeout: 10.0
-    ros2_control:
-      command_topic: /light_guide_arm/forward_position_controller/commands
-      state_topic: /light_guide_arm/joint_states
-      joints: [joint1, joint2, joint3, joint4, joint5, joint6]
-      period: 0.008
-    sas:
-      prefix: /light_guide_arm/sas_driver
-      period: 0.004
 /**/vfi_controller:
   ros__parameters:
     state_timeout: 0.05              # s: older joint states -> hold still

@@ -50,7 +50,8 @@ def ros():
     th = threading.Thread(target=ex.spin, daemon=True)
     th.start()
     yield ctx, add
-    ex.shutdown()
+    ex.shutdown(timeout_sec=5.0)
+    th.join(5.0)
     for n in nodes:
         n.destroy_node()
     rclpy.shutdown(context=ctx)

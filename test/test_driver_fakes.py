@@ -107,7 +107,8 @@ class Rig:
             c.stop()
         if self.planner is not None:
             self.planner.join(1.0)
-        self.ex.shutdown()
+        self.ex.shutdown(timeout_sec=5.0)
+        self._spin.join(5.0)
         for n in self.nodes:
             n.destroy_node()
         rclpy.shutdown(context=self.ctx)

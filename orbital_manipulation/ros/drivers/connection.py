@@ -47,6 +47,9 @@ class DriverConnection:
         self.sent_log = None         # a list: every set-point sent, (time, values) (tests, measurements)
         self.pub = node.create_publisher(Float64MultiArray, command_topic, COMMAND_QOS)
         self.sub = node.create_subscription(JointState, state_topic, self._on_state, STATE_QOS)
+        # relative names resolve in the node's namespace (/needle_arm/joint_states): name them so
+        self.state_topic, self.command_topic = self.sub.topic_name, self.pub.topic_name
+        self.guard.source = self.state_topic
         self._stop = threading.Event()
         self._thread = None
         self._started = None

@@ -60,9 +60,9 @@ class FakeDriver(Node):
         self.declare_parameter("fault", fault)
         self.fault = fault
         self.add_on_set_parameters_callback(self._on_set)
-        self.command_topic, self.state_topic = command_topic, state_topic
-        self.create_subscription(Float64MultiArray, command_topic, self.on_command, DRIVER_QOS)
+        sub = self.create_subscription(Float64MultiArray, command_topic, self.on_command, DRIVER_QOS)
         self.pub_state = self.create_publisher(JointState, state_topic, DRIVER_QOS)
+        self.command_topic, self.state_topic = sub.topic_name, self.pub_state.topic_name
         self.create_timer(self.period, self.update)
 
     def _on_set(self, params):
