@@ -12,6 +12,7 @@ import time
 import numpy as np
 import pytest
 import rclpy
+from node_helpers import DEFAULT, write_params
 from rclpy.context import Context
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.node import Node
@@ -19,7 +20,6 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 
-from node_helpers import DEFAULT, write_params
 from orbital_manipulation.ros.drivers.fakes import FakeRos2Control
 
 JOINTS = [f"joint{k}" for k in range(1, 7)]
@@ -131,3 +131,31 @@ def test_no_driver_exits_1_naming_the_topic(tmp_path, ros):
     out = log.read_text()
     assert code == 1, out
     assert STATE in out
+
+
+@pytest.mark.parametrize("kind, topic", [("ros2_control", "/needle_arm/joint_states"),
+                                         ("sas", "/light_guide_arm/sas_driver/get/joint_states")])
+def test_the_fake_driver_cli_speaks_on_the_configured_topics(tmp_path, ros, cell, kind, topic):
+    """``fake-driver <kind>`` (ros/drivers/fake_cli.py) with config/default.yaml's relative names."""
+    ctx, add = ros
+    probe = add(Node(f"probe_cli_{kind}", context=ctx))
+    states = []
+    probe.create_subscription(JointState, topic, states.append, 10)
+    code = ("import argparse, sys; from orbital_manipulation.ros.drivers import fake_cli as m; "
+            "p = argparse.ArgumentParser(); m.add_arguments(p); sys.exit(m.main(p.parse_args(sys.argv[1:])))")
+    log = open(tmp_path / f"fake_{kind}.log", "w")
+    proc = subprocess.Popen([sys.executable, "-c", code, kind], stdout=log, stderr=subprocess.STDOUT,
+                            env=dict(os.environ))
+    try:
+        wait_until(lambda: len(states) > 5 or proc.poll() is not None, what=f"states on {topic}")
+    finally:
+        assert stop(proc) == 0, (tmp_path / f"fake_{kind}.log").read_text()
+    assert states, (tmp_path / f"fake_{kind}.log").read_text()
+    i = 0 if kind == "ros2_control" else 1
+    q0 = cell.q0[cell.slices[i]]
+    if kind == "ros2_control":      # the broadcaster's order (reversed) and one extra joint
+        assert list(states[-1].name) == [f"joint{k}" for k in range(6, 0, -1)] + ["gripper_joint"]
+        np.testing.assert_allclose(states[-1].position[:6], q0[::-1])
+    else:                           # nameless, by index
+        assert not states[-1].name
+        np.testing.assert_allclose(states[-1].position, q0)

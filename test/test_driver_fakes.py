@@ -129,7 +129,7 @@ def towards(goal, fraction=0.5):
 def assert_all_sent_safe(fake, connection, period):
     """Every message the fake received is one we sent, finite, of the right length and inside the
     limits; consecutive set-points sent are within the step bound. (Consecutive *received* ones may
-    not be: under load the transport loses one now and then, docs/reference/drivers.md.)"""
+    not be: under load the transport loses one now and then, docs/notebook/G_notes.md.)"""
     data = [np.asarray(d) for _, d in fake.received]
     assert data, "nothing was sent"
     sent = {tuple(sp) for _, sp in connection.sent_log}
@@ -175,7 +175,7 @@ def test_stall_holds_within_state_timeout_plus_a_period(rig):
     wait_until(lambda: b.guard.holds, what="a hold")
     t_hold, kind, reason = b.guard.holds[0]
     assert kind == STALE and "needle_arm" in reason and c.state_topic in reason
-    assert t_hold - fake.last_state_time <= STATE_TIMEOUT + period + JITTER
+    assert t_hold - b.guard.t_meas <= STATE_TIMEOUT + period + JITTER    # from the last state received
     n_hold = len(fake.received)
     wait_until(lambda: len(fake.received) > n_hold + 10, what="held set-points")
     held = [d for s, d in fake.received if s > t_hold + 0.002]

@@ -2,8 +2,8 @@
 
 A real driver (ros2_control's JointGroupPositionController, the SmartArm Stack, DENSO b-CAP slave
 mode) executes one position set-point per driver ``period`` and checks nothing: no NaN check, no
-step bound, no command timeout (docs/reference/drivers.md, /work/shared/design/DRIVERS.md). One
-``DriverGuard`` per arm does every check on our side:
+step bound, no command timeout (docs/notebook/G_notes.md). One ``DriverGuard`` per arm does every
+check on our side:
 
 * ``on_state(t, q)``: a measured state; a non-finite one or one of the wrong length is no state.
 * ``on_plan(t, q_planned, q_from=None)``: the controller's newest planned set-point (every T).

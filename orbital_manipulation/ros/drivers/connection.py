@@ -23,7 +23,7 @@ from std_msgs.msg import Float64MultiArray
 EXIT_NO_STATE, EXIT_MISMATCH = 1, 2
 
 #: commands: reliable, the newest only (a JointGroupPositionController subscribes with the system
-#: default QoS, reliable; sas_robot_driver with depth 1: docs/reference/drivers.md)
+#: default QoS, reliable; sas_robot_driver with depth 1: docs/notebook/G_notes.md)
 COMMAND_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.VOLATILE)
 #: states: best effort matches both a reliable and a best-effort publisher; a late state is no use

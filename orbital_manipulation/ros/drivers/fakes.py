@@ -1,4 +1,4 @@
-"""Driver fakes: one arm's driver as the real one behaves (docs/reference/drivers.md), for tests and
+"""Driver fakes: one arm's driver as the real one behaves (docs/notebook/G_notes.md), for tests and
 for a first run without hardware. They prove our side of the contract, not the real driver.
 
 ``FakeRos2Control`` copies ros2_controllers ``forward_command_controller/src/forward_controllers_base.cpp``

@@ -114,7 +114,9 @@ class ArmInterface(OMNode):
         self.set_state("holding", "no command yet")
         self.get_logger().info(f"{self.arm_name}: {p['backend']} backend, {len(self.names)} joints, "
                                + ("in the control host, " if hosted else "")
-                               + f"{p['rate_hz']:.0f} Hz, command timeout {1e3 * p['command_timeout']:.0f} ms")
+                               + f"{p['rate_hz']:.0f} Hz, command timeout {1e3 * p['command_timeout']:.0f} ms"
+                               + (f", driver {self.driver.command_topic} every {1e3 * self.backend.guard.period:g} ms"
+                                  if self.driver is not None else ""))
 
     def _make_driver(self, p, limits) -> None:
         """A GuardedBackend and its driver connection (ros/drivers/)."""
