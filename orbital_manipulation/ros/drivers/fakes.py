@@ -32,6 +32,8 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
+from orbital_manipulation.ros.drivers.sas import COMMAND_SUFFIX, LIMITS_SUFFIX, STATE_SUFFIX
+
 FAULTS = ("none", "stall", "freeze", "nan")
 #: what the real drivers use: the system default QoS (reliable, keep last 10)
 DRIVER_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
@@ -128,10 +130,9 @@ class FakeSas(FakeDriver):
     def __init__(self, q0, period, prefix, lower, upper, node_name="fake_sas", **kw):
         prefix = prefix.rstrip("/")
         self.lower, self.upper = np.asarray(lower, float), np.asarray(upper, float)
-        super().__init__(node_name, q0, period, f"{prefix}/set/target_joint_positions", f"{prefix}/get/joint_states",
-                         **kw)
-        self.pub_min = self.create_publisher(Float64MultiArray, f"{prefix}/get/joint_positions_min", DRIVER_QOS)
-        self.pub_max = self.create_publisher(Float64MultiArray, f"{prefix}/get/joint_positions_max", DRIVER_QOS)
+        super().__init__(node_name, q0, period, prefix + COMMAND_SUFFIX, prefix + STATE_SUFFIX, **kw)
+        self.pub_min = self.create_publisher(Float64MultiArray, prefix + LIMITS_SUFFIX["min"], DRIVER_QOS)
+        self.pub_max = self.create_publisher(Float64MultiArray, prefix + LIMITS_SUFFIX["max"], DRIVER_QOS)
         self._count = 0
 
     def publish_state(self, q) -> None:

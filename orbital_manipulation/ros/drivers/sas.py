@@ -22,6 +22,9 @@ from std_msgs.msg import Float64MultiArray
 
 from orbital_manipulation.ros.drivers.connection import EXIT_MISMATCH, DriverConnection
 
+# the driver's own names under its prefix (not this package's contract, ros/interfaces.py)
+STATE_SUFFIX, COMMAND_SUFFIX = "/get/joint_states", "/set/target_joint_positions"
+LIMITS_SUFFIX = {"min": "/get/joint_positions_min", "max": "/get/joint_positions_max"}
 LIMITS_WAIT = 0.5     # s after the first state: a driver that published no limits by then has none
 LIMITS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
                         durability=DurabilityPolicy.VOLATILE)
@@ -37,10 +40,10 @@ class SasConnection(DriverConnection):
         self.limits = {"min": None, "max": None}
         self.limits_checked = False
         self._first_state = None
-        super().__init__(node, backend, f"{self.prefix}/get/joint_states", f"{self.prefix}/set/target_joint_positions",
-                         connect_timeout, on_error)
-        for which in ("min", "max"):
-            node.create_subscription(Float64MultiArray, f"{self.prefix}/get/joint_positions_{which}",
+        super().__init__(node, backend, self.prefix + STATE_SUFFIX, self.prefix + COMMAND_SUFFIX, connect_timeout,
+                         on_error)
+        for which, suffix in LIMITS_SUFFIX.items():
+            node.create_subscription(Float64MultiArray, self.prefix + suffix,
                                      lambda msg, w=which: self._on_limits(w, msg), LIMITS_QOS)
 
     def positions(self, msg):
