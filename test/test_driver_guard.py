@@ -295,3 +295,19 @@ def test_segment_samples_interpolate_linearly():
     assert s.shape == (9, 2)
     np.testing.assert_allclose(s[:5, 1], [0.0, 0.5, 1.0, 1.5, 2.0])
     np.testing.assert_array_equal(s[-1], sp[-1])
+
+
+def test_a_partner_hold_becomes_a_stale_hold_when_the_own_state_stops_too():
+    a, b = guard(name="needle_arm"), guard(name="light_guide_arm")
+    pair(a, b)
+    for g in (a, b):
+        g.on_state(0.0, np.zeros(N))
+    t = 0.0
+    for k in range(40):                       # the needle arm's state stops at once, the other's at 0.1 s
+        t = k * PERIOD
+        if t < 0.1:
+            b.on_state(t, np.zeros(N))
+        a.due(t)
+        b.due(t)
+    assert a.hold[0] == STALE and b.hold[0] == STALE     # not PARTNER: b's own fault is seen by a
+    assert b.own_fault is not None

@@ -208,10 +208,10 @@ class DriverGuard:
 
     # ------------------------------------------------------------ supervision
     def _supervise(self, t: float) -> None:
-        if self.hold is None and t - self.t_meas > self.state_timeout:
+        if (self.hold is None or self.hold[0] == PARTNER) and t - self.t_meas > self.state_timeout:
             bad = f" (last rejected: {self.last_bad_state})" if self.last_bad_state else ""
             self._begin(t, STALE, f"no fresh finite state on {self.source} for "
-                                  f"{1e3 * (t - self.t_meas):.0f} ms{bad}", self._held_last())
+                                  f"{1e3 * (t - self.t_meas):.0f} ms{bad}", self._held_last(), replace=True)
         elif self.hold is not None and self.hold[0] == STALE and self._fresh(t) and self._fresh_since is not None \
                 and t - self._fresh_since >= self.settle:
             off = float(np.max(np.abs(self.q_meas - self.hold[2])))
