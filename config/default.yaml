@@ -79,6 +79,20 @@
         retry_fraction: 1.5          # below vfi_controller.step_deadline, beyond which a step is dropped
 
 # ---------------------------------------------------------------- robot-side nodes
+/**/arm_interface:                  # both arms; used by backend ros2_control | sas (docs/reference/drivers.md)
+  ros__parameters:                  # relative topic names resolve in the arm's namespace (/needle_arm/...)
+    state_timeout: 0.05
+    tracking_tolerance: 0.005
+    tracking_timeout: 0.1
+    connect_timeout: 10.0
+    ros2_control:
+      command_topic: forward_position_controller/commands
+      state_topic: joint_states
+      joints: [joint1, joint2, joint3, joint4, joint5, joint6]
+      period: 0.008                  # DENSO b-CAP slave mode: 8 ms
+    sas:
+      prefix: sas_driver
+      period: 0.004
 /needle_arm/arm_interface:
   ros__parameters:
     arm: needle_arm

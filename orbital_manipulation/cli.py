@@ -1,5 +1,5 @@
-"""`orbital_manipulation` command line: launch, simulate, study, report, bag, bench, campaign, hold, resume,
-mode, param.
+"""`orbital_manipulation` command line: launch, simulate, study, report, bag, bench, campaign, fake-driver, hold,
+resume, mode, param.
 
 Each subcommand lives in its own module exposing ``add_arguments(parser)`` and ``main(args)``
 (or in an object of a module, ``module:object``, with the two), imported only when that
@@ -22,6 +22,8 @@ SUBCOMMANDS = {
     "bag": ("orbital_manipulation.tools.bag_info", "what a bag holds: bag info BAG (no ros2 CLI needed)"),
     "bench": ("orbital_manipulation.tools.bench.main", "benchmark the control step and the node graph"),
     "campaign": ("orbital_manipulation.tools.campaign", "randomized safety sessions at scale on Dask, with a report"),
+    "fake-driver": ("orbital_manipulation.ros.drivers.fake_cli",
+                    "a driver fake (ros2_control or sas) for one arm, for tests and a first try"),
     # what `ros2 service call` / `ros2 param` do, for a pip-only install (no `ros2` executable)
     "hold": ("orbital_manipulation.ros.clients:hold", "hold both arms still until resumed (/controller/hold)"),
     "resume": ("orbital_manipulation.ros.clients:resume", "release a hold (/controller/resume)"),

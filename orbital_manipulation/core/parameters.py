@@ -130,11 +130,31 @@ NODE_SCHEMAS: dict[str, dict] = {
     # one instance per arm, namespaced: /needle_arm/arm_interface, /light_guide_arm/arm_interface
     "arm_interface": {
         "arm": Str(choices=("needle_arm", "light_guide_arm"), doc="which arm of the cell"),
-        "backend": Str(choices=("sim",), doc="sim: kinematic integration (a real driver plugs in at "
-                                             "arm_backend.Backend)"),
+        "backend": Str(choices=("sim", "ros2_control", "sas"),
+                       doc="sim: kinematic integration; ros2_control | sas: a real arm behind its driver "
+                           "(ros/drivers/, with the safety of devices/driver_guard.py)"),
         "rate_hz": Num(**RATE, doc="measured_js and integration rate (also at once after every servo_jp)"),
         "cp_rate_hz": Num(**RATE, doc="measured_cp (tip pose) rate"),
         "command_timeout": Num(**SECONDS, doc="no servo_jp for this long -> hold still"),
+        # a real backend (docs/reference/drivers.md): the safety on our side
+        "state_timeout": Num(**SECONDS, doc="real backend: no fresh, finite driver state for this long -> hold"),
+        "tracking_tolerance": Num(gt=0.0, max=1.0, unit="rad",
+                                  doc="real backend: measured state vs the reference the sent set-points define, "
+                                      "any joint ..."),
+        "tracking_timeout": Num(**SECONDS, doc="... beyond the tolerance for this long -> hold (not following)"),
+        "connect_timeout": Num(min=0.0, max=3600.0, unit="s",
+                               doc="real backend: wait this long for the driver's first state (0 = for ever)"),
+        "ros2_control": {
+            "command_topic": Str(allow_empty=False, doc="the JointGroupPositionController's commands topic "
+                                                        "(Float64MultiArray; relative: in the arm's namespace)"),
+            "state_topic": Str(allow_empty=False, doc="joint_state_broadcaster's JointState topic"),
+            "joints": StrList(doc="the driver's joint names, in its controller's order"),
+            "period": Num(gt=0.0, max=1.0, unit="s", doc="the driver's update period (one set-point each)"),
+        },
+        "sas": {
+            "prefix": Str(allow_empty=False, doc="sas_robot_driver topic prefix (<prefix>/set/..., <prefix>/get/...)"),
+            "period": Num(gt=0.0, max=1.0, unit="s", doc="the driver's thread sampling time (one set-point each)"),
+        },
     },
     "vfi_controller": {
         "state_timeout": Num(**SECONDS, doc="older joint states -> hold still"),

@@ -3,22 +3,38 @@ docs/reference/parameters.md (the descriptors a real node declares from it: test
 
 from pathlib import Path
 
-from orbital_manipulation.core.config import default_config_path, read_parameter_file, to_ros_overrides
-from orbital_manipulation.core.parameters import NODE_SCHEMAS, markdown_table, missing_docs, section_schema
-from orbital_manipulation.core.spec import schema_keys, validate
+from orbital_manipulation.core.config import default_config_path, node_parameters, read_parameter_file, to_ros_overrides
+from orbital_manipulation.core.parameters import (
+    NODE_SCHEMAS,
+    SHARED,
+    markdown_table,
+    missing_docs,
+    section_schema,
+    validate_node,
+)
+from orbital_manipulation.core.spec import schema_keys
 
 REPO = Path(__file__).resolve().parents[2]
 
 
-def test_every_section_of_default_yaml_has_exactly_the_keys_of_its_spec_and_its_defaults_validate():
+def test_every_node_of_default_yaml_gets_exactly_the_keys_of_its_spec_and_its_defaults_validate():
+    """Each section holds only keys of its node's spec; what a node sees (``/**`` and every section
+    that addresses it, as rcl merges them) is exactly its spec's keys, and validates."""
     data = read_parameter_file(default_config_path())
     nodes = set()
     for section, body in data.items():
-        schema = section_schema(section)
-        params = body["ros__parameters"]
-        assert sorted(to_ros_overrides(params)) == sorted(schema_keys(schema)), section
-        validate(params, schema)
-        nodes.add(section.strip("/").rsplit("/", 1)[-1])
+        own = set(to_ros_overrides(body["ros__parameters"])) - set(schema_keys(SHARED))
+        allowed = set(schema_keys(section_schema(section)))
+        assert own <= allowed, (section, own - allowed)
+        name = section.strip("/").rsplit("/", 1)
+        nodes.add(name[-1])
+        concrete = [k for k in data if k.strip("/").endswith(name[-1]) and not k.strip("/").startswith("**")]
+        if name[-1] == "**" or (name[0] == "**" and concrete):
+            continue           # a wildcard section: checked through the concrete nodes it reaches
+        namespace = "/" + name[0] if len(name) == 2 and name[0] != "**" else ""
+        seen = node_parameters(data, name[-1], namespace)
+        assert sorted(to_ros_overrides(seen)) == sorted(schema_keys({**SHARED, **NODE_SCHEMAS[name[-1]]})), section
+        validate_node(seen, NODE_SCHEMAS[name[-1]])
     assert nodes == {"**", *NODE_SCHEMAS}
 
 
