@@ -150,6 +150,8 @@
     clutch_button: 0
     watchdog_rate_hz: 20.0
     frame_id: world
+    input: pose                      # launch --input spacenav sets spacenav
+    spacenav: {max_speed: 0.005, deadband: 0.1}   # hold button 0 and push the puck
     force:                           # /touch/servo_cf: pushes the hand back when a constraint holds the needle
       enabled: true
       max_force: 3.3

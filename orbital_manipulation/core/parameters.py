@@ -203,6 +203,13 @@ NODE_SCHEMAS: dict[str, dict] = {
         "clutch_button": Num(integer=True, min=0, max=63, doc="Joy button index of the clutch (held = engaged)"),
         "watchdog_rate_hz": Num(**RATE, doc="silence check and hold output rate"),
         "frame_id": Str(allow_empty=False, doc="frame of /needle_arm/servo_cp (world)"),
+        "input": Str(choices=("pose", "spacenav"), doc="pose: /touch/* (a Touch, remapped for CRTK); "
+                                                      "spacenav: rate control from /spacenav/joy"),
+        # rate control from a SpaceMouse (devices.spacenav; input: spacenav)
+        "spacenav": {
+            "max_speed": Num(gt=0.0, max=1.0, unit="m/s", doc="needle target speed at full deflection of one axis"),
+            "deadband": Num(min=0.0, max=0.9, doc="|axis| at or below this reads as 0 (axes unitless, about [-1, 1])"),
+        },
         # force feedback on /touch/servo_cf (devices.haptic.ForceFeedback)
         "force": {
             "enabled": Bool(doc="push the hand back when a constraint holds the needle"),

@@ -63,6 +63,8 @@ TOPICS: tuple[Topic, ...] = (
           "touch_device.rate_hz"),
     Topic("/touch/buttons", "sensor_msgs/msg/Joy", "stream", "touch_device (or a device driver)",
           "touch_device.buttons_rate_hz and on change"),
+    Topic("/spacenav/joy", "sensor_msgs/msg/Joy", "stream", "spacenav (a SpaceMouse driver; launch --input spacenav)",
+          "on the puck's events; zeros once still"),
     Topic("/needle_arm/servo_cp", "geometry_msgs/msg/PoseStamped", "stream", "haptic_bridge", "per device sample"),
     Topic("/haptic/status", "std_msgs/msg/String", "latched", "haptic_bridge", "on change"),
     Topic("/touch/servo_cf", "geometry_msgs/msg/WrenchStamped", "stream", "haptic_bridge",

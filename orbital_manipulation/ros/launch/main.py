@@ -1,8 +1,9 @@
 """`orbital_manipulation launch`: run the whole ROS 2 node graph from one parameter file.
 
     orbital_manipulation launch [--mode orbital|fixed] [--pattern circle|raster|csv]
-        [--csv FILE] [--config FILE] [--bag DIR] [--duration S] [--input scripted|topic]
-        [--rate-hz HZ] [--layout composed|distributed] [--connect-timeout S] [--quiet]
+        [--csv FILE] [--config FILE] [--bag DIR] [--duration S]
+        [--input scripted|topic|crtk|spacenav] [--device NS] [--rate-hz HZ]
+        [--layout composed|distributed] [--connect-timeout S] [--quiet]
 
 Layouts (``--layout``; the processes are listed in ``ros/interfaces.py``, ``layout_nodes``):
 ``composed`` (default) runs the controller and both arm interfaces in one process, the control
@@ -22,9 +23,11 @@ What it does, in order:
 3. Starts each process (the console scripts next to ``sys.executable``, or
    ``python -c 'from <module> import main; main()'``): the recorder first, then the control host
    (composed) or two ``arm_interface`` (namespaces /needle_arm, /light_guide_arm) and
-   ``vfi_controller`` (distributed), ``eye_model``, ``haptic_bridge`` and ``touch_device`` (not with
-   ``--input topic``: then it waits for a real device on /touch/measured_cp). Each node's output goes to
-   ``<bag>/logs/<node>.log``; warnings and errors are echoed here.
+   ``vfi_controller`` (distributed), ``eye_model``, ``haptic_bridge`` and ``touch_device`` (only with
+   ``--input scripted``). Each node's output goes to ``<bag>/logs/<node>.log``; warnings and errors
+   are echoed here. With an external device (``--input topic|crtk|spacenav``) nothing starts before
+   the device's first sample (``wait_for_device``): the bag, ``--duration`` and the summary begin
+   once it has spoken; none within ``--connect-timeout`` exits 1 naming the topic.
 4. Waits until the graph is connected (a small rclpy node in this process: every node in the
    graph, first joint states of both arms, first controller command and status, first needle
    target, the recorder subscribed); on timeout it names what is missing.
@@ -60,15 +63,22 @@ from orbital_manipulation.ros.launch.config import (
     NodeSpec,
     build_config,
     child_environment,
+    device_input,
+    device_name,
     graph_nodes,
     hosted_bridge,
     node_command,
+    with_device,
 )
 from orbital_manipulation.ros.launch.monitor import Monitor
 from orbital_manipulation.ros.launch.processes import Child, stop_children
 from orbital_manipulation.ros.launch.summary import launch_summary
 
 EXIT_OK, EXIT_NODE, EXIT_CONFIG, EXIT_SAFETY = 0, 1, 2, 4
+#: s: the least time the graph gets to connect (start-up on a loaded machine)
+GRAPH_TIMEOUT = 30.0
+#: s: how often the launcher repeats that it waits for the device
+DEVICE_WAIT_REPEAT = 10.0
 
 
 def add_arguments(parser) -> None:
@@ -76,7 +86,7 @@ def add_arguments(parser) -> None:
 
     # numbers are checked by argparse (finite, in range): a bad value exits 2 before anything starts
     seconds0 = cli_number(Num(min=0.0, max=1e6), " (seconds; 0 = until Ctrl-C)")
-    seconds = cli_number(Num(gt=0.0, max=3600.0), " (seconds)")
+    connect = cli_number(Num(min=0.0, max=3600.0), " (seconds; 0 = until Ctrl-C)")
     rate = cli_number(Num(gt=0.0, max=10000.0), " (Hz)")
     parser.add_argument("--mode", choices=("orbital", "fixed"), default=None,
                         help="controller mode (default: controller.mode of the configuration, orbital)")
@@ -91,18 +101,38 @@ def add_arguments(parser) -> None:
                         help="bag folder to write (default: runs/<UTC date-time>); must not exist")
     parser.add_argument("--duration", type=seconds0, default=30.0, metavar="S",
                         help="seconds to run once the graph is connected (default 30; 0 = until Ctrl-C)")
-    parser.add_argument("--input", choices=("scripted", "topic"), default="scripted",
-                        help="scripted: the scripted touch_device; topic: wait for a real device on /touch/*")
+    parser.add_argument("--input", choices=("scripted", "topic", "crtk", "spacenav"), default="scripted",
+                        help="scripted: the scripted touch_device; topic: a device on /touch/*; crtk: a CRTK "
+                             "device (sawSensablePhantom) under --device; spacenav: a SpaceMouse on /spacenav/joy, "
+                             "rate control (docs/reference/drivers.md)")
+    parser.add_argument("--device", type=device_argument, default="/arm", metavar="NS",
+                        help="--input crtk: the device's namespace (default /arm: <NS>/measured_cp, "
+                             "<NS>/button1 = clutch, <NS>/servo_cf)")
     parser.add_argument("--rate-hz", type=rate, default=None, metavar="HZ",
                         help="control rate (default: controller.rate_hz, 1000)")
     parser.add_argument("--layout", choices=("composed", "distributed"), default="composed",
                         help="composed (default): controller and both arm interfaces in one control host "
                              "process, one loop thread; distributed: three processes in lockstep over topics")
-    parser.add_argument("--connect-timeout", type=seconds, default=30.0, metavar="S",
-                        help="seconds to wait for the graph to connect (default 30)")
+    parser.add_argument("--connect-timeout", type=connect, default=10.0, metavar="S",
+                        help="seconds to wait for the arms' drivers and the input device (default 10; "
+                             f"0 = until Ctrl-C); the graph itself gets at least {GRAPH_TIMEOUT:.0f} s")
     parser.add_argument("--quiet", action="store_true", help="no progress line, no echoed node warnings")
     parser.add_argument("--view", action="store_true",
                         help="also start the browser view (viewer node; prints http://127.0.0.1:<viewer.port>)")
+
+def device_argument(text: str) -> str:
+    import argparse
+
+    try:
+        return device_name(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from exc
+
+
+def graph_timeout(args) -> float:
+    """How long the graph may take to connect: --connect-timeout, at least GRAPH_TIMEOUT (0: for ever)."""
+    return math.inf if args.connect_timeout <= 0 else max(args.connect_timeout, GRAPH_TIMEOUT)
+
 
 def default_bag() -> Path:
     return Path("runs") / datetime.now(timezone.utc).strftime("%Y%m%d_%H%M%S")
@@ -180,7 +210,8 @@ def prepare(args) -> Run | int:
 
 def announce(run: Run) -> None:
     args, data = run.args, run.data
-    run.specs = graph_nodes(args.input, run.layout, getattr(args, "view", False), hosted_bridge(data))
+    run.specs = with_device(graph_nodes(args.input, run.layout, getattr(args, "view", False), hosted_bridge(data)),
+                            device_input(args))
     print(f"orbital_manipulation launch: {run.layout} layout, mode {run.shared['mode']}, "
           f"{run.shared['rate_hz']:.0f} Hz, input {args.input}"
           + (f" (pattern {data['/**/touch_device']['ros__parameters']['pattern']})" if args.input == "scripted" else "")
@@ -197,11 +228,36 @@ def start_children(run: Run) -> None:
                                   run.logs / (spec.label.replace("/", "_") + ".log"), echo=not args.quiet))
 
     start(run.specs[0])
-    deadline = time.monotonic() + args.connect_timeout
+    deadline = time.monotonic() + graph_timeout(args)
     while not run.monitor.recorder_ready() and time.monotonic() < deadline and run.children[0].poll() is None:
         run.monitor.spin(0.1)
     for spec in run.specs[1:]:
         start(spec)
+
+
+def wait_for_device(run: Run) -> bool:
+    """With an external input device, until its first sample (True); past ``--connect-timeout``
+    (0: until Ctrl-C) False with EXIT_NODE, naming the topic. Says once that it waits, then at
+    most every DEVICE_WAIT_REPEAT s."""
+    device, timeout = device_input(run.args), run.args.connect_timeout
+    if device is None:
+        return True
+    t0 = said = time.monotonic()
+    print(f"waiting for the input device on {device.topic} ("
+          + (f"up to {timeout:g} s" if timeout > 0 else "Ctrl-C to stop") + ") ...", flush=True)
+    while not run.monitor.device_spoke():
+        run.monitor.spin(0.05)
+        now = time.monotonic()
+        if timeout > 0 and now - t0 > timeout:
+            print(f"error: no sample on {device.topic} within --connect-timeout {timeout:g} s "
+                  f"(is the device's driver running?)", file=sys.stderr, flush=True)
+            run.code = EXIT_NODE
+            return False
+        if now - said >= DEVICE_WAIT_REPEAT:
+            said = now
+            print(f"still waiting for the input device on {device.topic} ({now - t0:.0f} s) ...", flush=True)
+    print(f"input device on {device.topic} after {time.monotonic() - t0:.1f} s", flush=True)
+    return True
 
 
 def wait_connected(run: Run) -> bool:
@@ -209,22 +265,15 @@ def wait_connected(run: Run) -> bool:
     sets EXIT_NODE and names what is missing)."""
     args, monitor = run.args, run.monitor
     t0 = time.monotonic()
-    device_wait_said = 0.0
     while True:
         monitor.spin(0.1)
         if run.check_children():
             break
         missing = monitor.missing(run.specs)
-        if args.input == "topic" and not monitor.device_present():
-            if time.monotonic() - device_wait_said > 5.0:
-                print("waiting for a haptic device publishing /touch/measured_cp (Ctrl-C to stop) ...", flush=True)
-                device_wait_said = time.monotonic()
-            t0 = time.monotonic()          # the connect timeout starts once a device is there
-            continue
         if not missing:
             break
-        if time.monotonic() - t0 > args.connect_timeout:
-            print(f"error: the graph did not connect within {args.connect_timeout:.0f} s:", file=sys.stderr)
+        if time.monotonic() - t0 > graph_timeout(args):
+            print(f"error: the graph did not connect within {graph_timeout(args):.0f} s:", file=sys.stderr)
             for m in missing:
                 print(f"  missing: {m}", file=sys.stderr)
             run.code = EXIT_NODE
@@ -337,16 +386,19 @@ def main(args) -> int:
     old_int = signal.signal(signal.SIGINT, signal.default_int_handler)
     old_term = signal.signal(signal.SIGTERM, on_term)
     rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
-    run.monitor = Monitor(run.args.input)
+    run.monitor = Monitor(run.args.input, device_input(run.args))
     run.logs.mkdir()
     run.t_start = time.monotonic()
     try:
-        start_children(run)
-        if wait_connected(run):
-            run_for_duration(run)
+        if wait_for_device(run):
+            start_children(run)
+            if wait_connected(run):
+                run_for_duration(run)
     except KeyboardInterrupt:
         run.interrupted = True
         print("\ninterrupted: stopping the graph", flush=True)
     finally:
         stop(run, old_int, old_term)
+    if not run.children:               # the device never spoke: nothing ran, no bag
+        return run.code or EXIT_NODE
     return summarise(run)

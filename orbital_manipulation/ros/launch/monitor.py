@@ -10,7 +10,7 @@ import time
 
 from orbital_manipulation.bags.figures import tracking_errors
 from orbital_manipulation.ros.interfaces import BRIDGE_INPUT_NAME, BRIDGE_INPUT_NAMESPACE, absolute
-from orbital_manipulation.ros.launch.config import NodeSpec, node_specs
+from orbital_manipulation.ros.launch.config import DeviceInput, NodeSpec, node_specs
 
 #: the control-rate streams the monitor takes only the first message of, and that the recorder
 #: must subscribe before the other nodes start
@@ -21,10 +21,12 @@ FIRST_ONLY = (absolute("/needle_arm/measured_js"), absolute("/light_guide_arm/me
 class Monitor:
     """A small rclpy node in the launcher: connection conditions and live progress."""
 
-    def __init__(self, input_mode: str):
+    def __init__(self, input_mode: str, device: DeviceInput | None = None):
+        """``device``: the external input device (None: the scripted touch_device on /touch/*),
+        whose samples the monitor counts (``device_spoke``) and stamps for the live latency."""
         import rclpy
         from geometry_msgs.msg import PoseStamped
-        from sensor_msgs.msg import JointState
+        from sensor_msgs.msg import JointState, Joy
         from std_msgs.msg import String
 
         from orbital_manipulation.bags.io import stamp_ns
@@ -35,6 +37,7 @@ class Monitor:
         self.count = {}
         self.last = {}
         self.input_mode = input_mode
+        self.device_topic = device.topic if device is not None else absolute("/touch/measured_cp")
         self._once = {}
         self._done = []
 
@@ -67,7 +70,7 @@ class Monitor:
                 self.touch_set.discard(self.touch_stamps[0])
             self.touch_stamps.append(st)
             self.touch_set.add(st)
-            self.count["/touch/measured_cp"] = self.count.get("/touch/measured_cp", 0) + 1
+            self.count[self.device_topic] = self.count.get(self.device_topic, 0) + 1
 
         def on_status(msg):
             topic = "/controller/status"
@@ -91,7 +94,8 @@ class Monitor:
         # the recent targets (stamp, position): the live tip error pairs the newest tip with the
         # target in force at its stamp, not with the newest target (10 s of them at 100 Hz)
         self.targets = collections.deque(maxlen=1000)
-        self.node.create_subscription(PoseStamped, absolute("/touch/measured_cp"), on_touch, STREAM_SUB)
+        self.node.create_subscription(Joy if device is not None and device.kind == "joy" else PoseStamped,
+                                      self.device_topic, on_touch, STREAM_SUB)
         self.node.create_subscription(PoseStamped, absolute("/needle_arm/servo_cp"), on_target, STREAM_SUB)
         sub(PoseStamped, absolute("/needle_arm/measured_cp"), keep=True)
         sub(PoseStamped, absolute("/eye/measured_cp"), keep=True)
@@ -137,9 +141,9 @@ class Monitor:
         if "recorder" not in subs:
             out.append("recorder: not subscribed to /needle_arm/servo_jp")
         subs = {(i.node_namespace, i.node_name)
-                for i in self.node.get_subscriptions_info_by_topic("/touch/measured_cp")}
+                for i in self.node.get_subscriptions_info_by_topic(self.device_topic)}
         if ("/", "haptic_bridge") not in subs and (BRIDGE_INPUT_NAMESPACE, BRIDGE_INPUT_NAME) not in subs:
-            out.append("haptic_bridge: not subscribed to /touch/measured_cp")
+            out.append(f"haptic_bridge: not subscribed to {self.device_topic}")
         return out
 
     def recorder_ready(self) -> bool:
@@ -147,8 +151,9 @@ class Monitor:
         return all("recorder" in {i.node_name for i in self.node.get_subscriptions_info_by_topic(t)}
                    for t in FIRST_ONLY)
 
-    def device_present(self) -> bool:
-        return self.node.count_publishers("/touch/measured_cp") > 0
+    def device_spoke(self) -> bool:
+        """Whether a sample of the input device has arrived."""
+        return self.count.get(self.device_topic, 0) > 0
 
     def tracking_error(self) -> float | None:
         """The newest measured needle tip against the target in force when it was measured (the

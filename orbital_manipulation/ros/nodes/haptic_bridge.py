@@ -27,8 +27,14 @@ parameter is read-only.
 
 The maths is orbital_manipulation.devices.haptic.HapticBridge (clutch without a jump, scaling, rotation,
 tremor low-pass, speed limit, clamp to the ball |x - c| <= r - clamp_margin, silent/bad input
--> hold). A real Geomagic Touch driver connects by remapping its topics onto /touch/measured_cp
-and /touch/buttons (``-r /phantom/pose:=/touch/measured_cp`` style, or in the driver).
+-> hold). A real device connects by remapping its topics onto /touch/* (``launch --input crtk
+--device /arm`` remaps a CRTK Touch's ``measured_cp``, ``button1`` and ``servo_cf``).
+
+``input: spacenav`` (``launch --input spacenav``): rate control from /spacenav/joy
+(sensor_msgs/Joy) instead of /touch/*: devices.spacenav.SpaceNavRate turns the puck's axes into a
+virtual device position that goes through the same HapticBridge (button ``clutch_button`` of the
+same Joy held = engaged); no force is published. On shutdown a zero force goes to /touch/servo_cf
+(a CRTK driver keeps the last force until a zero wrench comes).
 """
 
 from __future__ import annotations
@@ -46,6 +52,7 @@ from std_msgs.msg import Float64MultiArray, String
 
 from orbital_manipulation.bags.io import decode_cdr, stamp_ns
 from orbital_manipulation.devices.haptic import ForceFeedback, ForceParams, HapticBridge, HapticParams
+from orbital_manipulation.devices.spacenav import SpaceNavParams, SpaceNavRate
 from orbital_manipulation.ros.diagnostics import Diagnostics
 from orbital_manipulation.ros.interfaces import BRIDGE_INPUT_NAME, BRIDGE_INPUT_NAMESPACE, absolute
 from orbital_manipulation.ros.msgs import LATCHED, STREAM_PUB, STREAM_SUB, pose_from_msg, pose_msg, time_msg
@@ -93,14 +100,18 @@ class HapticBridgeNode(OMNode):
         self.pub = self.create_publisher(PoseStamped, absolute("/needle_arm/servo_cp"), STREAM_PUB)
         self.pub_status = self.create_publisher(String, absolute("/haptic/status"), LATCHED)
         self._input = None
-        if self.hosted:     # read by the host's loop (process_device); no executor spins this node
+        self.spacenav = SpaceNavRate(SpaceNavParams.from_config(p)) if p["input"] == "spacenav" else None
+        if self.spacenav is not None:   # rate control: the executor runs the Joy samples
+            self.create_subscription(Joy, absolute("/spacenav/joy"), self.on_spacenav, STREAM_SUB)
+        elif self.hosted:   # read by the host's loop (process_device); no executor spins this node
             self._input = Node(BRIDGE_INPUT_NAME, namespace=BRIDGE_INPUT_NAMESPACE, context=self.context,
                                start_parameter_services=False)
             self._device_sub = self._input.create_subscription(PoseStamped, absolute("/touch/measured_cp"),
                                                                lambda msg: None, STREAM_SUB)
         else:
             self.create_subscription(PoseStamped, absolute("/touch/measured_cp"), self.on_device, STREAM_SUB)
-        self.create_subscription(Joy, absolute("/touch/buttons"), self.on_buttons, STREAM_SUB)
+        if self.spacenav is None:
+            self.create_subscription(Joy, absolute("/touch/buttons"), self.on_buttons, STREAM_SUB)
         if not self.hosted:
             self.create_subscription(PoseStamped, absolute("/needle_arm/measured_cp"), self.on_tip, STREAM_SUB)
         self._last_pub = -1e9
@@ -115,6 +126,12 @@ class HapticBridgeNode(OMNode):
             f"{1e3 * (eye['radius'] - p['clamp_margin']):.1f} mm, timeout {1e3 * p['timeout']:.0f} ms")
 
     def cleanup(self) -> None:
+        """A zero force to the device (a CRTK driver keeps the last one until told otherwise)."""
+        try:
+            with self._lock:
+                self.publish_force(lambda t: self.force.zero("shutdown"))
+        except Exception:  # noqa: BLE001 - the context may be shutting down already
+            pass
         if self._input is not None:
             self._input.destroy_node()
 
@@ -186,6 +203,18 @@ class HapticBridgeNode(OMNode):
             self.log(out.messages)
             self.publish(out, stamp)
             self.publish_force(lambda t: self.force.update(self.core.hand, out.engaged, t))
+
+    def on_spacenav(self, msg: Joy) -> None:
+        """A /spacenav/joy sample: its buttons (the clutch), then its axes as a virtual device
+        position through the bridge's maths (devices.spacenav)."""
+        with self._lock:
+            now = self.now()
+            messages = self.core.set_buttons(list(msg.buttons), now)
+            stamp = stamp_ns(msg.header.stamp) * 1e-9
+            position = self.spacenav.sample(msg.axes, now, self.core.p.scale)
+            out = self.core.device(position, now, stamp or None)
+            self.log(messages + out.messages)
+            self.publish(out, msg.header.stamp if stamp else None)
 
     def _sample(self, msg: PoseStamped):
         """One device sample through the bridge's maths (the caller holds the lock): (output, the
@@ -292,7 +321,10 @@ class HapticBridgeNode(OMNode):
             self.force.set_margins(dict(zip(self._margin_names, (float(v) for v in msg.data))), self.now())
 
     def publish_force(self, compute) -> None:
-        """Publish ``compute(t)`` (the world force at time t), stamped t, in the device frame."""
+        """Publish ``compute(t)`` (the world force at time t), stamped t, in the device frame
+        (nothing for a SpaceMouse: it has no actuator)."""
+        if self.spacenav is not None:
+            return
         now = self.get_clock().now()
         f = ForceFeedback.device_force(compute(now.nanoseconds * 1e-9), self.core.R)
         msg = WrenchStamped()
