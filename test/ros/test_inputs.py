@@ -265,7 +265,8 @@ def test_crtk_device_follows_with_the_clutch_and_its_force_is_zeroed(tmp_path, d
     dev = device_factory("crtk", "/arm_j").start()
     run = Launch(tmp_path, "--input", "crtk", "--device", "/arm_j", "--duration", "0").wait_connected()
     try:
-        dev.wait(lambda: dev.targets, 30, "a needle target")
+        dev.wait(lambda: dev.state() == "released", 30, "the bridge released")
+        time.sleep(0.5)            # the needle settles at its start (the released target is its tip)
         # released: the device moves, the needle target does not
         t0 = time.monotonic()
         dev.set(velocity=[0.02, 0.0, 0.0])

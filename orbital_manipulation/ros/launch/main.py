@@ -378,13 +378,16 @@ def main(args) -> int:
 
     announce(run)
 
-    def on_term(signum, frame):
+    signalled = []
+
+    def on_signal(signum, frame):
+        signalled.append(signum)
         raise KeyboardInterrupt
 
     # SIGINT (Ctrl-C) and SIGTERM stop the run; also when started in the background by a
     # non-interactive shell, which would leave SIGINT ignored.
-    old_int = signal.signal(signal.SIGINT, signal.default_int_handler)
-    old_term = signal.signal(signal.SIGTERM, on_term)
+    old_int = signal.signal(signal.SIGINT, on_signal)
+    old_term = signal.signal(signal.SIGTERM, on_signal)
     rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
     run.monitor = Monitor(run.args.input, device_input(run.args))
     run.logs.mkdir()
@@ -394,7 +397,10 @@ def main(args) -> int:
             start_children(run)
             if wait_connected(run):
                 run_for_duration(run)
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, RuntimeError):
+        # a signal inside rclpy's C++ message conversion surfaces as a RuntimeError: a stop too
+        if not signalled:
+            raise
         run.interrupted = True
         print("\ninterrupted: stopping the graph", flush=True)
     finally:

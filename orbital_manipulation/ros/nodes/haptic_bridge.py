@@ -46,6 +46,7 @@ import time
 
 import numpy as np
 from geometry_msgs.msg import PoseStamped, WrenchStamped
+from rclpy.duration import Duration
 from rclpy.node import Node
 from sensor_msgs.msg import Joy
 from std_msgs.msg import Float64MultiArray, String
@@ -127,11 +128,15 @@ class HapticBridgeNode(OMNode):
 
     def cleanup(self) -> None:
         """A zero force to the device (a CRTK driver keeps the last one until told otherwise)."""
-        try:
-            with self._lock:
-                self.publish_force(lambda t: self.force.zero("shutdown"))
-        except Exception:  # noqa: BLE001 - the context may be shutting down already
-            pass
+        if self.spacenav is None:
+            try:
+                with self._lock:
+                    self.publish_force(lambda t: self.force.zero("shutdown"))
+                # delivered before the node goes (reliable subscribers acknowledge it)
+                self.pub_force.wait_for_all_acked(Duration(seconds=0.2))
+                self.get_logger().info("zero force sent to the device (shutdown)")
+            except Exception as exc:  # noqa: BLE001 - the context may be shutting down already
+                print(f"haptic_bridge: no zero force sent at shutdown: {exc!r}", flush=True)
         if self._input is not None:
             self._input.destroy_node()
 
