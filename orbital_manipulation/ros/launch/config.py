@@ -4,9 +4,8 @@ parameter file, and each child's command line and environment (docs/reference/in
 from __future__ import annotations
 
 import os
-import re
 import sys
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 from orbital_manipulation.ros.interfaces import BRIDGE_INPUT_NAME
@@ -56,50 +55,6 @@ def node_specs(specs: list[NodeSpec]) -> list[NodeSpec]:
         out.append(s)
         out += [NodeSpec(n.label, n.executable, n.name, n.namespace) for n in s.hosted]
     return out
-
-# ------------------------------------------------------------------ the input device
-@dataclass(frozen=True)
-class DeviceInput:
-    """An external input device (``--input topic|crtk|spacenav``): the topic whose first sample the
-    launcher waits for, its message kind ("pose" or "joy"), and the remap rules for the processes
-    that read /touch/* (the bridge's and the recorder's: the bag keeps the contract's names)."""
-    topic: str
-    kind: str
-    remaps: tuple = ()
-
-
-def device_name(text: str) -> str:
-    """``--device``: an absolute ROS namespace such as /arm (the CRTK device's topics live under it)."""
-    name = "/" + text.strip("/")
-    if not re.fullmatch(r"(/[A-Za-z][A-Za-z0-9_]*)+", name):
-        raise ValueError(f"not a ROS namespace: {text!r} (e.g. /arm)")
-    return name
-
-
-def device_input(args) -> DeviceInput | None:
-    """The external device of ``args.input`` (None: the scripted touch_device). crtk: the Touch's
-    ``measured_cp``, ``button1`` (the clutch, held) and ``servo_cf`` under ``--device``, remapped onto
-    /touch/measured_cp, /touch/buttons and /touch/servo_cf (docs/reference/drivers.md)."""
-    if args.input == "topic":
-        return DeviceInput("/touch/measured_cp", "pose")
-    if args.input == "crtk":
-        dev = device_name(getattr(args, "device", "/arm"))
-        return DeviceInput(f"{dev}/measured_cp", "pose", (f"/touch/measured_cp:={dev}/measured_cp",
-                                                          f"/touch/buttons:={dev}/button1",
-                                                          f"/touch/servo_cf:={dev}/servo_cf"))
-    if args.input == "spacenav":
-        return DeviceInput("/spacenav/joy", "joy")
-    return None
-
-
-def with_device(specs: list[NodeSpec], device: DeviceInput | None) -> list[NodeSpec]:
-    """``specs`` with the device's remap rules given to the recorder and the bridge's process."""
-    if device is None or not device.remaps:
-        return specs
-    return [replace(s, remaps=device.remaps)
-            if s.name in ("recorder", "haptic_bridge") or "haptic_bridge" in {n.name for n in s.hosted} else s
-            for s in specs]
-
 
 # ------------------------------------------------------------------ configuration
 def build_config(args, bag: Path, params_path: Path) -> dict:

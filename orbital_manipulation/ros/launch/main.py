@@ -26,7 +26,7 @@ What it does, in order:
    ``vfi_controller`` (distributed), ``eye_model``, ``haptic_bridge`` and ``touch_device`` (only with
    ``--input scripted``). Each node's output goes to ``<bag>/logs/<node>.log``; warnings and errors
    are echoed here. With an external device (``--input topic|crtk|spacenav``) nothing starts before
-   the device's first sample (``wait_for_device``): the bag, ``--duration`` and the summary begin
+   the device's first sample (``inputs.wait_for_device``): the bag, ``--duration`` and the summary begin
    once it has spoken; none within ``--connect-timeout`` exits 1 naming the topic.
 4. Waits until the graph is connected (a small rclpy node in this process: every node in the
    graph, first joint states of both arms, first controller command and status, first needle
@@ -63,13 +63,11 @@ from orbital_manipulation.ros.launch.config import (
     NodeSpec,
     build_config,
     child_environment,
-    device_input,
-    device_name,
     graph_nodes,
     hosted_bridge,
     node_command,
-    with_device,
 )
+from orbital_manipulation.ros.launch.inputs import device_argument, device_input, wait_for_device, with_device
 from orbital_manipulation.ros.launch.monitor import Monitor
 from orbital_manipulation.ros.launch.processes import Child, stop_children
 from orbital_manipulation.ros.launch.summary import launch_summary
@@ -77,8 +75,6 @@ from orbital_manipulation.ros.launch.summary import launch_summary
 EXIT_OK, EXIT_NODE, EXIT_CONFIG, EXIT_SAFETY = 0, 1, 2, 4
 #: s: the least time the graph gets to connect (start-up on a loaded machine)
 GRAPH_TIMEOUT = 30.0
-#: s: how often the launcher repeats that it waits for the device
-DEVICE_WAIT_REPEAT = 10.0
 
 
 def add_arguments(parser) -> None:
@@ -119,15 +115,6 @@ def add_arguments(parser) -> None:
     parser.add_argument("--quiet", action="store_true", help="no progress line, no echoed node warnings")
     parser.add_argument("--view", action="store_true",
                         help="also start the browser view (viewer node; prints http://127.0.0.1:<viewer.port>)")
-
-def device_argument(text: str) -> str:
-    import argparse
-
-    try:
-        return device_name(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from exc
-
 
 def graph_timeout(args) -> float:
     """How long the graph may take to connect: --connect-timeout, at least GRAPH_TIMEOUT (0: for ever)."""
@@ -233,31 +220,6 @@ def start_children(run: Run) -> None:
         run.monitor.spin(0.1)
     for spec in run.specs[1:]:
         start(spec)
-
-
-def wait_for_device(run: Run) -> bool:
-    """With an external input device, until its first sample (True); past ``--connect-timeout``
-    (0: until Ctrl-C) False with EXIT_NODE, naming the topic. Says once that it waits, then at
-    most every DEVICE_WAIT_REPEAT s."""
-    device, timeout = device_input(run.args), run.args.connect_timeout
-    if device is None:
-        return True
-    t0 = said = time.monotonic()
-    print(f"waiting for the input device on {device.topic} ("
-          + (f"up to {timeout:g} s" if timeout > 0 else "Ctrl-C to stop") + ") ...", flush=True)
-    while not run.monitor.device_spoke():
-        run.monitor.spin(0.05)
-        now = time.monotonic()
-        if timeout > 0 and now - t0 > timeout:
-            print(f"error: no sample on {device.topic} within --connect-timeout {timeout:g} s "
-                  f"(is the device's driver running?)", file=sys.stderr, flush=True)
-            run.code = EXIT_NODE
-            return False
-        if now - said >= DEVICE_WAIT_REPEAT:
-            said = now
-            print(f"still waiting for the input device on {device.topic} ({now - t0:.0f} s) ...", flush=True)
-    print(f"input device on {device.topic} after {time.monotonic() - t0:.1f} s", flush=True)
-    return True
 
 
 def wait_connected(run: Run) -> bool:
@@ -393,7 +355,7 @@ def main(args) -> int:
     run.logs.mkdir()
     run.t_start = time.monotonic()
     try:
-        if wait_for_device(run):
+        if wait_for_device(run.monitor, device_input(run.args), run.args.connect_timeout):
             start_children(run)
             if wait_connected(run):
                 run_for_duration(run)
@@ -406,5 +368,5 @@ def main(args) -> int:
     finally:
         stop(run, old_int, old_term)
     if not run.children:               # the device never spoke: nothing ran, no bag
-        return run.code or EXIT_NODE
+        return EXIT_NODE
     return summarise(run)

@@ -10,7 +10,7 @@ import time
 
 from orbital_manipulation.bags.figures import tracking_errors
 from orbital_manipulation.ros.interfaces import BRIDGE_INPUT_NAME, BRIDGE_INPUT_NAMESPACE, absolute
-from orbital_manipulation.ros.launch.config import DeviceInput, NodeSpec, node_specs
+from orbital_manipulation.ros.launch.config import NodeSpec, node_specs
 
 #: the control-rate streams the monitor takes only the first message of, and that the recorder
 #: must subscribe before the other nodes start
@@ -21,9 +21,10 @@ FIRST_ONLY = (absolute("/needle_arm/measured_js"), absolute("/light_guide_arm/me
 class Monitor:
     """A small rclpy node in the launcher: connection conditions and live progress."""
 
-    def __init__(self, input_mode: str, device: DeviceInput | None = None):
-        """``device``: the external input device (None: the scripted touch_device on /touch/*),
-        whose samples the monitor counts (``device_spoke``) and stamps for the live latency."""
+    def __init__(self, input_mode: str, device=None):
+        """``device``: the external input device (``inputs.DeviceInput``; None: the scripted
+        touch_device on /touch/*), whose samples the monitor counts (``device_spoke``) and stamps
+        for the live latency."""
         import rclpy
         from geometry_msgs.msg import PoseStamped
         from sensor_msgs.msg import JointState, Joy
