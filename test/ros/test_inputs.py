@@ -254,8 +254,8 @@ def test_a_late_device_starts_the_bag_and_the_duration_when_it_has_spoken(tmp_pa
         start, duration = reader.start_time, reader.duration * 1e-9
     assert start >= dev.first_sample_ns, (start, dev.first_sample_ns)
     summary = json.loads((run.bag / "summary.json").read_text())
-    assert summary["exit_code"] == 0
-    assert duration < 3.0 + 60.0                  # the graph's start-up, not the wait
+    assert summary["exit_code"] == 0 and 2.5 < summary["duration_s"] < 3.0 + 5.0, summary.get("duration_s")
+    assert duration < 3.0 + 60.0                  # the run and the graph's start-up, not the wait
     wall = [ln for ln in run.lines if ln.startswith("graph connected")]
     assert wall and "running 3 s" in wall[0]
 
