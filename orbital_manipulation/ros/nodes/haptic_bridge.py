@@ -6,6 +6,7 @@ Subscribes:
     /touch/measured_cp     geometry_msgs/PoseStamped  device pose (device frame, m)
     /touch/buttons         sensor_msgs/Joy            button ``clutch_button`` (0) held = engaged
     /needle_arm/measured_cp geometry_msgs/PoseStamped the needle tip (world): the clutch anchor
+    /spacenav/joy          sensor_msgs/Joy            instead of /touch/*, with ``input: spacenav``
 Publishes:
     /needle_arm/servo_cp   geometry_msgs/PoseStamped  desired needle tip (world; orientation = the
                            needle's measured one, only the position is a command), one per device
