@@ -314,8 +314,8 @@ def test_bridge_node_publishes_servo_cf_bounded_rate_limited_and_zero_on_release
         assert all(m.header.frame_id == "touch_base" for m in push)
         assert all(m.wrench.force.z >= 0.0 and abs(m.wrench.force.x) < 1e-9 for m in push)   # back up, device frame
         t = np.array([stamp_ns(m.header.stamp) * 1e-9 for m in push])
-        forces = [[m.wrench.force.x, m.wrench.force.y, m.wrench.force.z] for m in push]
-        steps = np.linalg.norm(np.diff(forces, axis=0), axis=1)
+        vectors = [[m.wrench.force.x, m.wrench.force.y, m.wrench.force.z] for m in push]
+        steps = np.linalg.norm(np.diff(vectors, axis=0), axis=1)
         allowed = fp.rate_limit * np.minimum(np.diff(t), MAX_FORCE_DT)
         # every change within the rate limit, except a drop to exactly zero: a fault (here: the
         # probe's 100 Hz streams stalling beyond the timeout on the loaded machine) zeroes at once
