@@ -1,4 +1,4 @@
-"""`orbital_manipulation` command line: launch | simulate | study | report | bench | campaign.
+"""`orbital_manipulation` command line: launch | simulate | study | report | bench | campaign | replay.
 
 Each subcommand lives in its own module exposing ``add_arguments(parser)`` and ``main(args)``,
 imported only when that subcommand runs (so ``simulate`` never loads rclpy).
@@ -19,6 +19,7 @@ SUBCOMMANDS = {
     "report": ("orbital_manipulation.tools.studies.bag_report", "plots and a summary from an experiment bag"),
     "bench": ("orbital_manipulation.tools.bench.main", "benchmark the control step and the node graph"),
     "campaign": ("orbital_manipulation.tools.campaign", "randomized safety sessions at scale on Dask, with a report"),
+    "replay": ("orbital_manipulation.tools.replay", "replay a bag's operator input under another configuration"),
 }
 
 

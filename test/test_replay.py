@@ -1,0 +1,127 @@
+"""`orbital_manipulation replay`: a recorded session's operator input through another configuration.
+
+A seeded campaign session bag (``simulate --seed``: device samples, clutch, a registration) is
+the recording: fast and deterministic. The replayed bag is a graph bag (check_bag and report
+read it), bad input exits 2 in one line, a crossed constraint exits 1 with the bag kept.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from orbital_manipulation.cli import main as cli_main
+from orbital_manipulation.ros import bag as B
+from orbital_manipulation.tools import replay as R
+
+
+@pytest.fixture(scope="module")
+def session_bag(tmp_path_factory):
+    """Seed 3 in orbital mode, 0.6 s: clutch released and engaged again, device samples at 200 Hz."""
+    path = tmp_path_factory.mktemp("rec") / "s3"
+    assert cli_main(["simulate", "--seed", "3", "--mode", "orbital", "--duration", "0.6", "--bag", str(path)]) == 0
+    return path
+
+
+def _bag_with(path: Path, topics: tuple, cell) -> Path:
+    """A minimal bag of the session's parameters holding only ``topics`` (joint states, registration)."""
+    from orbital_manipulation.tools.sim_bag import _Msgs, session_parameter_text
+
+    m = _Msgs()
+    w = B.BagWriter(path, params_text=session_parameter_text(None, "orbital", "damp"))
+    names = [list(cell.joint_names[s]) for s in cell.slices]
+    t0 = 1_000_000_000
+    for k in range(20):
+        ns = t0 + k * 1_000_000
+        for i, arm in enumerate(cell.names):
+            topic = f"/{arm}/measured_js"
+            if topic not in w:
+                w.add_topic(topic, B.CONTRACT_TOPICS[topic])
+            w.write(topic, ns, m.cdr(m.joint_state(ns, names[i], cell.q0[cell.slices[i]], np.zeros(6))))
+        if "/controller/registration" in topics and k == 0:
+            w.add_topic("/controller/registration", B.CONTRACT_TOPICS["/controller/registration"], latched=True)
+            w.write("/controller/registration", ns, m.cdr(m.joint_state(ns, cell.joint_names, cell.q0,
+                                                                          np.zeros(cell.n), frame="orbital")))
+    w.close()
+    return path
+
+
+def _errors(capsys) -> str:
+    """stderr without the warning that this test process loaded another ProxSuite build first."""
+    return "\n".join(line for line in capsys.readouterr().err.splitlines() if "warning" not in line)
+
+
+def test_replay_writes_a_graph_bag_that_check_bag_and_report_read(session_bag, tmp_path, capsys):
+    from orbital_manipulation.tools.studies.bag_report import make_report
+
+    out = tmp_path / "out"
+    assert cli_main(["replay", str(session_bag), "--out", str(out)]) == 0
+    bag = out / R.REPLAY_NAME
+    topics = B.bag_topics(bag)
+    for t in ("/controller/registration", "/touch/measured_cp", "/touch/buttons", "/needle_arm/servo_cp",
+              "/controller/margins", "/needle_arm/servo_jp"):
+        assert t in topics, t
+    assert B.check_bag(bag).ok
+    s = make_report(bag, tmp_path / "report")
+    assert s["modes"] == ["orbital"] and s["duration_s"] == pytest.approx(0.6, abs=2e-3)
+    assert "x real time" in capsys.readouterr().out
+    # the same clock as the recording: the replay starts at the bag's registration stamp
+    rec = R.read_recording(session_bag)
+    assert B.read_joint_samples(bag).stamps[0] == rec.start_ns
+
+
+def test_a_replay_never_writes_into_the_input_bag_nor_over_a_replay(session_bag, tmp_path, capsys):
+    assert cli_main(["replay", str(session_bag), "--out", str(session_bag / "x")]) == 2
+    assert "inside the input bag" in capsys.readouterr().err
+    assert not (session_bag / "x").exists()
+    out = tmp_path / "o"
+    (out / R.REPLAY_NAME).mkdir(parents=True)
+    assert cli_main(["replay", str(session_bag), "--out", str(out)]) == 2
+    assert "never overwritten" in capsys.readouterr().err
+
+
+def test_bad_input_exits_2_in_one_line(tmp_path, capsys, cell):
+    no_input = _bag_with(tmp_path / "no_input", ("/controller/registration",), cell)
+    assert cli_main(["replay", str(no_input), "--out", str(tmp_path / "a")]) == 2
+    err = _errors(capsys)
+    assert "no usable operator input" in err and len(err.splitlines()) == 1
+    old = _bag_with(tmp_path / "old", (), cell)
+    assert cli_main(["replay", str(old), "--out", str(tmp_path / "b")]) == 2
+    err = _errors(capsys)
+    assert "unknown layout" in err and "/controller/registration" in err and len(err.splitlines()) == 1
+    assert cli_main(["replay", str(tmp_path / "missing"), "--out", str(tmp_path / "c")]) == 2
+    assert "not a rosbag2 bag folder" in capsys.readouterr().err
+
+
+def test_bad_config_key_exits_2_naming_it(session_bag, tmp_path, capsys):
+    cfg = tmp_path / "bad.yaml"
+    cfg.write_text("/**:\n  ros__parameters:\n    controller:\n      betta: 0.5\n")
+    assert cli_main(["replay", str(session_bag), "--config", str(cfg), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "controller.betta" in err and "did you mean 'controller.beta'" in err
+
+
+def test_a_crossed_constraint_exits_1_and_keeps_the_bag(session_bag, tmp_path, monkeypatch):
+    class Crossed:
+        ok = False
+        violations = [object()]
+
+    monkeypatch.setattr(B, "check_bag", lambda path, **kw: Crossed())
+    out = tmp_path / "o"
+    assert cli_main(["replay", str(session_bag), "--out", str(out)]) == 1
+    assert (out / R.REPLAY_NAME / "metadata.yaml").is_file()
+
+
+def test_servo_cp_is_the_input_without_device_topics(tmp_path):
+    """A bag without /touch/*: the recorded needle targets drive the replay."""
+    rec_bag = tmp_path / "circle"
+    assert cli_main(["simulate", "--duration", "0.3", "--bag", str(rec_bag)]) == 0
+    rec = R.read_recording(rec_bag)
+    assert rec.input_kind == "servo_cp" and len(rec.input_stamps) == 30
+    res = R.replay(rec_bag, tmp_path / "o", rec=rec)
+    assert res.safety.ok and res.run.held_steps == 0
+    params = json.loads(json.dumps(res.params))     # plain values
+    assert params["mode"] == "orbital"
