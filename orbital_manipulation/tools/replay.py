@@ -125,19 +125,18 @@ def replay_parameters(rec: Recording, config=None, overrides: dict | None = None
     """(merged parameter file, validated shared section, validated haptic_bridge parameters):
     the bag's params.yaml over config/default.yaml (a key the bag lacks), then ``config`` (a
     parameter file), then ``overrides`` (a parameter-file dict), then ``mode``. ConfigError names a bad key."""
-    from orbital_manipulation.core.config import (SHARED, deep_merge, default_config_path, node_parameters,
-                                                  read_parameter_file, validate, validate_node)
+    from orbital_manipulation.core import config as C
     from orbital_manipulation.ros.node_config import NODE_SCHEMAS
 
-    data = deep_merge(read_parameter_file(default_config_path()), rec.parameter_data)
+    data = C.deep_merge(C.read_parameter_file(C.default_config_path()), rec.parameter_data)
     if config is not None:
-        data = deep_merge(data, read_parameter_file(config))
+        data = C.deep_merge(data, C.read_parameter_file(config))
     if overrides:
-        data = deep_merge(data, overrides)
+        data = C.deep_merge(data, overrides)
     if mode is not None:
         data["/**"]["ros__parameters"]["controller"]["mode"] = mode
-    shared = validate(node_parameters(data, None), SHARED)
-    bridge = validate_node(node_parameters(data, "haptic_bridge"), NODE_SCHEMAS["haptic_bridge"])
+    shared = C.validate(C.node_parameters(data, None), C.SHARED)
+    bridge = C.validate_node(C.node_parameters(data, "haptic_bridge"), NODE_SCHEMAS["haptic_bridge"])
     return data, shared, bridge
 
 
@@ -318,6 +317,7 @@ def main(args) -> int:
     load_proxsuite()
     from orbital_manipulation.core.config import ConfigError
     from orbital_manipulation.core.controller import StartupError
+    from orbital_manipulation.tools import replay_compare
 
     try:
         res = replay(args.bag, args.out, config=args.config, mode=args.mode)
@@ -331,6 +331,9 @@ def main(args) -> int:
     sim_s = len(run.status) * run.period
     print(f"replayed {args.bag}: {sim_s:.2f} s in {run.wall_s:.2f} s ({sim_s / max(run.wall_s, 1e-9):.1f}x real "
           f"time), {len(run.status)} steps, {run.held_steps} held; wrote {res.bag}")
+    comp = replay_compare.write_comparison(args.bag, res, args.out)
+    print(comp["text"])
+    print(f"wrote {Path(args.out) / 'comparison.md'} and its plots")
     if not res.safety.ok:
         print(f"replay: a constraint was crossed in the replay ({len(res.safety.violations)} violation(s)); "
               f"the replayed bag is kept: orbital_manipulation report {res.bag} --out DIR", file=sys.stderr)
