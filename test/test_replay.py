@@ -125,3 +125,73 @@ def test_servo_cp_is_the_input_without_device_topics(tmp_path):
     assert res.safety.ok and res.run.held_steps == 0
     params = json.loads(json.dumps(res.params))     # plain values
     assert params["mode"] == "orbital"
+
+
+def _config(tmp_path, name: str, controller: dict) -> Path:
+    import yaml
+
+    path = tmp_path / name
+    path.write_text(yaml.safe_dump({"/**": {"ros__parameters": {"controller": controller}}}))
+    return path
+
+
+def test_comparison_names_every_figure_and_what_is_not_reproduced(session_bag, tmp_path, capsys):
+    """A narrower D_OM band: the replayed column shows it (D_OM - D_OM,init reaches -0.04 mm^2 here)."""
+    out = tmp_path / "o"
+    band = _config(tmp_path, "band.yaml", {"constraints": {"orbital": {"safe_squared_distance": 0.2e-7}}})
+    assert cli_main(["replay", str(session_bag), "--config", str(band), "--out", str(out)]) == 0
+    text = (out / "comparison.md").read_text()
+    for figure in ("tracking_error_mm.median", "worst_margin.C_t", "near_boundary_s.C_t", "held_status",
+                   "eye_angle_max_deg", "eye_tilt_max_deg", "fundus_area_mm2", "force_max_N", "step_time_us.median",
+                   "What the replay does not reproduce", "live timing jitter", "dropped or late device samples"):
+        assert figure in text, figure
+    assert (out / "comparison_tracking.png").is_file() and (out / "comparison_margins.png").is_file()
+    comp = json.loads((out / "comparison.json").read_text())
+    rec, rep = comp["recorded"], comp["replayed"]
+    # the D_OM excursion follows the band: within +-D_safe = 0.02 mm^2 in the replay, beyond it recorded
+    assert rec["D_OM_deviation_mm2.min"] < -0.03
+    assert -0.02 - 1e-4 <= rep["D_OM_deviation_mm2.min"] < -0.019
+    assert rep["worst_margin.D_OM.lower"] < 1e-7 < rec["worst_margin.D_OM.lower"]
+    assert "replayed" in capsys.readouterr().out
+
+
+# ---------------------------------------------------------------- fidelity of the replay itself
+#: self-replay bound on a session bag (the recording and the replay run the same core at the same T):
+#: measured 5e-13 mm / 8e-12 deg with the portable ProxSuite build, up to ~1e-9 with another; the
+#: bound leaves room for round-off and fails for a wrong mode or T (deviations of 0.1 mm and more)
+SELF_REPLAY_TIP_MM = 1e-3
+SELF_REPLAY_EYE_DEG = 1e-3
+
+
+def _deviation(bag, res):
+    from orbital_manipulation.tools import replay_compare as RC
+
+    rec, rep = {}, {}
+    RC.figures(bag, rec)
+    RC.figures(res.bag, rep)
+    return RC.deviation(rec, rep)
+
+
+def test_self_replay_reproduces_the_recording(session_bag, tmp_path):
+    res = R.replay(session_bag, tmp_path / "self")
+    dev = _deviation(session_bag, res)
+    assert dev["needle_tip_rms_mm"] < SELF_REPLAY_TIP_MM and dev["needle_tip_max_mm"] < SELF_REPLAY_TIP_MM, dev
+    assert dev["eye_angle_max_deg"] < SELF_REPLAY_EYE_DEG, dev
+    rec = B.read_joint_samples(session_bag)
+    rep = B.read_joint_samples(res.bag)
+    assert np.array_equal(rec.stamps, rep.stamps) and np.abs(rec.q - rep.q).max() < 1e-9
+    # the same holds: both hold on the same steps (none here) and register in the same mode
+    assert res.run.held_steps == 0 and res.run.registrations == [(0, "orbital")]
+
+
+@pytest.mark.parametrize("change", ["mode", "period"])
+def test_the_fidelity_bound_fails_for_a_wrong_mode_or_period(session_bag, tmp_path, change):
+    """The bound is a real one: the replay in fixed mode, or at T = 2 ms, leaves it."""
+    if change == "mode":
+        res = R.replay(session_bag, tmp_path / "fixed", mode="fixed")
+    else:
+        res = R.replay(session_bag, tmp_path / "T", config=_config(tmp_path, "T.yaml", {"rate_hz": 500.0}))
+        assert res.run.period == pytest.approx(2e-3)
+    dev = _deviation(session_bag, res)
+    off = dev["needle_tip_max_mm"] > 10 * SELF_REPLAY_TIP_MM or dev["eye_angle_max_deg"] > 10 * SELF_REPLAY_EYE_DEG
+    assert off, dev
