@@ -2,6 +2,7 @@
 
     orbital_manipulation campaign --sessions 1000 --out campaigns/c1 [--modes orbital,fixed]
         [--seed 0] [--duration 2] [--config FILE] [--workers N | --scheduler tcp://HOST:8786]
+    orbital_manipulation campaign --bags DIR|BAG... --grid KEY=V1,V2 [--grid ...] --out DIR   (tools/sweep.py)
 
 Session i of the campaign has seed ``S + i`` (``--seed S``) and mode ``modes[seed % len(modes)]``;
 each one is the seeded randomized operator session of ``devices.sessions`` (speeds, jumps,
@@ -35,7 +36,7 @@ import sys
 import time
 from pathlib import Path
 
-from orbital_manipulation.tools import distributed
+from orbital_manipulation.tools import distributed, sweep
 from orbital_manipulation.tools.arguments import non_negative_int, positive_float, positive_int
 
 TABLE = "sessions.csv"
@@ -60,7 +61,7 @@ def _modes(text):
 
 
 def add_arguments(p):
-    p.add_argument("--sessions", type=positive_int, required=True, help="number of sessions (>= 1)")
+    p.add_argument("--sessions", type=positive_int, default=None, help="number of sessions (>= 1)")
     p.add_argument("--out", required=True, help="campaign folder (table, report, histograms); rerun to resume")
     p.add_argument("--modes", type=_modes, default=["orbital", "fixed"],
                    help="starting modes, comma-separated (default orbital,fixed; seed s runs modes[s %% len])")
@@ -72,6 +73,7 @@ def add_arguments(p):
                    help="measure instead: run the sessions on 1 worker, then on --workers (default: one per core), "
                         "into DIR/scaling_w1 and DIR/scaling_wN; print sessions/s, the ratio, and whether every row "
                         "is identical")
+    sweep.add_arguments(p)
 
 
 # ---------------------------------------------------------------- one session (on a worker)
@@ -174,6 +176,12 @@ def load_rows(out_dir) -> list:
 # ---------------------------------------------------------------- main
 def main(args) -> int:
     from orbital_manipulation.core.cell import load_cell
+
+    if args.bags or args.grid:      # a what-if sweep on recorded bags (tools/sweep.py)
+        return sweep.main(args)
+    if args.sessions is None:
+        print("campaign: --sessions N is required (or --bags ... --grid KEY=V1,V2 for a sweep)", file=sys.stderr)
+        return 2
 
     try:
         distributed.check_arguments(args)
