@@ -22,10 +22,10 @@ FORCE_FELT_N = 0.05           # N: a force above this counts as felt
 
 NOT_REPRODUCED = (
     "live timing jitter: the replay steps at exactly T (the recorded control period is in the table)",
-    "dropped or late device samples: the replay applies every recorded sample at its header stamp "
-    "(the live bridge at its arrival)",
-    "the device's own rate (100 Hz for the scripted device) is kept, but each sample reaches the step of its "
-    "stamp exactly",
+    "dropped or late device samples and the device-to-command latency: the replay applies every recorded "
+    "sample at its header stamp, to the step of that stamp (the live bridge at its arrival)",
+    "the device's own rate (100 Hz for the scripted device) is kept; the 1 kHz loop between samples runs at "
+    "exact T",
     "the arms: ideal (each set-point reached within one period: no arm dynamics, lockstep waits or resends)",
     "wall-clock limits: the step budget's time limit and the step deadline are off (a live overrun or "
     "budget hold is not reproduced)",
@@ -71,14 +71,27 @@ def figures(bag, series: dict | None = None) -> dict:
     step = [x["step_time_us"] for x in data.status if "step_time_us" in x]
     if step:
         f["step_time_us.median"], f["step_time_us.p99"] = map(float, np.percentile(step, [50, 99]))
-    per = s["control_period_ms"].get("needle_arm")
-    if per:
-        f["control_period_ms.p99"] = per["p99"]
+    f.update(control_period(bag, data, s))
     if series is not None:
         series.update(t_ns=data.t0_ns + np.rint(1e9 * t).astype(np.int64), needle_tip=a["needle_tip"],
                       eye_angle=a["eye_angle"], tracking_error=a.get("tracking_error"),
                       worst=_worst_series(a["margins"]))
     return f
+
+
+def control_period(bag, data, s) -> dict:
+    """Median and p99 of the command period (ms): the composed host's full-rate /controller/servo_jp
+    when recorded (its per-arm streams are decimated), else the report's per-arm servo_jp."""
+    from orbital_manipulation.ros import bag as B  # bags layer; run summary: control rate
+
+    if B.PACKED_COMMAND_TOPIC in data.topics:
+        stamps = B.sample_stamps(B.read_bag(bag, [B.PACKED_COMMAND_TOPIC])[B.PACKED_COMMAND_TOPIC])
+        d = 1e-6 * np.diff(np.unique(stamps)).astype(float)
+        if d.size:
+            return {"control_period_ms.median": float(np.median(d)),
+                    "control_period_ms.p99": float(np.percentile(d, 99))}
+    per = s["control_period_ms"].get("needle_arm")
+    return {"control_period_ms.median": per["median"], "control_period_ms.p99": per["p99"]} if per else {}
 
 
 def _worst_series(margins: dict) -> np.ndarray:
