@@ -8,6 +8,7 @@ read it), bad input exits 2 in one line, a crossed constraint exits 1 with the b
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -195,3 +196,26 @@ def test_the_fidelity_bound_fails_for_a_wrong_mode_or_period(session_bag, tmp_pa
     dev = _deviation(session_bag, res)
     off = dev["needle_tip_max_mm"] > 10 * SELF_REPLAY_TIP_MM or dev["eye_angle_max_deg"] > 10 * SELF_REPLAY_EYE_DEG
     assert off, dev
+
+
+#: self-replay of a live `launch` bag that met its period (composed layout, quick start, 32 s at
+#: 985 Hz, p99 period 1.8 ms): measured tip RMS 0.024 mm, max 0.125 mm, eye angle 0.20 deg
+LIVE_TIP_RMS_MM, LIVE_TIP_MAX_MM, LIVE_EYE_DEG = 0.1, 0.5, 1.0
+
+
+@pytest.mark.skipif(not os.environ.get("OM_REPLAY_LIVE_BAG"), reason="OM_REPLAY_LIVE_BAG: a `launch` bag")
+def test_self_replay_of_a_live_bag(tmp_path):
+    from orbital_manipulation.tools import replay_compare as RC
+
+    bag = Path(os.environ["OM_REPLAY_LIVE_BAG"])
+    rec = {}
+    recorded = RC.figures(bag, rec)
+    T = 1e3 / R.read_recording(bag).parameter_data["/**"]["ros__parameters"]["controller"]["rate_hz"]
+    if recorded["control_period_ms.median"] > 1.1 * T or recorded["held_fraction"] > 0.01:
+        pytest.skip("the live run did not meet its period: the replay at exact T is not bounded by it")
+    res = R.replay(bag, tmp_path / "self")
+    rep = {}
+    RC.figures(res.bag, rep)
+    dev = RC.deviation(rec, rep)
+    assert dev["needle_tip_rms_mm"] < LIVE_TIP_RMS_MM and dev["needle_tip_max_mm"] < LIVE_TIP_MAX_MM, dev
+    assert dev["eye_angle_max_deg"] < LIVE_EYE_DEG, dev

@@ -30,6 +30,8 @@ NOT_REPRODUCED = (
     "wall-clock limits: the step budget's time limit and the step deadline are off (a live overrun or "
     "budget hold is not reproduced)",
     "the eye model's /eye/measured_cp: the eye rotation is Kabsch on the RCMs in both columns",
+    "the bridge's inputs between device samples: its needle tip and silence watchdog every step (live: the "
+    "100 Hz measured_cp and a 20 Hz watchdog)",
 )
 
 
