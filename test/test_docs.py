@@ -24,8 +24,8 @@ LINK = re.compile(r"\]\(([^)\s]+)\)")
 LINK_TEXT = re.compile(r"\[[^\]]*\]\(")
 #: a cited Markdown file: a path token ending in .md, not inside a longer path or URL
 MD_PATH = re.compile(r"(?<![\w./:-])((?:\.\./|\./)?[\w-][\w./-]*\.md)\b")
-#: files the code writes (outputs, not citations): a campaign's report, a bag report's summary
-WRITTEN = {"report.md", "summary.md"}
+#: files the code writes (outputs, not citations): a campaign's report, a bag report's summary, a replay's comparison
+WRITTEN = {"report.md", "summary.md", "comparison.md"}
 
 
 def md_files() -> list[Path]:

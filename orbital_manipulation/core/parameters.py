@@ -111,7 +111,7 @@ SHARED = {
         "qp": {"eps_abs": Num(gt=0.0, doc="ProxSuite absolute tolerance (docs/reference/reach.md sec. 3)"),
                "max_iter": Num(integer=True, gt=0, doc="outer (ALM) iterations of the main solve; beyond: retried"),
                "max_iter_in": Num(integer=True, gt=0, doc="inner (Newton) iterations of each outer one"),
-               "rho": Num(gt=0.0, doc="proximal rho (docs/notebook/C_notes.md)"),
+               "rho": Num(gt=0.0, doc="proximal rho (docs/notebook/proxsuite.md)"),
                "backend": Str(choices=("primal_dual_ldlt", "primal_ldlt", "automatic"),
                               doc="ProxSuite's dense factorisation (docs/reference/reach.md sec. 3)")},
         "step_budget": {

@@ -1,6 +1,6 @@
 """The ProxSuite side of the controller: the dense QP of a constraint stack (``StackQP``), its
 settings and the retry of a failed solve (``Retry``). The numerics behind each setting:
-docs/reference/reach.md sections 2-3 and docs/notebook/C_notes.md.
+docs/reference/reach.md sections 2-3 and docs/notebook/proxsuite.md.
 
 Every ``StackQP`` and ``Retry`` is registered in ``_LIVE`` (weakly) and ``release_all`` drops their
 ProxSuite objects at interpreter exit (``atexit``): one still referenced then, e.g. by a daemon
@@ -22,15 +22,15 @@ from orbital_manipulation.core.step_check import OVERRUN
 
 proxsuite = import_proxsuite()     # the build OM_PROXSUITE_BUILD names (default: ProxSuite's own choice)
 
-# no ProxSuite equilibration (rows normalised here) and proximal rho 1e-7: docs/notebook/C_notes.md
+# no ProxSuite equilibration (rows normalised here) and proximal rho 1e-7: docs/notebook/proxsuite.md
 #: statuses accepted (then checked independently, ``StackQP.result``); CLOSEST_PRIMAL_FEASIBLE is what
-#: a retry of a spurious PRIMAL_INFEASIBLE ends with (docs/notebook/C_notes.md)
+#: a retry of a spurious PRIMAL_INFEASIBLE ends with (docs/notebook/proxsuite.md)
 SOLVED = (proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED,
            proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED_CLOSEST_PRIMAL_FEASIBLE)
 INFEASIBLE = proxsuite.proxqp.QPSolverOutput.PROXQP_PRIMAL_INFEASIBLE     # retried: ``Retry`` kind "infeasible"
 MAX_ITER_REACHED = proxsuite.proxqp.QPSolverOutput.PROXQP_MAX_ITER_REACHED     # retried: ``Retry`` kind "cold"
 #: ``controller.qp.backend`` -> ProxSuite's dense factorisation; PrimalDualLDLT (the KKT system) keeps
-#: its conditioning as mu falls, PrimalLDLT does not (docs/reference/reach.md sec. 3, docs/notebook/C_notes.md)
+#: its conditioning as mu falls, PrimalLDLT does not (docs/reference/reach.md sec. 3, docs/notebook/proxsuite.md)
 BACKENDS = {"primal_dual_ldlt": proxsuite.proxqp.dense.DenseBackend.PrimalDualLDLT,
             "primal_ldlt": proxsuite.proxqp.dense.DenseBackend.PrimalLDLT,
             "automatic": proxsuite.proxqp.dense.DenseBackend.Automatic}
@@ -40,10 +40,10 @@ RETRY_GUESSES = (proxsuite.proxqp.InitialGuess.EQUALITY_CONSTRAINED_INITIAL_GUES
                  proxsuite.proxqp.InitialGuess.NO_INITIAL_GUESS)
 RESOLVE_MAX_ITER = 300   # one re-solve of the step check (measured up to 204 iterations)
 #: s per outer iteration of a retry until one is measured (``StepBudget.retry_iteration_time``):
-#: a cold outer iteration runs about ten inner ones (docs/notebook/C_notes.md)
+#: a cold outer iteration runs about ten inner ones (docs/notebook/proxsuite.md)
 RETRY_ITERATION_TIME = 100e-6
 #: one second-order correction of the step check: the ones that solve take 4-5 iterations, a low cap
-#: leaves the step check the time for its shrunk boxes (docs/notebook/C_notes.md)
+#: leaves the step check the time for its shrunk boxes (docs/notebook/proxsuite.md)
 CORRECT_MAX_ITER = 10
 
 _LIVE = weakref.WeakSet()      # every StackQP and Retry: their ProxSuite objects are dropped at exit
@@ -61,7 +61,7 @@ def release_all() -> None:
 
 
 class Retry:
-    """The retry of a failed main solve (docs/notebook/C_notes.md, docs/reference/reach.md sec. 2), which may
+    """The retry of a failed main solve (docs/notebook/proxsuite.md, docs/reference/reach.md sec. 2), which may
     span steps: each step runs it up to the step's retry deadline (``StepBudget.retry_deadline``,
     ``step_budget.retry_fraction`` T); one that has not converged by then holds the step
     (``step overrun``) and goes on in the next one, warm from its own iterate, if that step is at
@@ -297,10 +297,10 @@ class StackQP:
 
     def retry_solver(self, retry: Retry):
         """The QP ``retry`` runs in. ``"infeasible"``: the main QP again with ProxSuite's
-        primal_infeasibility_solving (docs/notebook/C_notes.md), warm from its failed iterate
+        primal_infeasibility_solving (docs/notebook/proxsuite.md), warm from its failed iterate
         (``Retry.close`` turns the setting off). ``"cold"``: a fresh QP with this step's problem
         and ProxSuite's defaults (proximal rho 1e-6, its preconditioner) instead of the failed warm
-        start (docs/notebook/C_notes.md), from ``RETRY_GUESSES[retry.guess]``: the
+        start (docs/notebook/proxsuite.md), from ``RETRY_GUESSES[retry.guess]``: the
         equality-constrained initial guess (the hard problems of a perturbed state: 16-36
         iterations) or no initial guess (a state of the manipulability study where the first one
         failed again and again while the arms held at the same q)."""

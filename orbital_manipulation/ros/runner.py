@@ -81,7 +81,7 @@ def run_node(node_factory, name: str, args=None, multithreaded: bool = False) ->
             rclpy.logging.get_logger(name).error(f"start-up check failed: {exc}")
             return EXIT_STARTUP
         # rclpy's EventsExecutor (C++ event queue) by default: the SingleThreadedExecutor's
-        # wait-set rebuild per callback dominates a node's CPU (docs/notebook/D_notes.md).
+        # wait-set rebuild per callback dominates a node's CPU (docs/notebook/node_toolkit.md).
         # OM_EXECUTOR=single|multi switches back.
         kind = os.environ.get("OM_EXECUTOR", "multi" if multithreaded else "events")
         if kind == "events":
