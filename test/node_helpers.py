@@ -12,6 +12,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -161,3 +162,45 @@ class Probe:
         self.executor.shutdown()
         self.node.destroy_node()
         rclpy.try_shutdown(context=self.context)
+
+
+class LaunchProcess:
+    """`orbital_manipulation launch ARGS` as a subprocess (``python -m orbital_manipulation.cli``),
+    its output read by a thread; ``connected`` is set at the launcher's "graph connected" line."""
+
+    def __init__(self, args, cwd):
+        self.lines: list[str] = []
+        self.connected = threading.Event()
+        self.proc = subprocess.Popen([sys.executable, "-m", "orbital_manipulation.cli", "launch", *map(str, args)],
+                                     cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                     stdin=subprocess.DEVNULL, text=True)
+        self.thread = threading.Thread(target=self._read, daemon=True)
+        self.thread.start()
+
+    def _read(self):
+        for line in self.proc.stdout:
+            self.lines.append(line.rstrip())
+            if line.startswith("graph connected"):
+                self.connected.set()
+
+    def wait_connected(self, timeout=150.0):
+        deadline = time.monotonic() + timeout
+        while not self.connected.wait(0.2):
+            assert self.proc.poll() is None and time.monotonic() < deadline, self.output
+        return self
+
+    def finish(self, timeout=120.0, interrupt=False):
+        """The exit code; SIGINT first when ``interrupt``, and when it has not ended in ``timeout``."""
+        if interrupt and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+        try:
+            self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.proc.send_signal(signal.SIGINT)
+            self.proc.wait(60)
+        self.thread.join(5)
+        return self.proc.returncode
+
+    @property
+    def output(self):
+        return "\n".join(self.lines)

@@ -19,16 +19,15 @@ from __future__ import annotations
 
 import json
 import re
-import signal
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 import yaml
+from node_helpers import LaunchProcess
 
 EXE = Path(sys.executable).parent / "orbital_manipulation"
 DURATION = 10.0
@@ -66,37 +65,6 @@ def write_config(path: Path, extra: dict) -> Path:
         data.setdefault(key, {"ros__parameters": {}})["ros__parameters"].update(section["ros__parameters"])
     path.write_text(yaml.safe_dump(data))
     return path
-
-
-class Launch:
-    """`orbital_manipulation launch` as a subprocess; its output collected by a thread."""
-
-    def __init__(self, args, cwd):
-        self.lines: list[str] = []
-        self.connected = threading.Event()
-        self.proc = subprocess.Popen([str(EXE), "launch", *args], cwd=cwd, stdout=subprocess.PIPE,
-                                     stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, text=True)
-        self.thread = threading.Thread(target=self._read, daemon=True)
-        self.thread.start()
-
-    def _read(self):
-        for line in self.proc.stdout:
-            self.lines.append(line.rstrip())
-            if line.startswith("graph connected"):
-                self.connected.set()
-
-    def finish(self, timeout):
-        try:
-            self.proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            self.proc.send_signal(signal.SIGINT)
-            self.proc.wait(30)
-        self.thread.join(5)
-        return self.proc.returncode
-
-    @property
-    def output(self):
-        return "\n".join(self.lines)
 
 
 @pytest.fixture(scope="module")
@@ -138,7 +106,7 @@ def run(tmp, ros, name, mode, pattern, extra, switch_to=None, quiet=True):
     rclpy, node = ros
     cfg = write_config(tmp / f"{name}.yaml", extra)
     bag = tmp / name
-    launch = Launch(["--mode", mode, "--pattern", pattern, "--config", str(cfg), "--bag", str(bag),
+    launch = LaunchProcess(["--mode", mode, "--pattern", pattern, "--config", str(cfg), "--bag", str(bag),
                      "--duration", str(DURATION)] + (["--quiet"] if quiet else []), cwd=tmp)
     info = {"bag": bag, "switch": None, "switch_error": None, "moved_before_switch": None}
     try:

@@ -17,9 +17,6 @@ from __future__ import annotations
 
 import json
 import math
-import signal
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -27,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from node_helpers import LaunchProcess
 
 CENTER = np.array([0.0, 0.0, 0.30])      # config/default.yaml: the eye centre c
 RHO = 0.012 - 0.002                      # the bridge's clamp ball: radius - clamp_margin
@@ -41,46 +39,12 @@ def write_config(path: Path) -> Path:
     return path
 
 
-class Launch:
-    """`python -m orbital_manipulation.cli launch ...` as a subprocess, its output read by a thread."""
-
-    def __init__(self, tmp: Path, *args):
-        self.lines: list[str] = []
-        self.connected = threading.Event()
-        self.bag = tmp / "bag"
-        cmd = [sys.executable, "-m", "orbital_manipulation.cli", "launch", "--bag", str(self.bag), "--quiet",
-               "--config", str(write_config(tmp / "rates.yaml")), *args]
-        self.proc = subprocess.Popen(cmd, cwd=tmp, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                     stdin=subprocess.DEVNULL, text=True)
-        self.thread = threading.Thread(target=self._read, daemon=True)
-        self.thread.start()
-
-    def _read(self):
-        for line in self.proc.stdout:
-            self.lines.append(line.rstrip())
-            if line.startswith("graph connected"):
-                self.connected.set()
-
-    def wait_connected(self, timeout=150.0):
-        deadline = time.monotonic() + timeout
-        while not self.connected.wait(0.2):
-            assert self.proc.poll() is None and time.monotonic() < deadline, self.output
-        return self
-
-    def finish(self, timeout=120.0, interrupt=False):
-        if interrupt and self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
-        try:
-            self.proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            self.proc.send_signal(signal.SIGINT)
-            self.proc.wait(60)
-        self.thread.join(5)
-        return self.proc.returncode
-
-    @property
-    def output(self):
-        return "\n".join(self.lines)
+def launch(tmp: Path, *args) -> LaunchProcess:
+    """`launch --bag TMP/bag --quiet --config <the test's rates> ARGS` (``.bag``: the bag folder)."""
+    bag = tmp / "bag"
+    run = LaunchProcess(["--bag", bag, "--quiet", "--config", write_config(tmp / "rates.yaml"), *args], tmp)
+    run.bag = bag
+    return run
 
 
 class FakeDevice:
@@ -227,7 +191,7 @@ def displacement(samples):
 # ------------------------------------------------------------------ --input topic: waiting for a device
 def test_no_device_exits_1_after_the_connect_timeout_naming_the_topic(tmp_path):
     t0 = time.monotonic()
-    run = Launch(tmp_path, "--input", "topic", "--connect-timeout", "2", "--duration", "5")
+    run = launch(tmp_path, "--input", "topic", "--connect-timeout", "2", "--duration", "5")
     rc = run.finish(timeout=60)
     assert rc == 1, run.output
     assert time.monotonic() - t0 < 40
@@ -240,7 +204,7 @@ def test_a_late_device_starts_the_bag_and_the_duration_when_it_has_spoken(tmp_pa
     from rosbags.highlevel import AnyReader
 
     dev = device_factory("touch")
-    run = Launch(tmp_path, "--input", "topic", "--connect-timeout", "0", "--duration", "3")
+    run = launch(tmp_path, "--input", "topic", "--connect-timeout", "0", "--duration", "3")
     deadline = time.monotonic() + 60
     while not any("waiting for the input device" in line for line in run.lines):
         assert time.monotonic() < deadline and run.proc.poll() is None, run.output
@@ -263,7 +227,7 @@ def test_a_late_device_starts_the_bag_and_the_duration_when_it_has_spoken(tmp_pa
 # ------------------------------------------------------------------ --input crtk
 def test_crtk_device_follows_with_the_clutch_and_its_force_is_zeroed(tmp_path, device_factory):
     dev = device_factory("crtk", "/arm_j").start()
-    run = Launch(tmp_path, "--input", "crtk", "--device", "/arm_j", "--duration", "0").wait_connected()
+    run = launch(tmp_path, "--input", "crtk", "--device", "/arm_j", "--duration", "0").wait_connected()
     try:
         dev.wait(lambda: dev.state() == "released", 30, "the bridge released")
         time.sleep(0.5)            # the needle settles at its start (the released target is its tip)
@@ -306,7 +270,7 @@ def test_crtk_device_follows_with_the_clutch_and_its_force_is_zeroed(tmp_path, d
 def test_spacenav_moves_the_target_at_axes_times_max_speed_and_holds_on_nan_and_silence(tmp_path,
                                                                                         device_factory):
     dev = device_factory("spacenav", rate_hz=100.0).start()
-    run = Launch(tmp_path, "--input", "spacenav", "--duration", "0").wait_connected()
+    run = launch(tmp_path, "--input", "spacenav", "--duration", "0").wait_connected()
     try:
         dev.wait(lambda: dev.targets, 30, "a needle target")
         dev.set(clutch=True)
