@@ -24,7 +24,7 @@ tolerance by ``velocity_limit x lag x period`` instead would make the tolerance 
 at the arms' velocity limits, and a freeze would be caught that much later. The price of the tube:
 a freeze is seen once the reference of ``lag_periods + 1`` periods ago departed by the tolerance.
 Comparing with r, not with the last set-point: a controller that plans from the measured state of a
-frozen arm sends set-points one small step from it, while r departs (issue 25 item 3).
+frozen arm sends set-points one small step from it, while r departs (docs/reference/drivers.md).
 
 Holds (both arms hold together: ``pair``):
 

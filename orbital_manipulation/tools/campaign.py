@@ -14,12 +14,9 @@ cluster (``tools.distributed``: a local one by default, one worker process per c
 the worst margin of every constraint in SI units: m, rad for C_i and C_j, rad/s for velocity).
 Run the same command again after an interruption: the seeds already in the table are skipped
 (``DIR/campaign.json`` records the duration and the parameter file; a different one is refused).
-
-At the end (also after an interruption) the report is written from the whole table:
-``DIR/summary.json``, ``DIR/report.md`` (sessions, simulated hours, violations, worst margin per
-constraint with the seed that produced it, and for every violating session the command that
-replays it and writes its bag) and ``DIR/margins.png`` (histograms of the worst margins).
-Exit status: 0 no violation, 1 violations (or sessions that failed to run), 2 bad arguments.
+At the end the report is written from the whole table: ``DIR/summary.json``, ``DIR/report.md`` and
+``DIR/margins.png`` (docs/reference/campaign.md). Exit status: 0 no violation, 1 violations (or
+sessions that failed to run), 2 bad arguments.
 """
 
 from __future__ import annotations
