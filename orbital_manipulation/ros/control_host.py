@@ -68,6 +68,14 @@ holds both arms in the same cycle naming the arm (ControlLoop reason ``rejected`
 a step longer than ``vfi_controller.step_deadline`` x T holds (``step overrun``). The sim
 backends' command timeout is inside this process: if the host dies, they die with it. A real
 arm's driver must run its own watchdog (see docs/reference/control_host.md).
+
+Real backends (``ros2_control`` | ``sas``, devices/driver_guard.py): the two guards are paired (both
+arms hold together); a guard's hold is a rejected state for the loop, so /controller/status,
+/diagnostics and ``/<arm>/status`` name the arm and the reason (``drivers`` in the status: each
+guard's state). /controller/resume also resumes the guards (a refusal is in the response). Once no
+guard holds, a restarted guard has the RCMs re-registered at the measured joints (published on
+/controller/registration) and the step a hold interrupted is dropped. A driver error of a hosted arm
+(a joint missing: 2, no state within ``connect_timeout``: 1) is the host's exit code.
 """
 
 from __future__ import annotations
@@ -84,6 +92,7 @@ from trajectory_msgs.msg import JointTrajectory
 
 from orbital_manipulation.core.controller import StartupError
 from orbital_manipulation.core.spec import ConfigError
+from orbital_manipulation.ros.host_drivers import HostDrivers
 from orbital_manipulation.ros.host_records import HostPublisher, RecordBatch
 from orbital_manipulation.ros.interfaces import ARMS, PACKED_COMMAND_TOPIC, PACKED_JOINT_TOPIC, qos_profile, relative
 from orbital_manipulation.ros.node import OMNode
@@ -121,18 +130,23 @@ class HostNode(OMNode):
         self.params["cpu_affinity"] = [int(c) for c in cpus]
 
 
-class ControlHost(HostPublisher):
+class ControlHost(HostPublisher, HostDrivers):
     """The composed layout in one process (see the module docstring). ``run_node`` spins
     ``ros_nodes`` and calls ``cleanup()``; ``exit_code`` set by the loop stops it."""
 
     def __init__(self, start: bool = True):
-        self.exit_code = None
+        self._exit_code = None
+        self.arms = []
         self.host = HostNode()
         hp = self.host.params
         self.hosted_bridge = bool(hp["hosted_bridge"])
         self.controller = VFIController(hosted=True, subscribe_target=not self.hosted_bridge)
         self.arms = [ArmInterface(namespace=f"/{a}", hosted=True) for a in ARMS]
         self.ros_nodes = (self.host, self.controller, *self.arms)
+        self._guarded = [hasattr(a.backend, "guard") for a in self.arms]
+        self.guards = [a.backend.guard for a, g in zip(self.arms, self._guarded) if g]
+        if self.guards:
+            self._connect_guards()
         if self.hosted_bridge:
             # the haptic bridge in this process: the loop thread takes its device samples and
             # hands each target to the step (cycle -> _read_device): device -> arm command is one
@@ -195,6 +209,17 @@ class ControlHost(HostPublisher):
                       + ("" if self.record_full_rate else "; full-rate record OFF"))
         if start:
             self.start()
+
+    @property
+    def exit_code(self):
+        """The loop's exit code, or a hosted arm's (a driver error: exit 2 mismatch, 1 no state)."""
+        if self._exit_code is not None:
+            return self._exit_code
+        return next((a.exit_code for a in self.arms if a.exit_code is not None), None)
+
+    @exit_code.setter
+    def exit_code(self, code) -> None:
+        self._exit_code = code
 
     def start(self) -> None:
         self._dma = request_cpu_latency(int(self.host.params["cpu_dma_latency_us"]), self.log)
@@ -301,7 +326,10 @@ class ControlHost(HostPublisher):
             else:
                 self.fault[i] = f"backend read: {reason}"
         read_stamp = time.time_ns()
+        registration = self._supervise_drivers(q_read) if self.guards else None
         t = loop.tick(now)                 # the command is stamped when issued (system clock)
+        if registration is not None and not t.registered:
+            t.registered, t.registration_q, t.registration_stamp_ns = loop.mode, registration, read_stamp
         ticks = [t]
         if t.command is not None:
             failed = self._command(t.command)
@@ -311,8 +339,12 @@ class ControlHost(HostPublisher):
                 ticks.append(t2)
         changes = []
         for i, arm in enumerate(self.arms):
-            if self.fault[i]:
+            if self._guarded[i] and arm.backend.status[0] != "following":
+                state = ("holding", arm.backend.status[1])      # the guard's hold or wait, naming the arm
+            elif self.fault[i]:
                 state = ("holding", self.fault[i])
+            elif self._guarded[i]:
+                state = ("following", "")
             elif not arm.backend.holding:
                 state = ("following", "")
             else:    # no command for command_timeout (e.g. a lockstep wait), or none yet
@@ -374,7 +406,8 @@ class ControlHost(HostPublisher):
         return {"layout": "composed", "scheduling": self.realtime, "cycles": self.cycles,
                 "missed_periods": self.missed_periods, "max_late_us": round(1e6 * self.max_late, 1),
                 "publish_dropped": self.dropped,
-                "cycle_cpu_us": [round(float(cpu[0]), 1), round(float(cpu[1]), 1)]}
+                "cycle_cpu_us": [round(float(cpu[0]), 1), round(float(cpu[1]), 1)],
+                **({"drivers": {g.name: list(g.status) for g in self.guards}} if self.guards else {})}
 
     def status(self, t) -> dict:
         st = self.loop.status(t)

@@ -129,6 +129,10 @@ SERVICES: tuple[Service, ...] = (
             "true = orbital manipulation, false = fixed RCMs; applied at the next lockstep boundary"),
     Service("/controller/hold", "std_srvs/srv/Trigger", "vfi_controller", "hold still until resumed"),
     Service("/controller/resume", "std_srvs/srv/Trigger", "vfi_controller", "release a hold"),
+    # a real backend (ros2_control | sas): the operator clears a driver hold (a tracking fault) per arm
+    *(Service(f"/{a}/driver_resume", "std_srvs/srv/Trigger", f"{a}/arm_interface",
+              "real backend: leave the driver guard's hold (a tracking fault needs it) with a fresh state")
+      for a in ARMS),
 )
 
 

@@ -13,7 +13,7 @@ from orbital_manipulation.cli import main as cli_main
 
 BAD = [
     ("launch", "--duration", "-1"), ("launch", "--duration", "nan"), ("launch", "--duration", "inf"),
-    ("launch", "--connect-timeout", "-1"), ("launch", "--connect-timeout", "0"),
+    ("launch", "--connect-timeout", "-1"), ("launch", "--connect-timeout", "nan"),
     ("launch", "--rate-hz", "0"), ("launch", "--rate-hz", "-5"), ("launch", "--rate-hz", "1e9"),
     ("launch", "--rate-hz", "fast"),
     ("simulate", "--duration", "0"), ("simulate", "--duration", "nan"), ("simulate", "--radius-mm", "-3"),

@@ -8,7 +8,7 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from orbital_manipulation.ros.interfaces import BRIDGE_INPUT_NAME
+from orbital_manipulation.ros.interfaces import ARMS, BRIDGE_INPUT_NAME
 
 
 @dataclass
@@ -77,6 +77,12 @@ def build_config(args, bag: Path, params_path: Path) -> dict:
     if args.csv:
         over["/**/touch_device"]["ros__parameters"]["csv"] = {"file": str(Path(args.csv).resolve())}
     over["/**/recorder"] = {"ros__parameters": {"bag_path": str(bag), "config_path": str(params_path)}}
+    for arm in ARMS:      # --arms: both arms' backend; --connect-timeout: their drivers' first state
+        section = over.setdefault(f"/{arm}/arm_interface", {"ros__parameters": {}})["ros__parameters"]
+        if getattr(args, "arms", None):
+            section["backend"] = args.arms
+        if getattr(args, "connect_timeout", None) is not None:
+            section["connect_timeout"] = float(args.connect_timeout)
     data = deep_merge(data, over)
     check_shared_section(data)
     for spec in node_specs(graph_nodes(args.input, getattr(args, "layout", "composed"), getattr(args, "view", False),
@@ -120,6 +126,20 @@ def check_shared_section(data: dict) -> None:
             else:
                 reason = "unknown shared key" + (suggestion(exc.key, SHARED) or reason[len("unknown parameter"):])
         raise ConfigError(exc.key, f"{reason} (section '/**', shared by every node)") from exc
+
+
+def driver_arms(data: dict) -> dict:
+    """{arm: backend} of the arms with a real backend (ros2_control | sas) in a merged parameter file."""
+    from orbital_manipulation.core.config import node_parameters
+
+    kinds = {a: node_parameters(data, "arm_interface", f"/{a}").get("backend", "sim") for a in ARMS}
+    return {a: k for a, k in kinds.items() if k != "sim"}
+
+
+def fake_driver_commands(data: dict, params_file: str) -> list[tuple[str, list[str]]]:
+    """(arm, command line) of one ``fake-driver`` per arm with a real backend, reading the merged file."""
+    return [(arm, [sys.executable, "-m", "orbital_manipulation.cli", "fake-driver", kind, "--arm", arm,
+                   "--config", params_file]) for arm, kind in driver_arms(data).items()]
 
 
 def child_environment(log_dir: Path) -> dict:

@@ -3,6 +3,7 @@
     orbital_manipulation launch [--mode orbital|fixed] [--pattern circle|raster|csv]
         [--csv FILE] [--config FILE] [--bag DIR] [--duration S] [--input scripted|topic]
         [--rate-hz HZ] [--layout composed|distributed] [--connect-timeout S] [--quiet]
+        [--arms sim|ros2_control|sas] [--fake-drivers]
 
 Layouts (``--layout``; the processes are listed in ``ros/interfaces.py``, ``layout_nodes``):
 ``composed`` (default) runs the controller and both arm interfaces in one process, the control
@@ -36,8 +37,15 @@ What it does, in order:
    states replayed through an independent kinematic check), eye rotation range, tracking error,
    device-to-command latency, bag size.
 
-Exit code: 0 all good; 1 a node died or failed to connect; 2 bad configuration; 4 a safety
-margin was crossed in the recorded run.
+Real arms (``--arms ros2_control|sas``: both arms' ``backend``, docs/reference/drivers.md): the arms
+wait ``--connect-timeout`` s for their drivers' first state (0 = until Ctrl-C); ``--fake-drivers``
+starts one ``fake-driver`` process per arm (ros/drivers/fake_cli.py) before the arms. A configured
+joint missing from a driver's state ends the run with exit 2, no state within the timeout with
+exit 1; both name the topic (the arm's error line is echoed).
+
+Exit code: 0 all good; 1 a node died or failed to connect; 2 bad configuration (also a node that
+exited 2: a driver that does not match the configuration); 4 a safety margin was crossed in the
+recorded run.
 """
 
 from __future__ import annotations
@@ -60,6 +68,8 @@ from orbital_manipulation.ros.launch.config import (
     NodeSpec,
     build_config,
     child_environment,
+    driver_arms,
+    fake_driver_commands,
     graph_nodes,
     hosted_bridge,
     node_command,
@@ -69,6 +79,8 @@ from orbital_manipulation.ros.launch.processes import Child, stop_children
 from orbital_manipulation.ros.launch.summary import launch_summary
 
 EXIT_OK, EXIT_NODE, EXIT_CONFIG, EXIT_SAFETY = 0, 1, 2, 4
+#: s for the processes to start and the graph to connect (plus --connect-timeout for real drivers)
+GRAPH_CONNECT = 30.0
 
 
 def add_arguments(parser) -> None:
@@ -76,7 +88,7 @@ def add_arguments(parser) -> None:
 
     # numbers are checked by argparse (finite, in range): a bad value exits 2 before anything starts
     seconds0 = cli_number(Num(min=0.0, max=1e6), " (seconds; 0 = until Ctrl-C)")
-    seconds = cli_number(Num(gt=0.0, max=3600.0), " (seconds)")
+    wait = cli_number(Num(min=0.0, max=3600.0), " (seconds; 0 = until Ctrl-C)")
     rate = cli_number(Num(gt=0.0, max=10000.0), " (Hz)")
     parser.add_argument("--mode", choices=("orbital", "fixed"), default=None,
                         help="controller mode (default: controller.mode of the configuration, orbital)")
@@ -98,11 +110,27 @@ def add_arguments(parser) -> None:
     parser.add_argument("--layout", choices=("composed", "distributed"), default="composed",
                         help="composed (default): controller and both arm interfaces in one control host "
                              "process, one loop thread; distributed: three processes in lockstep over topics")
-    parser.add_argument("--connect-timeout", type=seconds, default=30.0, metavar="S",
-                        help="seconds to wait for the graph to connect (default 30)")
+    parser.add_argument("--connect-timeout", type=wait, default=10.0, metavar="S",
+                        help="seconds to wait for the first sample of the arms' drivers (--arms ros2_control|sas) "
+                             "and the input device; past it the run ends with exit 1 naming the topic (default 10; "
+                             f"0 = wait until Ctrl-C); the graph's own processes get {GRAPH_CONNECT:.0f} s more")
+    parser.add_argument("--arms", choices=("sim", "ros2_control", "sas"), default=None,
+                        help="both arms' backend (default: arm_interface.backend of the configuration, sim); "
+                             "ros2_control | sas: real arms behind their drivers (docs/reference/drivers.md)")
+    parser.add_argument("--fake-drivers", action="store_true",
+                        help="with --arms ros2_control|sas: also start a driver fake per arm (fake-driver)")
     parser.add_argument("--quiet", action="store_true", help="no progress line, no echoed node warnings")
     parser.add_argument("--view", action="store_true",
                         help="also start the browser view (viewer node; prints http://127.0.0.1:<viewer.port>)")
+
+def connect_timeout(run) -> float:
+    """s to wait for the graph: its processes' start, and with real arms their drivers' first state
+    (``--connect-timeout``, 0 = until Ctrl-C: the arms end the run themselves past theirs)."""
+    wait = getattr(run.args, "connect_timeout", 10.0)
+    if not driver_arms(run.data):
+        return GRAPH_CONNECT
+    return math.inf if wait <= 0 else GRAPH_CONNECT + wait
+
 
 def default_bag() -> Path:
     return Path("runs") / datetime.now(timezone.utc).strftime("%Y%m%d_%H%M%S")
@@ -184,6 +212,8 @@ def announce(run: Run) -> None:
     print(f"orbital_manipulation launch: {run.layout} layout, mode {run.shared['mode']}, "
           f"{run.shared['rate_hz']:.0f} Hz, input {args.input}"
           + (f" (pattern {data['/**/touch_device']['ros__parameters']['pattern']})" if args.input == "scripted" else "")
+          + "".join(f", {arm} {kind}" for arm, kind in driver_arms(data).items())
+          + (" (fake drivers)" if getattr(args, "fake_drivers", False) else "")
           + f", bag {run.bag}", flush=True)
 
 
@@ -197,9 +227,13 @@ def start_children(run: Run) -> None:
                                   run.logs / (spec.label.replace("/", "_") + ".log"), echo=not args.quiet))
 
     start(run.specs[0])
-    deadline = time.monotonic() + args.connect_timeout
+    deadline = time.monotonic() + GRAPH_CONNECT
     while not run.monitor.recorder_ready() and time.monotonic() < deadline and run.children[0].poll() is None:
         run.monitor.spin(0.1)
+    if getattr(args, "fake_drivers", False):
+        for arm, cmd in fake_driver_commands(run.data, str(run.params_path)):
+            spec = NodeSpec(f"{arm}/fake_driver", "fake-driver", "fake_driver", f"/{arm}")
+            run.children.append(Child(spec, cmd, run.env, run.logs / f"{arm}_fake_driver.log", echo=not args.quiet))
     for spec in run.specs[1:]:
         start(spec)
 
@@ -210,6 +244,7 @@ def wait_connected(run: Run) -> bool:
     args, monitor = run.args, run.monitor
     t0 = time.monotonic()
     device_wait_said = 0.0
+    timeout = connect_timeout(run)
     while True:
         monitor.spin(0.1)
         if run.check_children():
@@ -223,8 +258,8 @@ def wait_connected(run: Run) -> bool:
             continue
         if not missing:
             break
-        if time.monotonic() - t0 > args.connect_timeout:
-            print(f"error: the graph did not connect within {args.connect_timeout:.0f} s:", file=sys.stderr)
+        if time.monotonic() - t0 > timeout:
+            print(f"error: the graph did not connect within {timeout:.0f} s:", file=sys.stderr)
             for m in missing:
                 print(f"  missing: {m}", file=sys.stderr)
             run.code = EXIT_NODE
@@ -282,7 +317,8 @@ def stop(run: Run, old_int, old_term) -> None:
         for line in c.tail[-8:]:
             print(f"    {line}", file=sys.stderr)
     if run.died:
-        run.code = EXIT_NODE
+        # a node that refused its configuration (a driver that does not match it: exit 2) is one
+        run.code = EXIT_CONFIG if any(rc == EXIT_CONFIG for _, rc in run.died) else EXIT_NODE
     signal.signal(signal.SIGINT, signal.SIG_IGN)      # a second Ctrl-C must not orphan the nodes
     codes = stop_children(run.children)
     signal.signal(signal.SIGINT, old_int)

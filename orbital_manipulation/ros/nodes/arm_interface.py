@@ -31,8 +31,8 @@ then the guard's joint reference (what the controller plans from; the driver's m
 supervises it, devices/driver_guard.py), published once the driver's first state came; ``status``
 carries the guard's hold and reason. A driver that does not match the configuration (a joint
 missing from its state, narrower sas limits) ends the node with exit 2, a driver that never
-speaks within ``connect_timeout`` with exit 1. ``on_driver_resume`` clears a tracking fault (the
-operator's decision, see driver_guard).
+speaks within ``connect_timeout`` with exit 1. The service ``driver_resume`` (std_srvs/Trigger) leaves
+a driver hold: a tracking fault needs it (the operator's decision, see driver_guard).
 """
 
 from __future__ import annotations
@@ -43,6 +43,7 @@ import time
 from geometry_msgs.msg import PoseStamped
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
+from std_srvs.srv import Trigger
 
 from orbital_manipulation.core.cell import Cell
 from orbital_manipulation.core.spec import ConfigError
@@ -123,13 +124,14 @@ class ArmInterface(OMNode):
                                     **limits)
         self.driver = make_connection(kind, self, self.backend, section, self.names, p["connect_timeout"],
                                       on_error=self.on_driver_error)
+        self.create_service(Trigger, arm_relative("driver_resume"), self.on_driver_resume)
 
     def on_driver_error(self, code: int, message: str) -> None:
         self.get_logger().error(message)
         self.exit_code = code
 
     def on_driver_resume(self, req, res):
-        """std_srvs/Trigger: clear a tracking fault (served once the contract names the service)."""
+        """``driver_resume`` (std_srvs/Trigger): leave the guard's hold (a tracking fault needs it)."""
         why = self.backend.guard.resume(time.monotonic())
         res.success, res.message = why is None, why or "resumed"
         return res

@@ -1,0 +1,61 @@
+"""The control host's real arms (``backend: ros2_control | sas``): its driver guards
+(devices/driver_guard.py) paired, their holds fed to the loop, the re-registration after a resume,
+/controller/resume for the guards too (the module docstring of ros/control_host.py)."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from std_srvs.srv import Trigger
+
+from orbital_manipulation.devices.driver_guard import pair
+from orbital_manipulation.ros.interfaces import relative
+
+
+class HostDrivers:
+    """Mixed into ``ControlHost``: uses its ``guards``, ``_guarded``, ``arms``, ``loop``, ``controller``, ``log``."""
+
+    def _connect_guards(self) -> None:
+        """Real backends: both arms hold together (``driver_guard.pair``), and /controller/resume
+        also leaves the guards' holds (a tracking fault needs it), reporting a refusal."""
+        pair(*self.guards)
+        for srv in list(self.controller.services):
+            if srv.srv_name == "/controller/resume":
+                self.controller.destroy_service(srv)
+        self.controller.create_service(Trigger, relative("/controller/resume"), self._on_resume)
+
+    def _on_resume(self, req, res):
+        res = self.controller.on_resume(req, res)
+        now = time.monotonic()
+        for g in self.guards:          # a partner resumes once the arm with the fault did: ask twice
+            g.resume(now)
+        refused = [why for g in self.guards if (why := g.resume(now)) is not None]
+        if refused:
+            res.success = False
+            res.message = f"{res.message}; driver hold kept: {'; '.join(refused)}"
+            self.log.warning(res.message)
+        return res
+
+    def _supervise_drivers(self, q_read):
+        """Real backends: an arm whose guard holds is a rejected state for the loop (both arms hold;
+        the status names the arm and the reason). Once no guard holds, a guard that restarted (a
+        resume) has the RCMs re-registered at the full read q, and nothing planned before the hold
+        is replayed. Returns the q registered at, or None."""
+        loop = self.loop
+        held = False
+        for i, arm in enumerate(self.arms):
+            if self._guarded[i] and arm.backend.guard.hold is not None:
+                held = True
+                loop.reject_state(i, arm.backend.guard.hold[1])
+        if held or q_read[0] is None or q_read[1] is None or \
+                not any(g.needs_reregistration for g in self.guards):
+            return None
+        for g in self.guards:
+            g.acknowledge_registration()
+        if loop.controller is None:
+            return None                 # the first tick builds the controller, registering at this q
+        q = np.concatenate(q_read)
+        loop.controller.register(q)
+        loop.unfinished = None          # the step a hold interrupted is not finished: it was planned before
+        return q
