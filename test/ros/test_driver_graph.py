@@ -1,0 +1,193 @@
+"""The whole graph on real backends, against the driver fakes (issue 25), as real processes:
+``launch --arms ros2_control|sas``. One composed graph (sas fakes in this process, their received
+set-points logged) is reused for the checks: it follows; a stall and a freeze injected into one
+fake hold BOTH arms, each status naming the arm and the reason; a stale hold resumes on its own,
+a tracking fault with /controller/resume, re-registered; nothing outside the limits or the step
+bound reaches a driver; the bag passes the safety replay. Then ``--fake-drivers`` runs in both
+layouts, and the start-up errors: a missing joint -> exit 2, no driver -> exit 1, each naming it."""
+
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+import rclpy
+from rclpy.context import Context
+from rclpy.executors import MultiThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+from std_msgs.msg import String
+from std_srvs.srv import Trigger
+
+from orbital_manipulation.bags.samples import check_bag
+from orbital_manipulation.ros.drivers.fakes import FakeRos2Control, FakeSas
+
+ARMS = ("needle_arm", "light_guide_arm")
+LATCHED = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+def wait_until(cond, timeout=30.0, what="condition", proc=None, log=None):
+    end = time.monotonic() + timeout
+    ev = threading.Event()
+    while not cond():
+        if proc is not None and proc.poll() is not None:
+            raise AssertionError(f"launch ended ({proc.returncode}) waiting for {what}:\n{log.read_text()[-3000:]}")
+        if time.monotonic() > end:
+            raise AssertionError(f"timed out waiting for {what}" + (f":\n{log.read_text()[-3000:]}" if log else ""))
+        ev.wait(0.02)
+
+
+@pytest.fixture
+def ros():
+    ctx = Context()
+    rclpy.init(context=ctx)
+    ex = MultiThreadedExecutor(num_threads=3, context=ctx)
+    nodes = []
+
+    def add(node):
+        nodes.append(node)
+        ex.add_node(node)
+        return node
+
+    th = threading.Thread(target=ex.spin, daemon=True)
+    th.start()
+    yield ctx, add
+    ex.shutdown(timeout_sec=5.0)
+    th.join(5.0)
+    for n in nodes:
+        n.destroy_node()
+    rclpy.shutdown(context=ctx)
+
+
+def launch(tmp_path, *args, name="run"):
+    log = tmp_path / f"{name}.log"
+    cmd = [sys.executable, "-m", "orbital_manipulation.cli", "launch", "--bag", str(tmp_path / name), "--quiet", *args]
+    proc = subprocess.Popen(cmd, stdout=log.open("w"), stderr=subprocess.STDOUT, env=dict(os.environ))
+    return proc, log
+
+
+def finish(proc, timeout=90.0):
+    try:
+        return proc.wait(timeout)
+    except subprocess.TimeoutExpired:
+        proc.send_signal(2)
+        return proc.wait(60)
+
+
+def assert_safe(bag):
+    summary = json.loads((bag / "summary.json").read_text())
+    assert summary["safe"] and not summary["violations"], summary["violations"]
+    assert check_bag(bag).ok
+
+
+def assert_sent_inside(fake, lower, upper, velocity_limit):
+    """Every set-point the fake received is finite, of the arm's length and inside the limits; the
+    steps between consecutive ones are within velocity_limit x period (a set-point the transport
+    overwrote before delivery makes one step of two periods: docs/notebook/G_notes.md)."""
+    q = np.array([d for _, d in fake.received])
+    assert q.shape[1] == lower.size and np.isfinite(q).all()
+    assert (q >= lower - 1e-12).all() and (q <= upper + 1e-12).all()
+    ratio = np.max(np.abs(np.diff(q, axis=0)) / (velocity_limit * fake.period), axis=1)
+    assert ratio.max() <= 2.0 + 1e-6, ratio.max()
+    assert np.mean(ratio <= 1.0 + 1e-6) >= 0.99, np.sort(ratio)[-10:]
+
+
+def test_composed_sas_graph_holds_both_arms_on_a_stall_and_a_freeze(tmp_path, ros, cell):
+    ctx, add = ros
+    fakes = {}
+    for i, a in enumerate(ARMS):
+        sl = cell.slices[i]
+        fakes[a] = add(FakeSas(cell.q0[sl], 0.004, f"/{a}/sas_driver", cell.lower[sl], cell.upper[sl],
+                               node_name="fake_sas", namespace=f"/{a}", lag_periods=1, record=True, context=ctx))
+    probe = add(Node("probe_driver_graph", context=ctx))
+    status = {a: [] for a in ARMS}
+    ctl, regs = [], []
+    for a in ARMS:
+        probe.create_subscription(String, f"/{a}/status", lambda m, a=a: status[a].append(json.loads(m.data)),
+                                  LATCHED)
+    probe.create_subscription(String, "/controller/status", lambda m: ctl.append(json.loads(m.data)), 10)
+    probe.create_subscription(JointState, "/controller/registration", regs.append, LATCHED)
+    resume = probe.create_client(Trigger, "/controller/resume")
+    proc, log = launch(tmp_path, "--arms", "sas", "--duration", "0", "--connect-timeout", "60")
+
+    def states(*want):
+        return all(status[a] and status[a][-1]["state"] == w for a, w in zip(ARMS, want))
+
+    try:
+        wait_until(lambda: states("following", "following") and ctl and ctl[-1]["ok"]
+                   and min(len(f.received) for f in fakes.values()) > 100, 90, "both arms following", proc, log)
+        n_regs = len(regs)
+        # a stall of the needle arm's driver: both arms hold (stale, partner); it resumes on its own
+        fakes["needle_arm"].fault = "stall"
+        wait_until(lambda: states("holding", "holding"), 10, "both arms holding on the stall", proc, log)
+        assert "needle_arm: stale state" in status["needle_arm"][-1]["reason"]
+        assert "needle_arm" in status["light_guide_arm"][-1]["reason"]
+        wait_until(lambda: ctl[-1]["held"] and "needle_arm: stale state" in ctl[-1]["held"], 10,
+                   "/controller/status naming the stall", proc, log)
+        assert ctl[-1]["drivers"]["needle_arm"][0] == "holding"
+        fakes["needle_arm"].fault = "none"
+        wait_until(lambda: states("following", "following") and ctl[-1]["ok"], 20, "resumed after the stall", proc,
+                   log)
+        wait_until(lambda: len(regs) > n_regs, 10, "re-registered after the stall", proc, log)
+        # a freeze of the light guide's arm: a tracking fault, both hold; /controller/resume releases it
+        n_regs = len(regs)
+        fakes["light_guide_arm"].fault = "freeze"
+        wait_until(lambda: status["light_guide_arm"][-1]["state"] == "holding"
+                   and "tracking fault" in status["light_guide_arm"][-1]["reason"], 20, "the tracking fault", proc, log)
+        wait_until(lambda: states("holding", "holding"), 5, "both arms holding on the freeze", proc, log)
+        assert "light_guide_arm" in status["needle_arm"][-1]["reason"]
+        time.sleep(0.5)
+        assert states("holding", "holding"), "a tracking fault resumed on its own"
+        fakes["light_guide_arm"].fault = "none"
+        wait_until(resume.service_is_ready, 10, "/controller/resume")
+        future = resume.call_async(Trigger.Request())
+        wait_until(future.done, 10, "the resume response")
+        assert future.result().success, future.result().message
+        wait_until(lambda: states("following", "following") and ctl[-1]["ok"], 20, "resumed after the freeze",
+                   proc, log)
+        wait_until(lambda: len(regs) > n_regs, 10, "re-registered after the freeze", proc, log)
+        time.sleep(1.0)
+    finally:
+        proc.send_signal(2)
+        code = finish(proc)
+    assert code == 0, log.read_text()[-3000:]
+    assert_safe(tmp_path / "run")
+    for i, a in enumerate(ARMS):
+        sl = cell.slices[i]
+        assert_sent_inside(fakes[a], cell.lower[sl], cell.upper[sl], cell.velocity_limit[sl])
+
+
+@pytest.mark.parametrize("layout, kind", [("composed", "ros2_control"), ("distributed", "sas")])
+def test_launch_with_fake_drivers_runs_and_is_safe(tmp_path, layout, kind):
+    proc, log = launch(tmp_path, "--arms", kind, "--fake-drivers", "--layout", layout, "--duration", "4",
+                       "--connect-timeout", "60")
+    code = finish(proc)
+    out = log.read_text()
+    assert code == 0, out[-3000:]
+    assert "result: ok" in out and f"needle_arm {kind}" in out
+    assert_safe(tmp_path / "run")
+
+
+def test_a_missing_joint_ends_the_launch_with_exit_2_naming_it(tmp_path, ros, cell):
+    ctx, add = ros
+    joints = [f"joint{k}" for k in range(1, 6)] + ["wrist"]
+    add(FakeRos2Control(cell.q0[cell.slices[0]], 0.008, "/needle_arm/forward_position_controller/commands",
+                        "/needle_arm/joint_states", joints, context=ctx))
+    proc, log = launch(tmp_path, "--arms", "ros2_control", "--duration", "3", "--connect-timeout", "60")
+    code = finish(proc)
+    out = log.read_text()
+    assert code == 2, out[-3000:]
+    assert "'joint6'" in out and "/needle_arm/joint_states" in out
+
+
+def test_no_driver_ends_the_launch_with_exit_1_naming_the_topic(tmp_path):
+    proc, log = launch(tmp_path, "--arms", "sas", "--duration", "3", "--connect-timeout", "1")
+    code = finish(proc)
+    out = log.read_text()
+    assert code == 1, out[-3000:]
+    assert "sas_driver/get/joint_states" in out and "within 1 s" in out
