@@ -43,6 +43,9 @@ class JointSamples:
     velocities: np.ndarray
     executed_steps: int | None = None
     planned_steps: int | None = None
+    #: sample indices the controller registered the RCMs at (/controller/registration: the start, each
+    #: mode switch and a real arm's resume, ros/host_drivers.py); None: the first sample and the mode switches
+    registrations: list | None = None
 
     def times(self, origin_ns: int | None = None) -> np.ndarray:
         """Seconds since ``origin_ns`` (default: the first sample)."""
@@ -153,7 +156,9 @@ def read_joint_samples(path: str | Path, cell=None, data: dict | None = None) ->
             stamps, q, velocities = stamps[order], q[order], velocities[order]
             k = np.searchsorted(reg_t, stamps, side="right") - 1
             modes = [params["mode"] if j < 0 else valid(registrations[j][2]) for j in k]
-            return JointSamples(cell, params, stamps, q, modes, velocities, executed, planned)
+            at = sorted(int(np.flatnonzero(order == len(order) - len(reg_t) + r)[0]) for r in range(len(reg_t)))
+            at = sorted(set(at) | {0} | {j for j in range(1, len(modes)) if modes[j] != modes[j - 1]})
+            return JointSamples(cell, params, stamps, q, modes, velocities, executed, planned, at)
     # a recording without the controller's commands: nearest in time
     stamps, q, velocities, _ = pair_joint_samples(arrays)
     modes = [params["mode"]] * len(stamps)
@@ -172,6 +177,6 @@ def check_bag(path: str | Path, tolerance: float | None = None, cell=None, start
     from orbital_manipulation.core.safety_check import TOLERANCE, check_trajectory
 
     js = samples if samples is not None else read_joint_samples(path, cell)
-    return check_trajectory(js.cell, js.params, js.q, js.modes, times=js.times(),
+    return check_trajectory(js.cell, js.params, js.q, js.modes, times=js.times(), registrations=js.registrations,
                             tolerance=TOLERANCE if tolerance is None else tolerance,
                             velocities=js.velocities, start_q=start_q)

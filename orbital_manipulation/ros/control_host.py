@@ -407,7 +407,7 @@ class ControlHost(HostPublisher, HostDrivers):
                 "missed_periods": self.missed_periods, "max_late_us": round(1e6 * self.max_late, 1),
                 "publish_dropped": self.dropped,
                 "cycle_cpu_us": [round(float(cpu[0]), 1), round(float(cpu[1]), 1)],
-                **({"drivers": {g.name: list(g.status) for g in self.guards}} if self.guards else {})}
+                **({"drivers": {g.name: self.driver_status(g) for g in self.guards}} if self.guards else {})}
 
     def status(self, t) -> dict:
         st = self.loop.status(t)

@@ -59,3 +59,9 @@ class HostDrivers:
         loop.controller.register(q)
         loop.unfinished = None          # the step a hold interrupted is not finished: it was planned before
         return q
+
+    @staticmethod
+    def driver_status(g) -> list:
+        """[state, reason, when its last hold began, when its last tracking fault became detectable]
+        (``time.monotonic()``, one clock for every process of the machine: tools/bench/drivers.py)."""
+        return [*g.status, g.holds[-1][0] if g.holds else None, g.tracking_detectable]

@@ -87,13 +87,15 @@ def assert_safe(bag):
 
 def assert_sent_inside(fake, lower, upper, velocity_limit):
     """Every set-point the fake received is finite, of the arm's length and inside the limits; the
-    steps between consecutive ones are within velocity_limit x period (a set-point the transport
-    overwrote before delivery makes one step of two periods: docs/notebook/G_notes.md)."""
+    steps between consecutive ones are within velocity_limit x period, but for the set-points the
+    transport overwrote before delivery under load (the sender's keep-last-1 writer: the step
+    received then spans the periods lost, docs/notebook/G_notes.md; the sent stream's own bound is
+    test/ros/test_driver_fakes.py's): at most 1 % of them, none of more than a few periods."""
     q = np.array([d for _, d in fake.received])
     assert q.shape[1] == lower.size and np.isfinite(q).all()
     assert (q >= lower - 1e-12).all() and (q <= upper + 1e-12).all()
     ratio = np.max(np.abs(np.diff(q, axis=0)) / (velocity_limit * fake.period), axis=1)
-    assert ratio.max() <= 2.0 + 1e-6, ratio.max()
+    assert ratio.max() <= 5.0, np.sort(ratio)[-10:]
     assert np.mean(ratio <= 1.0 + 1e-6) >= 0.99, np.sort(ratio)[-10:]
 
 

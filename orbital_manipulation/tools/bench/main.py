@@ -100,6 +100,11 @@ def add_arguments(parser) -> None:
     parser.add_argument("--loaded", action="store_true",
                         help="also run the composed graph at 1 kHz with two busy loops of the bench loading both "
                              "cores, with and without SCHED_FIFO")
+    parser.add_argument("--drivers", action="store_true",
+                        help="only the real backends (ros2_control, sas) against their fakes, composed layout: "
+                             "set-point rate, latency, tracking, fault -> hold (tools/bench/drivers.py)")
+    parser.add_argument("--driver-periods", type=rates, default=[1.0, 2.0, 4.0, 8.0], metavar="MS,MS",
+                        help="driver periods for --drivers (ms; default 1,2,4,8)")
 
 
 def print_control(name, r):
@@ -234,7 +239,12 @@ def run(args) -> dict:
 
 
 def main(args) -> int:
-    result = run(args)
+    if getattr(args, "drivers", False):
+        from orbital_manipulation.tools.bench.drivers import run as run_drivers
+
+        result = run_drivers(periods_ms=args.driver_periods)
+    else:
+        result = run(args)
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=2, default=float) + "\n")
         print(f"figures written to {args.json}")

@@ -1,0 +1,265 @@
+"""``bench --drivers``: the real backends against their fakes, composed layout (issue 25's figures).
+
+    python -m orbital_manipulation.cli bench --drivers [--driver-periods 1,2,4,8] [--json FILE]
+
+For each backend (ros2_control, sas) and driver period: ``launch --arms <kind>`` (the control host
+in its own process, the scripted circle), both arms' driver fakes in this process, logging every
+set-point they receive (``time.monotonic()``: one clock for every process of the machine). Then,
+on the needle arm: a stall (no state) and, once resumed, a freeze (the arm ignores commands) that
+/controller/resume clears. Figures:
+
+* set-points per second received by the needle's fake while following (target 1/period +- 1 %);
+* controller step -> driver receive latency: a set-point is the guard's reference r, which takes a
+  planned set-point bit for bit, so each received value is matched to the command of the bag's
+  /controller/servo_jp with the same values (its stamp: when the step was issued); p99 vs
+  1 period + 1 ms;
+* the needle tip's tracking error median (the launch summary's ``tracking_mm``);
+* stall -> hold: the fake's last state published -> the first held set-point received (bound
+  ``state_timeout`` + 1 period); freeze: from when the guard could see it (its tracking error
+  first beyond ``tracking_tolerance``: ``tracking_detectable`` in /controller/status ``drivers``)
+  -> the first held set-point (bound ``tracking_timeout`` + 1 period), and from the fault itself.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+KINDS = ("ros2_control", "sas")
+PERIODS_MS = (1.0, 2.0, 4.0, 8.0)
+ARMS = ("needle_arm", "light_guide_arm")
+FOLLOW_S = 4.0          # s following before the stall (the set-point rate and latency window)
+
+
+def _wait(cond, timeout, what, proc=None):
+    end = time.monotonic() + timeout
+    while not cond():
+        if proc is not None and proc.poll() is not None:
+            raise RuntimeError(f"launch ended ({proc.returncode}) waiting for {what}")
+        if time.monotonic() > end:
+            raise RuntimeError(f"timed out waiting for {what}")
+        time.sleep(0.01)
+
+
+class Rig:
+    """The two fakes and a probe (status, resume) in this process, spun by a thread."""
+
+    def __init__(self, kind: str, period: float, cell):
+        import rclpy
+        from rclpy.context import Context
+        from rclpy.executors import MultiThreadedExecutor
+        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+        from std_msgs.msg import String
+        from std_srvs.srv import Trigger
+
+        from orbital_manipulation.ros.drivers.fakes import FakeRos2Control, FakeSas
+
+        self.ctx = Context()
+        rclpy.init(context=self.ctx)
+        self.ex = MultiThreadedExecutor(num_threads=3, context=self.ctx)
+        self.nodes, self.fakes = [], {}
+        for i, a in enumerate(ARMS):
+            sl = cell.slices[i]
+            common = dict(namespace=f"/{a}", lag_periods=1, record=True, context=self.ctx)
+            if kind == "ros2_control":
+                fake = FakeRos2Control(cell.q0[sl], period, f"/{a}/forward_position_controller/commands",
+                                       f"/{a}/joint_states", [f"joint{k}" for k in range(1, 7)], **common)
+            else:
+                fake = FakeSas(cell.q0[sl], period, f"/{a}/sas_driver", cell.lower[sl], cell.upper[sl], **common)
+            self.fakes[a] = fake
+            self.nodes.append(fake)
+        self.probe = rclpy.create_node("bench_drivers_probe", context=self.ctx)
+        self.nodes.append(self.probe)
+        self.status = []
+        self.probe.create_subscription(String, "/controller/status", lambda m: self.status.append(json.loads(m.data)),
+                                       QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                                                  durability=DurabilityPolicy.VOLATILE))
+        self.resume = self.probe.create_client(Trigger, "/controller/resume")
+        self.Trigger = Trigger
+        for n in self.nodes:
+            self.ex.add_node(n)
+        self.thread = threading.Thread(target=self.ex.spin, daemon=True)
+        self.thread.start()
+
+    def driver(self, arm="needle_arm"):
+        st = self.status[-1] if self.status else {}
+        return st.get("drivers", {}).get(arm)
+
+    def call_resume(self):
+        _wait(self.resume.service_is_ready, 10, "/controller/resume")
+        future = self.resume.call_async(self.Trigger.Request())
+        _wait(future.done, 10, "the resume response")
+        return future.result()
+
+    def close(self):
+        import rclpy
+
+        self.ex.shutdown(timeout_sec=5.0)
+        self.thread.join(5.0)
+        for n in self.nodes:
+            n.destroy_node()
+        rclpy.shutdown(context=self.ctx)
+
+
+def first_received_after(fake, t):
+    return next((tr for tr, _ in fake.received if tr >= t), math.nan)
+
+
+def latency_ms(bag: Path, fake, offset_ns: int, t0: float, t1: float):
+    """controller step -> driver receive (ms) of the needle's set-points received in [t0, t1]."""
+    from orbital_manipulation.bags.io import read_bag
+    from orbital_manipulation.bags.samples import joint_points
+    from orbital_manipulation.bags.topics import PACKED_COMMAND_TOPIC
+
+    data = read_bag(bag, [PACKED_COMMAND_TOPIC])
+    stamps = {}
+    for st, _names, position, _v in joint_points(data.get(PACKED_COMMAND_TOPIC)):
+        if len(position):
+            stamps.setdefault(tuple(float(v) for v in position[:6]), int(st))
+    seen, out = set(), []
+    for tr, values in fake.received:
+        key = tuple(values)
+        if t0 <= tr <= t1 and key in stamps and key not in seen:
+            seen.add(key)
+            out.append((tr * 1e9 + offset_ns - stamps[key]) * 1e-6)
+    return np.asarray(out)
+
+
+def measure(kind: str, period: float, cell, work: Path) -> dict:
+    cfg = work / f"{kind}_{1e3 * period:g}ms.yaml"
+    section = {"period": period}
+    cfg.write_text(yaml.safe_dump({"/**/arm_interface": {"ros__parameters": {kind: section}}}))
+    bag = work / f"{kind}_{1e3 * period:g}ms"
+    rig = Rig(kind, period, cell)
+    log = (work / f"{bag.name}.log").open("w")
+    proc = subprocess.Popen([sys.executable, "-m", "orbital_manipulation.cli", "launch", "--arms", kind, "--config",
+                             str(cfg), "--duration", "0", "--connect-timeout", "60", "--quiet", "--bag", str(bag)],
+                            stdout=log, stderr=subprocess.STDOUT, env=dict(os.environ))
+    offset_ns = time.time_ns() - time.monotonic_ns()
+    needle = rig.fakes["needle_arm"]
+    out = {"backend": kind, "period_ms": 1e3 * period}
+    try:
+        _wait(lambda: rig.status and rig.status[-1].get("ok") and rig.driver() and rig.driver()[0] == "following",
+              120, "the graph following", proc)
+        t0 = time.monotonic()
+        time.sleep(FOLLOW_S)
+        t1 = time.monotonic()
+        rx = [tr for tr, _ in needle.received if t0 <= tr <= t1]
+        out["setpoints_per_s"] = (len(rx) - 1) / (rx[-1] - rx[0]) if len(rx) > 1 else math.nan
+        # the stall
+        needle.fault = "stall"
+        _wait(lambda: rig.driver()[0] == "holding" and "stale" in rig.driver()[1], 10, "the stall hold", proc)
+        t_last = needle.last_state_time
+        t_hold = rig.driver()[2]
+        out["stall_to_hold_ms"] = 1e3 * (first_received_after(needle, t_hold) - t_last)
+        out["stall_guard_ms"] = 1e3 * (t_hold - t_last)
+        needle.fault = "none"
+        _wait(lambda: rig.driver()[0] == "following" and rig.status[-1].get("ok"), 20, "resumed after the stall", proc)
+        time.sleep(1.0)
+        # the freeze
+        t_fault = time.monotonic()
+        needle.fault = "freeze"
+        _wait(lambda: rig.driver()[0] == "holding" and "tracking" in rig.driver()[1], 20, "the freeze hold", proc)
+        _, _, t_hold, t_detect = rig.driver()
+        t_rx = first_received_after(needle, t_hold)
+        out["freeze_detectable_to_hold_ms"] = 1e3 * (t_rx - t_detect)
+        out["freeze_fault_to_hold_ms"] = 1e3 * (t_rx - t_fault)
+        needle.fault = "none"
+        res = rig.call_resume()
+        out["resume"] = res.message
+        time.sleep(0.5)
+    finally:
+        proc.send_signal(2)
+        try:
+            proc.wait(90)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(10)
+        rig.close()
+        log.close()
+    out["exit_code"] = proc.returncode
+    lat = latency_ms(bag, needle, offset_ns, t0, t1)
+    out["latency_ms_p99"] = float(np.percentile(lat, 99)) if lat.size else math.nan
+    out["latency_ms_median"] = float(np.median(lat)) if lat.size else math.nan
+    out["latency_matched"] = int(lat.size)
+    summary = json.loads((bag / "summary.json").read_text()) if (bag / "summary.json").is_file() else {}
+    out["tracking_mm_median"] = summary.get("tracking_mm", {}).get("median", math.nan)
+    out["safe"] = summary.get("safe")
+    return out
+
+
+def bounds(kind_row: dict, params: dict) -> dict:
+    p = 1e-3 * kind_row["period_ms"]
+    return {"rate": 1.0 / p, "latency_ms": 1e3 * (p + 1e-3), "stall_ms": 1e3 * (params["state_timeout"] + p),
+            "freeze_ms": 1e3 * (params["tracking_timeout"] + p)}
+
+
+def table(rows: list[dict], params: dict) -> list[str]:
+    head = ("| backend | period ms | set-points/s (target) | latency p99 ms (bound) | needle tracking median mm "
+            "| stall -> hold ms (bound) | freeze detectable -> hold ms (bound) | freeze fault -> hold ms | safe |")
+    lines = [head, "|" + "---|" * 9]
+    for r in rows:
+        b = bounds(r, params)
+        lines.append(f"| {r['backend']} | {r['period_ms']:g} | {r.get('setpoints_per_s', math.nan):.1f} "
+                     f"({b['rate']:.0f}) | {r.get('latency_ms_p99', math.nan):.2f} ({b['latency_ms']:.0f}) | "
+                     f"{r.get('tracking_mm_median', math.nan):.3f} | {r.get('stall_to_hold_ms', math.nan):.1f} "
+                     f"({b['stall_ms']:.0f}) | {r.get('freeze_detectable_to_hold_ms', math.nan):.1f} "
+                     f"({b['freeze_ms']:.0f}) | {r.get('freeze_fault_to_hold_ms', math.nan):.1f} | {r.get('safe')} |")
+    return lines
+
+
+def run(kinds=KINDS, periods_ms=PERIODS_MS) -> dict:
+    from orbital_manipulation.core.cell import Cell
+    from orbital_manipulation.core.config import merge_files, node_parameters
+    from orbital_manipulation.core.parameters import NODE_SCHEMAS, validate_node
+
+    data = merge_files(None)
+    params = validate_node(node_parameters(data, "arm_interface", "/needle_arm"), NODE_SCHEMAS["arm_interface"])
+    cell = Cell.from_config(params["cell"])
+    model = next((ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
+                  if ln.startswith("model name")), "?")
+    machine = {"nproc": os.cpu_count(), "cpu": model, "load_average_start": list(os.getloadavg())}
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="om_bench_drivers_") as work:
+        for kind in kinds:
+            for ms in periods_ms:
+                try:
+                    rows.append(measure(kind, 1e-3 * ms, cell, Path(work)))
+                except RuntimeError as exc:
+                    rows.append({"backend": kind, "period_ms": ms, "error": str(exc)})
+                r = rows[-1]
+                print(f"{kind} {ms:g} ms: " + json.dumps(r, default=float), flush=True)
+    machine["load_average_end"] = list(os.getloadavg())
+    lines = table(rows, params)
+    print(f"machine: {machine['nproc']} CPUs, {model}; load average {machine['load_average_start'][0]:.1f} -> "
+          f"{machine['load_average_end'][0]:.1f}")
+    print("\n".join(lines))
+    return {"machine": machine, "rows": rows, "table": lines}
+
+
+def main(argv=None) -> int:
+    import argparse
+
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--kinds", default=",".join(KINDS))
+    p.add_argument("--periods", default=",".join(f"{v:g}" for v in PERIODS_MS), help="ms, comma separated")
+    p.add_argument("--json", default=None)
+    a = p.parse_args(argv)
+    result = run(a.kinds.split(","), [float(v) for v in a.periods.split(",")])
+    if a.json:
+        Path(a.json).write_text(json.dumps(result, indent=1, default=float))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
