@@ -20,6 +20,15 @@ class HostDrivers:
         """Real backends: both arms hold together (``driver_guard.pair``), and /controller/resume
         also leaves the guards' holds (a tracking fault needs it), reporting a refusal."""
         pair(*self.guards)
+        # a plan covers at most one driver period (the loop's step period is capped there), and the
+        # guard bounds each plan's step by velocity_limit x period, not by its own measure of the time
+        # since the last plan: that one counts the loop's resends, and cut short a step the loop timed
+        # from its last plan, leaving r short of the set-point and the lockstep waiting for it
+        # (step_timeout) again and again. What is sent stays bounded per period (DriverGuard.due).
+        loop = self.controller.loop
+        loop.max_step = min(loop.max_step, min(g.period for g in self.guards))
+        for g in self.guards:
+            g.plan_period = g.period
         for srv in list(self.controller.services):
             if srv.srv_name == "/controller/resume":
                 self.controller.destroy_service(srv)
@@ -62,6 +71,7 @@ class HostDrivers:
 
     @staticmethod
     def driver_status(g) -> list:
-        """[state, reason, when its last hold began, when its last tracking fault became detectable]
-        (``time.monotonic()``, one clock for every process of the machine: tools/bench/drivers.py)."""
-        return [*g.status, g.holds[-1][0] if g.holds else None, g.tracking_detectable]
+        """[state, reason, when its last hold began, when its last tracking fault became detectable,
+        set-points sent, now] (``time.monotonic()``, one clock for every process of the machine:
+        tools/bench/drivers.py)."""
+        return [*g.status, g.holds[-1][0] if g.holds else None, g.tracking_detectable, g.sent, time.monotonic()]

@@ -41,59 +41,132 @@ ARMS = ("needle_arm", "light_guide_arm")
 FOLLOW_S = 4.0          # s following before the stall (the set-point rate and latency window)
 
 
-def _wait(cond, timeout, what, proc=None):
+def _wait(cond, timeout, what, proc=None, last=None):
     end = time.monotonic() + timeout
     while not cond():
         if proc is not None and proc.poll() is not None:
             raise RuntimeError(f"launch ended ({proc.returncode}) waiting for {what}")
         if time.monotonic() > end:
-            raise RuntimeError(f"timed out waiting for {what}")
+            raise RuntimeError(f"timed out waiting for {what}" + (f" (last status: {last()})" if last else ""))
         time.sleep(0.01)
 
 
-class Rig:
-    """The two fakes and a probe (status, resume) in this process, spun by a thread."""
+def _fake(kind: str, arm: str, period: float, cell):
+    """One fake driver node (record on) for ``arm``, on the default topics of config/default.yaml."""
+    from orbital_manipulation.ros.drivers.fakes import FakeRos2Control, FakeSas
 
-    def __init__(self, kind: str, period: float, cell):
+    i = cell.names.index(arm)
+    sl = cell.slices[i]
+    common = dict(namespace=f"/{arm}", lag_periods=1, record=True)
+    if kind == "ros2_control":
+        return FakeRos2Control(cell.q0[sl], period, f"/{arm}/forward_position_controller/commands",
+                               f"/{arm}/joint_states", [f"joint{k}" for k in range(1, 7)], **common)
+    return FakeSas(cell.q0[sl], period, f"/{arm}/sas_driver", cell.lower[sl], cell.upper[sl], **common)
+
+
+def fake_process(kind: str, arm: str, period: float, out: str) -> int:
+    """A fake in a process of its own (a fake sharing this process's interpreter lock with the probe
+    would be the bottleneck): stdin ``fault <name>`` sets its fault and answers the time and its last
+    state's time (JSON); ``quit`` (or EOF) writes the set-points received to ``out`` and ends."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+
+    from orbital_manipulation.core.cell import Cell
+    from orbital_manipulation.core.parameters import load_shared
+
+    rclpy.init()
+    node = _fake(kind, arm, period, Cell.from_config(load_shared()["cell"]))
+    done = threading.Event()
+
+    def commands():
+        for line in sys.stdin:
+            words = line.split()
+            if words[:1] == ["fault"]:
+                node.fault = words[1]
+                print(json.dumps({"t": time.monotonic(), "last_state": node.last_state_time}), flush=True)
+            elif words[:1] == ["quit"]:
+                break
+        done.set()
+
+    threading.Thread(target=commands, daemon=True).start()
+    ex = SingleThreadedExecutor()
+    ex.add_node(node)
+    while not done.is_set():
+        ex.spin_once(timeout_sec=0.05)
+    Path(out).write_text(json.dumps(node.received))
+    node.destroy_node()
+    rclpy.try_shutdown()
+    return 0
+
+
+class FakeChild:
+    """The parent's handle on a ``fake_process``."""
+
+    def __init__(self, kind, arm, period, work: Path):
+        self.out = work / f"{arm}_{kind}_{1e3 * period:g}ms_received.json"
+        self.period = period
+        self.proc = subprocess.Popen([sys.executable, "-m", "orbital_manipulation.tools.bench.drivers", "--fake", kind,
+                                      "--arm", arm, "--period", repr(period), "--out", str(self.out)],
+                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=dict(os.environ))
+        self.received = []
+
+    def fault(self, name: str) -> dict:
+        self.proc.stdin.write(f"fault {name}\n")
+        self.proc.stdin.flush()
+        return json.loads(self.proc.stdout.readline())
+
+    def close(self) -> None:
+        try:
+            self.proc.stdin.write("quit\n")
+            self.proc.stdin.flush()
+            self.proc.wait(30)
+            self.received = json.loads(self.out.read_text())
+        except (OSError, ValueError, subprocess.TimeoutExpired):
+            self.proc.kill()
+
+
+class Rig:
+    """The two fakes (child processes) and a probe here (controller status, resume)."""
+
+    def __init__(self, kind: str, period: float, work: Path):
         import rclpy
         from rclpy.context import Context
-        from rclpy.executors import MultiThreadedExecutor
+        from rclpy.executors import SingleThreadedExecutor
         from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
         from std_msgs.msg import String
         from std_srvs.srv import Trigger
 
-        from orbital_manipulation.ros.drivers.fakes import FakeRos2Control, FakeSas
-
+        self.fakes = {a: FakeChild(kind, a, period, work) for a in ARMS}
         self.ctx = Context()
         rclpy.init(context=self.ctx)
-        self.ex = MultiThreadedExecutor(num_threads=3, context=self.ctx)
-        self.nodes, self.fakes = [], {}
-        for i, a in enumerate(ARMS):
-            sl = cell.slices[i]
-            common = dict(namespace=f"/{a}", lag_periods=1, record=True, context=self.ctx)
-            if kind == "ros2_control":
-                fake = FakeRos2Control(cell.q0[sl], period, f"/{a}/forward_position_controller/commands",
-                                       f"/{a}/joint_states", [f"joint{k}" for k in range(1, 7)], **common)
-            else:
-                fake = FakeSas(cell.q0[sl], period, f"/{a}/sas_driver", cell.lower[sl], cell.upper[sl], **common)
-            self.fakes[a] = fake
-            self.nodes.append(fake)
+        self.ex = SingleThreadedExecutor(context=self.ctx)
         self.probe = rclpy.create_node("bench_drivers_probe", context=self.ctx)
-        self.nodes.append(self.probe)
         self.status = []
         self.probe.create_subscription(String, "/controller/status", lambda m: self.status.append(json.loads(m.data)),
                                        QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
                                                   durability=DurabilityPolicy.VOLATILE))
         self.resume = self.probe.create_client(Trigger, "/controller/resume")
         self.Trigger = Trigger
-        for n in self.nodes:
-            self.ex.add_node(n)
+        self.ex.add_node(self.probe)
         self.thread = threading.Thread(target=self.ex.spin, daemon=True)
         self.thread.start()
 
     def driver(self, arm="needle_arm"):
         st = self.status[-1] if self.status else {}
         return st.get("drivers", {}).get(arm)
+
+    def following(self, proc, timeout=30.0) -> int:
+        """Until the needle's guard follows and the controller is ok; a hold the machine's load caused
+        (a tracking fault needs /controller/resume) is resumed. Returns the resumes it took."""
+        resumes, end = 0, time.monotonic() + timeout
+        while not (self.driver() and self.driver()[0] == "following" and self.status[-1].get("ok")):
+            if proc.poll() is not None or time.monotonic() > end:
+                raise RuntimeError(f"not following (last status: {self.driver()})")
+            if self.driver() and "tracking fault" in self.driver()[1]:
+                self.call_resume()
+                resumes += 1
+            time.sleep(0.05)
+        return resumes
 
     def call_resume(self):
         _wait(self.resume.service_is_ready, 10, "/controller/resume")
@@ -104,10 +177,11 @@ class Rig:
     def close(self):
         import rclpy
 
+        for f in self.fakes.values():
+            f.close()
         self.ex.shutdown(timeout_sec=5.0)
         self.thread.join(5.0)
-        for n in self.nodes:
-            n.destroy_node()
+        self.probe.destroy_node()
         rclpy.shutdown(context=self.ctx)
 
 
@@ -135,12 +209,12 @@ def latency_ms(bag: Path, fake, offset_ns: int, t0: float, t1: float):
     return np.asarray(out)
 
 
-def measure(kind: str, period: float, cell, work: Path) -> dict:
+def measure(kind: str, period: float, work: Path) -> dict:
     cfg = work / f"{kind}_{1e3 * period:g}ms.yaml"
     section = {"period": period}
     cfg.write_text(yaml.safe_dump({"/**/arm_interface": {"ros__parameters": {kind: section}}}))
     bag = work / f"{kind}_{1e3 * period:g}ms"
-    rig = Rig(kind, period, cell)
+    rig = Rig(kind, period, work)
     log = (work / f"{bag.name}.log").open("w")
     proc = subprocess.Popen([sys.executable, "-m", "orbital_manipulation.cli", "launch", "--arms", kind, "--config",
                              str(cfg), "--duration", "0", "--connect-timeout", "60", "--quiet", "--bag", str(bag)],
@@ -149,34 +223,38 @@ def measure(kind: str, period: float, cell, work: Path) -> dict:
     needle = rig.fakes["needle_arm"]
     out = {"backend": kind, "period_ms": 1e3 * period}
     try:
-        _wait(lambda: rig.status and rig.status[-1].get("ok") and rig.driver() and rig.driver()[0] == "following",
-              120, "the graph following", proc)
-        t0 = time.monotonic()
+        _wait(lambda: rig.status and rig.driver(), 120, "the graph", proc)
+        spurious = rig.following(proc, 60)
+        t0, d0 = time.monotonic(), rig.driver()
         time.sleep(FOLLOW_S)
-        t1 = time.monotonic()
-        rx = [tr for tr, _ in needle.received if t0 <= tr <= t1]
-        out["setpoints_per_s"] = (len(rx) - 1) / (rx[-1] - rx[0]) if len(rx) > 1 else math.nan
-        # the stall
-        needle.fault = "stall"
-        _wait(lambda: rig.driver()[0] == "holding" and "stale" in rig.driver()[1], 10, "the stall hold", proc)
-        t_last = needle.last_state_time
+        t1, d1 = time.monotonic(), rig.driver()
+        out["setpoints_per_s"] = (d1[4] - d0[4]) / (d1[5] - d0[5])       # sent, the host's count and clock
+        out["status_holds"] = sum(1 for st in rig.status if st.get("held"))
+        # the stall (a status published before it may still arrive: wait for the hold begun after it)
+        spurious += rig.following(proc)
+        t_set = needle.fault("stall")["t"]
+        _wait(lambda: rig.driver()[0] == "holding" and "stale" in rig.driver()[1] and rig.driver()[2] > t_set, 10,
+              "the stall hold", proc, rig.driver)
+        t_last = needle.fault("stall")["last_state"]
         t_hold = rig.driver()[2]
-        out["stall_to_hold_ms"] = 1e3 * (first_received_after(needle, t_hold) - t_last)
+        out["stall_to_hold_ms"] = (t_hold, t_last)
         out["stall_guard_ms"] = 1e3 * (t_hold - t_last)
-        needle.fault = "none"
-        _wait(lambda: rig.driver()[0] == "following" and rig.status[-1].get("ok"), 20, "resumed after the stall", proc)
+        needle.fault("none")
+        _wait(lambda: rig.driver()[5] > t_hold + 0.5, 20, "a status after the stall", proc, rig.driver)
+        spurious += rig.following(proc)
         time.sleep(1.0)
+        spurious += rig.following(proc)
         # the freeze
-        t_fault = time.monotonic()
-        needle.fault = "freeze"
-        _wait(lambda: rig.driver()[0] == "holding" and "tracking" in rig.driver()[1], 20, "the freeze hold", proc)
-        _, _, t_hold, t_detect = rig.driver()
-        t_rx = first_received_after(needle, t_hold)
-        out["freeze_detectable_to_hold_ms"] = 1e3 * (t_rx - t_detect)
-        out["freeze_fault_to_hold_ms"] = 1e3 * (t_rx - t_fault)
-        needle.fault = "none"
+        t_fault = needle.fault("freeze")["t"]
+        _wait(lambda: rig.driver()[0] == "holding" and "tracking" in rig.driver()[1] and rig.driver()[2] > t_fault, 20,
+              "the freeze hold", proc, rig.driver)
+        _, _, t_hold, t_detect, _, _ = rig.driver()
+        out["freeze_detectable_to_hold_ms"] = (t_hold, t_detect)
+        out["freeze_fault_to_hold_ms"] = (t_hold, t_fault)
+        needle.fault("none")
         res = rig.call_resume()
         out["resume"] = res.message
+        out["load_holds_resumed"] = spurious
         time.sleep(0.5)
     finally:
         proc.send_signal(2)
@@ -188,6 +266,13 @@ def measure(kind: str, period: float, cell, work: Path) -> dict:
         rig.close()
         log.close()
     out["exit_code"] = proc.returncode
+    # from the set-points the needle's fake received: the first held one after each hold began
+    rx = [tr for tr, _ in needle.received if t0 <= tr <= t1]
+    out["received_per_s"] = (len(rx) - 1) / (rx[-1] - rx[0]) if len(rx) > 1 else math.nan
+    for key in ("stall_to_hold_ms", "freeze_detectable_to_hold_ms", "freeze_fault_to_hold_ms"):
+        if isinstance(out.get(key), tuple):
+            t_hold, t_from = out[key]
+            out[key] = 1e3 * (first_received_after(needle, t_hold) - t_from)
     lat = latency_ms(bag, needle, offset_ns, t0, t1)
     out["latency_ms_p99"] = float(np.percentile(lat, 99)) if lat.size else math.nan
     out["latency_ms_median"] = float(np.median(lat)) if lat.size else math.nan
@@ -218,23 +303,22 @@ def table(rows: list[dict], params: dict) -> list[str]:
     return lines
 
 
-def run(kinds=KINDS, periods_ms=PERIODS_MS) -> dict:
-    from orbital_manipulation.core.cell import Cell
+def run(kinds=KINDS, periods_ms=PERIODS_MS, keep: str | None = None) -> dict:
     from orbital_manipulation.core.config import merge_files, node_parameters
     from orbital_manipulation.core.parameters import NODE_SCHEMAS, validate_node
 
     data = merge_files(None)
     params = validate_node(node_parameters(data, "arm_interface", "/needle_arm"), NODE_SCHEMAS["arm_interface"])
-    cell = Cell.from_config(params["cell"])
     model = next((ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
                   if ln.startswith("model name")), "?")
     machine = {"nproc": os.cpu_count(), "cpu": model, "load_average_start": list(os.getloadavg())}
     rows = []
-    with tempfile.TemporaryDirectory(prefix="om_bench_drivers_") as work:
+    with tempfile.TemporaryDirectory(prefix="om_bench_drivers_") as tmp:
+        work = keep or tmp
         for kind in kinds:
             for ms in periods_ms:
                 try:
-                    rows.append(measure(kind, 1e-3 * ms, cell, Path(work)))
+                    rows.append(measure(kind, 1e-3 * ms, Path(work)))
                 except RuntimeError as exc:
                     rows.append({"backend": kind, "period_ms": ms, "error": str(exc)})
                 r = rows[-1]
@@ -254,8 +338,15 @@ def main(argv=None) -> int:
     p.add_argument("--kinds", default=",".join(KINDS))
     p.add_argument("--periods", default=",".join(f"{v:g}" for v in PERIODS_MS), help="ms, comma separated")
     p.add_argument("--json", default=None)
+    p.add_argument("--fake", choices=KINDS, help=argparse.SUPPRESS)
+    p.add_argument("--arm", help=argparse.SUPPRESS)
+    p.add_argument("--period", type=float, help=argparse.SUPPRESS)
+    p.add_argument("--out", help=argparse.SUPPRESS)
+    p.add_argument("--keep", metavar="DIR", default=None, help="keep the bags and logs in DIR")
     a = p.parse_args(argv)
-    result = run(a.kinds.split(","), [float(v) for v in a.periods.split(",")])
+    if a.fake:
+        return fake_process(a.fake, a.arm, a.period, a.out)
+    result = run(a.kinds.split(","), [float(v) for v in a.periods.split(",")], a.keep)
     if a.json:
         Path(a.json).write_text(json.dumps(result, indent=1, default=float))
     return 0
