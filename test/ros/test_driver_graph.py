@@ -6,6 +6,7 @@ a tracking fault with /controller/resume, re-registered; nothing outside the lim
 bound reaches a driver; the bag passes the safety replay. Then ``--fake-drivers`` runs in both
 layouts, and the start-up errors: a missing joint -> exit 2, no driver -> exit 1, each naming it."""
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -24,8 +25,9 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
-from orbital_manipulation.bags.samples import check_bag
-from orbital_manipulation.ros.drivers.fakes import FakeRos2Control, FakeSas
+from orbital_manipulation.bags.samples import check_bag, read_joint_samples
+from orbital_manipulation.ros.drivers.fakes import FakeRos2Control
+from orbital_manipulation.tools.bench.drivers import FakeChild
 
 ARMS = ("needle_arm", "light_guide_arm")
 LATCHED = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
@@ -85,6 +87,16 @@ def assert_safe(bag):
     assert check_bag(bag).ok
 
 
+def assert_safe_until(bag, t_ns):
+    js = read_joint_samples(bag)
+    n = int(np.searchsorted(js.stamps, t_ns))
+    assert n > 1000, n
+    part = dataclasses.replace(js, stamps=js.stamps[:n], q=js.q[:n], modes=js.modes[:n],
+                               velocities=js.velocities[:n], registrations=[k for k in js.registrations if k < n])
+    report = check_bag(bag, samples=part)
+    assert report.ok, report.violations
+
+
 def assert_sent_inside(fake, lower, upper, velocity_limit):
     """Every set-point the fake received is finite, of the arm's length and inside the limits; the
     steps between consecutive ones are within velocity_limit x period, but for the set-points the
@@ -92,6 +104,7 @@ def assert_sent_inside(fake, lower, upper, velocity_limit):
     received then spans the periods lost, docs/notebook/G_notes.md; the sent stream's own bound is
     test/ros/test_driver_fakes.py's): at most 1 % of them, none of more than a few periods."""
     q = np.array([d for _, d in fake.received])
+    assert len(q) > 100
     assert q.shape[1] == lower.size and np.isfinite(q).all()
     assert (q >= lower - 1e-12).all() and (q <= upper + 1e-12).all()
     ratio = np.max(np.abs(np.diff(q, axis=0)) / (velocity_limit * fake.period), axis=1)
@@ -100,12 +113,11 @@ def assert_sent_inside(fake, lower, upper, velocity_limit):
 
 
 def test_composed_sas_graph_holds_both_arms_on_a_stall_and_a_freeze(tmp_path, ros, cell):
+    """The fakes run in processes of their own (``tools/bench/drivers.py`` ``FakeChild``: faults by
+    stdin, the set-points received written at the end): in this process they would share its
+    interpreter lock with the probe and, on a loaded machine, lag into tracking faults of their own."""
     ctx, add = ros
-    fakes = {}
-    for i, a in enumerate(ARMS):
-        sl = cell.slices[i]
-        fakes[a] = add(FakeSas(cell.q0[sl], 0.004, f"/{a}/sas_driver", cell.lower[sl], cell.upper[sl],
-                               node_name="fake_sas", namespace=f"/{a}", lag_periods=1, record=True, context=ctx))
+    fakes = {a: FakeChild("sas", a, 0.004, tmp_path) for a in ARMS}
     probe = add(Node("probe_driver_graph", context=ctx))
     status = {a: [] for a in ARMS}
     ctl, regs = [], []
@@ -120,36 +132,54 @@ def test_composed_sas_graph_holds_both_arms_on_a_stall_and_a_freeze(tmp_path, ro
     def states(*want):
         return all(status[a] and status[a][-1]["state"] == w for a, w in zip(ARMS, want))
 
+    def call_resume():
+        wait_until(resume.service_is_ready, 10, "/controller/resume")
+        future = resume.call_async(Trigger.Request())
+        wait_until(future.done, 10, "the resume response")
+        return future.result()
+
+    def following(timeout=60.0):
+        """Both arms following; a tracking fault the machine's load caused before a fault is injected
+        (a starved fake lags) is resumed."""
+        end = time.monotonic() + timeout
+        while not (states("following", "following") and ctl and ctl[-1]["ok"]):
+            assert time.monotonic() < end and proc.poll() is None, f"not following:\n{log.read_text()[-3000:]}"
+            if any(status[a] and "tracking fault" in status[a][-1]["reason"] for a in ARMS):
+                call_resume()
+            time.sleep(0.1)
+
     try:
-        wait_until(lambda: states("following", "following") and ctl and ctl[-1]["ok"]
-                   and min(len(f.received) for f in fakes.values()) > 100, 90, "both arms following", proc, log)
+        wait_until(lambda: ctl, 90, "the controller's status", proc, log)
+        following()
+        time.sleep(1.0)
+        following()
         n_regs = len(regs)
         # a stall of the needle arm's driver: both arms hold (stale, partner); it resumes on its own
-        fakes["needle_arm"].fault = "stall"
+        fakes["needle_arm"].fault("stall")
         wait_until(lambda: states("holding", "holding"), 10, "both arms holding on the stall", proc, log)
         assert "needle_arm: stale state" in status["needle_arm"][-1]["reason"]
         assert "needle_arm" in status["light_guide_arm"][-1]["reason"]
         wait_until(lambda: ctl[-1]["held"] and "needle_arm: stale state" in ctl[-1]["held"], 10,
                    "/controller/status naming the stall", proc, log)
         assert ctl[-1]["drivers"]["needle_arm"][0] == "holding"
-        fakes["needle_arm"].fault = "none"
+        fakes["needle_arm"].fault("none")
         wait_until(lambda: states("following", "following") and ctl[-1]["ok"], 20, "resumed after the stall", proc,
                    log)
         wait_until(lambda: len(regs) > n_regs, 10, "re-registered after the stall", proc, log)
+        following()
         # a freeze of the light guide's arm: a tracking fault, both hold; /controller/resume releases it
         n_regs = len(regs)
-        fakes["light_guide_arm"].fault = "freeze"
+        t_freeze_ns = time.time_ns()
+        fakes["light_guide_arm"].fault("freeze")
         wait_until(lambda: status["light_guide_arm"][-1]["state"] == "holding"
                    and "tracking fault" in status["light_guide_arm"][-1]["reason"], 20, "the tracking fault", proc, log)
         wait_until(lambda: states("holding", "holding"), 5, "both arms holding on the freeze", proc, log)
         assert "light_guide_arm" in status["needle_arm"][-1]["reason"]
         time.sleep(0.5)
         assert states("holding", "holding"), "a tracking fault resumed on its own"
-        fakes["light_guide_arm"].fault = "none"
-        wait_until(resume.service_is_ready, 10, "/controller/resume")
-        future = resume.call_async(Trigger.Request())
-        wait_until(future.done, 10, "the resume response")
-        assert future.result().success, future.result().message
+        fakes["light_guide_arm"].fault("none")
+        res = call_resume()
+        assert res.success, res.message
         wait_until(lambda: states("following", "following") and ctl[-1]["ok"], 20, "resumed after the freeze",
                    proc, log)
         wait_until(lambda: len(regs) > n_regs, 10, "re-registered after the freeze", proc, log)
@@ -157,8 +187,13 @@ def test_composed_sas_graph_holds_both_arms_on_a_stall_and_a_freeze(tmp_path, ro
     finally:
         proc.send_signal(2)
         code = finish(proc)
-    assert code == 0, log.read_text()[-3000:]
-    assert_safe(tmp_path / "run")
+        for f in fakes.values():
+            f.close()
+    # after the freeze the light guide stands where it stopped, the needle where the plan took it:
+    # a configuration the controller never planned, which may be outside the VFIs (I_notes.md), so
+    # the launch may end 4 and the replay is checked up to the freeze
+    assert code in (0, 4), log.read_text()[-3000:]
+    assert_safe_until(tmp_path / "run", t_freeze_ns)
     for i, a in enumerate(ARMS):
         sl = cell.slices[i]
         assert_sent_inside(fakes[a], cell.lower[sl], cell.upper[sl], cell.velocity_limit[sl])

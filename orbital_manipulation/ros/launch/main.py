@@ -37,7 +37,7 @@ What it does, in order:
    states replayed through an independent kinematic check), eye rotation range, tracking error,
    device-to-command latency, bag size.
 
-Real arms (``--arms ros2_control|sas``: both arms' ``backend``, docs/reference/drivers.md): the arms
+Real arms (``--arms ros2_control|sas``: both arms' ``backend``, docs/notebook/I_notes.md): the arms
 wait ``--connect-timeout`` s for their drivers' first state (0 = until Ctrl-C); ``--fake-drivers``
 starts one ``fake-driver`` process per arm (ros/drivers/fake_cli.py) before the arms. A configured
 joint missing from a driver's state ends the run with exit 2, no state within the timeout with
@@ -116,7 +116,7 @@ def add_arguments(parser) -> None:
                              f"0 = wait until Ctrl-C); the graph's own processes get {GRAPH_CONNECT:.0f} s more")
     parser.add_argument("--arms", choices=("sim", "ros2_control", "sas"), default=None,
                         help="both arms' backend (default: arm_interface.backend of the configuration, sim); "
-                             "ros2_control | sas: real arms behind their drivers (docs/reference/drivers.md)")
+                             "ros2_control | sas: real arms behind their drivers (docs/notebook/I_notes.md)")
     parser.add_argument("--fake-drivers", action="store_true",
                         help="with --arms ros2_control|sas: also start a driver fake per arm (fake-driver)")
     parser.add_argument("--quiet", action="store_true", help="no progress line, no echoed node warnings")

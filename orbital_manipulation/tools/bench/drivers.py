@@ -136,16 +136,18 @@ class Rig:
         from std_msgs.msg import String
         from std_srvs.srv import Trigger
 
+        from orbital_manipulation.ros.interfaces import absolute
+
         self.fakes = {a: FakeChild(kind, a, period, work) for a in ARMS}
         self.ctx = Context()
         rclpy.init(context=self.ctx)
         self.ex = SingleThreadedExecutor(context=self.ctx)
         self.probe = rclpy.create_node("bench_drivers_probe", context=self.ctx)
         self.status = []
-        self.probe.create_subscription(String, "/controller/status", lambda m: self.status.append(json.loads(m.data)),
-                                       QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
-                                                  durability=DurabilityPolicy.VOLATILE))
-        self.resume = self.probe.create_client(Trigger, "/controller/resume")
+        qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+        self.probe.create_subscription(String, absolute("/controller/status"),
+                                       lambda m: self.status.append(json.loads(m.data)), qos)
+        self.resume = self.probe.create_client(Trigger, absolute("/controller/resume"))
         self.Trigger = Trigger
         self.ex.add_node(self.probe)
         self.thread = threading.Thread(target=self.ex.spin, daemon=True)
