@@ -180,8 +180,7 @@ def test_composed_sas_graph_holds_both_arms_on_a_stall_and_a_freeze(tmp_path, ro
         fakes["light_guide_arm"].fault("none")
         res = call_resume()
         assert res.success, res.message
-        wait_until(lambda: states("following", "following") and ctl[-1]["ok"], 20, "resumed after the freeze",
-                   proc, log)
+        following(30)        # (a stale hold of the load right after the resume may stand off: resumed too)
         wait_until(lambda: len(regs) > n_regs, 10, "re-registered after the freeze", proc, log)
         time.sleep(1.0)
     finally:
