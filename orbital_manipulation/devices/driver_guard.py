@@ -2,7 +2,7 @@
 
 A real driver (ros2_control's JointGroupPositionController, the SmartArm Stack, DENSO b-CAP slave
 mode) executes one position set-point per driver ``period`` and checks nothing: no NaN check, no
-step bound, no command timeout (docs/notebook/G_notes.md). One ``DriverGuard`` per arm does every
+step bound, no command timeout (docs/notebook/drivers.md). One ``DriverGuard`` per arm does every
 check on our side:
 
 * ``on_state(t, q)``: a measured state; a non-finite one or one of the wrong length is no state.
@@ -40,6 +40,10 @@ tracking      the measured state (an arm  only by ``resume(t)`` with a fresh sta
                                           operator must see and clear at the driver first
 partner       the last set-point sent     when the other arm's fault clears
 driver error  the last set-point sent     never (``fault``: e.g. the driver's limits are narrower)
+unsafe        the measured state          only by ``resume(t)``, and again only where the arms'
+                                          measured configuration passes the controller's
+                                          start-up check (``unsafe``: a resume after a fault
+                                          found the two arms where no plan put them)
 ============  ==========================  ====================================================
 
 A hold drops the plan: nothing planned before it is ever sent. A resume restarts r at the measured
@@ -59,6 +63,7 @@ import numpy as np
 
 FOLLOWING, HOLDING, WAITING = "following", "holding", "waiting"
 STALE, TRACKING, PARTNER, DRIVER_ERROR = "stale state", "tracking fault", "partner", "driver error"
+UNSAFE = "unsafe configuration"
 
 
 #: a step over its bound by less than this (relative) is the QP's round-off: still scaled, not counted
@@ -300,6 +305,14 @@ class DriverGuard:
             self._dead = self.last_sent is None       # nothing was ever sent: nothing will be
             q = np.zeros(self.n) if self.ref is None else self._held_last()
             self._begin(t, DRIVER_ERROR, reason, q, replace=True)
+
+    def unsafe(self, t: float, reason: str) -> None:
+        """The measured configuration fails the controller's start-up check (after a resume): hold
+        at the measured state until the operator has moved the arms clear and resumes again."""
+        with self._lock:
+            q = self._held_last() if self.q_meas is None else self.q_meas.copy()
+            self._begin(t, UNSAFE, reason, q, replace=True)
+            self.needs_reregistration = False
 
     def acknowledge_registration(self) -> None:
         self.needs_reregistration = False

@@ -13,6 +13,7 @@ from orbital_manipulation.devices.driver_guard import (
     PARTNER,
     STALE,
     TRACKING,
+    UNSAFE,
     WAITING,
     DriverGuard,
     pair,
@@ -202,6 +203,27 @@ def test_a_frozen_arm_holds_at_its_measured_state_and_needs_resume():
     assert g.resume(0.9 + 1.0) is not None           # no fresh state at that time
     assert g.resume(0.9) is None and g.needs_reregistration
     np.testing.assert_array_equal(g.reference, arm.q)
+
+
+def test_an_unsafe_configuration_holds_both_arms_at_the_measured_state_until_resumed():
+    """After a resume the host checks the measured configuration (ros/host_drivers.py): where it fails,
+    both arms hold where they stand, with the reason, and only a resume (with fresh states) leaves it."""
+    a, b = guard(name="needle_arm"), guard(name="light_guide_arm")
+    pair(a, b)
+    arm_a, arm_b = Arm(np.zeros(N)), Arm(np.full(N, 0.1))
+    a.on_state(0.0, arm_a.q)
+    b.on_state(0.0, arm_b.q)
+    run(a, arm_a, towards([0.3, 0.0, 0.0]), 0.1)
+    q_a = arm_a.q.copy()
+    for g in (a, b):                                            # the host marks both
+        g.unsafe(0.1, "not resumed: C_i violated at the measured joints")
+    assert a.hold[0] == UNSAFE == b.hold[0] and "C_i" in a.status[1] and not a.needs_reregistration
+    np.testing.assert_allclose(a.hold[2], q_a)
+    run(a, arm_a, towards([0.6, 0.0, 0.0]), 0.1, t0=0.1)       # fresh states and plans: still holding
+    b.on_state(0.2, arm_b.q)
+    assert a.status[0] == HOLDING and b.status[0] == HOLDING and b.due(0.2) is not None
+    np.testing.assert_allclose(arm_a.q, q_a)
+    assert a.resume(0.2) is None and a.needs_reregistration
 
 
 def _tube_departure(sent, t, q, g):

@@ -130,7 +130,7 @@ def towards(goal, fraction=0.5):
 def assert_all_sent_safe(fake, connection, period):
     """Every message the fake received is one we sent, finite, of the right length and inside the
     limits; consecutive set-points sent are within the step bound. (Consecutive *received* ones may
-    not be: under load the transport loses one now and then, docs/notebook/G_notes.md.)"""
+    not be: under load the transport loses one now and then, docs/notebook/drivers.md.)"""
     data = [np.asarray(d) for _, d in fake.received]
     assert data, "nothing was sent"
     sent = {tuple(sp) for _, sp in connection.sent_log}

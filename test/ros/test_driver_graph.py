@@ -1,0 +1,241 @@
+"""The whole graph on real backends, against the driver fakes, as real processes:
+``launch --arms ros2_control|sas``. One composed graph (sas fakes in this process, their received
+set-points logged) is reused for the checks: it follows; a stall and a freeze injected into one
+fake hold BOTH arms, each status naming the arm and the reason; a stale hold resumes on its own,
+a tracking fault with /controller/resume, re-registered; nothing outside the limits or the step
+bound reaches a driver; the bag passes the safety replay. Then ``--fake-drivers`` runs in both
+layouts, and the start-up errors: a missing joint -> exit 2, no driver -> exit 1, each naming it."""
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+import rclpy
+from rclpy.context import Context
+from rclpy.executors import MultiThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+from std_msgs.msg import String
+from std_srvs.srv import Trigger
+
+from orbital_manipulation.bags.samples import check_bag, read_joint_samples
+from orbital_manipulation.ros.drivers.fakes import FakeRos2Control
+from orbital_manipulation.tools.bench.drivers import FakeChild
+
+ARMS = ("needle_arm", "light_guide_arm")
+LATCHED = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+def wait_until(cond, timeout=30.0, what="condition", proc=None, log=None):
+    end = time.monotonic() + timeout
+    ev = threading.Event()
+    while not cond():
+        if proc is not None and proc.poll() is not None:
+            raise AssertionError(f"launch ended ({proc.returncode}) waiting for {what}:\n{log.read_text()[-3000:]}")
+        if time.monotonic() > end:
+            raise AssertionError(f"timed out waiting for {what}" + (f":\n{log.read_text()[-3000:]}" if log else ""))
+        ev.wait(0.02)
+
+
+@pytest.fixture
+def ros():
+    ctx = Context()
+    rclpy.init(context=ctx)
+    ex = MultiThreadedExecutor(num_threads=3, context=ctx)
+    nodes = []
+
+    def add(node):
+        nodes.append(node)
+        ex.add_node(node)
+        return node
+
+    th = threading.Thread(target=ex.spin, daemon=True)
+    th.start()
+    yield ctx, add
+    ex.shutdown(timeout_sec=5.0)
+    th.join(5.0)
+    for n in nodes:
+        n.destroy_node()
+    rclpy.shutdown(context=ctx)
+
+
+def launch(tmp_path, *args, name="run"):
+    log = tmp_path / f"{name}.log"
+    cmd = [sys.executable, "-m", "orbital_manipulation.cli", "launch", "--bag", str(tmp_path / name), "--quiet", *args]
+    proc = subprocess.Popen(cmd, stdout=log.open("w"), stderr=subprocess.STDOUT, env=dict(os.environ))
+    return proc, log
+
+
+def finish(proc, timeout=90.0):
+    try:
+        return proc.wait(timeout)
+    except subprocess.TimeoutExpired:
+        proc.send_signal(2)
+        return proc.wait(60)
+
+
+def assert_safe(bag):
+    summary = json.loads((bag / "summary.json").read_text())
+    assert summary["safe"] and not summary["violations"], summary["violations"]
+    assert check_bag(bag).ok
+
+
+def assert_safe_until(bag, t_ns):
+    js = read_joint_samples(bag)
+    n = int(np.searchsorted(js.stamps, t_ns))
+    assert n > 1000, n
+    part = dataclasses.replace(js, stamps=js.stamps[:n], q=js.q[:n], modes=js.modes[:n],
+                               velocities=js.velocities[:n], registrations=[k for k in js.registrations if k < n])
+    report = check_bag(bag, samples=part)
+    assert report.ok, report.violations
+
+
+def assert_sent_inside(fake, lower, upper, velocity_limit):
+    """Every set-point the fake received is finite, of the arm's length and inside the limits; the
+    steps between consecutive ones are within velocity_limit x period, but for the set-points the
+    transport overwrote before delivery under load (the sender's keep-last-1 writer: the step
+    received then spans the periods lost, docs/notebook/drivers.md; the sent stream's own bound is
+    test/ros/test_driver_fakes.py's): at most 1 % of them, none of more than a few periods."""
+    q = np.array([d for _, d in fake.received])
+    assert len(q) > 100
+    assert q.shape[1] == lower.size and np.isfinite(q).all()
+    assert (q >= lower - 1e-12).all() and (q <= upper + 1e-12).all()
+    ratio = np.max(np.abs(np.diff(q, axis=0)) / (velocity_limit * fake.period), axis=1)
+    assert ratio.max() <= 5.0, np.sort(ratio)[-10:]
+    assert np.mean(ratio <= 1.0 + 1e-6) >= 0.99, np.sort(ratio)[-10:]
+
+
+def test_composed_sas_graph_holds_both_arms_on_a_stall_and_a_freeze(tmp_path, ros, cell):
+    """The fakes run in processes of their own (``tools/bench/drivers.py`` ``FakeChild``: faults by
+    stdin, the set-points received written at the end): in this process they would share its
+    interpreter lock with the probe and, on a loaded machine, lag into tracking faults of their own."""
+    ctx, add = ros
+    fakes = {a: FakeChild("sas", a, 0.004, tmp_path) for a in ARMS}
+    probe = add(Node("probe_driver_graph", context=ctx))
+    status = {a: [] for a in ARMS}
+    ctl, regs = [], []
+    for a in ARMS:
+        probe.create_subscription(String, f"/{a}/status", lambda m, a=a: status[a].append(json.loads(m.data)),
+                                  LATCHED)
+    probe.create_subscription(String, "/controller/status", lambda m: ctl.append(json.loads(m.data)), 10)
+    probe.create_subscription(JointState, "/controller/registration", regs.append, LATCHED)
+    resume = probe.create_client(Trigger, "/controller/resume")
+    proc, log = launch(tmp_path, "--arms", "sas", "--duration", "0", "--connect-timeout", "60")
+
+    def states(*want):
+        return all(status[a] and status[a][-1]["state"] == w for a, w in zip(ARMS, want))
+
+    def call_resume():
+        wait_until(resume.service_is_ready, 10, "/controller/resume")
+        future = resume.call_async(Trigger.Request())
+        wait_until(future.done, 10, "the resume response")
+        return future.result()
+
+    def following(timeout=60.0):
+        """Both arms following; a tracking fault the machine's load caused before a fault is injected
+        (a starved fake lags) is resumed."""
+        end = time.monotonic() + timeout
+        while not (states("following", "following") and ctl and ctl[-1]["ok"]):
+            assert time.monotonic() < end and proc.poll() is None, f"not following:\n{log.read_text()[-3000:]}"
+            if any(status[a] and "tracking fault" in status[a][-1]["reason"] for a in ARMS):
+                call_resume()
+            time.sleep(0.1)
+
+    try:
+        wait_until(lambda: ctl, 90, "the controller's status", proc, log)
+        following()
+        time.sleep(1.0)
+        following()
+        n_regs = len(regs)
+        # a stall of the needle arm's driver: both arms hold (stale, partner); it resumes on its own
+        fakes["needle_arm"].fault("stall")
+        wait_until(lambda: states("holding", "holding"), 10, "both arms holding on the stall", proc, log)
+        assert "needle_arm: stale state" in status["needle_arm"][-1]["reason"]
+        assert "needle_arm" in status["light_guide_arm"][-1]["reason"]
+        wait_until(lambda: ctl[-1]["held"] and "needle_arm: stale state" in ctl[-1]["held"], 10,
+                   "/controller/status naming the stall", proc, log)
+        assert ctl[-1]["drivers"]["needle_arm"][0] == "holding"
+        fakes["needle_arm"].fault("none")
+        wait_until(lambda: states("following", "following") and ctl[-1]["ok"], 20, "resumed after the stall", proc,
+                   log)
+        wait_until(lambda: len(regs) > n_regs, 10, "re-registered after the stall", proc, log)
+        following()
+        # a freeze of the light guide's arm: a tracking fault, both hold; /controller/resume releases it
+        n_regs = len(regs)
+        t_freeze_ns = time.time_ns()
+        fakes["light_guide_arm"].fault("freeze")
+        wait_until(lambda: status["light_guide_arm"][-1]["state"] == "holding"
+                   and "tracking fault" in status["light_guide_arm"][-1]["reason"], 20, "the tracking fault", proc, log)
+        wait_until(lambda: states("holding", "holding"), 5, "both arms holding on the freeze", proc, log)
+        assert "light_guide_arm" in status["needle_arm"][-1]["reason"]
+        time.sleep(0.5)
+        assert states("holding", "holding"), "a tracking fault resumed on its own"
+        fakes["light_guide_arm"].fault("none")
+        res = call_resume()
+        assert res.success, res.message
+
+        def unsafe():
+            return any(status[a] and "unsafe configuration" in status[a][-1]["reason"] for a in ARMS)
+
+        # the frozen arm stands where it stopped, its partner where the plan took it: motion resumes
+        # only if that configuration passes the start-up check, else both arms hold, saying why
+        wait_until(lambda: unsafe() or (states("following", "following") and ctl[-1]["ok"])
+                   or any(status[a] and "tracking fault" in status[a][-1]["reason"] for a in ARMS), 30,
+                   "resumed, or refused as unsafe", proc, log)
+        if unsafe():
+            wait_until(lambda: states("holding", "holding"), 5, "both arms holding, unsafe", proc, log)
+            assert "not resumed" in status["needle_arm"][-1]["reason"] + status["light_guide_arm"][-1]["reason"]
+        else:
+            following(30)    # (a stale hold of the load right after the resume may stand off: resumed too)
+            wait_until(lambda: len(regs) > n_regs, 10, "re-registered after the freeze", proc, log)
+    finally:
+        proc.send_signal(2)
+        code = finish(proc)
+        for f in fakes.values():
+            f.close()
+    # after the freeze the light guide stands where it stopped, the needle where the plan took it:
+    # a configuration the controller never planned, which may be outside the VFIs (docs/notebook/drivers_measured.md), so
+    # the launch may end 4 and the replay is checked up to the freeze
+    assert code in (0, 4), log.read_text()[-3000:]
+    assert_safe_until(tmp_path / "run", t_freeze_ns)
+    for i, a in enumerate(ARMS):
+        sl = cell.slices[i]
+        assert_sent_inside(fakes[a], cell.lower[sl], cell.upper[sl], cell.velocity_limit[sl])
+
+
+@pytest.mark.parametrize("layout, kind", [("composed", "ros2_control"), ("distributed", "sas")])
+def test_launch_with_fake_drivers_runs_and_is_safe(tmp_path, layout, kind):
+    proc, log = launch(tmp_path, "--arms", kind, "--fake-drivers", "--layout", layout, "--duration", "4",
+                       "--connect-timeout", "60")
+    code = finish(proc)
+    out = log.read_text()
+    assert code == 0, out[-3000:]
+    assert "result: ok" in out and f"needle_arm {kind}" in out
+    assert_safe(tmp_path / "run")
+
+
+def test_a_missing_joint_ends_the_launch_with_exit_2_naming_it(tmp_path, ros, cell):
+    ctx, add = ros
+    joints = [f"joint{k}" for k in range(1, 6)] + ["wrist"]
+    add(FakeRos2Control(cell.q0[cell.slices[0]], 0.008, "/needle_arm/forward_position_controller/commands",
+                        "/needle_arm/joint_states", joints, context=ctx))
+    proc, log = launch(tmp_path, "--arms", "ros2_control", "--duration", "3", "--connect-timeout", "60")
+    code = finish(proc)
+    out = log.read_text()
+    assert code == 2, out[-3000:]
+    assert "'joint6'" in out and "/needle_arm/joint_states" in out
+
+
+def test_no_driver_ends_the_launch_with_exit_1_naming_the_topic(tmp_path):
+    proc, log = launch(tmp_path, "--arms", "sas", "--duration", "3", "--connect-timeout", "1")
+    code = finish(proc)
+    out = log.read_text()
+    assert code == 1, out[-3000:]
+    assert "sas_driver/get/joint_states" in out and "within 1 s" in out
