@@ -200,9 +200,9 @@ def test_composed_sas_graph_holds_both_arms_on_a_stall_and_a_freeze(tmp_path, ro
         code = finish(proc)
         for f in fakes.values():
             f.close()
-    # after the freeze the light guide stands where it stopped, the needle where the plan took it:
-    # a configuration the controller never planned, which may be outside the VFIs (docs/notebook/drivers_measured.md), so
-    # the launch may end 4 and the replay is checked up to the freeze
+    # after the freeze the light guide stands where it stopped, the needle where the plan took it: a
+    # configuration the controller never planned, which may be outside the VFIs
+    # (docs/notebook/drivers_measured.md), so the launch may end 4 and the replay is checked up to the freeze
     assert code in (0, 4), log.read_text()[-3000:]
     assert_safe_until(tmp_path / "run", t_freeze_ns)
     for i, a in enumerate(ARMS):
