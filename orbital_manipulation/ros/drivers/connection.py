@@ -20,6 +20,8 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
+from orbital_manipulation.ros.realtime import request_cpu_latency
+
 EXIT_NO_STATE, EXIT_MISMATCH = 1, 2
 
 #: commands: reliable, the newest only (a JointGroupPositionController subscribes with the system
@@ -83,6 +85,11 @@ class DriverConnection:
     # ------------------------------------------------------------ the sender
     def start(self) -> None:
         self._started = time.monotonic()
+        # the sender sleeps a period between set-points: on an idle VM a sleeping CPU wakes so late
+        # (hundreds of ms, seen on this kind of machine) that the state goes stale and the driver
+        # starves; a PM QoS request keeps the CPUs awake while the connection runs (as the composed
+        # host's loop does: docs/reference/control_host.md); refused without root: one warning
+        self._cpu_latency = request_cpu_latency(0, self.node.get_logger())
         self._thread = threading.Thread(target=self._run, name=f"{self.guard.name} {self.kind} sender", daemon=True)
         self._thread.start()
 
@@ -90,6 +97,9 @@ class DriverConnection:
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=1.0)
+        if getattr(self, "_cpu_latency", None) is not None:
+            self._cpu_latency.close()
+            self._cpu_latency = None
 
     def _run(self) -> None:
         period = self.guard.period
