@@ -74,8 +74,11 @@ arms hold together); a guard's hold is a rejected state for the loop, so /contro
 /diagnostics and ``/<arm>/status`` name the arm and the reason (``drivers`` in the status: each
 guard's state). /controller/resume also resumes the guards (a refusal is in the response). Once no
 guard holds, a restarted guard has the RCMs re-registered at the measured joints (published on
-/controller/registration) and the step a hold interrupted is dropped. A driver error of a hosted arm
-(a joint missing: 2, no state within ``connect_timeout``: 1) is the host's exit code.
+/controller/registration) and the step a hold interrupted is dropped. The loop thread itself sends
+each driver's due set-point at the end of the cycle's command (``DriverConnection.send``), as a
+controller manager writes to its hardware interfaces: on the loop's grid and at its priority. A
+driver error of a hosted arm (a joint missing: 2, no state within ``connect_timeout``: 1) is the
+host's exit code.
 """
 
 from __future__ import annotations
@@ -145,6 +148,7 @@ class ControlHost(HostPublisher, HostDrivers):
         self.ros_nodes = (self.host, self.controller, *self.arms)
         self._guarded = [hasattr(a.backend, "guard") for a in self.arms]
         self.guards = [a.backend.guard for a, g in zip(self.arms, self._guarded) if g]
+        self.drivers = [a.driver for a in self.arms if a.driver is not None]   # sent from the loop (cycle)
         if self.guards:
             self._connect_guards()
         if self.hosted_bridge:
@@ -307,6 +311,8 @@ class ControlHost(HostPublisher, HostDrivers):
         loop = self.loop
         if self.hosted_bridge:
             self._read_device()
+        for d in self.drivers:            # the drivers' newest states (as ros2_control's read())
+            d.poll(now)
         q_read, v_read = [None, None], [None, None]
         for i, arm in enumerate(self.arms):
             b = arm.backend
@@ -337,6 +343,8 @@ class ControlHost(HostPublisher, HostDrivers):
                 t2 = loop.command_failed(failed[0], failed[1], now)
                 self._hold_backends()
                 ticks.append(t2)
+        for d in self.drivers:            # the due set-points leave in the cycle that planned them
+            d.send(now, 0.5 * self.period)
         changes = []
         for i, arm in enumerate(self.arms):
             if self._guarded[i] and arm.backend.status[0] != "following":

@@ -21,13 +21,13 @@ class Ros2ControlConnection(DriverConnection):
     kind = "ros2_control"
 
     def __init__(self, node, backend, command_topic: str, state_topic: str, joints, connect_timeout: float = 0.0,
-                 on_error=None):
+                 on_error=None, hosted: bool = False):
         self.joints = list(joints)
         if len(self.joints) != backend.n:
             raise ValueError(f"ros2_control.joints has {len(self.joints)} names, the arm has {backend.n} joints")
         self._names = None      # the last state's names and the index of each of our joints in it
         self._index = None
-        super().__init__(node, backend, state_topic, command_topic, connect_timeout, on_error)
+        super().__init__(node, backend, state_topic, command_topic, connect_timeout, on_error, hosted)
 
     def positions(self, msg):
         names = tuple(msg.name)

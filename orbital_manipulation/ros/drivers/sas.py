@@ -34,14 +34,15 @@ SLACK = 1e-9          # rad: a driver limit equal to ours up to round-off is not
 class SasConnection(DriverConnection):
     kind = "sas"
 
-    def __init__(self, node, backend, prefix: str, joint_names, connect_timeout: float = 0.0, on_error=None):
+    def __init__(self, node, backend, prefix: str, joint_names, connect_timeout: float = 0.0, on_error=None,
+                 hosted: bool = False):
         self.prefix = prefix.rstrip("/")
         self.joint_names = list(joint_names)
         self.limits = {"min": None, "max": None}
         self.limits_checked = False
         self._first_state = None
         super().__init__(node, backend, self.prefix + STATE_SUFFIX, self.prefix + COMMAND_SUFFIX, connect_timeout,
-                         on_error)
+                         on_error, hosted)
         for which, suffix in LIMITS_SUFFIX.items():
             node.create_subscription(Float64MultiArray, self.prefix + suffix,
                                      lambda msg, w=which: self._on_limits(w, msg), LIMITS_QOS)
