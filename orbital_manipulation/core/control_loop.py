@@ -232,6 +232,16 @@ class ControlLoop:
         was, self.hold_requested = self.hold_requested, False
         return was
 
+    def reregister(self, q) -> None:
+        """A real arm restarted at its measured joints (a driver guard's resume): register the RCMs
+        at the full ``q`` and run the start-up check there (``StartupError`` if a constraint fails: a
+        fault can leave the arms where no plan put them); the step a hold interrupted is dropped
+        (it was planned before the hold). Both layouts call it (ros/host_drivers.py, vfi_controller)."""
+        q = np.asarray(q, float)
+        self.controller.register(q)
+        self.controller.check_start(q)
+        self.unfinished = None
+
     # ------------------------------------------------------------ state
     def current_q(self):
         if self.q[0] is None or self.q[1] is None:

@@ -10,7 +10,7 @@ check on our side:
   The joint reference r starts at the measured state and advances by each planned step
   ``q_planned - q_from`` (``q_from`` default: r, i.e. the controller planned from ``reference``),
   each step scaled down (direction kept) to ``velocity_limit`` x its time and clamped to the limits.
-* ``due(t)``: called by the sender once per driver period: exactly one set-point, r (or the hold
+* ``due(t, slack)``: called by the sender once per driver period: exactly one set-point, r (or the hold
   set-point while holding; the first after a start or resume is the measured state it began at),
   clamped to [lower, upper] and to ``velocity_limit x period`` from the previous one sent
   (direction kept; counted in ``limited``). Never a NaN, never a wrong length.
@@ -26,7 +26,8 @@ a freeze is seen once the reference of ``lag_periods + 1`` periods ago departed 
 Comparing with r, not with the last set-point: a controller that plans from the measured state of a
 frozen arm sends set-points one small step from it, while r departs (docs/reference/drivers.md).
 
-Holds (both arms hold together: ``pair``):
+Holds (both arms hold together: ``pair`` in one process; across processes a ``RemotePartner``
+fed by the other arm's status topic):
 
 ============  ==========================  ====================================================
 fault         hold set-point              resumes
@@ -136,6 +137,8 @@ class DriverGuard:
         self.sent = self.limited = self.bad_states = self.ignored_plans = 0
         self.last_bad_state = ""
         self.tracking_detectable = None   # when the last tracking fault's error first exceeded the tolerance
+        self.hold_state_time = None       # the last fresh state's time when the last hold began
+        self.hold_sent = None             # when the last hold's first set-point was sent
         self.holds: list[tuple[float, str, str]] = []   # (t, kind, reason) of every hold begun
 
     # ------------------------------------------------------------ inputs
@@ -185,10 +188,14 @@ class DriverGuard:
             return None
 
     # ------------------------------------------------------------ the sender
-    def due(self, t: float):
-        """The set-point to send at ``t`` (one per period), or None (not due, or no state yet)."""
+    def due(self, t: float, slack: float | None = None):
+        """The set-point to send at ``t`` (one per period), or None (not due, or no state yet).
+        ``slack`` (default half a period): how much before its time a set-point may be taken; a
+        caller on a finer grid (the control host's loop, every T) passes half its own period, so
+        that it takes each set-point at the first of its cycles that reaches the due time."""
+        slack = 0.5 * self.period if slack is None else float(slack)
         with self._lock:
-            if self.ref is None or self._dead or t < self._next_due - 0.5 * self.period:
+            if self.ref is None or self._dead or t < self._next_due - slack:
                 return None
             self._supervise(t)
             target = self.ref if self.hold is None else self.hold[2]
@@ -201,6 +208,8 @@ class DriverGuard:
                 limited = limited or lim
             self.limited += bool(limited)
             self.last_sent = sp
+            if self.hold is not None and self.hold_sent is None:
+                self.hold_sent = float(t)
             self._sent_history.append(sp)
             self.sent += 1
             self._next_due = self._next_due + self.period if t - self._next_due < self.period else t + self.period
@@ -268,6 +277,7 @@ class DriverGuard:
             return
         self.hold = (kind, f"{self.name}: {kind}: {reason}", np.clip(q_hold, self.lower, self.upper))
         self.holds.append((float(t), kind, self.hold[1]))
+        self.hold_state_time, self.hold_sent = self.t_meas, None
         self._fresh_since = None
         self._over_since = None
 
@@ -317,6 +327,14 @@ class DriverGuard:
     def acknowledge_registration(self) -> None:
         self.needs_reregistration = False
 
+    def take_status(self) -> tuple[str, str, str | None, bool]:
+        """(state, reason, the hold's kind or None, whether r restarted since the last call), taken
+        together under the lock: an arm interface of the distributed layout reports a restart in the
+        same status as the following it begins (the controller re-registers there)."""
+        with self._lock:
+            restarted, self.needs_reregistration = self.needs_reregistration, False
+            return (*self.status, None if self.hold is None else self.hold[0], restarted)
+
     @property
     def own_fault(self):
         """(kind, reason) of this arm's own hold (not a partner's), or None."""
@@ -349,3 +367,23 @@ def pair(*guards: DriverGuard) -> None:
     set-point (each re-sending it every period) until it clears."""
     for g in guards:
         g.partners = [o for o in guards if o is not g]
+
+
+class RemotePartner:
+    """The other arm's guard when it runs in another process (the distributed layout: one
+    arm_interface per arm), as that arm's ``status`` topic reports it. Put in a guard's
+    ``partners``, it holds that guard while the other arm holds for its own fault, as ``pair`` does
+    in one process. ``update`` takes the status JSON (``"fault"``: the hold's kind or null)."""
+
+    def __init__(self, name: str):
+        self.name = name
+        self.hold = None     # (kind, reason) of the other arm's own hold, or None
+
+    def update(self, status: dict) -> None:
+        kind = status.get("fault")
+        self.hold = None if not kind or kind == PARTNER else (str(kind), str(status.get("reason", "")))
+
+    @property
+    def own_fault(self):
+        return self.hold
+

@@ -22,14 +22,13 @@ class HostDrivers:
         also leaves the guards' holds (a tracking fault needs it), reporting a refusal."""
         pair(*self.guards)
         # a plan covers at most one driver period (the loop's step period is capped there), and the
-        # guard bounds each plan's step by velocity_limit x period, not by its own measure of the time
-        # since the last plan: that one counts the loop's resends, and cut short a step the loop timed
-        # from its last plan, leaving r short of the set-point and the lockstep waiting for it
-        # (step_timeout) again and again. What is sent stays bounded per period (DriverGuard.due).
+        # guard bounds each plan's step by velocity_limit x period (its plan_period: arm_interface),
+        # not by its own measure of the time since the last plan: that one counts the loop's
+        # resends, and cut short a step the loop timed from its last plan, leaving r short of the
+        # set-point and the lockstep waiting for it (step_timeout) again and again. What is sent
+        # stays bounded per period (DriverGuard.due). The distributed layout: ros/controller_drivers.py.
         loop = self.controller.loop
         loop.max_step = min(loop.max_step, min(g.period for g in self.guards))
-        for g in self.guards:
-            g.plan_period = g.period
         for srv in list(self.controller.services):
             if srv.srv_name == "/controller/resume":
                 self.controller.destroy_service(srv)
@@ -69,8 +68,7 @@ class HostDrivers:
         try:
             # a fault can leave the arms where no plan put them (a frozen arm and its partner at its
             # last set-point): motion resumes only from a configuration every constraint admits
-            loop.controller.register(q)
-            loop.controller.check_start(q)
+            loop.reregister(q)
         except StartupError as exc:
             reason = f"not resumed: {exc} at the measured joints; move the arms clear, then resume"
             now = time.monotonic()
@@ -78,12 +76,13 @@ class HostDrivers:
                 g.unsafe(now, reason)
             self.log.error(reason)
             return None
-        loop.unfinished = None          # the step a hold interrupted is not finished: it was planned before
         return q
 
     @staticmethod
     def driver_status(g) -> list:
         """[state, reason, when its last hold began, when its last tracking fault became detectable,
-        set-points sent, now] (``time.monotonic()``, one clock for every process of the machine:
+        set-points sent, now, the last state's arrival when that hold began, when the hold's first
+        set-point was sent] (``time.monotonic()``, one clock for every process of the machine:
         tools/bench/drivers.py)."""
-        return [*g.status, g.holds[-1][0] if g.holds else None, g.tracking_detectable, g.sent, time.monotonic()]
+        return [*g.status, g.holds[-1][0] if g.holds else None, g.tracking_detectable, g.sent, time.monotonic(),
+                g.hold_state_time, g.hold_sent]

@@ -16,6 +16,7 @@ from orbital_manipulation.devices.driver_guard import (
     UNSAFE,
     WAITING,
     DriverGuard,
+    RemotePartner,
     pair,
     segment_samples,
     step_bounded,
@@ -168,6 +169,8 @@ def test_stale_state_holds_the_last_set_point_and_resumes_on_its_own():
     t_hold = held[0][0]
     last_state = sent[-1][0]
     assert t_hold - last_state <= STATE_TIMEOUT + PERIOD + 1e-9
+    # what the host reports of it (HostDrivers.driver_status): the last state's time, the first held send
+    assert g.hold_state_time == last_state + 1e-6 and g.hold_sent == t_hold
     pre = [sp for t, sp in sent2 if t < t_hold][-1]
     for _, sp in held:                   # the last set-point sent before, re-sent every period
         np.testing.assert_array_equal(sp, pre)
@@ -194,6 +197,7 @@ def test_a_frozen_arm_holds_at_its_measured_state_and_needs_resume():
     # the departure becomes visible when the lag tube's far end left the frozen arm by the tolerance
     err_t = next(t for t, _ in sent if t >= 0.2 and _tube_departure(sent, t, q_frozen, g) > TOL)
     assert t_hold - err_t <= TRACK_TIMEOUT + PERIOD + 1e-9
+    assert g.hold_sent is not None and g.hold_sent - g.tracking_detectable <= TRACK_TIMEOUT + PERIOD + 1e-9
     # hold set-point: towards the measured state (step-bounded), then exactly it
     np.testing.assert_allclose(sent[-1][1], q_frozen)
     assert g.status[0] == HOLDING and "not following" in g.status[1]
@@ -291,6 +295,54 @@ def test_both_arms_hold_together_and_resume_together():
                 g.on_state(t, arms[id(g)].q)
     assert a.status == (FOLLOWING, "") and b.status == (FOLLOWING, "")
     assert a.needs_reregistration and b.needs_reregistration
+
+
+def test_a_remote_partner_holds_the_guard_as_the_other_arms_status_says():
+    """The distributed layout: the other arm's guard is in another process; its status JSON (what
+    ``take_status`` gives its arm_interface to publish) holds and releases this one."""
+    a, b = guard(name="needle_arm"), guard(period=0.004, name="light_guide_arm")
+    remote = RemotePartner("needle_arm")
+    b.partners = [remote]
+    arm_a, arm_b = Arm(np.zeros(N)), Arm(np.zeros(N))
+    goal = np.array([0.3, 0.3, 0.3])
+    a.on_state(0.0, np.zeros(N))
+    b.on_state(0.0, np.zeros(N))
+    assert a.take_status() == (FOLLOWING, "", None, True)     # the first state restarts r
+    assert a.take_status() == (FOLLOWING, "", None, False)
+    held_b = []
+    for k in range(600):
+        t = k * T
+        for g, arm in ((a, arm_a), (b, arm_b)):
+            q = g.reference
+            g.on_plan(t, towards(goal)(t, q), q_from=q)
+            sp = g.due(t)
+            if sp is not None:
+                if g is b and b.hold is not None:
+                    held_b.append(sp)
+                if not (g is a and t > 0.2):        # the needle arm's state stalls at 0.2 s
+                    arm.receive(sp)
+                    g.on_state(t, arm.q)
+        state, reason, fault, _ = a.take_status()
+        remote.update({"arm": "needle_arm", "state": state, "reason": reason, "fault": fault})
+    assert a.hold[0] == STALE and b.hold[0] == PARTNER
+    assert "needle_arm holds (stale state)" in b.status[1]
+    assert len(held_b) > 10 and all((sp == held_b[0]).all() for sp in held_b)
+    assert b.resume(0.6) is not None            # not while the other arm holds for its own fault
+    # a partner's own partner hold is not a fault: it does not hold back
+    remote.update({"arm": "needle_arm", "state": "holding", "reason": "x", "fault": PARTNER})
+    assert remote.own_fault is None
+    remote.update({"arm": "needle_arm", "state": "holding", "reason": reason, "fault": STALE})
+    for k in range(600, 800):                   # the needle's state returns: both resume
+        t = k * T
+        for g, arm in ((a, arm_a), (b, arm_b)):
+            sp = g.due(t)
+            if sp is not None:
+                arm.receive(sp)
+                g.on_state(t, arm.q)
+        state, reason, fault, _ = a.take_status()
+        remote.update({"arm": "needle_arm", "state": state, "reason": reason, "fault": fault})
+    assert a.status == (FOLLOWING, "") and b.status == (FOLLOWING, "")
+    assert a.take_status()[3] is False and b.take_status()[3] is True   # both restarted (a's taken above)
 
 
 def test_the_guarded_backend_is_the_controllers_seam():

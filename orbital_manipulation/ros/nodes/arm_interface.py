@@ -7,9 +7,14 @@ Publishes (relative names, so in the node's namespace, e.g. /needle_arm/...):
     measured_js   sensor_msgs/JointState   position + velocity, names = cell.joint_names of the arm
                                            (needle_arm_joint1 ...), at ``rate_hz``
     measured_cp   geometry_msgs/PoseStamped tip pose in "world" (z axis = shaft), at ``cp_rate_hz``
-    status        std_msgs/String (latched) JSON {"arm", "state": "following"|"holding", "reason"},
-                  published on every change (also logged; a command-timeout hold only once
-                  it lasts 0.1 s, not the gaps between the steps of a slow controller)
+    status        std_msgs/String (latched) JSON {"arm", "state": "following"|"holding", "reason",
+                  "fault": a driver guard's hold kind or null}, published on every change (also
+                  logged; a command-timeout hold only once it lasts 0.1 s, not the gaps between
+                  the steps of a slow controller). A driver arm of the distributed layout adds
+                  "restarts" (how often its reference restarted at the measured state: the first
+                  state, each resume), "restart_stamp_ns" (ROS time of the last: its measured_js
+                  from then on is stamped at or after it; the controller re-registers there) and
+                  "period" (the driver's: the controller caps its step period there)
 Subscribes:
     servo_jp      sensor_msgs/JointState   position and/or velocity (names optional; if given they
                                            must name every joint, any order). The sim backend moves
@@ -32,7 +37,9 @@ supervises it, devices/driver_guard.py), published once the driver's first state
 carries the guard's hold and reason. A driver that does not match the configuration (a joint
 missing from its state, narrower sas limits) ends the node with exit 2, a driver that never
 speaks within ``connect_timeout`` with exit 1. The service ``driver_resume`` (std_srvs/Trigger) leaves
-a driver hold: a tracking fault needs it (the operator's decision, see driver_guard).
+a driver hold: a tracking fault needs it (the operator's decision, see driver_guard). In the
+distributed layout the guard is paired with the other arm's through that arm's ``status``
+(``driver_guard.RemotePartner``): an arm holds while the other holds for its own fault.
 """
 
 from __future__ import annotations
@@ -48,14 +55,16 @@ from std_srvs.srv import Trigger
 from orbital_manipulation.core.cell import Cell
 from orbital_manipulation.core.spec import ConfigError
 from orbital_manipulation.devices.arm_backend import DRIVER_BACKENDS, make_backend
+from orbital_manipulation.devices.driver_guard import RemotePartner
 from orbital_manipulation.ros.diagnostics import Diagnostics, log_at
 from orbital_manipulation.ros.drivers.factory import make_connection
-from orbital_manipulation.ros.interfaces import arm_relative
+from orbital_manipulation.ros.interfaces import absolute, arm_relative
 from orbital_manipulation.ros.msgs import LATCHED, STREAM_PUB, joint_state_msg, pose_msg
 from orbital_manipulation.ros.node import OMNode
 from orbital_manipulation.ros.runner import main_for
 
 LOG_TIMEOUT_AFTER = 0.1   # s: a command-timeout hold is logged once it lasts this long
+GUARD = object()          # set_state: read the hold's kind from the driver guard
 
 
 NAMESPACE_HINT = ("arm_interface runs once per arm, in the arm's namespace: start it with "
@@ -96,6 +105,7 @@ class ArmInterface(OMNode):
         self.cp_period = 1.0 / p["cp_rate_hz"]
         self._rejected = None
         self._state = None
+        self._restarts, self._restart_stamp = 0, None
         self._timeout_since, self._timeout_logged = 0.0, False
         self._last = time.monotonic()
         if not hosted:
@@ -104,7 +114,7 @@ class ArmInterface(OMNode):
             self.create_timer(self.period, self.tick)
             self.create_timer(self.cp_period, self.publish_cp)
         if self.driver is not None:
-            self.driver.start()
+            self.driver.start(sender=not hosted)     # hosted: the host's loop thread sends
         self.diagnostics = Diagnostics(self, hardware_id=f"{self.arm_name} ({p['backend']} backend)")
         self.set_state("holding", "no command yet")
         self.get_logger().info(f"{self.arm_name}: {p['backend']} backend, {len(self.names)} joints, "
@@ -120,11 +130,25 @@ class ArmInterface(OMNode):
         source = section["state_topic"] if kind == "ros2_control" else f"{section['prefix']}/get/joint_states"
         self.backend = make_backend(kind, period=section["period"], state_timeout=p["state_timeout"],
                                     tracking_tolerance=p["tracking_tolerance"], tracking_timeout=p["tracking_timeout"],
-                                    name=self.arm_name, source=source, plan_period=1.0 / p["controller"]["rate_hz"],
-                                    **limits)
+                                    name=self.arm_name, source=source, plan_period=section["period"], **limits)
         self.driver = make_connection(kind, self, self.backend, section, self.names, p["connect_timeout"],
-                                      on_error=self.on_driver_error)
+                                      on_error=self.on_driver_error, hosted=self.hosted)
         self.create_service(Trigger, arm_relative("driver_resume"), self.on_driver_resume)
+        if not self.hosted:     # the host pairs its two guards itself (driver_guard.pair)
+            other = next(a for a in self.cell.names if a != self.arm_name)
+            self.partner = RemotePartner(other)
+            self.backend.guard.partners = [self.partner]
+            self.create_subscription(String, absolute(f"/{other}/status"), self.on_partner_status, LATCHED)
+
+    def on_partner_status(self, msg: String) -> None:
+        try:
+            status = json.loads(msg.data)
+            if not isinstance(status, dict):
+                raise ValueError("not a JSON object")
+        except ValueError as exc:
+            self.log_state("partner", f"ignored {self.partner.name}/status: {exc}", "warn")
+            return
+        self.partner.update(status)
 
     def on_driver_error(self, code: int, message: str) -> None:
         self.get_logger().error(message)
@@ -147,16 +171,30 @@ class ArmInterface(OMNode):
         return self.backend.read()
 
     # ------------------------------------------------------------ state reporting
-    def set_state(self, state: str, reason: str) -> None:
-        """Publish every change on ``status``; log it, except the short command-timeout holds
+    def set_state(self, state: str, reason: str, fault=GUARD, restarted: bool = False) -> None:
+        """Publish every change (and every restart of a driver guard's reference: ``restarted``) on
+        ``status``, with the guard's hold kind (``fault``, taken with the state; by default read from
+        the guard); log it, except the short command-timeout holds
         between the steps of a controller slower than ``command_timeout`` (logged only when they
         last ``LOG_TIMEOUT_AFTER`` s: see ``log_long_timeout``)."""
-        if self._state == (state, reason):
+        if self._state == (state, reason) and not restarted:
             return
         was = self._state
         self._state = (state, reason)
+        status = {"arm": self.arm_name, "state": state, "reason": reason}
+        if self.driver is not None:
+            if fault is GUARD:
+                hold = self.backend.guard.hold
+                fault = None if hold is None else hold[0]
+            status["fault"] = fault
+            if not self.hosted:
+                if restarted:
+                    self._restarts += 1
+                    self._restart_stamp = self.get_clock().now().nanoseconds
+                status.update(restarts=self._restarts, restart_stamp_ns=self._restart_stamp,
+                              period=self.backend.guard.period)
         msg = String()
-        msg.data = json.dumps({"arm": self.arm_name, "state": state, "reason": reason})
+        msg.data = json.dumps(status)
         self.pub_status.publish(msg)
         # /diagnostics: a hold is WARN, except before the first command and the short
         # command-timeout gaps between a slow controller's steps (WARN once they last 0.1 s)
@@ -219,7 +257,11 @@ class ArmInterface(OMNode):
         dt = min(now - self._last, self.max_dt)
         self._last = now
         self.backend.step(dt)
-        self.set_state(*self.arm_state(self.backend.holding, self._rejected))
+        if self.driver is not None and self._rejected is None:
+            state, reason, fault, restarted = self.backend.guard.take_status()
+            self.set_state("following" if state == "following" else "holding", reason, fault, restarted)
+        else:
+            self.set_state(*self.arm_state(self.backend.holding, self._rejected))
         self.log_long_timeout()
         q = self._q()
         if q is not None:

@@ -65,6 +65,11 @@ hold request. A rejected target is logged and the previous one kept. Before the 
 needle tip where the controller started. Inputs returning -> motion resumes. The controller is
 built at the first joint states of both arms; if that configuration violates a constraint
 (StartupError) the node logs the constraint and exits with code 3.
+
+Real arms (``backend: ros2_control | sas``) in the distributed layout: an arm whose driver guard
+holds (``/<arm>/status`` "fault") holds both arms here too, named in controller/status; after a
+resume the RCMs are re-registered at the measured joints; controller/resume also asks each arm's
+``driver_resume`` (ros/controller_drivers.py).
 """
 
 from __future__ import annotations
@@ -84,6 +89,7 @@ from orbital_manipulation.core.cell import Cell
 from orbital_manipulation.core.control_loop import MAX_STEP_PERIOD, ControlLoop  # noqa: F401
 from orbital_manipulation.core.controller import StartupError, margin_names
 from orbital_manipulation.core.parameters import check_vfi_controller
+from orbital_manipulation.ros.controller_drivers import ControllerDrivers
 from orbital_manipulation.ros.diagnostics import Diagnostics, log_at
 from orbital_manipulation.ros.interfaces import relative
 from orbital_manipulation.ros.msgs import (
@@ -103,7 +109,7 @@ __all__ = ["VFIController", "margin_names", "main"]
 OVERRUN_LOG_PERIOD = 10.0   # s: step overruns are logged as one summary line at most this often
 
 
-class VFIController(OMNode):
+class VFIController(ControllerDrivers, OMNode):
     def __init__(self, hosted: bool = False, subscribe_target: bool = True):
         """``hosted``: in the control host (its loop thread ticks the loop and reads the arms);
         ``subscribe_target``: read the needle target from ``servo_cp`` (False when the host's own
@@ -150,6 +156,7 @@ class VFIController(OMNode):
             for i, a in enumerate(self.cell.names):
                 self.create_subscription(JointState, relative(f"/{a}/measured_js"),
                                          lambda msg, i=i: self.on_joint_state(i, msg), STREAM_SUB)
+            self._watch_drivers()   # real arms: their guards' holds and restarts (ros/controller_drivers.py)
         if subscribe_target:    # the host's own haptic bridge hands its targets to the loop directly
             self.create_subscription(PoseStamped, relative("/needle_arm/servo_cp"), self.on_target, STREAM_SUB)
         self.create_service(SetBool, relative("/controller/set_orbital"), self.on_set_orbital)
@@ -173,6 +180,7 @@ class VFIController(OMNode):
         if reason is not None:
             self.log_state(f"js{i}", f"rejected {self.cell.names[i]}/measured_js: {reason}")
             return
+        self.hold_for_drivers(i)
         # event-driven: plan the next step as soon as both arms have made the last one (the timer
         # would add up to one period of latency), never more often than rate_hz
         if self.loop.ready(now):
@@ -204,10 +212,13 @@ class VFIController(OMNode):
     def on_resume(self, req, res):
         was = self.loop.resume()
         res.success, res.message = True, "resumed" if was else "was not held"
+        if not self.hosted:
+            res.message += self.resume_drivers()
         return res
 
     # ------------------------------------------------------------ the loop (distributed layout)
     def tick(self) -> None:
+        self.supervise_drivers()
         try:
             t = self.loop.tick(time.monotonic())
         except StartupError as exc:
@@ -242,7 +253,7 @@ class VFIController(OMNode):
             self.pub_servo[i].publish(joint_state_msg(self.names[i], [] if cmd.q_des is None else cmd.q_des[i],
                                                       cmd.qdot[i], stamp=stamp))
 
-    def registered(self, mode: str, q, stamp_ns: int | None = None) -> None:
+    def registered(self, mode: str, q, stamp_ns: int | None = None, note: str | None = None) -> None:
         """The controller (re-)registered the RCMs at ``q``: latch the mode, the margin names (once)
         and controller/registration (stamped, mode in frame_id), so a bag replay registers exactly
         where the controller did."""
@@ -251,7 +262,7 @@ class VFIController(OMNode):
             self.pub_names.publish(String(data=json.dumps(self.margin_names)))
             self.get_logger().info("controller registered the RCMs at the measured joint states")
         else:
-            self.get_logger().info(f"switched to {mode} mode")
+            self.get_logger().info(note or f"switched to {mode} mode")
         self.pub_mode.publish(String(data=mode))
         stamp = time_msg(stamp_ns) if stamp_ns is not None else self.get_clock().now().to_msg()
         msg = joint_state_msg(self.cell.joint_names, q, np.zeros(self.cell.n), stamp=stamp)
