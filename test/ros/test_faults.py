@@ -282,7 +282,9 @@ def test_stalled_controller_arms_stop_on_command_timeout_and_resume(probe, graph
 
     def recording():
         msgs = probe.msgs["/recorder/status"]
-        topics = json.loads(msgs[-1].data)["topics"] if msgs else {}
+        if not msgs:
+            return False
+        topics = json.loads(msgs[-1].data)["topics"]
         return json.loads(msgs[-1].data)["bag"].endswith("bag_b") and all(
             topics.get(f"/{a}/{t}", 0) > 0 for a in ARMS for t in ("measured_js", "servo_jp"))
     drive_until(probe, driver, lambda: moving(probe) and recording(), 60, "recorder B recording")

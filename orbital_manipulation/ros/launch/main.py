@@ -31,7 +31,9 @@ What it does, in order:
    once it has spoken; none within ``--connect-timeout`` exits 1 naming the topic.
 4. Waits until the graph is connected (a small rclpy node in this process: every node in the
    graph, first joint states of both arms, first controller command and status, first needle
-   target, the recorder subscribed); on timeout it names what is missing.
+   target, the recorder writing both arms' joint states and the commands: its readers can match
+   seconds after the monitor's, and a short run then lost most of its record); on timeout it
+   names what is missing.
 5. Runs for ``--duration`` s or until Ctrl-C, with a progress line; a node that dies is named
    and the rest are stopped.
 6. Stops every node (SIGINT; SIGTERM then SIGKILL after a timeout), the recorder last so that

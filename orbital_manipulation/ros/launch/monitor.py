@@ -102,6 +102,10 @@ class Monitor:
         sub(PoseStamped, absolute("/eye/measured_cp"), keep=True)
         self.node.create_subscription(String, absolute("/controller/status"), on_status, STREAM_SUB)
         sub(String, absolute("/haptic/status"), LATCHED, keep=True)
+        # what the recorder has written (every second): the run's duration starts once the bag holds
+        # both arms' joint states and the commands, not when the graph could have sent them (the
+        # recorder's readers may match the publishers seconds after the monitor's on a loaded machine)
+        sub(String, absolute("/recorder/status"), LATCHED, keep=True)
         from rclpy.executors import SingleThreadedExecutor
 
         self.executor = SingleThreadedExecutor()
@@ -141,11 +145,27 @@ class Monitor:
         subs = {i.node_name for i in self.node.get_subscriptions_info_by_topic("/needle_arm/servo_jp")}
         if "recorder" not in subs:
             out.append("recorder: not subscribed to /needle_arm/servo_jp")
+        else:
+            unwritten = self.unrecorded()
+            if unwritten:
+                out.append(f"recorder: nothing written yet of {', '.join(unwritten)}")
         subs = {(i.node_namespace, i.node_name)
                 for i in self.node.get_subscriptions_info_by_topic(self.device_topic)}
         if ("/", "haptic_bridge") not in subs and (BRIDGE_INPUT_NAMESPACE, BRIDGE_INPUT_NAME) not in subs:
             out.append(f"haptic_bridge: not subscribed to {self.device_topic}")
         return out
+
+    def unrecorded(self) -> list[str]:
+        """The control-rate streams (``FIRST_ONLY``) the recorder records but of which its last
+        status shows no message written (all of them before its first status)."""
+        msg = self.last.get("/recorder/status")
+        if msg is None:
+            return list(FIRST_ONLY)
+        try:
+            written = json.loads(msg.data).get("topics", {})
+        except (ValueError, AttributeError):
+            return list(FIRST_ONLY)
+        return [t for t in FIRST_ONLY if t in written and not written[t]]
 
     def recorder_ready(self) -> bool:
         """The recorder subscribes to both arms' joint states and the needle commands."""
