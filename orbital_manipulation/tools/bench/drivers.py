@@ -15,10 +15,14 @@ on the needle arm: a stall (no state) and, once resumed, a freeze (the arm ignor
   /controller/servo_jp with the same values (its stamp: when the step was issued); p99 vs
   1 period + 1 ms;
 * the needle tip's tracking error median (the launch summary's ``tracking_mm``);
-* stall -> hold: the fake's last state published -> the first held set-point received (bound
-  ``state_timeout`` + 1 period); freeze: from when the guard could see it (its tracking error
-  first beyond ``tracking_tolerance``: ``tracking_detectable`` in /controller/status ``drivers``)
-  -> the first held set-point (bound ``tracking_timeout`` + 1 period), and from the fault itself.
+* stall -> hold, our side: the last state's arrival (the middleware's receive time) -> the first
+  held set-point sent (bound ``state_timeout`` + 1 period); end to end: the fake's last state
+  published -> the first held set-point the fake received (the transport both ways added);
+* freeze -> hold, our side: from when the guard could see it (its tracking error first beyond
+  ``tracking_tolerance``: ``tracking_detectable``) -> the first held set-point sent (bound
+  ``tracking_timeout`` + 1 period); end to end: the same, to the fake's receipt; and from the fault
+  itself (the fake's freeze) to the fake's receipt. The host's times are in /controller/status
+  ``drivers`` (``HostDrivers.driver_status``).
 """
 
 from __future__ import annotations
@@ -70,11 +74,13 @@ def fake_process(kind: str, arm: str, period: float, out: str) -> int:
     would be the bottleneck): stdin ``fault <name>`` sets its fault and answers the time and its last
     state's time (JSON); ``quit`` (or EOF) writes the set-points received to ``out`` and ends."""
     import rclpy
-    from rclpy.executors import SingleThreadedExecutor
 
     from orbital_manipulation.core.cell import Cell
     from orbital_manipulation.core.parameters import load_shared
+    from orbital_manipulation.ros.drivers.fake_cli import FAKE_PRIORITY, realtime_fake, spin_fake
 
+    for w in realtime_fake(FAKE_PRIORITY):
+        print(w, file=sys.stderr)
     rclpy.init()
     node = _fake(kind, arm, period, Cell.from_config(load_shared()["cell"]))
     done = threading.Event()
@@ -90,10 +96,7 @@ def fake_process(kind: str, arm: str, period: float, out: str) -> int:
         done.set()
 
     threading.Thread(target=commands, daemon=True).start()
-    ex = SingleThreadedExecutor()
-    ex.add_node(node)
-    while not done.is_set():
-        ex.spin_once(timeout_sec=0.05)
+    spin_fake(node, done.is_set)
     Path(out).write_text(json.dumps(node.received))
     node.destroy_node()
     rclpy.try_shutdown()
@@ -239,9 +242,10 @@ def measure(kind: str, period: float, work: Path) -> dict:
         _wait(lambda: rig.driver()[0] == "holding" and "stale" in rig.driver()[1] and rig.driver()[2] > t_set, 10,
               "the stall hold", proc, rig.driver)
         t_last = needle.fault("stall")["last_state"]
-        t_hold = rig.driver()[2]
+        d = rig.driver()
+        t_hold = d[2]
         out["stall_to_hold_ms"] = (t_hold, t_last)
-        out["stall_guard_ms"] = 1e3 * (t_hold - t_last)
+        out["stall_guard_ms"] = 1e3 * (d[7] - d[6])
         needle.fault("none")
         _wait(lambda: rig.driver()[5] > t_hold + 0.5, 20, "a status after the stall", proc, rig.driver)
         spurious += rig.following(proc)
@@ -251,7 +255,8 @@ def measure(kind: str, period: float, work: Path) -> dict:
         t_fault = needle.fault("freeze")["t"]
         _wait(lambda: rig.driver()[0] == "holding" and "tracking" in rig.driver()[1] and rig.driver()[2] > t_fault, 20,
               "the freeze hold", proc, rig.driver)
-        _, _, t_hold, t_detect, _, _ = rig.driver()
+        _, _, t_hold, t_detect, _, _, _, t_sent = rig.driver()
+        out["freeze_guard_ms"] = 1e3 * (t_sent - t_detect)
         out["freeze_detectable_to_hold_ms"] = (t_hold, t_detect)
         out["freeze_fault_to_hold_ms"] = (t_hold, t_fault)
         needle.fault("none")
@@ -293,16 +298,21 @@ def bounds(kind_row: dict, params: dict) -> dict:
 
 
 def table(rows: list[dict], params: dict) -> list[str]:
-    head = ("| backend | period ms | set-points/s (target) | latency p99 ms (bound) | needle tracking median mm "
-            "| stall -> hold ms (bound) | freeze detectable -> hold ms (bound) | freeze fault -> hold ms | safe |")
-    lines = [head, "|" + "---|" * 9]
+    head = ("| backend | period ms | set-points/s (target) | received /s | latency p99 ms (bound) "
+            "| needle tracking median mm | stall -> hold ms, ours (bound) | end to end "
+            "| freeze detectable -> hold ms, ours (bound) | end to end | freeze fault -> hold ms | safe |")
+    lines = [head, "|" + "---|" * 12]
     for r in rows:
         b = bounds(r, params)
-        lines.append(f"| {r['backend']} | {r['period_ms']:g} | {r.get('setpoints_per_s', math.nan):.1f} "
-                     f"({b['rate']:.0f}) | {r.get('latency_ms_p99', math.nan):.2f} ({b['latency_ms']:.0f}) | "
-                     f"{r.get('tracking_mm_median', math.nan):.3f} | {r.get('stall_to_hold_ms', math.nan):.1f} "
-                     f"({b['stall_ms']:.0f}) | {r.get('freeze_detectable_to_hold_ms', math.nan):.1f} "
-                     f"({b['freeze_ms']:.0f}) | {r.get('freeze_fault_to_hold_ms', math.nan):.1f} | {r.get('safe')} |")
+        g = r.get
+        lines.append(f"| {r['backend']} | {r['period_ms']:g} | {g('setpoints_per_s', math.nan):.1f} "
+                     f"({b['rate']:.0f}) | {g('received_per_s', math.nan):.1f} | "
+                     f"{g('latency_ms_p99', math.nan):.2f} ({b['latency_ms']:.0f}) | "
+                     f"{g('tracking_mm_median', math.nan):.3f} | {g('stall_guard_ms', math.nan):.1f} "
+                     f"({b['stall_ms']:.0f}) | {g('stall_to_hold_ms', math.nan):.1f} | "
+                     f"{g('freeze_guard_ms', math.nan):.1f} ({b['freeze_ms']:.0f}) | "
+                     f"{g('freeze_detectable_to_hold_ms', math.nan):.1f} | "
+                     f"{g('freeze_fault_to_hold_ms', math.nan):.1f} | {g('safe')} |")
     return lines
 
 
@@ -318,6 +328,7 @@ def run(kinds=KINDS, periods_ms=PERIODS_MS, keep: str | None = None) -> dict:
     rows = []
     with tempfile.TemporaryDirectory(prefix="om_bench_drivers_") as tmp:
         work = keep or tmp
+        Path(work).mkdir(parents=True, exist_ok=True)
         for kind in kinds:
             for ms in periods_ms:
                 try:
