@@ -239,8 +239,8 @@ def measure(kind: str, period: float, work: Path) -> dict:
         # the stall (a status published before it may still arrive: wait for the hold begun after it)
         spurious += rig.following(proc)
         t_set = needle.fault("stall")["t"]
-        _wait(lambda: rig.driver()[0] == "holding" and "stale" in rig.driver()[1] and rig.driver()[2] > t_set, 10,
-              "the stall hold", proc, rig.driver)
+        _wait(lambda: rig.driver()[0] == "holding" and "stale" in rig.driver()[1] and rig.driver()[2] > t_set
+              and rig.driver()[7] is not None, 10, "the stall hold's first set-point", proc, rig.driver)
         t_last = needle.fault("stall")["last_state"]
         d = rig.driver()
         t_hold = d[2]
@@ -253,8 +253,8 @@ def measure(kind: str, period: float, work: Path) -> dict:
         spurious += rig.following(proc)
         # the freeze
         t_fault = needle.fault("freeze")["t"]
-        _wait(lambda: rig.driver()[0] == "holding" and "tracking" in rig.driver()[1] and rig.driver()[2] > t_fault, 20,
-              "the freeze hold", proc, rig.driver)
+        _wait(lambda: rig.driver()[0] == "holding" and "tracking" in rig.driver()[1] and rig.driver()[2] > t_fault
+              and rig.driver()[7] is not None, 20, "the freeze hold's first set-point", proc, rig.driver)
         _, _, t_hold, t_detect, _, _, _, t_sent = rig.driver()
         out["freeze_guard_ms"] = 1e3 * (t_sent - t_detect)
         out["freeze_detectable_to_hold_ms"] = (t_hold, t_detect)
