@@ -85,6 +85,7 @@
     tracking_tolerance: 0.005
     tracking_timeout: 0.1
     connect_timeout: 10.0
+    sched_priority: 45               # distributed layout: as a driver's servo thread, below the host's loop (50)
     ros2_control:
       command_topic: forward_position_controller/commands
       state_topic: joint_states

@@ -144,6 +144,9 @@ NODE_SCHEMAS: dict[str, dict] = {
         "tracking_timeout": Num(**SECONDS, doc="... beyond the tolerance for this long -> hold (not following)"),
         "connect_timeout": Num(min=0.0, max=3600.0, unit="s",
                                doc="real backend: wait this long for the driver's first state (0 = for ever)"),
+        "sched_priority": Num(integer=True, min=0, max=99,
+                              doc="real backend, distributed layout: SCHED_FIFO priority of its executor and "
+                                  "sender threads (the composed host schedules its own); 0 = normal"),
         "ros2_control": {
             "command_topic": Str(allow_empty=False, doc="the JointGroupPositionController's commands topic "
                                                         "(Float64MultiArray; relative: in the arm's namespace)"),

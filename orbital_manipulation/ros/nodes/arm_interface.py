@@ -61,6 +61,7 @@ from orbital_manipulation.ros.drivers.factory import make_connection
 from orbital_manipulation.ros.interfaces import absolute, arm_relative
 from orbital_manipulation.ros.msgs import LATCHED, STREAM_PUB, joint_state_msg, pose_msg
 from orbital_manipulation.ros.node import OMNode
+from orbital_manipulation.ros.realtime import apply_realtime
 from orbital_manipulation.ros.runner import main_for
 
 LOG_TIMEOUT_AFTER = 0.1   # s: a command-timeout hold is logged once it lasts this long
@@ -114,6 +115,13 @@ class ArmInterface(OMNode):
             self.create_timer(self.period, self.tick)
             self.create_timer(self.cp_period, self.publish_cp)
         if self.driver is not None:
+            if not hosted:
+                # the state callbacks (this executor thread) and the sender thread (started from it,
+                # inheriting it) at real-time priority, as a driver's own: at normal priority beside
+                # other load the states were taken late and read as a tracking fault
+                # (docs/notebook/drivers_measured.md); refused without the right: one warning
+                for w in apply_realtime(int(p["sched_priority"]), []):
+                    self.get_logger().warning(w.replace("the loop", f"{self.arm_name}'s driver connection"))
             self.driver.start(sender=not hosted)     # hosted: the host's loop thread sends
         self.diagnostics = Diagnostics(self, hardware_id=f"{self.arm_name} ({p['backend']} backend)")
         self.set_state("holding", "no command yet")
