@@ -180,10 +180,15 @@ def test_the_graph_holds_both_arms_on_a_stall_and_a_freeze(tmp_path, ros, cell, 
                    and "tracking fault" in status["light_guide_arm"][-1]["reason"], 20, "the tracking fault", proc, log)
         wait_until(lambda: states("holding", "holding"), 5, "both arms holding on the freeze", proc, log)
         assert "light_guide_arm" in status["needle_arm"][-1]["reason"]
+        # the controller's statuses from its own hold on (it learns of the guards' later than this
+        # probe in the distributed layout; one topic keeps its order)
+        wait_until(lambda: ctl[-1]["held"] and "light_guide_arm: tracking fault" in ctl[-1]["held"], 10,
+                   "/controller/status naming the freeze", proc, log)
         fakes["light_guide_arm"].fault("none")      # the arm follows again: the hold stays until a resume
         n_ctl, n_status = len(ctl), {a: len(status[a]) for a in ARMS}
         wait_until(lambda: len(ctl) >= n_ctl + 50, 30, "50 more controller statuses", proc, log)
-        assert all(c["held"] for c in ctl[n_ctl:]), "the controller moved during a tracking-fault hold"
+        moved = [c for c in ctl[n_ctl:] if not c["held"]]
+        assert not moved, f"the controller moved during a tracking-fault hold: {moved[:2]}"
         assert all(len(status[a]) == n_status[a] for a in ARMS) and states("holding", "holding"), \
             "a tracking fault resumed on its own"
         res = call_resume()
