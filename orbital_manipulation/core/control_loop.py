@@ -42,12 +42,12 @@ from __future__ import annotations
 import math
 import time
 import traceback
-from dataclasses import dataclass
 
 import numpy as np
 
 from orbital_manipulation.core.compiled import kernel
 from orbital_manipulation.core.controller import MODES, Controller, StartupError
+from orbital_manipulation.core.tick import Command, Tick
 
 MAX_STEP_PERIOD = 0.01     # s: the longest step integrated at once (= the arms' default command_timeout)
 SETPOINT_TOL = 1e-9        # rad: an arm "at its set-point"
@@ -73,32 +73,6 @@ def off_setpoint(q, q_des, tol):
 
 
 OVERRUN_STATUS = "step overrun"
-
-
-@dataclass
-class Command:
-    """What both arms are sent this tick: per-arm set-points (None = hold: stop where you are)."""
-
-    kind: str                       # "step" | "hold" | "resend" | "finish"
-    q_des: list | None              # per arm (None for a hold)
-    qdot: list                      # per arm
-    stamp_ns: int                   # one stamp for both arms' halves of the step
-
-
-@dataclass
-class Tick:
-    """The outcome of one ``ControlLoop.tick``."""
-
-    command: Command | None         # None: nothing to send this tick
-    ok: bool                        # True: tracking (a step was planned and sent)
-    status: str                     # "solved ..." or why the arms hold
-    key: str | None                 # kind of hold (see the module docstring); None while tracking
-    result: object = None           # the StepResult of this tick's Controller.step, if one ran
-    registered: str | None = None   # mode the RCMs were (re-)registered in this tick, if any
-    registration_q: np.ndarray | None = None
-    registration_stamp_ns: int | None = None   # when it registered: before this tick's command
-    waited: bool = False            # a lockstep wait (no status change to report)
-    traceback: str | None = None    # the controller raised: where
 
 
 class ControlLoop:

@@ -16,9 +16,6 @@ import time
 
 import numpy as np
 import pytest
-import rclpy
-from rclpy.context import Context
-from rclpy.executors import MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
@@ -42,28 +39,6 @@ def wait_until(cond, timeout=30.0, what="condition", proc=None, log=None):
         if time.monotonic() > end:
             raise AssertionError(f"timed out waiting for {what}" + (f":\n{log.read_text()[-3000:]}" if log else ""))
         ev.wait(0.02)
-
-
-@pytest.fixture
-def ros():
-    ctx = Context()
-    rclpy.init(context=ctx)
-    ex = MultiThreadedExecutor(num_threads=3, context=ctx)
-    nodes = []
-
-    def add(node):
-        nodes.append(node)
-        ex.add_node(node)
-        return node
-
-    th = threading.Thread(target=ex.spin, daemon=True)
-    th.start()
-    yield ctx, add
-    ex.shutdown(timeout_sec=5.0)
-    th.join(5.0)
-    for n in nodes:
-        n.destroy_node()
-    rclpy.shutdown(context=ctx)
 
 
 def launch(tmp_path, *args, name="run"):

@@ -11,10 +11,7 @@ import time
 
 import numpy as np
 import pytest
-import rclpy
 from node_helpers import DEFAULT, write_params
-from rclpy.context import Context
-from rclpy.executors import MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
@@ -33,28 +30,6 @@ def wait_until(cond, timeout=20.0, what="condition"):
         if time.monotonic() > end:
             raise AssertionError(f"timed out waiting for {what}")
         ev.wait(0.01)
-
-
-@pytest.fixture
-def ros():
-    ctx = Context()
-    rclpy.init(context=ctx)
-    ex = MultiThreadedExecutor(num_threads=2, context=ctx)
-    nodes = []
-
-    def add(node):
-        nodes.append(node)
-        ex.add_node(node)
-        return node
-
-    th = threading.Thread(target=ex.spin, daemon=True)
-    th.start()
-    yield ctx, add
-    ex.shutdown(timeout_sec=5.0)
-    th.join(5.0)
-    for n in nodes:
-        n.destroy_node()
-    rclpy.shutdown(context=ctx)
 
 
 def start_arm_interface(tmp_path, connect_timeout=10.0):

@@ -358,6 +358,8 @@ def main(argv=None) -> int:
     p.add_argument("--out", help=argparse.SUPPRESS)
     p.add_argument("--keep", metavar="DIR", default=None, help="keep the bags and logs in DIR")
     a = p.parse_args(argv)
+    # run directly (python -m ...), not through the cli: DDS stays on this machine all the same
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     if a.fake:
         return fake_process(a.fake, a.arm, a.period, a.out)
     result = run(a.kinds.split(","), [float(v) for v in a.periods.split(",")], a.keep)
